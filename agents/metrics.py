@@ -1,0 +1,247 @@
+"""Run metrics: how well each robot tracked, against ground truth and against its own estimate.
+
+One :class:`MetricsRecorder` per run collects per-control-step samples and produces the report
+schema shared by ``convoy track`` and ``convoy demo``::
+
+    {"robots": {"<id>": {"role": "leader"|"follower", "follows": "<id>"|null,
+                         "rms_position_m", "max_position_m", "rms_lateral_m", "max_lateral_m",
+                         "rms_heading_rad", "rms_gap_error_m" (followers only),
+                         "est": {the same keys, against the robot's own estimate}}}, ...}
+
+Definitions (what "30 cm behind" means is spelled out here, once):
+
+* Leader: position error = distance to the reference point at the same time; lateral error =
+  distance to the reference path; heading error = wrapped theta - theta_ref.
+* Follower: lateral error = distance to its predecessor's travelled path (true path for the main
+  figures, the predecessor's published estimate for ``est``); position error = distance to the point
+  of that path ``gap`` metres of arc length behind the predecessor; heading error against the path's
+  heading there; gap error = arc-length gap minus desired gap, where the arc-length gap is the
+  predecessor's travelled arc length minus the follower's, plus the gap they started at.
+
+Samples before the follower has any predecessor path behind it are still counted: the predecessor's
+path is seeded with the straight segment the follower starts on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["MetricsRecorder", "RobotSeries", "polyline_distance"]
+
+
+def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.asarray(np.pi - np.mod(np.pi - a, 2.0 * np.pi), dtype=np.float64)
+
+
+def polyline_distance(
+    px: NDArray[np.float64], py: NDArray[np.float64], line: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Distance from each point (px[i], py[i]) to the polyline ``line`` (shape (m, 2)), vectorised.
+
+    Works in chunks so a long run does not build an n x m matrix at once.
+    """
+    out = np.empty(len(px), dtype=np.float64)
+    if len(line) == 1:
+        return np.asarray(np.hypot(px - line[0, 0], py - line[0, 1]), dtype=np.float64)
+    a = line[:-1]
+    d = line[1:] - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    chunk = max(1, 2_000_000 // max(len(a), 1))
+    for lo in range(0, len(px), chunk):
+        hi = min(len(px), lo + chunk)
+        qx = px[lo:hi, None] - a[None, :, 0]
+        qy = py[lo:hi, None] - a[None, :, 1]
+        t = np.clip((qx * d[None, :, 0] + qy * d[None, :, 1]) / dd[None, :], 0.0, 1.0)
+        ex = qx - t * d[None, :, 0]
+        ey = qy - t * d[None, :, 1]
+        out[lo:hi] = np.sqrt(np.min(ex * ex + ey * ey, axis=1))
+    return out
+
+
+@dataclass
+class RobotSeries:
+    """Per-step samples of one robot: truth (x, y, theta, s) and estimate (x, y, theta, s)."""
+
+    robot_id: str
+    role: str
+    follows: str | None
+    gap: float = 0.0
+    start_gap: float = 0.0
+    t: list[float] = field(default_factory=list)
+    truth: list[tuple[float, float, float, float]] = field(default_factory=list)
+    est: list[tuple[float, float, float, float]] = field(default_factory=list)
+    ref: list[tuple[float, float, float]] = field(default_factory=list)
+    wheels: list[tuple[float, float]] = field(default_factory=list)
+
+    def add(
+        self,
+        t: float,
+        truth: tuple[float, float, float, float],
+        est: tuple[float, float, float, float],
+        ref: tuple[float, float, float] | None = None,
+        wheels: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        self.t.append(t)
+        self.truth.append(truth)
+        self.est.append(est)
+        self.ref.append(ref if ref is not None else (math.nan, math.nan, math.nan))
+        self.wheels.append(wheels)
+
+    def arrays(self, which: str) -> NDArray[np.float64]:
+        data = self.truth if which == "truth" else self.est
+        return np.asarray(data, dtype=np.float64).reshape(-1, 4)
+
+
+def _rms(a: NDArray[np.float64]) -> float:
+    return float(np.sqrt(np.mean(a * a))) if len(a) else 0.0
+
+
+def _max(a: NDArray[np.float64]) -> float:
+    return float(np.max(np.abs(a))) if len(a) else 0.0
+
+
+def _seeded_path(series: RobotSeries, which: str, behind: float) -> NDArray[np.float64]:
+    """A robot's travelled path with the straight run-in of length ``behind`` in front of it."""
+    arr = series.arrays(which)
+    if len(arr) == 0:
+        return np.zeros((1, 2))
+    x0, y0, th0 = arr[0, 0], arr[0, 1], arr[0, 2]
+    back = np.array([[x0 - behind * math.cos(th0), y0 - behind * math.sin(th0)]])
+    return np.vstack([back, arr[:, :2]])
+
+
+def _point_behind(
+    path_s: NDArray[np.float64], path_xyh: NDArray[np.float64], s_query: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Interpolate (x, y, heading) on a path given by arc length samples (monotone non-decreasing)."""
+    s = np.maximum.accumulate(path_s)
+    x = np.interp(s_query, s, path_xyh[:, 0])
+    y = np.interp(s_query, s, path_xyh[:, 1])
+    h = np.interp(s_query, s, np.unwrap(path_xyh[:, 2]))
+    return np.stack([x, y, h], axis=1)
+
+
+class MetricsRecorder:
+    """Collects :class:`RobotSeries` for a run and computes the report."""
+
+    def __init__(self) -> None:
+        self.series: dict[str, RobotSeries] = {}
+        self.lateral_ref: dict[str, Any] = {}
+
+    def robot(
+        self,
+        robot_id: str,
+        role: str,
+        follows: str | None,
+        *,
+        gap: float = 0.0,
+        start_gap: float = 0.0,
+        reference: Any = None,
+    ) -> RobotSeries:
+        """Register a robot. ``reference`` (a Trajectory) is needed for a leader's metrics."""
+        s = RobotSeries(robot_id, role, follows, gap=gap, start_gap=start_gap)
+        self.series[robot_id] = s
+        if reference is not None:
+            self.lateral_ref[robot_id] = reference
+        return s
+
+    def _leader(self, s: RobotSeries, which: str) -> dict[str, float]:
+        arr = s.arrays(which)
+        ref = np.asarray(s.ref, dtype=np.float64).reshape(-1, 3)
+        ok = np.isfinite(ref[:, 0])
+        arr, ref = arr[ok], ref[ok]
+        pos = np.hypot(arr[:, 0] - ref[:, 0], arr[:, 1] - ref[:, 1])
+        head = _wrap(arr[:, 2] - ref[:, 2])
+        traj = self.lateral_ref.get(s.robot_id)
+        if traj is not None:
+            lat = np.array([traj.lateral_distance(float(x), float(y)) for x, y in arr[:, :2]])
+        else:
+            lat = pos
+        return {
+            "rms_position_m": _rms(pos),
+            "max_position_m": _max(pos),
+            "rms_lateral_m": _rms(lat),
+            "max_lateral_m": _max(lat),
+            "rms_heading_rad": _rms(head),
+        }
+
+    def _follower(self, s: RobotSeries, which: str) -> dict[str, float]:
+        pred = self.series[s.follows] if s.follows else None
+        arr = s.arrays(which)
+        if pred is None or len(arr) == 0:
+            return {}
+        parr = pred.arrays(which)
+        n = min(len(arr), len(parr))
+        arr, parr = arr[:n], parr[:n]
+        # The predecessor's travelled path, with the straight run-in the follower starts on.
+        run_in = s.start_gap + 0.5
+        line = _seeded_path(pred, which, run_in)[: n + 1]
+        lat = polyline_distance(arr[:, 0], arr[:, 1], line)
+        s_pred = parr[:, 3]
+        s_own = arr[:, 3]
+        gap_now = s_pred - s_own + s.start_gap
+        gap_err = gap_now - s.gap
+        # The place it should be: the point `gap` of arc behind the predecessor on its path.
+        path_s = np.concatenate([[parr[0, 3] - run_in], parr[:, 3]])
+        back = np.array([[line[0, 0], line[0, 1], parr[0, 2]]])
+        path_xyh = np.vstack([back, parr[:, :3]])
+        target = _point_behind(path_s, path_xyh, s_pred - s.gap)
+        pos = np.hypot(arr[:, 0] - target[:, 0], arr[:, 1] - target[:, 1])
+        head = _wrap(arr[:, 2] - target[:, 2])
+        return {
+            "rms_position_m": _rms(pos),
+            "max_position_m": _max(pos),
+            "rms_lateral_m": _rms(lat),
+            "max_lateral_m": _max(lat),
+            "rms_heading_rad": _rms(head),
+            "rms_gap_error_m": _rms(gap_err),
+        }
+
+    def report(self) -> dict[str, Any]:
+        robots: dict[str, Any] = {}
+        for rid, s in self.series.items():
+            fn = self._leader if s.role == "leader" else self._follower
+            entry: dict[str, Any] = {"role": s.role, "follows": s.follows}
+            entry.update(fn(s, "truth"))
+            entry["est"] = fn(s, "est")
+            entry["samples"] = len(s.t)
+            robots[rid] = entry
+        return {"robots": robots}
+
+    def comparison_series(self, leader: str, follower: str) -> NDArray[np.float64]:
+        """The paper's figures 4-6: columns t, x_L - x_F, y_L - y_F, wrap(theta_L - theta_F)."""
+        a = self.series[leader].arrays("truth")
+        b = self.series[follower].arrays("truth")
+        t = np.asarray(self.series[leader].t, dtype=np.float64)
+        n = min(len(a), len(b))
+        return np.stack(
+            [t[:n], a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1], _wrap(a[:n, 2] - b[:n, 2])], axis=1
+        )
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """A fixed-width table of the report's main figures (truth), millimetres and degrees."""
+    head = (
+        f"{'robot':<8} {'role':<9} {'follows':<8} {'rms pos':>9} {'max pos':>9} "
+        f"{'rms lat':>9} {'max lat':>9} {'rms head':>9} {'rms gap':>9}"
+    )
+    lines = [head, "-" * len(head)]
+
+    def mm(v: Any) -> str:
+        return f"{1000.0 * float(v):8.1f}mm" if isinstance(v, (int, float)) else f"{'-':>10}"
+
+    for rid, r in report["robots"].items():
+        deg = r.get("rms_heading_rad")
+        lines.append(
+            f"{rid:<8} {r['role']:<9} {r['follows'] or '-':<8} {mm(r.get('rms_position_m'))}"
+            f"{mm(r.get('max_position_m'))}{mm(r.get('rms_lateral_m'))}"
+            f"{mm(r.get('max_lateral_m'))}"
+            + (f"{math.degrees(deg):8.2f}deg" if deg is not None else f"{'-':>11}")
+            + mm(r.get("rms_gap_error_m"))
+        )
+    return "\n".join(lines)

@@ -1,0 +1,490 @@
+"""msgpack codec for every convoy message: the one place bytes become messages and back.
+
+Wire form of one message (a msgpack map with exactly these four keys, in this order when encoded)::
+
+    {"schema": "convoy/pose",                 # Message.SCHEMA, names the body layout
+     "v": 1,                                  # Message.VERSION, bumped on any incompatible change
+     "h": [source, epoch, seq, stamp_ns],     # Header: str, int, int, int (all ints 0 .. 2**63-1)
+     "b": {"x": 1.0, "y": 2.0, ...}}          # body: every field of the FieldSpec table, no more
+
+Field encodings follow ``FieldSpec.kind`` (``protocol.messages``): ``float`` a msgpack float (an int
+is accepted on decode), ``int`` an int, ``str``/``bool`` as is, ``opt_*`` the value or nil,
+``points`` an array of ``[x, y]`` float pairs, ``counts`` a map str -> int >= 0, ``spec`` a map of
+the four :class:`~protocol.robot.RobotSpec` fields. Every body field must be present (fields with a
+default in Python are still required on the wire), so a firmware author has one layout to produce.
+
+:func:`decode` trusts nothing: the payload size is checked before unpacking (msgpack itself lets
+NaN, inf, huge ints, duplicate keys and ext types through), then the envelope, the header and every
+body field (type, finiteness, bounds, choices, length) against the message's FieldSpec table, then
+the dataclass is built with its ``__post_init__`` cross-field checks. The only exception that leaves
+:func:`decode` is :class:`~protocol.errors.DecodeError`, whose ``reason`` is one of :data:`REASONS`
+(a small fixed set, so receivers can count rejections by reason).
+
+:func:`encode` runs the same field checks on what it is about to send and raises ``ValueError`` when
+a message would be refused by every receiver (a sender bug is better found at the sender).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import operator
+from collections.abc import Callable
+from typing import Any, Final, TypeVar, overload
+
+import msgpack
+
+from protocol.errors import DecodeError, InvalidKeyError
+from protocol.keys import validate_id
+from protocol.messages import MESSAGE_TYPES, FieldSpec, Header, Message, wire_fields
+from protocol.robot import RobotSpec
+
+__all__ = ["MAX_PAYLOAD", "REASONS", "decode", "encode", "with_header"]
+
+#: Largest payload accepted (and produced): a 10,000-waypoint Path is about 190 KB.
+MAX_PAYLOAD: Final = 512 * 1024
+
+#: Every ``DecodeError.reason`` decode can produce.
+REASONS: Final = (
+    "size",  # payload too large, or not bytes
+    "msgpack",  # not one valid msgpack object
+    "schema",  # unknown schema name
+    "version",  # known schema, other version
+    "type",  # a value of the wrong wire type (bool is never an int)
+    "missing",  # a required envelope key or body field is absent
+    "extra",  # an envelope key or body field not in the schema
+    "range",  # a number outside the field's bounds
+    "nonfinite",  # NaN or +-inf
+    "length",  # a string, point list or counts map too long
+    "choice",  # a string not among the field's choices
+    "unexpected",  # a valid message of a type the receiver did not ask for
+    "invalid",  # a value breaking another rule (bad id in the header, message cross-field check)
+)
+
+_ENVELOPE: Final = ("schema", "v", "h", "b")
+_MAX_INT: Final = 2**63 - 1
+_SPEC_FIELDS: Final = ("wheel_radius", "half_track", "ticks_per_rev", "max_wheel_speed")
+_MAX_COUNT_KEY: Final = 64
+
+M = TypeVar("M", bound=Message)
+
+
+class _Invalid(Exception):
+    """Internal: a field check failed; turned into DecodeError (or ValueError) by the caller."""
+
+    def __init__(self, reason: str, detail: str, sub: str = "") -> None:
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+        self.sub = sub
+
+
+def _tname(value: object) -> str:
+    return type(value).__name__
+
+
+# --- field checkers: wire value -> Python value, raising _Invalid ---------------------------------
+
+_Check = Callable[[Any], Any]
+
+
+def _float_check(spec: FieldSpec) -> _Check:
+    lo, hi = spec.lo, spec.hi
+
+    def check(v: Any) -> float:
+        t = type(v)
+        if t is not float:
+            if t is not int:  # exact types: bool is not an int, nothing else is a float
+                raise _Invalid("type", f"expected a float, got {_tname(v)}")
+            v = float(v)
+        if not lo <= v <= hi:
+            if not math.isfinite(v):
+                raise _Invalid("nonfinite", f"non-finite value {v!r}")
+            raise _Invalid("range", f"{v!r} outside [{lo:g}, {hi:g}]")
+        return v  # type: ignore[no-any-return]
+
+    return check
+
+
+def _int_check(spec: FieldSpec) -> _Check:
+    lo, hi = spec.lo, spec.hi
+
+    def check(v: Any) -> int:
+        if type(v) is not int:
+            raise _Invalid("type", f"expected an int, got {_tname(v)}")
+        if not lo <= v <= hi:
+            raise _Invalid("range", f"{v!r} outside [{lo:g}, {hi:g}]")
+        return v
+
+    return check
+
+
+def _str_check(spec: FieldSpec) -> _Check:
+    max_len, choices = spec.max_len, spec.choices
+
+    def check(v: Any) -> str:
+        if type(v) is not str:
+            raise _Invalid("type", f"expected a str, got {_tname(v)}")
+        if len(v) > max_len:
+            raise _Invalid("length", f"{len(v)} characters, at most {max_len}")
+        if choices and v not in choices:
+            raise _Invalid("choice", f"{v[:40]!r} not one of {', '.join(choices)}")
+        return v
+
+    return check
+
+
+def _bool_check(spec: FieldSpec) -> _Check:
+    def check(v: Any) -> bool:
+        if type(v) is not bool:
+            raise _Invalid("type", f"expected a bool, got {_tname(v)}")
+        return v
+
+    return check
+
+
+def _optional(inner: _Check) -> _Check:
+    def check(v: Any) -> Any:
+        return None if v is None else inner(v)
+
+    return check
+
+
+def _points_check(spec: FieldSpec) -> _Check:
+    lo, hi, max_len = spec.lo, spec.hi, spec.max_len
+    coord = _float_check(spec)
+
+    def slow(i: int, p: Any) -> tuple[float, float]:
+        if type(p) is not list or len(p) != 2:
+            raise _Invalid("type", f"point {i}: expected an [x, y] pair, got {_tname(p)}")
+        try:
+            return coord(p[0]), coord(p[1])
+        except _Invalid as exc:
+            raise _Invalid(exc.reason, f"point {i}: {exc.detail}") from None
+
+    def check(v: Any) -> tuple[tuple[float, float], ...]:
+        if type(v) is not list:
+            raise _Invalid("type", f"expected an array of [x, y], got {_tname(v)}")
+        if len(v) > max_len:
+            raise _Invalid("length", f"{len(v)} points, at most {max_len}")
+        out: list[tuple[float, float]] = []
+        append = out.append
+        for i, p in enumerate(v):
+            # Fast path for the common case; anything unusual (ints, NaN, bad shape) goes slow.
+            if type(p) is list and len(p) == 2:
+                x, y = p
+                if type(x) is float and type(y) is float and lo <= x <= hi and lo <= y <= hi:
+                    append((x, y))
+                    continue
+            append(slow(i, p))
+        return tuple(out)
+
+    return check
+
+
+def _counts_check(spec: FieldSpec) -> _Check:
+    max_len = spec.max_len
+
+    def check(v: Any) -> tuple[tuple[str, int], ...]:
+        if type(v) is not dict:
+            raise _Invalid("type", f"expected a map str -> int, got {_tname(v)}")
+        if len(v) > max_len:
+            raise _Invalid("length", f"{len(v)} entries, at most {max_len}")
+        for k, n in v.items():
+            if type(k) is not str:
+                raise _Invalid("type", f"key {k!r}: expected a str")
+            if len(k) > _MAX_COUNT_KEY:
+                raise _Invalid("length", f"key {k[:20]!r}...: at most {_MAX_COUNT_KEY} characters")
+            if type(n) is not int:
+                raise _Invalid("type", f"[{k!r}]: expected an int, got {_tname(n)}")
+            if not 0 <= n <= _MAX_INT:
+                raise _Invalid("range", f"[{k!r}]: {n} outside [0, 2**63-1]")
+        return tuple(v.items())
+
+    return check
+
+
+def _spec_check(spec: FieldSpec) -> _Check:
+    real = _float_check(FieldSpec("float", lo=0.0, hi=1e9))
+    ticks = _int_check(FieldSpec("int", lo=1, hi=1_000_000))
+
+    def check(v: Any) -> RobotSpec:
+        if type(v) is not dict:
+            raise _Invalid("type", f"expected a map, got {_tname(v)}")
+        for name in _SPEC_FIELDS:
+            if name not in v:
+                raise _Invalid("missing", "field missing", name)
+        if len(v) != len(_SPEC_FIELDS):
+            extra = sorted(str(k) for k in v if k not in _SPEC_FIELDS)
+            raise _Invalid("extra", f"unknown fields {extra}", extra[0] if extra else "")
+        values: dict[str, Any] = {}
+        for name in _SPEC_FIELDS:
+            try:
+                values[name] = (ticks if name == "ticks_per_rev" else real)(v[name])
+            except _Invalid as exc:
+                raise _Invalid(exc.reason, exc.detail, name) from None
+        try:
+            return RobotSpec(**values)
+        except ValueError as exc:
+            raise _Invalid("range", str(exc)) from None
+
+    return check
+
+
+_CHECKERS: Final[dict[str, Callable[[FieldSpec], _Check]]] = {
+    "float": _float_check,
+    "int": _int_check,
+    "str": _str_check,
+    "bool": _bool_check,
+    "opt_float": lambda s: _optional(_float_check(s)),
+    "opt_str": lambda s: _optional(_str_check(s)),
+    "points": _points_check,
+    "counts": _counts_check,
+    "spec": _spec_check,
+}
+
+
+# --- Python value -> wire value (encode side) -----------------------------------------------------
+
+
+def _to_float(v: Any) -> Any:
+    if type(v) is float or v is None:
+        return v
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        raise _Invalid("type", f"expected a float, got {_tname(v)}")
+    return float(v)  # numpy scalars and ints
+
+
+def _to_int(v: Any) -> Any:
+    if type(v) is int or v is None:
+        return v
+    if isinstance(v, bool):
+        raise _Invalid("type", "expected an int, got bool")
+    try:
+        return operator.index(v)
+    except TypeError:
+        raise _Invalid("type", f"expected an int, got {_tname(v)}") from None
+
+
+def _to_points(v: Any) -> Any:
+    try:
+        return [[_to_float(x), _to_float(y)] for x, y in v]
+    except (TypeError, ValueError):
+        raise _Invalid("type", "expected a sequence of (x, y) pairs") from None
+
+
+def _to_counts(v: Any) -> Any:
+    try:
+        return {k: _to_int(n) for k, n in dict(v).items()}
+    except (TypeError, ValueError):
+        raise _Invalid("type", "expected (name, count) pairs") from None
+
+
+def _to_spec(v: Any) -> Any:
+    if not isinstance(v, RobotSpec):
+        raise _Invalid("type", f"expected a RobotSpec, got {_tname(v)}")
+    return {name: getattr(v, name) for name in _SPEC_FIELDS}
+
+
+def _identity(v: Any) -> Any:
+    return v
+
+
+_TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
+    "float": _to_float,
+    "opt_float": _to_float,
+    "int": _to_int,
+    "points": _to_points,
+    "counts": _to_counts,
+    "spec": _to_spec,
+}
+
+
+# --- per-message plans, built once at import ------------------------------------------------------
+
+
+class _Plan:
+    __slots__ = ("cls", "fields", "names", "post_init", "schema")
+
+    def __init__(self, cls: type[Message]) -> None:
+        self.cls = cls
+        self.schema = cls.SCHEMA
+        self.fields: tuple[tuple[str, _Check, Callable[[Any], Any]], ...] = tuple(
+            (name, _CHECKERS[spec.kind](spec), _TO_WIRE.get(spec.kind, _identity))
+            for name, spec in wire_fields(cls)
+        )
+        self.names = frozenset(name for name, _, _ in self.fields)
+        self.post_init: Callable[[Message], None] | None = getattr(cls, "__post_init__", None)
+
+
+_PLANS: Final[dict[type[Message], _Plan]] = {cls: _Plan(cls) for cls in MESSAGE_TYPES.values()}
+_BY_SCHEMA: Final[dict[str, _Plan]] = {p.schema: p for p in _PLANS.values()}
+
+
+def _header_check(h: Any, schema: str) -> Header:
+    if type(h) is not list:
+        raise DecodeError(f"expected an array, got {_tname(h)}", "h", "type", schema=schema)
+    if len(h) != 4:
+        raise DecodeError(f"expected 4 items, got {len(h)}", "h", "length", schema=schema)
+    source, epoch, seq, stamp_ns = h
+    if type(source) is not str:
+        raise DecodeError("expected a str", "h.source", "type", schema=schema)
+    if source:
+        try:
+            validate_id(source, "source")
+        except InvalidKeyError as exc:
+            raise DecodeError(str(exc), "h.source", "invalid", schema=schema) from None
+    for name, value in (("epoch", epoch), ("seq", seq), ("stamp_ns", stamp_ns)):
+        if type(value) is not int:
+            raise DecodeError(f"expected an int, got {_tname(value)}", f"h.{name}", "type",
+                              schema=schema)  # fmt: skip
+        if not 0 <= value <= _MAX_INT:
+            raise DecodeError(f"{value} outside [0, 2**63-1]", f"h.{name}", "range", schema=schema)
+    return _make_header(source, epoch, seq, stamp_ns)
+
+
+def _make_header(source: str, epoch: int, seq: int, stamp_ns: int) -> Header:
+    # Header has no checks of its own; filling __dict__ skips the frozen-dataclass __init__ (which
+    # costs ~1 us of object.__setattr__ calls per message on the hot path).
+    h = object.__new__(Header)
+    h.__dict__.update(source=source, epoch=epoch, seq=seq, stamp_ns=stamp_ns)
+    return h
+
+
+def _guess_field(cls: type[Message], text: str, names: frozenset[str]) -> str:
+    for name in sorted(names, key=len, reverse=True):
+        if name in text:
+            return name
+    return "body"
+
+
+# --- public API -----------------------------------------------------------------------------------
+
+
+def with_header(msg: M, header: Header) -> M:
+    """A copy of ``msg`` carrying ``header``: how publishers stamp (cheaper than replace)."""
+    out = object.__new__(type(msg))
+    out.__dict__.update(msg.__dict__)
+    out.__dict__["header"] = header
+    return out
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message (header included, as stamped) to the wire form above.
+
+    Raises:
+        TypeError: ``msg`` is not one of the registered message types.
+        ValueError: a field would be refused by receivers (names the field and the reason), or the
+            payload would exceed :data:`MAX_PAYLOAD`.
+    """
+    plan = _PLANS.get(type(msg))
+    if plan is None:
+        raise TypeError(f"not a convoy message type: {type(msg).__name__}")
+    body: dict[str, Any] = {}
+    for name, check, to_wire in plan.fields:
+        try:
+            value = to_wire(getattr(msg, name))
+            check(value)
+        except _Invalid as exc:
+            sub = f".{exc.sub}" if exc.sub else ""
+            raise ValueError(
+                f"cannot encode {plan.schema}.{name}{sub} ({exc.reason}): {exc.detail}"
+            ) from None
+        body[name] = value
+    h = msg.header
+    payload: bytes = msgpack.packb(
+        {
+            "schema": plan.schema,
+            "v": plan.cls.VERSION,
+            "h": (h.source, h.epoch, h.seq, h.stamp_ns),
+            "b": body,
+        },
+        use_bin_type=True,
+    )
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"cannot encode {plan.schema}: {len(payload)} B > {MAX_PAYLOAD} B")
+    return payload
+
+
+@overload
+def decode(payload: bytes, expect: type[M]) -> M: ...
+@overload
+def decode(payload: bytes, expect: tuple[type, ...] | None = None) -> Message: ...
+
+
+def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = None) -> Message:
+    """Parse and validate one payload.
+
+    Args:
+        payload: the received bytes (``bytes``, ``bytearray`` or ``memoryview``).
+        expect: the message type(s) the caller accepts; any other valid message raises
+            ``DecodeError(reason="unexpected")``. None accepts every registered type.
+
+    Raises:
+        DecodeError: and nothing else, with ``field`` naming the offending envelope key, header
+            item (``h.seq``) or body field (``spec.half_track``) and ``reason`` one of REASONS.
+    """
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise DecodeError(f"expected bytes, got {_tname(payload)}", "payload", "type")
+    if len(payload) > MAX_PAYLOAD:
+        raise DecodeError(f"{len(payload)} B > {MAX_PAYLOAD} B", "payload", "size")
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises a zoo of types (ExtraData, ValueError, ...)
+        raise DecodeError(f"not msgpack: {type(exc).__name__}", "payload", "msgpack") from None
+    if type(obj) is not dict:
+        raise DecodeError(f"envelope must be a map, got {_tname(obj)}", "payload", "type")
+    for key in _ENVELOPE:
+        if key not in obj:
+            raise DecodeError("envelope key missing", key, "missing")
+    if len(obj) != len(_ENVELOPE):
+        extra = sorted(str(k) for k in obj if k not in _ENVELOPE)
+        raise DecodeError(f"unknown envelope keys {extra}", extra[0], "extra")
+
+    schema = obj["schema"]
+    if type(schema) is not str:
+        raise DecodeError(f"expected a str, got {_tname(schema)}", "schema", "type")
+    plan = _BY_SCHEMA.get(schema)
+    if plan is None:
+        raise DecodeError(f"unknown schema {schema[:64]!r}", "schema", "schema")
+    version = obj["v"]
+    if type(version) is not int:
+        raise DecodeError(f"expected an int, got {_tname(version)}", "v", "type", schema=schema)
+    if version != plan.cls.VERSION:
+        raise DecodeError(
+            f"version {version}, this build speaks {plan.cls.VERSION}", "v", "version",
+            schema=schema,
+        )  # fmt: skip
+    if expect is not None and not issubclass(plan.cls, expect):
+        raise DecodeError("message type not expected here", "schema", "unexpected", schema=schema)
+
+    header = _header_check(obj["h"], schema)
+    body = obj["b"]
+    if type(body) is not dict:
+        raise DecodeError(f"expected a map, got {_tname(body)}", "b", "type", schema=schema)
+    values: dict[str, Any] = {}
+    for name, check, _ in plan.fields:
+        try:
+            raw = body[name]
+        except KeyError:
+            raise DecodeError("field missing", name, "missing", schema=schema) from None
+        try:
+            values[name] = check(raw)
+        except _Invalid as exc:
+            field = f"{name}.{exc.sub}" if exc.sub else name
+            raise DecodeError(exc.detail, field, exc.reason, schema=schema) from None
+    if len(body) != len(values):
+        extra = sorted(str(k) for k in body if k not in plan.names)
+        raise DecodeError(f"unknown fields {extra}", extra[0], "extra", schema=schema)
+    # Same construction as cls(header=..., **values) at half the cost: the values are already
+    # checked, so fill the instance and run only __post_init__ (the cross-field rules).
+    msg = object.__new__(plan.cls)
+    msg.__dict__.update(values)
+    msg.__dict__["header"] = header
+    try:
+        if plan.post_init is not None:
+            plan.post_init(msg)
+        return msg
+    except (ValueError, TypeError) as exc:
+        field = _guess_field(plan.cls, str(exc), plan.names)
+        raise DecodeError(str(exc), field, "invalid", schema=schema) from None

@@ -1,0 +1,401 @@
+"""The transport seam: what agents, the simulator and the ground station use to talk.
+
+Nothing here imports zenoh. Two implementations satisfy :class:`Bus`:
+
+* :class:`protocol.memory.MemoryBus` (in-process, synchronous, for unit and component tests; it
+  still encodes and decodes every message, so tests exercise the codec);
+* :class:`protocol.zenoh_bus.ZenohBus` (real Zenoh; the only module that imports ``zenoh``).
+
+Threading model. Transport callbacks (zenoh threads, or the publisher's thread for the memory bus)
+only decode, hand the message over to a lock-protected slot or bounded deque, and set
+:attr:`Bus.wakeup`. They never block and never raise: a payload that fails decoding is counted by
+reason in :meth:`Bus.rejected`, logged at most once per second per key, and dropped. The agent's own
+loop waits on ``wakeup``, clears it, and reads subscriptions with :meth:`Subscription.take` (latest
+value) or :meth:`Subscription.drain` (queue). ``wakeup`` is a hint, not a count: after clearing it,
+read every subscription the loop cares about.
+
+Clocks. ``Received.recv_ns`` and ``Header.stamp_ns`` are wall-clock ``time.time_ns()``; use them
+only for staleness checks (``recv_ns - stamp_ns`` across machines needs synchronised clocks).
+Control uses the robot clock carried in the message body.
+
+The concrete helpers below (:class:`SubscriptionState`, :class:`AliveSet`, :class:`RejectCounter`,
+:class:`Stamper`) are shared by both implementations so their semantics cannot drift.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Generic, Literal, Protocol, TypeVar
+
+from protocol.codec import with_header
+from protocol.errors import InvalidKeyError
+from protocol.messages import Header, Message
+
+__all__ = [
+    "AliveSet",
+    "AliveWatch",
+    "Bus",
+    "Publisher",
+    "QoS",
+    "Received",
+    "RejectCounter",
+    "Stamper",
+    "Subscription",
+    "SubscriptionState",
+    "Token",
+    "check_key_expr",
+]
+
+log = logging.getLogger("convoy.bus")
+
+M = TypeVar("M", bound=Message)
+M_co = TypeVar("M_co", bound=Message, covariant=True)
+
+
+class QoS(enum.Enum):
+    """Delivery class of a key; docs/wire.md gives the class of every key.
+
+    STATE: periodic state (pose, encoder, cmd, status, truth). Congestion DROP (a newer sample
+        replaces a lost one; never stall the publisher), best-effort, normal priority, express.
+    COMMAND: rare commands (estop, resume, path). Reliable, congestion BLOCK, highest priority,
+        express (no batching delay).
+    """
+
+    STATE = "state"
+    COMMAND = "command"
+
+
+@dataclass(frozen=True)
+class Received(Generic[M_co]):
+    """One received message with the concrete key it arrived on.
+
+    ``recv_ns`` is the receiver's wall clock (``time.time_ns()``) when the transport handed the
+    payload over; compare it with ``message.header.stamp_ns`` only for staleness checks.
+    """
+
+    key: str
+    message: M_co
+    recv_ns: int
+
+
+class Subscription(Protocol[M]):
+    """Received messages of one subscription. Every method is thread-safe and non-blocking.
+
+    ``latest`` mode keeps the newest message (overall and per key); ``queue`` mode also keeps a
+    bounded FIFO of everything received, for streams where each message matters (status, path).
+    """
+
+    def latest(self) -> Received[M] | None:
+        """The newest message received on any matching key; does not consume it."""
+        ...
+
+    def take(self) -> Received[M] | None:
+        """The newest message not yet taken, marking everything received so far as taken.
+
+        None when nothing arrived since the last ``take``/``drain``.
+        """
+        ...
+
+    def snapshot(self) -> dict[str, Received[M]]:
+        """The newest message per concrete key (for wildcard subscriptions); a copy."""
+        ...
+
+    def drain(self) -> list[Received[M]]:
+        """Everything received since the last ``take``/``drain``, in arrival order.
+
+        In ``queue`` mode the backlog is bounded by ``maxlen``: when full the oldest is dropped and
+        counted (``dropped``, and the bus's ``rejected()["overflow"]``). In ``latest`` mode the
+        backlog is at most the one newest message.
+        """
+        ...
+
+    def close(self) -> None:
+        """Undeclare; idempotent. The stored messages stay readable."""
+        ...
+
+
+class Publisher(Protocol):
+    """A declared publisher on one concrete key."""
+
+    key: str
+
+    def put(self, msg: Message) -> Message:
+        """Stamp ``msg``'s header (source, epoch, seq + 1, stamp_ns = time.time_ns()), encode and
+        send it; return the stamped message. Raises ValueError for a message the codec refuses and
+        BusError when the transport fails."""
+        ...
+
+
+class Token(Protocol):
+    """A declared liveliness token or queryable; ``close`` undeclares it (idempotent)."""
+
+    def close(self) -> None: ...
+
+
+class AliveWatch(Protocol):
+    """The liveliness tokens currently alive that match an expression."""
+
+    def alive(self) -> set[str]:
+        """Keys of the live tokens (a copy)."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class Bus(Protocol):
+    """One process's connection to the fleet.
+
+    Attributes:
+        source: this process's id, stamped in every published header (a valid key chunk).
+        epoch: random per bus instance (so per process start), stamped in every header.
+        wakeup: set by every subscription and liveliness callback on new data; the agent loop
+            waits on it and clears it.
+    """
+
+    source: str
+    epoch: int
+    wakeup: threading.Event
+
+    def rejected(self) -> dict[str, int]:
+        """Payloads dropped so far by reason (codec REASONS, plus ``overflow`` for queue drops and
+        ``error`` for a failing serve handler), across all subscriptions; a copy."""
+        ...
+
+    def publisher(self, key: str, qos: QoS = QoS.STATE) -> Publisher:
+        """Declare a publisher on a concrete key (keep it: it is the cheapest way to publish)."""
+        ...
+
+    def publish(self, key: str, msg: Message, qos: QoS = QoS.STATE) -> Message:
+        """Publish once through a publisher cached per key (the first call's QoS wins)."""
+        ...
+
+    def subscribe(
+        self,
+        key_expr: str,
+        expect: type[M] | tuple[type, ...],
+        *,
+        mode: Literal["latest", "queue"] = "latest",
+        maxlen: int = 256,
+    ) -> Subscription[M]:
+        """Subscribe to a key or wildcard expression; messages not of type ``expect`` are rejected
+        (reason ``unexpected``)."""
+        ...
+
+    def declare_token(self, key: str) -> Token:
+        """Declare a liveliness token: visible to watchers while this process is reachable."""
+        ...
+
+    def watch_alive(self, key_expr: str) -> AliveWatch:
+        """Track live tokens matching ``key_expr``, including those declared before the watch."""
+        ...
+
+    def serve(self, key: str, handler: Callable[[], Message | None]) -> Token:
+        """Answer ``get`` queries on a concrete key with ``handler()`` (None: no reply).
+
+        The handler runs on a transport thread and must be fast: return a stored snapshot.
+        A message with an empty header source is stamped with this bus's source and epoch.
+        """
+        ...
+
+    def get(self, key_expr: str, expect: type[M], timeout: float = 1.0) -> list[Received[M]]:
+        """Query the queryables matching ``key_expr``; valid replies, waiting at most ``timeout`` s.
+        Invalid replies are counted in ``rejected()`` and dropped."""
+        ...
+
+    def close(self) -> None:
+        """Undeclare everything and disconnect; idempotent."""
+        ...
+
+    def __enter__(self) -> Bus: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+
+# --- shared implementation helpers ----------------------------------------------------------------
+
+
+class RejectCounter:
+    """Counts dropped payloads by reason; logs at most once per second per key."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: collections.Counter[str] = collections.Counter()
+        self._last_log: dict[str, float] = {}
+
+    def count(self, reason: str, key: str, detail: object) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._counts[reason] += 1
+            last = self._last_log.get(key)
+            due = last is None or now - last >= 1.0
+            if due:
+                if len(self._last_log) > 4096:  # bounded: a flood of distinct keys is not a leak
+                    self._last_log.clear()
+                self._last_log[key] = now
+            total = self._counts[reason]
+        if due:
+            log.warning("dropped payload on %s (%s, %d so far): %s", key, reason, total, detail)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+
+class SubscriptionState(Generic[M]):
+    """The storage behind a subscription, fed by :meth:`deliver` from a transport callback."""
+
+    def __init__(
+        self,
+        mode: Literal["latest", "queue"],
+        maxlen: int,
+        wakeup: threading.Event,
+        rejects: RejectCounter,
+    ) -> None:
+        if mode not in ("latest", "queue"):
+            raise ValueError(f"subscription mode must be 'latest' or 'queue', got {mode!r}")
+        if not 1 <= maxlen <= 1_000_000:
+            raise ValueError(f"subscription maxlen must be in 1..1000000, got {maxlen}")
+        self._lock = threading.Lock()
+        self._wakeup = wakeup
+        self._rejects = rejects
+        self._queue = mode == "queue"
+        self._maxlen = maxlen
+        self._latest: Received[M] | None = None
+        self._fresh = False
+        self._per_key: dict[str, Received[M]] = {}
+        self._pending: collections.deque[Received[M]] = collections.deque()
+        self.dropped = 0
+
+    def deliver(self, item: Received[M]) -> None:
+        overflow = False
+        with self._lock:
+            self._latest = item
+            self._fresh = True
+            self._per_key[item.key] = item
+            if self._queue:
+                if len(self._pending) >= self._maxlen:
+                    self._pending.popleft()
+                    self.dropped += 1
+                    overflow = True
+                self._pending.append(item)
+        if overflow:
+            self._rejects.count("overflow", item.key, "subscription queue full, oldest dropped")
+        self._wakeup.set()
+
+    def latest(self) -> Received[M] | None:
+        with self._lock:
+            return self._latest
+
+    def take(self) -> Received[M] | None:
+        with self._lock:
+            if not self._fresh:
+                return None
+            self._fresh = False
+            self._pending.clear()
+            return self._latest
+
+    def snapshot(self) -> dict[str, Received[M]]:
+        with self._lock:
+            return dict(self._per_key)
+
+    def drain(self) -> list[Received[M]]:
+        with self._lock:
+            if not self._fresh:
+                return []
+            self._fresh = False
+            if not self._queue:
+                assert self._latest is not None
+                return [self._latest]
+            out = list(self._pending)
+            self._pending.clear()
+            return out
+
+
+class AliveSet:
+    """The storage behind a liveliness watch, fed by put/delete events from a callback."""
+
+    def __init__(self, wakeup: threading.Event) -> None:
+        self._lock = threading.Lock()
+        self._keys: set[str] = set()
+        self._seen: set[str] = set()
+        self._wakeup = wakeup
+
+    def put(self, key: str) -> None:
+        with self._lock:
+            self._keys.add(key)
+            self._seen.add(key)
+        self._wakeup.set()
+
+    def delete(self, key: str) -> None:
+        with self._lock:
+            self._keys.discard(key)
+            self._seen.add(key)
+        self._wakeup.set()
+
+    def seed(self, key: str) -> None:
+        """Add a key found by a query, unless a live event already said something about it."""
+        with self._lock:
+            if key in self._seen:
+                return
+            self._keys.add(key)
+        self._wakeup.set()
+
+    def alive(self) -> set[str]:
+        with self._lock:
+            return set(self._keys)
+
+
+class Stamper:
+    """Stamps headers for one publisher: thread-safe ``seq`` counter starting at 1."""
+
+    def __init__(self, source: str, epoch: int) -> None:
+        self._source = source
+        self._epoch = epoch
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def stamp(self, msg: M) -> M:
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        header = Header(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=time.time_ns())
+        return with_header(msg, header)
+
+    def stamp_snapshot(self, msg: M) -> M:
+        """For served snapshots: fill an empty source (seq 0), keep a stamped header as is."""
+        if msg.header.source:
+            return msg
+        header = Header(source=self._source, epoch=self._epoch, seq=0, stamp_ns=time.time_ns())
+        return with_header(msg, header)
+
+
+def check_key_expr(expr: str, *, concrete: bool) -> str:
+    """Refuse a malformed key (``concrete``: no wildcards) or key expression, the same way for
+    every bus implementation: empty chunks, whitespace, and wildcards other than whole-chunk
+    ``*``/``**`` (convoy never needs ``$*``). Raises InvalidKeyError."""
+    if not isinstance(expr, str) or not expr:
+        raise InvalidKeyError(f"key expression must be a non-empty string, got {expr!r}")
+    for chunk in expr.split("/"):
+        if not chunk:
+            raise InvalidKeyError(f"key expression {expr!r}: empty chunk")
+        if any(ch.isspace() or not ch.isprintable() for ch in chunk):
+            raise InvalidKeyError(f"key expression {expr!r}: whitespace or control character")
+        if chunk in ("*", "**"):
+            if concrete:
+                raise InvalidKeyError(f"key {expr!r}: wildcards are not allowed here")
+            continue
+        if any(ch in "*$#?" for ch in chunk):
+            raise InvalidKeyError(f"key expression {expr!r}: bad chunk {chunk!r}")
+    return expr

@@ -1,0 +1,355 @@
+"""The Zenoh implementation of :class:`protocol.bus.Bus`: the only module that imports ``zenoh``.
+
+Every zenoh entity (publisher, subscriber, queryable, liveliness token and subscriber) is kept in
+``ZenohBus._entities`` because zenoh undeclares what is garbage-collected. Callbacks are
+``zenoh.handlers.Callback`` objects (the 0.x ``(callback, drop)`` tuple is gone in 1.x); each one
+decodes, hands the message to a lock-protected :class:`~protocol.bus.SubscriptionState` and sets
+``wakeup``; nothing in a callback blocks or calls back into zenoh (except ``query.reply``, which is
+how a queryable answers). Zenoh errors are translated to :class:`~protocol.errors.BusError` here,
+and a config value zenoh refuses to :class:`~protocol.errors.ConfigError`.
+
+QoS per :class:`~protocol.bus.QoS`:
+
+=========  =============  ===========  ===========  =======
+QoS        reliability    congestion   priority     express
+=========  =============  ===========  ===========  =======
+STATE      best effort    DROP         DATA         yes
+COMMAND    reliable       BLOCK        REAL_TIME    yes
+=========  =============  ===========  ===========  =======
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any, Literal, TypeVar
+
+import zenoh
+
+from protocol.bus import (
+    AliveSet,
+    QoS,
+    Received,
+    RejectCounter,
+    Stamper,
+    SubscriptionState,
+    check_key_expr,
+)
+from protocol.codec import decode, encode
+from protocol.config import ZenohConfig
+from protocol.errors import BusError, ConfigError, DecodeError
+from protocol.keys import validate_id
+from protocol.messages import Message
+
+__all__ = ["ZenohBus", "open_bus", "run_router", "to_zenoh_config"]
+
+log = logging.getLogger("convoy.zenoh")
+
+M = TypeVar("M", bound=Message)
+
+_QOS: dict[QoS, dict[str, Any]] = {
+    QoS.STATE: {
+        "reliability": zenoh.Reliability.BEST_EFFORT,
+        "congestion_control": zenoh.CongestionControl.DROP,
+        "priority": zenoh.Priority.DATA,
+        "express": True,
+    },
+    QoS.COMMAND: {
+        "reliability": zenoh.Reliability.RELIABLE,
+        "congestion_control": zenoh.CongestionControl.BLOCK,
+        "priority": zenoh.Priority.REAL_TIME,
+        "express": True,
+    },
+}
+
+
+def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
+    """Translate a :class:`ZenohConfig`; the config file first, then the fields, then overrides."""
+    try:
+        conf = zenoh.Config.from_file(config.config_file) if config.config_file else zenoh.Config()
+    except (zenoh.ZError, OSError) as exc:
+        raise ConfigError(f"config_file: cannot load {config.config_file!r}: {exc}") from exc
+
+    def insert(field: str, key: str, value: str) -> None:
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"{field}: zenoh refused {key} = {value}: {exc}") from exc
+
+    insert("mode", "mode", json.dumps(config.mode))
+    if config.connect:
+        insert("connect", "connect/endpoints", json.dumps(list(config.connect)))
+    if config.listen:
+        insert("listen", "listen/endpoints", json.dumps(list(config.listen)))
+    insert(
+        "multicast_scouting", "scouting/multicast/enabled", json.dumps(config.multicast_scouting)
+    )
+    insert("gossip", "scouting/gossip/enabled", json.dumps(config.gossip))
+    insert("max_message_size", "transport/link/rx/max_message_size", str(config.max_message_size))
+    if config.lease_ms is not None:
+        insert("lease_ms", "transport/link/tx/lease", str(config.lease_ms))
+    for key, value in config.overrides:
+        insert(f"overrides[{key}]", key, value)
+    return conf
+
+
+class _ZenohSubscription(SubscriptionState[M]):
+    def __init__(self, bus: ZenohBus, expect: Any, mode: Any, maxlen: int) -> None:
+        super().__init__(mode, maxlen, bus.wakeup, bus._rejects)
+        self._bus = bus
+        self._expect = expect
+        self._entity: Any = None
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a zenoh thread: decode, hand over, return. Never raise into zenoh.
+        recv_ns = time.time_ns()
+        key = str(sample.key_expr)
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            msg = decode(sample.payload.to_bytes(), self._expect)
+        except DecodeError as exc:
+            self._bus._rejects.count(exc.reason, key, exc)
+            return
+        except Exception as exc:  # a bug in our code, not in the payload: still never raise
+            self._bus._rejects.count("error", key, repr(exc))
+            return
+        self.deliver(Received(key, msg, recv_ns))
+
+    def close(self) -> None:
+        self._bus._undeclare(self._entity)
+
+
+class _ZenohPublisher:
+    def __init__(self, bus: ZenohBus, key: str, qos: QoS) -> None:
+        self.key = key
+        self.qos = qos
+        self._stamper = Stamper(bus.source, bus.epoch)
+        self._pub = bus._declare(lambda s: s.declare_publisher(key, **_QOS[qos]), key)
+
+    def put(self, msg: Message) -> Message:
+        stamped = self._stamper.stamp(msg)
+        payload = encode(stamped)
+        try:
+            self._pub.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"put on {self.key} failed: {exc}") from exc
+        return stamped
+
+
+class _ZenohToken:
+    def __init__(self, bus: ZenohBus, entity: Any) -> None:
+        self._bus = bus
+        self._entity = entity
+
+    def close(self) -> None:
+        self._bus._undeclare(self._entity)
+
+
+class _ZenohAliveWatch(_ZenohToken):
+    def __init__(self, bus: ZenohBus, alive: AliveSet) -> None:
+        super().__init__(bus, None)
+        self._alive = alive
+
+    def alive(self) -> set[str]:
+        return self._alive.alive()
+
+
+class ZenohBus:
+    """A :class:`~protocol.bus.Bus` over one zenoh session; create it with :func:`open_bus`."""
+
+    def __init__(self, session: zenoh.Session, source: str) -> None:
+        self.source = source
+        self.epoch = secrets.randbits(63)
+        self.wakeup = threading.Event()
+        self._session = session
+        self._rejects = RejectCounter()
+        self._lock = threading.Lock()
+        self._entities: list[Any] = []  # strong references: zenoh undeclares on GC
+        self._publishers: dict[str, _ZenohPublisher] = {}
+        self._snapshot_stamper = Stamper(source, self.epoch)
+        self._closed = False
+
+    # --- entity bookkeeping ---------------------------------------------------------------------
+
+    def _declare(self, make: Callable[[zenoh.Session], Any], what: str) -> Any:
+        with self._lock:
+            if self._closed:
+                raise BusError(f"bus {self.source!r} is closed")
+            try:
+                entity = make(self._session)
+            except zenoh.ZError as exc:
+                raise BusError(f"cannot declare {what}: {exc}") from exc
+            self._entities.append(entity)
+            return entity
+
+    def _undeclare(self, entity: Any) -> None:
+        with self._lock:
+            if entity is None or not any(e is entity for e in self._entities):
+                return
+            self._entities = [e for e in self._entities if e is not entity]
+        try:
+            entity.undeclare()
+        except zenoh.ZError as exc:  # already gone with the session: nothing to undo
+            log.debug("undeclare failed: %s", exc)
+
+    # --- Bus API --------------------------------------------------------------------------------
+
+    def rejected(self) -> dict[str, int]:
+        return self._rejects.snapshot()
+
+    def publisher(self, key: str, qos: QoS = QoS.STATE) -> _ZenohPublisher:
+        return _ZenohPublisher(self, check_key_expr(key, concrete=True), qos)
+
+    def publish(self, key: str, msg: Message, qos: QoS = QoS.STATE) -> Message:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers.setdefault(key, self.publisher(key, qos))
+        return pub.put(msg)
+
+    def subscribe(
+        self,
+        key_expr: str,
+        expect: type[M] | tuple[type, ...],
+        *,
+        mode: Literal["latest", "queue"] = "latest",
+        maxlen: int = 256,
+    ) -> _ZenohSubscription[M]:
+        check_key_expr(key_expr, concrete=False)
+        sub: _ZenohSubscription[M] = _ZenohSubscription(self, expect, mode, maxlen)
+        handler = zenoh.handlers.Callback(sub.on_sample)
+        sub._entity = self._declare(lambda s: s.declare_subscriber(key_expr, handler), key_expr)
+        return sub
+
+    def declare_token(self, key: str) -> _ZenohToken:
+        check_key_expr(key, concrete=True)
+        token = self._declare(lambda s: s.liveliness().declare_token(key), key)
+        return _ZenohToken(self, token)
+
+    def watch_alive(self, key_expr: str) -> _ZenohAliveWatch:
+        check_key_expr(key_expr, concrete=False)
+        alive = AliveSet(self.wakeup)
+
+        def on_change(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.put(key)
+            else:
+                alive.delete(key)
+
+        watch = _ZenohAliveWatch(self, alive)
+        watch._entity = self._declare(
+            lambda s: s.liveliness().declare_subscriber(
+                key_expr, zenoh.handlers.Callback(on_change), history=True
+            ),
+            key_expr,
+        )
+        # history=True reports existing tokens asynchronously; a liveliness query makes them
+        # visible before this returns. seed() ignores keys the subscriber already reported, so a
+        # token deleted meanwhile is not resurrected.
+        try:
+            for reply in self._session.liveliness().get(key_expr, timeout=1.0):
+                if reply.ok is not None:
+                    alive.seed(str(reply.ok.key_expr))
+        except zenoh.ZError as exc:
+            log.debug("liveliness query on %s failed: %s", key_expr, exc)
+        return watch
+
+    def serve(self, key: str, handler: Callable[[], Message | None]) -> _ZenohToken:
+        check_key_expr(key, concrete=True)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                msg = handler()
+                if msg is not None:
+                    query.reply(key, encode(self._snapshot_stamper.stamp_snapshot(msg)))
+            except Exception as exc:  # a broken handler must not break zenoh's thread
+                self._rejects.count("error", key, repr(exc))
+
+        queryable = self._declare(
+            lambda s: s.declare_queryable(key, zenoh.handlers.Callback(on_query), complete=True),
+            key,
+        )
+        return _ZenohToken(self, queryable)
+
+    def get(self, key_expr: str, expect: type[M], timeout: float = 1.0) -> list[Received[M]]:
+        check_key_expr(key_expr, concrete=False)
+        out: list[Received[M]] = []
+        try:
+            replies = self._session.get(key_expr, timeout=timeout)
+            for reply in replies:
+                sample = reply.ok
+                if sample is None:
+                    continue
+                key = str(sample.key_expr)
+                try:
+                    msg = decode(sample.payload.to_bytes(), expect)
+                except DecodeError as exc:
+                    self._rejects.count(exc.reason, key, exc)
+                    continue
+                out.append(Received(key, msg, time.time_ns()))
+        except zenoh.ZError as exc:
+            raise BusError(f"get on {key_expr} failed: {exc}") from exc
+        return out
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities, self._entities = self._entities, []
+        for entity in reversed(entities):
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+        try:
+            self._session.close()  # type: ignore[no-untyped-call]
+        except zenoh.ZError as exc:
+            raise BusError(f"closing the session failed: {exc}") from exc
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def open_bus(config: ZenohConfig, source: str) -> ZenohBus:
+    """Open a zenoh session for ``source`` (a valid id) and wrap it in a :class:`ZenohBus`.
+
+    Raises:
+        InvalidKeyError: ``source`` is not a valid id.
+        ConfigError: zenoh refused a config value (names the field).
+        BusError: the session could not be opened (e.g. a listen port in use).
+    """
+    validate_id(source, "source")
+    conf = to_zenoh_config(config)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot open a zenoh session ({config.mode}): {exc}") from exc
+    return ZenohBus(session, source)
+
+
+def run_router(config: ZenohConfig, stop: threading.Event) -> None:
+    """Run a zenoh router (the python library in ``mode: "router"``) until ``stop`` is set."""
+    if config.mode != "router":
+        raise ConfigError(f"mode: run_router needs mode 'router', got {config.mode!r}")
+    try:
+        session = zenoh.open(to_zenoh_config(config))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot start the router: {exc}") from exc
+    try:
+        stop.wait()
+    finally:
+        session.close()  # type: ignore[no-untyped-call]

@@ -1,0 +1,362 @@
+r"""Trajectory-tracking controllers for a unicycle: the paper's sliding-mode law and two baselines.
+
+One interface, :class:`Controller`: ``compute(x, y, theta, ref, dt) -> (v, w)`` turns the robot's
+pose and a reference sample into an *unsaturated* body command; :func:`to_wheels` is the one path
+from a body command to wheel speeds (:func:`protocol.robot.unicycle_to_wheels` then the shared
+:func:`protocol.robot.saturate_wheels`). Controllers are pure: no I/O, no clock, no globals; the
+only state is what the law integrates (the SMC's speed), cleared by ``reset``. Gains are validated
+at construction; a bad one raises :class:`ConfigError` naming it.
+
+Tracking errors (Kanayama 1990, robot frame; REP 103, angles wrapped to (-pi, pi])::
+
+    xe =  cos(theta) (xr - x) + sin(theta) (yr - y)      along the robot's heading
+    ye = -sin(theta) (xr - x) + cos(theta) (yr - y)      to its left
+    the = wrap(theta_r - theta)
+
+    xe' =  w ye - v + vr cos(the)
+    ye' = -w xe + vr sin(the)
+    the' = wr - w
+
+Sliding-mode law (Yang & Kim, IEEE T-RA 15(3), 1999; the paper's section 2)
+--------------------------------------------------------------------------
+Surfaces ``s1 = xe' + k1 xe`` and ``s2 = ye' + k2 ye + k0 sgn(ye) the``; reaching law
+``si' = -Qi sat(si) - Pi si`` with the boundary-layer ``sat(s) = s / (|s| + delta_i)`` (a smooth
+sign: it is what suppresses chattering). On s1 = 0, xe decays at rate k1. On s2 = 0 with
+xe -> 0, ``ye' ~ vr the`` gives ``the = -k2 ye / (vr + k0 sgn ye)`` and
+``ye' = -k2 vr / (vr + k0 sgn ye) ye``: ye converges, and the with it, iff ``0 < k0 < vr``.
+
+Differentiating, with ``the' = wr - w``::
+
+    s1' = w' ye + w ye' - v' + vr' cos(the) - vr sin(the) the' + k1 xe'
+    s2' = -w' xe - w xe' + vr' sin(the) + k2 ye' + (vr cos(the) + k0 sgn ye)(wr - w)
+
+Setting them equal to the reaching law and solving (v' from s1, w from s2)::
+
+    v' = Q1 sat(s1) + P1 s1 + k1 xe' + w' ye + w ye' + vr' cos(the) - vr sin(the) (wr - w)
+    w  = wr + [Q2 sat(s2) + P2 s2 + k2 ye' + vr' sin(the) - w' xe - w xe'] / D
+    D  = vr cos(the) + k0 sgn(ye)
+
+v' is integrated (explicit Euler over ``dt``) to the speed command. Approximations, each a choice:
+
+1. **Cross terms use the reference** ``w -> wr`` and ``w' -> wr'`` inside xe', ye', s1, s2 and
+   the products above (w is what we are solving for; the measured w lags it). This is the variant
+   that converged from 10-15 cm / 0.3 rad offsets; near the surface w - wr is small anyway.
+   ``the'`` in v' uses the previous step's command ``wr - w_prev``.
+2. **sgn(ye) is smoothed** to ``ye / (|ye| + sign_eps)`` and its derivative dropped: the hard sign
+   switches s2 by ``2 k0 the`` whenever ye crosses zero, i.e. continuously in steady state, and that
+   is chattering at its source. Outside ``|ye| >> sign_eps`` (5 mm) it is the paper's law.
+3. **k0 is limited at run time** to ``k0_frac * |vr|`` (half the current reference speed): the law
+   needs ``k0 < vr`` and vr varies (ramps to rest, the figure-eight's flanks), so no fixed k0
+   satisfies it everywhere. With the cap, D stays in ``[0.5, 1.5] vr cos(the)``.
+4. **The singularity D -> 0** (vr -> 0 at the start and end, or a heading error near 90 degrees) is
+   handled twice: D's magnitude is clamped to ``>= d_min`` keeping its sign, and where
+   ``|D| < d_min`` the output blends linearly (weight ``|D| / d_min``) to the Kanayama law
+   ``w = wr + vr (ky ye + kth sin(the))``, which is well-defined at any vr and vanishes at rest.
+5. **Anti-windup**: the integrated v is clamped to the robot's top speed ``R * max_wheel_speed``
+   (the wheels' saturation would otherwise let it run away while the robot cannot follow); w is
+   clamped to the spin limit ``R * max_wheel_speed / L``. ``reset(v0)`` re-initialises v (e.g. to
+   the measured speed when a new path starts).
+
+Baselines
+---------
+* Kanayama (1990): ``v = vr cos(the) + kx xe``, ``w = wr + vr (ky ye + kth sin(the))``. Linearised
+  about the reference, ye obeys ``ye'' + vr kth ye' + vr^2 ky ye = 0``: natural frequency
+  ``vr sqrt(ky)``, critically damped at ``kth = 2 sqrt(ky)``.
+* Pure pursuit for a unicycle: the look-ahead point is ``lookahead`` m of arc ahead of the
+  reference point along its osculating circle (curvature ``ref.kappa``: exact on arcs, and it keeps
+  the controller pure: no path object needed); with ``alpha`` its bearing in the robot frame and
+  ``d`` its distance, ``w = 2 v sin(alpha) / d`` (the arc through the robot tangent to its heading
+  and through the point), and ``v = vr cos(the) + kx xe`` closes the along-track error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Protocol, runtime_checkable
+
+from agents.control.trajectories import RefSample
+from protocol.angles import wrap_angle
+from protocol.errors import ConfigError
+from protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels
+
+__all__ = [
+    "CONTROLLERS",
+    "Controller",
+    "KanayamaController",
+    "KanayamaGains",
+    "PurePursuitController",
+    "PursuitGains",
+    "SMCGains",
+    "SlidingModeController",
+    "make_controller",
+    "to_wheels",
+    "tracking_errors",
+]
+
+CONTROLLERS = ("smc", "kanayama", "pursuit")
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A tracking controller. ``compute`` returns the unsaturated body command (v m/s, w rad/s)
+    for the robot at (x m, y m, theta rad) and the reference sample; ``dt`` (s, > 0) is the time
+    since the previous call, used only by laws that integrate. ``reset(v0)`` forgets internal state
+    and, for laws that integrate the speed, restarts it at ``v0`` m/s."""
+
+    name: str
+
+    def reset(self, v0: float = 0.0) -> None: ...
+
+    def compute(
+        self, x: float, y: float, theta: float, ref: RefSample, dt: float
+    ) -> tuple[float, float]: ...
+
+
+def to_wheels(spec: RobotSpec, v: float, w: float) -> tuple[float, float]:
+    """Body command -> (left, right) wheel speeds in rad/s, saturated: the one path every command
+    takes to a robot (saturation scales both wheels, so the commanded curvature is kept)."""
+    left, right = unicycle_to_wheels(spec, v, w)
+    return saturate_wheels(spec, left, right)
+
+
+def tracking_errors(x: float, y: float, theta: float, ref: RefSample) -> tuple[float, float, float]:
+    """(xe, ye, the): the reference's offset in the robot frame and the heading error (rad)."""
+    dx, dy = ref.x - x, ref.y - y
+    c, s = math.cos(theta), math.sin(theta)
+    return c * dx + s * dy, -s * dx + c * dy, wrap_angle(ref.theta - theta)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gains: one frozen dataclass per law; every field positive and finite unless noted.
+
+
+def _check(gains: object, allow_zero: tuple[str, ...] = ()) -> None:
+    for f in fields(gains):  # type: ignore[arg-type]
+        value = getattr(gains, f.name)
+        bad = isinstance(value, bool) or not isinstance(value, (int, float))
+        if (
+            bad
+            or not math.isfinite(value)
+            or value < 0
+            or (value == 0 and f.name not in allow_zero)
+        ):
+            need = ">= 0" if f.name in allow_zero else "> 0"
+            raise ConfigError(f"gain {f.name} must be a finite number {need}, got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SMCGains:
+    """Sliding-mode gains (see the module docstring). Units: k1, k2, P1, P2 1/s; k0, delta1,
+    delta2, d_min m/s; Q1, Q2 m/s^2; sign_eps m; k0_frac dimensionless in (0, 1); ky 1/m^2 and
+    kth 1/m are the Kanayama fallback's.
+
+    Defaults, tuned on the ideal unicycle at 100 Hz for 0.1-0.25 m/s references: k1 = k2 = 2 give
+    a 0.5 s error time constant on the surfaces (fast against a 0.2 m/s path, slow against the
+    10-50 Hz control rate); P = 2 matches them; Q = 0.05 m/s^2 is the robustness term (what
+    pushes s to the boundary layer against bounded disturbances) kept small enough not to saturate
+    the wheels; delta = 0.02 m/s is the boundary-layer width on s (chattering vs. accuracy);
+    k0 = 0.1 m/s with k0_frac = 0.5 caps the heading coupling to half the reference speed.
+    """
+
+    k0: float = 0.1
+    k1: float = 2.0
+    k2: float = 2.0
+    Q1: float = 0.05
+    Q2: float = 0.05
+    P1: float = 2.0
+    P2: float = 2.0
+    delta1: float = 0.02
+    delta2: float = 0.02
+    sign_eps: float = 0.005
+    k0_frac: float = 0.5
+    d_min: float = 0.03
+    ky: float = 64.0
+    kth: float = 16.0
+
+    def __post_init__(self) -> None:
+        _check(self, allow_zero=("k0", "Q1", "Q2"))
+        if self.k0_frac >= 1.0:
+            raise ConfigError(
+                f"gain k0_frac must be < 1 (the law needs k0 < vr), got {self.k0_frac!r}"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class KanayamaGains:
+    """Kanayama gains: kx 1/s, ky 1/m^2, kth 1/m. ky = 64 puts the lateral mode at
+    ``vr sqrt(ky)`` = 1.6 rad/s at 0.2 m/s; kth = 2 sqrt(ky) = 16 makes it critically damped; kx =
+    2 1/s closes along-track errors in about 0.5 s."""
+
+    kx: float = 2.0
+    ky: float = 64.0
+    kth: float = 16.0
+
+    def __post_init__(self) -> None:
+        _check(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PursuitGains:
+    """Pure-pursuit gains: lookahead m (0.2 m: about one second of path at 0.2 m/s, long enough to
+    damp a 15 cm offset without overshoot, short enough not to cut a 0.3 m-radius curve); kx 1/s
+    on the along-track error; min_distance m floors the distance to the look-ahead point."""
+
+    lookahead: float = 0.2
+    kx: float = 2.0
+    min_distance: float = 0.05
+
+    def __post_init__(self) -> None:
+        _check(self)
+
+
+def _clamp(value: float, limit: float) -> float:
+    return max(-limit, min(limit, value))
+
+
+class SlidingModeController:
+    """The paper's sliding-mode tracking law (Yang & Kim 1999); see the module docstring for the
+    derivation and every approximation. State: the integrated speed v and the previous w."""
+
+    name = "smc"
+
+    def __init__(self, spec: RobotSpec, gains: SMCGains | None = None) -> None:
+        self.spec = spec
+        self.gains = gains or SMCGains()
+        self._v_lim = spec.max_linear_speed
+        self._w_lim = spec.max_linear_speed / spec.half_track
+        self._v = 0.0
+        self._w = 0.0
+
+    def reset(self, v0: float = 0.0) -> None:
+        self._v = _clamp(v0, self._v_lim) if math.isfinite(v0) else 0.0
+        self._w = 0.0
+
+    @property
+    def v(self) -> float:
+        """The integrated speed command, m/s."""
+        return self._v
+
+    def compute(
+        self, x: float, y: float, theta: float, ref: RefSample, dt: float
+    ) -> tuple[float, float]:
+        g = self.gains
+        xe, ye, the = tracking_errors(x, y, theta, ref)
+        vr, wr, dvr, dwr = ref.v, ref.w, ref.dv, ref.dw
+        v = self._v
+        cos_e, sin_e = math.cos(the), math.sin(the)
+        # Approximation 1: the reference wr stands in for w in the cross terms.
+        xe_d = wr * ye - v + vr * cos_e
+        ye_d = -wr * xe + vr * sin_e
+        sgn = ye / (abs(ye) + g.sign_eps)  # approximation 2: smooth sign
+        k0 = min(g.k0, g.k0_frac * abs(vr))  # approximation 3: k0 < vr at all times
+        s1 = xe_d + g.k1 * xe
+        s2 = ye_d + g.k2 * ye + k0 * sgn * the
+        sat1 = s1 / (abs(s1) + g.delta1)
+        sat2 = s2 / (abs(s2) + g.delta2)
+
+        d_raw = vr * cos_e + k0 * sgn
+        d = math.copysign(max(abs(d_raw), g.d_min), d_raw if d_raw != 0 else 1.0)
+        num = g.Q2 * sat2 + g.P2 * s2 + g.k2 * ye_d + dvr * sin_e - dwr * xe - wr * xe_d
+        w_smc = wr + num / d
+        lam = min(1.0, abs(d_raw) / g.d_min)  # approximation 4: blend to Kanayama near D = 0
+        w_kan = wr + vr * (g.ky * ye + g.kth * sin_e)
+        w = _clamp(lam * w_smc + (1.0 - lam) * w_kan, self._w_lim)
+
+        the_d = wr - self._w
+        dv = (
+            g.Q1 * sat1
+            + g.P1 * s1
+            + g.k1 * xe_d
+            + dwr * ye
+            + wr * ye_d
+            + dvr * cos_e
+            - vr * sin_e * the_d
+        )
+        if math.isfinite(dv) and math.isfinite(w) and dt > 0 and math.isfinite(dt):
+            self._v = _clamp(v + dv * dt, self._v_lim)  # approximation 5: anti-windup
+        else:
+            w = 0.0 if not math.isfinite(w) else w
+        self._w = w
+        return self._v, w
+
+
+class KanayamaController:
+    """Kanayama et al. (1990) stable tracking law; stateless."""
+
+    name = "kanayama"
+
+    def __init__(self, spec: RobotSpec, gains: KanayamaGains | None = None) -> None:
+        self.spec = spec
+        self.gains = gains or KanayamaGains()
+
+    def reset(self, v0: float = 0.0) -> None:
+        del v0  # stateless
+
+    def compute(
+        self, x: float, y: float, theta: float, ref: RefSample, dt: float
+    ) -> tuple[float, float]:
+        g = self.gains
+        xe, ye, the = tracking_errors(x, y, theta, ref)
+        v = ref.v * math.cos(the) + g.kx * xe
+        w = ref.w + ref.v * (g.ky * ye + g.kth * math.sin(the))
+        return v, w
+
+
+class PurePursuitController:
+    """Pure pursuit on the reference's osculating arc, with an along-track speed term; stateless."""
+
+    name = "pursuit"
+
+    def __init__(self, spec: RobotSpec, gains: PursuitGains | None = None) -> None:
+        self.spec = spec
+        self.gains = gains or PursuitGains()
+
+    def reset(self, v0: float = 0.0) -> None:
+        del v0  # stateless
+
+    def lookahead_point(self, ref: RefSample) -> tuple[float, float]:
+        """The point ``lookahead`` m of arc ahead of the reference along its osculating circle."""
+        ld, k = self.gains.lookahead, ref.kappa
+        half = 0.5 * k * ld
+        chord = ld * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
+        heading = ref.theta + half
+        return ref.x + chord * math.cos(heading), ref.y + chord * math.sin(heading)
+
+    def compute(
+        self, x: float, y: float, theta: float, ref: RefSample, dt: float
+    ) -> tuple[float, float]:
+        g = self.gains
+        xe, _ye, the = tracking_errors(x, y, theta, ref)
+        v = ref.v * math.cos(the) + g.kx * xe
+        px, py = self.lookahead_point(ref)
+        dx, dy = px - x, py - y
+        dist = max(math.hypot(dx, dy), g.min_distance)
+        alpha = wrap_angle(math.atan2(dy, dx) - theta)
+        return v, 2.0 * v * math.sin(alpha) / dist
+
+
+_LAWS: dict[str, tuple[type, type]] = {
+    "smc": (SlidingModeController, SMCGains),
+    "kanayama": (KanayamaController, KanayamaGains),
+    "pursuit": (PurePursuitController, PursuitGains),
+}
+
+
+def make_controller(name: str, spec: RobotSpec, **gains: float) -> Controller:
+    """A controller by name (``smc``, ``kanayama``, ``pursuit``) with gains overriding the defaults.
+
+    Raises:
+        ConfigError: unknown controller, unknown gain name (lists the valid ones) or a bad value.
+    """
+    if name not in _LAWS:
+        raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {name!r}")
+    cls, gains_cls = _LAWS[name]
+    valid = [f.name for f in fields(gains_cls)]
+    for key in gains:
+        if key not in valid:
+            raise ConfigError(
+                f"unknown gain {key!r} for controller {name}; valid gains: {', '.join(valid)}"
+            )
+    ctrl: Controller = cls(spec, gains_cls(**gains))
+    return ctrl

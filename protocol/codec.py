@@ -79,6 +79,11 @@ class _Invalid(Exception):
         self.sub = sub
 
 
+def _name(extra: list[str], fallback: str) -> str:
+    """The field name to report for unknown keys: the first one, shortened; never empty."""
+    return extra[0][:64] if extra and extra[0] else fallback
+
+
 def _tname(value: object) -> str:
     return type(value).__name__
 
@@ -216,7 +221,7 @@ def _spec_check(spec: FieldSpec) -> _Check:
                 raise _Invalid("missing", "field missing", name)
         if len(v) != len(_SPEC_FIELDS):
             extra = sorted(str(k) for k in v if k not in _SPEC_FIELDS)
-            raise _Invalid("extra", f"unknown fields {extra}", extra[0] if extra else "")
+            raise _Invalid("extra", f"unknown fields {extra}", _name(extra, ""))
         values: dict[str, Any] = {}
         for name in _SPEC_FIELDS:
             try:
@@ -439,7 +444,7 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
             raise DecodeError("envelope key missing", key, "missing")
     if len(obj) != len(_ENVELOPE):
         extra = sorted(str(k) for k in obj if k not in _ENVELOPE)
-        raise DecodeError(f"unknown envelope keys {extra}", extra[0], "extra")
+        raise DecodeError(f"unknown envelope keys {extra}", _name(extra, "payload"), "extra")
 
     schema = obj["schema"]
     if type(schema) is not str:
@@ -475,7 +480,7 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
             raise DecodeError(exc.detail, field, exc.reason, schema=schema) from None
     if len(body) != len(values):
         extra = sorted(str(k) for k in body if k not in plan.names)
-        raise DecodeError(f"unknown fields {extra}", extra[0], "extra", schema=schema)
+        raise DecodeError(f"unknown fields {extra}", _name(extra, "b"), "extra", schema=schema)
     # Same construction as cls(header=..., **values) at half the cost: the values are already
     # checked, so fill the instance and run only __post_init__ (the cross-field rules).
     msg = object.__new__(plan.cls)

@@ -1,0 +1,93 @@
+"""ZenohConfig validation, builders and the standard command-line flags (no zenoh session)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import pytest
+
+from protocol.config import (
+    ZenohConfig,
+    add_zenoh_args,
+    client_of,
+    free_port,
+    loopback_peer,
+    router,
+    zenoh_config_from_args,
+)
+from protocol.errors import ConfigError
+
+
+def parse(*argv: str) -> ZenohConfig:
+    parser = argparse.ArgumentParser()
+    add_zenoh_args(parser)
+    return zenoh_config_from_args(parser.parse_args(list(argv)))
+
+
+def test_defaults_keep_multicast_off() -> None:
+    cfg = ZenohConfig()
+    assert (cfg.mode, cfg.multicast_scouting, cfg.gossip) == ("peer", False, True)
+    assert cfg.max_message_size == 1024 * 1024
+    assert parse().multicast_scouting is False
+    assert parse("--no-multicast-scouting").multicast_scouting is False
+    assert parse("--multicast-scouting").multicast_scouting is True
+
+
+def test_builders() -> None:
+    assert loopback_peer(7447, [7448, 7449]) == ZenohConfig(
+        listen=("tcp/127.0.0.1:7447",), connect=("tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449")
+    )
+    assert loopback_peer().listen == ("tcp/127.0.0.1:0",)  # never binds another interface
+    assert client_of("tcp/127.0.0.1:7447") == ZenohConfig(
+        mode="client", connect=("tcp/127.0.0.1:7447",)
+    )
+    assert router(["tcp/127.0.0.1:7447"]).mode == "router"
+    assert 0 < free_port() < 65536
+
+
+def test_flags() -> None:
+    cfg = parse(
+        "-m", "client", "-e", "tcp/127.0.0.1:7447", "--connect", "tcp/[::1]:7448",
+        "-l", "tcp/127.0.0.1:0", "-c", "zenoh.json5",
+        "--cfg", "transport/link/tx/lease:1000", "--cfg", 'metadata:{name:"a:b"}',
+    )  # fmt: skip
+    assert cfg.mode == "client"
+    assert cfg.connect == ("tcp/127.0.0.1:7447", "tcp/[::1]:7448")
+    assert cfg.listen == ("tcp/127.0.0.1:0",)
+    assert cfg.config_file == "zenoh.json5"
+    assert cfg.overrides == (("transport/link/tx/lease", "1000"), ("metadata", '{name:"a:b"}'))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"mode": "broker"}, "mode"),
+        ({"connect": ("127.0.0.1:7447",)}, "connect"),  # no tcp/
+        ({"connect": ("tcp/127.0.0.1",)}, "connect"),  # no port
+        ({"connect": ("tcp/127.0.0.1:70000",)}, "connect"),
+        ({"listen": ("http/127.0.0.1:80",)}, "listen"),
+        ({"listen": ["tcp/127.0.0.1:80"]}, "listen"),  # a list, not a tuple
+        ({"multicast_scouting": "no"}, "multicast_scouting"),
+        ({"overrides": (("", "1"),)}, "overrides"),
+        ({"overrides": (("a", ""),)}, "overrides"),
+        ({"max_message_size": 10}, "max_message_size"),
+        ({"max_message_size": True}, "max_message_size"),
+        ({"lease_ms": 5}, "lease_ms"),
+        ({"config_file": ""}, "config_file"),
+    ],
+)
+def test_refusals_name_the_field(kwargs: dict[str, Any], field: str) -> None:
+    with pytest.raises(ConfigError, match=field):
+        ZenohConfig(**kwargs)
+
+
+def test_bad_cfg_flag() -> None:
+    with pytest.raises(ConfigError, match="--cfg"):
+        parse("--cfg", "no-colon")
+    with pytest.raises(SystemExit):
+        parse("-m", "broker")
+
+
+def test_other_endpoint_protocols() -> None:
+    assert ZenohConfig(connect=("unixsock-stream//tmp/z.sock", "udp/10.0.0.1:7447")).connect

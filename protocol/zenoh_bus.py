@@ -341,8 +341,13 @@ def open_bus(config: ZenohConfig, source: str) -> ZenohBus:
     return ZenohBus(session, source)
 
 
-def run_router(config: ZenohConfig, stop: threading.Event) -> None:
-    """Run a zenoh router (the python library in ``mode: "router"``) until ``stop`` is set."""
+def run_router(
+    config: ZenohConfig, stop: threading.Event, *, ready: threading.Event | None = None
+) -> None:
+    """Run a zenoh router (the python library in ``mode: "router"``) until ``stop`` is set.
+
+    ``ready`` (optional) is set once the router listens, so callers can wait for it.
+    """
     if config.mode != "router":
         raise ConfigError(f"mode: run_router needs mode 'router', got {config.mode!r}")
     try:
@@ -350,6 +355,8 @@ def run_router(config: ZenohConfig, stop: threading.Event) -> None:
     except zenoh.ZError as exc:
         raise BusError(f"cannot start the router: {exc}") from exc
     try:
+        if ready is not None:
+            ready.set()
         stop.wait()
     finally:
         session.close()  # type: ignore[no-untyped-call]

@@ -1,0 +1,69 @@
+"""Fixtures for real-zenoh tests: a bus on a free loopback port, and echo peer processes that are
+always killed (their whole process group) when the test ends."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from protocol.bus import Bus
+from protocol.config import free_port, loopback_peer
+from protocol.zenoh_bus import ZenohBus, open_bus
+
+PEER_SCRIPT = Path(__file__).with_name("wire_peer.py")
+
+
+def wait_for(bus: Bus, cond: Callable[[], bool], timeout: float, what: str) -> float:
+    """Wait until ``cond()`` holds, waking on ``bus.wakeup`` (re-checking at least every 50 ms);
+    return the time waited. Fails the test with ``what`` on timeout."""
+    start = time.monotonic()
+    while not cond():
+        if time.monotonic() - start > timeout:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        bus.wakeup.wait(0.05)
+        bus.wakeup.clear()
+    return time.monotonic() - start
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def bus(port: int) -> Iterator[ZenohBus]:
+    with open_bus(loopback_peer(port), "tester") as b:
+        yield b
+
+
+@pytest.fixture
+def spawn(tmp_path: Path) -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def spawn(*args: str) -> subprocess.Popen[bytes]:
+        log = (tmp_path / f"peer{len(procs)}.log").open("wb")
+        proc = subprocess.Popen(
+            [sys.executable, str(PEER_SCRIPT), *args],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # own process group, killed as a whole below
+        )
+        log.close()
+        procs.append(proc)
+        return proc
+
+    try:
+        yield spawn
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)

@@ -1,0 +1,217 @@
+"""The wire over real zenoh between real processes on 127.0.0.1 (multicast scouting off)."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+import zenoh
+from conftest import wait_for
+
+from protocol import keys
+from protocol.bus import QoS, Subscription
+from protocol.codec import encode, with_header
+from protocol.config import client_of, free_port, loopback_peer, router
+from protocol.messages import (
+    MESSAGE_TYPES,
+    EncoderFeedback,
+    EStop,
+    Header,
+    Message,
+    Path,
+    Pose,
+    Resume,
+    RobotSpec,
+    SpecMessage,
+    Status,
+    WheelCommand,
+)
+from protocol.zenoh_bus import ZenohBus, open_bus, run_router, to_zenoh_config
+
+pytestmark = pytest.mark.integration
+
+FLEET = "itest"
+ECHO = f"{FLEET}-echo"
+Spawn = Callable[..., subprocess.Popen[bytes]]
+
+
+def peer_args(port: int) -> list[str]:
+    return ["--fleet", FLEET, "-e", f"tcp/127.0.0.1:{port}", "-l", "tcp/127.0.0.1:0"]
+
+
+def start_peer(bus: ZenohBus, spawn: Spawn, args: list[str]) -> subprocess.Popen[bytes]:
+    watch = bus.watch_alive(keys.alive_key(FLEET, "robot", "peer"))
+    proc = spawn(*args)
+    wait_for(bus, lambda: bool(watch.alive()), 20.0, "the echo peer's liveliness token")
+    return proc
+
+
+def cases() -> list[tuple[str, Message]]:
+    pts = tuple((0.01 * i, math.cos(0.01 * i)) for i in range(10_000))
+    return [
+        (keys.path_key(FLEET, "a"), Path(path_id=1, shape="figure8", size=0.5, speed=0.2)),
+        (
+            keys.path_key(FLEET, "a"),
+            Path(path_id=2, shape="waypoints", size=0, speed=0.2, points=pts),
+        ),
+        (
+            keys.encoder_key(FLEET, "a"),
+            EncoderFeedback(
+                left_ticks=-5,
+                right_ticks=2**40,
+                ticks_per_rev=360,
+                robot_time=1.5,
+                step=3,
+                heading=0.25,
+            ),
+        ),
+        (keys.pose_key(FLEET, "a"), Pose(x=1.0, y=-1.0, theta=0.5, v=0.1, step=3)),
+        (keys.truth_key(FLEET, "a"), Pose(x=1.01, y=-1.0, theta=0.49)),
+        (keys.cmd_key(FLEET, "a"), WheelCommand(left=2.0, right=-2.0, ttl=0.5, step=3)),
+        (
+            keys.status_key(FLEET, "a"),
+            Status(
+                role="follower",
+                state="tracking",
+                follows="r0",
+                rejected=(("range", 2),),
+                detail="ok",
+            ),
+        ),
+        (keys.spec_key(FLEET, "a"), SpecMessage(spec=RobotSpec(ticks_per_rev=2))),
+        (keys.estop_key(FLEET), EStop(reason="button")),
+        (keys.estop_key(FLEET), Resume(reason="cleared")),
+    ]
+
+
+def echoed(key: str) -> str:
+    return key.replace(f"convoy/v1/{FLEET}/", f"convoy/v1/{ECHO}/", 1)
+
+
+def same_body(a: Message, b: Message) -> bool:
+    return type(a) is type(b) and with_header(a, Header()) == with_header(b, Header())
+
+
+def test_every_message_type_crosses_processes(bus: ZenohBus, port: int, spawn: Spawn) -> None:
+    back: Subscription[Message] = bus.subscribe(
+        f"convoy/v1/{ECHO}/**", tuple(MESSAGE_TYPES.values()), mode="queue"
+    )
+    start_peer(bus, spawn, peer_args(port))
+    todo = cases()
+    assert {type(m) for _, m in todo} == set(MESSAGE_TYPES.values())
+    sent = {i: bus.publish(key, msg, QoS.COMMAND) for i, (key, msg) in enumerate(todo)}
+    got: dict[int, Message] = {}
+
+    def all_back() -> bool:
+        for item in back.drain():
+            for i, (key, _) in enumerate(todo):
+                if item.key == echoed(key) and same_body(item.message, sent[i]):
+                    got[i] = item.message
+        return len(got) == len(todo)
+
+    wait_for(bus, all_back, 20.0, "every message type echoed back")
+    for i, msg in got.items():
+        assert msg.header.source == "peer" and msg.header.seq >= 1
+        assert msg.header.epoch != sent[i].header.epoch
+    assert bus.rejected() == {}
+
+
+def test_malformed_payloads_are_counted_and_dropped(bus: ZenohBus, port: int, spawn: Spawn) -> None:
+    status = bus.subscribe(keys.status_key(ECHO, "peer"), Status)
+    poses = bus.subscribe(keys.pose_key(ECHO, "a"), Pose)
+    start_peer(bus, spawn, peer_args(port))
+    junk = [
+        b"\xc1not msgpack",
+        encode(Pose(x=1.0, y=1.0, theta=0.0))[:-4],  # truncated
+        b"\x80" * 600_000,  # oversize
+    ]
+    conf = to_zenoh_config(loopback_peer(None, [port]))
+    with zenoh.open(conf) as raw:
+        pub = raw.declare_publisher(keys.pose_key(FLEET, "a"))
+        raw_pub: Any = pub  # the stub says bool; 1.10 returns a status object (read .matching)
+        wait_for(
+            bus, lambda: bool(raw_pub.matching_status.matching), 10.0, "the raw publisher to match"
+        )
+        for payload in junk:
+            pub.put(payload)
+        # Our own subscriber (another session, this process) drops what it receives raw too.
+        raw.put(keys.pose_key(ECHO, "a"), b"\x00")
+
+        def peer_counted() -> bool:
+            latest = status.latest()
+            counts = dict(latest.message.rejected) if latest else {}
+            return counts.get("msgpack", 0) >= 2 and counts.get("size", 0) >= 1
+
+        wait_for(bus, peer_counted, 10.0, "the peer to report its rejections")
+        wait_for(bus, lambda: bus.rejected().get("type", 0) >= 1, 10.0, "our own rejection")
+        pub.undeclare()  # type: ignore[no-untyped-call]
+
+    # Valid traffic keeps flowing on the same key after the garbage.
+    sent = bus.publish(keys.pose_key(FLEET, "a"), Pose(x=4.0, y=2.0, theta=1.0), QoS.COMMAND)
+    wait_for(
+        bus,
+        lambda: (r := poses.latest()) is not None and same_body(r.message, sent),
+        10.0,
+        "a valid pose after the junk",
+    )
+
+
+def test_token_disappears_when_peer_is_killed(bus: ZenohBus, port: int, spawn: Spawn) -> None:
+    watch = bus.watch_alive(keys.alive_key(FLEET, keys.ANY, keys.ANY))
+    proc = start_peer(bus, spawn, peer_args(port))
+    assert watch.alive() == {keys.alive_key(FLEET, "robot", "peer")}
+    os.kill(proc.pid, signal.SIGKILL)
+    waited = wait_for(bus, lambda: not watch.alive(), 10.0, "the token to vanish")
+    assert proc.wait(timeout=10) == -signal.SIGKILL
+    assert waited < 5.0
+
+
+def test_late_watch_and_get_see_existing_state(bus: ZenohBus, port: int, spawn: Spawn) -> None:
+    path = bus.publish(keys.path_key(FLEET, "r1"), Path(path_id=9, shape="line", size=2.0,
+                                                         speed=0.1), QoS.COMMAND)  # fmt: skip
+    bus.serve(keys.path_key(FLEET, "r1"), lambda: path)
+    bus.declare_token(keys.alive_key(FLEET, "leader", "r1"))
+    with open_bus(loopback_peer(None, [port]), "late") as late:
+        watch = late.watch_alive(keys.alive_key(FLEET, "leader", keys.ANY))
+        assert watch.alive() == {keys.alive_key(FLEET, "leader", "r1")}  # queried at declaration
+
+        def got_path() -> bool:
+            replies = late.get(keys.path_key(FLEET, keys.ANY), Path, timeout=1.0)
+            return [r.message for r in replies] == [path]
+
+        wait_for(late, got_path, 10.0, "the served path")
+
+
+def test_clients_through_a_python_router(spawn: Spawn) -> None:
+    rport = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(
+        target=run_router,
+        args=(router([f"tcp/127.0.0.1:{rport}"]), stop),
+        kwargs={"ready": ready},
+        daemon=True,
+    )
+    thread.start()
+    try:
+        assert ready.wait(10.0), "router did not start"
+        endpoint = f"tcp/127.0.0.1:{rport}"
+        with open_bus(client_of(endpoint), "tester") as client:
+            poses = client.subscribe(keys.pose_key(ECHO, "a"), Pose)
+            start_peer(client, spawn, ["--fleet", FLEET, "-m", "client", "-e", endpoint])
+            sent = client.publish(keys.pose_key(FLEET, "a"), Pose(x=0.5, y=0.0, theta=0.0),
+                                  QoS.COMMAND)  # fmt: skip
+            wait_for(
+                client,
+                lambda: (r := poses.latest()) is not None and same_body(r.message, sent),
+                10.0,
+                "a pose echoed through the router",
+            )
+    finally:
+        stop.set()
+        thread.join(timeout=10)

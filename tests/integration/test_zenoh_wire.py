@@ -165,7 +165,8 @@ def test_malformed_payloads_are_counted_and_dropped(bus: ZenohBus, port: int, sp
 def test_token_disappears_when_peer_is_killed(bus: ZenohBus, port: int, spawn: Spawn) -> None:
     watch = bus.watch_alive(keys.alive_key(FLEET, keys.ANY, keys.ANY))
     proc = start_peer(bus, spawn, peer_args(port))
-    assert watch.alive() == {keys.alive_key(FLEET, "robot", "peer")}
+    expected = {keys.alive_key(FLEET, "robot", "peer")}
+    wait_for(bus, lambda: watch.alive() == expected, 10.0, "the wildcard watch to see the peer")
     os.kill(proc.pid, signal.SIGKILL)
     waited = wait_for(bus, lambda: not watch.alive(), 10.0, "the token to vanish")
     assert proc.wait(timeout=10) == -signal.SIGKILL

@@ -1,0 +1,426 @@
+"""Followers: closed-loop path following a gap behind a predecessor, and the open-loop mimic.
+
+**What "gap behind" means.** A follower's place is *arc length* along its predecessor's travelled
+path: with the predecessor at arc length ``pred_s`` (its ``Pose.arc_length``), the follower's
+reference point is the trail point at ``s* = pred_s - gap``. The straight-line distance is then
+shorter on curves (0.26 m for a 0.30 m gap on a tight curve), by design: it is the path, not the
+chord, that a follower must stay on.
+
+:class:`Trail` keeps a bounded window of the predecessor's pose samples by arc length and
+interpolates position, heading and curvature at any s in it. :class:`PathFollower` turns (own pose,
+predecessor pose) into a bounded body command:
+
+* reference: the trail point at ``s*``, heading from the trail, speed ``v_ref = pred_v +
+  clamp(k_gap * gap_error, +-v_corr_max)`` and angular speed ``w_ref = kappa(s*) * v_ref``
+  (curvature feed-forward: without it lateral errors grow down a predecessor-following chain);
+* a tracking law from :mod:`agents.control.controllers` (Kanayama by default, see
+  :class:`PathFollower`) closes the remaining error;
+* ``gap_error = (pred_s - s_own) - gap`` where ``s_own`` is the follower's projection on the trail
+  (positive: it has fallen behind); ``lateral_error`` is its signed distance from the trail
+  (positive: left of the trail's direction).
+
+State machine of a :class:`PathFollower`::
+
+    tracking --pred reverses (pred_v < 0 or pred_s decreasing)--> holding (v = w = 0)
+    tracking --caller: hold() (stale or lost predecessor)--------> holding (v = w = 0)
+    holding  --next compute() with the predecessor moving forward--> tracking
+
+A stopped predecessor is not a hold: the reference stops at ``s*`` and the follower comes to rest
+there, at the gap. A follower never drives backwards (v >= 0): backing up would drive it into its
+own follower.
+
+:class:`MimicFollower` is the paper's slave robot: it replays the leader's wheel motion open loop,
+so its path error grows with every wheel imperfection (the paper's "the error may be large in the
+follower path at the end").
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+from agents.control.controllers import Controller, make_controller
+from agents.control.trajectories import RefSample
+from protocol.angles import wrap_angle
+from protocol.errors import ConfigError
+from protocol.robot import RobotSpec, saturate_wheels
+
+__all__ = ["FollowerCommand", "MimicFollower", "PathFollower", "Trail"]
+
+Array = npt.NDArray[np.float64]
+
+_KAPPA_HALF: Final = 0.02  # m: curvature = heading change over +-2 cm of trail (noise vs detail)
+_REVERSE_TOL: Final = 0.002  # m / (m/s): pred_s drops or pred_v below -this => reversing
+_DV_TAU: Final = 0.1  # s: low-pass on the predecessor's acceleration estimate
+_SEARCH: Final = 0.5  # m: own-progress search half-width around s* (keeps off crossing branches)
+
+
+def _positive(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number, got {value!r}")
+    if value <= 0:
+        raise ConfigError(f"{name} must be > 0, got {value!r}")
+    return float(value)
+
+
+class Trail:
+    """A bounded window of a predecessor's travelled path, indexed by its arc length.
+
+    Samples are (x m, y m, theta rad, s m); headings are stored unwrapped so interpolation never
+    crosses the +-pi seam. At construction the trail is seeded with a straight virtual segment of
+    length ``window`` behind the start pose, so a follower starting up to ``window`` behind its
+    predecessor, in line with it, already sits on the trail.
+
+    Bounds: points older than ``latest_s - window`` are dropped, and moves shorter than ``min_ds``
+    (chosen so the window fits in ``max_points``, at least 1 mm) are not recorded, so memory is
+    O(max_points) however long the run.
+    """
+
+    def __init__(
+        self,
+        x: float,
+        y: float,
+        theta: float,
+        s: float = 0.0,
+        *,
+        window: float = 1.5,
+        max_points: int = 4096,
+    ) -> None:
+        self.window = _positive("window", window)
+        if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 16:
+            raise ConfigError(f"max_points must be an int >= 16, got {max_points!r}")
+        self.max_points = max_points
+        self.min_ds = max(0.001, 2.0 * self.window / max_points)
+        self._buf = np.empty((max_points, 4))  # columns x, y, theta (unwrapped), s
+        self._n = 0
+        n_seed = max(2, min(max_points // 4, math.ceil(self.window / 0.05) + 1))
+        c, si = math.cos(theta), math.sin(theta)
+        for k in range(n_seed):
+            back = self.window * (1.0 - k / (n_seed - 1))
+            self._push(x - c * back, y - si * back, theta, s - back)
+
+    def _push(self, x: float, y: float, th: float, s: float) -> None:
+        if self._n == self.max_points:
+            self._compact()
+        self._buf[self._n] = (x, y, th, s)
+        self._n += 1
+
+    def _compact(self) -> None:
+        data = self._buf[: self._n]
+        keep = data[:, 3] >= data[-1, 3] - self.window
+        keep[max(0, int(np.argmax(keep)) - 1)] = True  # one point before the window: interpolation
+        kept = data[keep]
+        if len(kept) > 0.75 * self.max_points:  # denser than min_ds promised: thin the oldest half
+            half = len(kept) // 2
+            kept = np.concatenate((kept[:half:2], kept[half:]))
+        self._buf[: len(kept)] = kept
+        self._n = len(kept)
+
+    @property
+    def latest_s(self) -> float:
+        """Arc length of the newest sample, m."""
+        return float(self._buf[self._n - 1, 3])
+
+    @property
+    def oldest_s(self) -> float:
+        return float(self._buf[0, 3])
+
+    def __len__(self) -> int:
+        return self._n
+
+    def add(self, x: float, y: float, theta: float, s: float) -> bool:
+        """Record a predecessor sample; False (ignored) unless ``min_ds`` beyond the newest."""
+        if not (
+            math.isfinite(x) and math.isfinite(y) and math.isfinite(theta) and math.isfinite(s)
+        ):
+            return False
+        last = self._buf[self._n - 1]
+        if s < last[3] + self.min_ds:
+            return False
+        self._push(x, y, float(last[2]) + wrap_angle(theta - float(last[2])), s)
+        return True
+
+    def at(self, s: float) -> tuple[float, float, float, float]:
+        """(x, y, theta, kappa) at arc length ``s`` (clamped to the window). theta is wrapped;
+        kappa (1/m) is the heading change over +-2 cm of trail divided by that arc."""
+        d = self._buf[: self._n]
+        ss = d[:, 3]
+        s = min(max(s, float(ss[0])), float(ss[-1]))
+        i = int(np.searchsorted(ss, s, side="right")) - 1
+        i = min(max(i, 0), self._n - 2)
+        s0, s1 = float(ss[i]), float(ss[i + 1])
+        f = (s - s0) / (s1 - s0) if s1 > s0 else 0.0
+        p, q = d[i], d[i + 1]
+        x = float(p[0]) + f * float(q[0] - p[0])
+        y = float(p[1]) + f * float(q[1] - p[1])
+        th = float(p[2]) + f * float(q[2] - p[2])
+        lo = max(s - _KAPPA_HALF, float(ss[0]))
+        hi = min(s + _KAPPA_HALF, float(ss[-1]))
+        kappa = 0.0
+        if hi - lo > 1e-6:
+            th_lo, th_hi = np.interp((lo, hi), ss, d[:, 2])
+            kappa = float(th_hi - th_lo) / (hi - lo)
+        return x, y, wrap_angle(th), kappa
+
+    def project(
+        self, x: float, y: float, s_lo: float | None = None, s_hi: float | None = None
+    ) -> tuple[float, float]:
+        """(s, lateral): the arc length of the trail point nearest (x, y), searching only the
+        segments within [s_lo, s_hi] when given, and the signed distance to it (m, + = left)."""
+        d = self._buf[: self._n]
+        ss = d[:, 3]
+        i0 = 0 if s_lo is None else max(0, int(np.searchsorted(ss, s_lo)) - 1)
+        i1 = self._n if s_hi is None else min(self._n, int(np.searchsorted(ss, s_hi)) + 1)
+        if i1 - i0 < 2:
+            i0, i1 = max(0, min(i0, self._n - 2)), max(2, min(i1, self._n))
+        seg = d[i0:i1]
+        ax, ay, sa = seg[:-1, 0], seg[:-1, 1], seg[:-1, 3]
+        dx, dy, dsg = seg[1:, 0] - ax, seg[1:, 1] - ay, seg[1:, 3] - sa
+        l2 = np.maximum(dx * dx + dy * dy, 1e-18)
+        u = np.clip(((x - ax) * dx + (y - ay) * dy) / l2, 0.0, 1.0)
+        ex, ey = x - (ax + u * dx), y - (ay + u * dy)
+        k = int(np.argmin(ex * ex + ey * ey))
+        cross = float(dx[k] * ey[k] - dy[k] * ex[k])
+        dist = math.hypot(float(ex[k]), float(ey[k]))
+        return float(sa[k] + u[k] * dsg[k]), math.copysign(dist, cross) if dist > 0 else 0.0
+
+    def distance_to(self, x: float, y: float) -> float:
+        """Distance (m) from (x, y) to the trail polyline (the whole window)."""
+        return abs(self.project(x, y)[1])
+
+
+@dataclass(frozen=True, slots=True)
+class FollowerCommand:
+    """A follower's decision: body command v (m/s, >= 0), w (rad/s), unsaturated but within the
+    robot's limits; ``gap_error`` m (arc gap minus desired, + = too far behind); ``lateral_error``
+    m (signed distance from the predecessor's trail, + = left); the ``reference`` it tracked; and
+    ``state`` ``tracking`` or ``holding`` (v = w = 0)."""
+
+    v: float
+    w: float
+    gap_error: float
+    lateral_error: float
+    reference: RefSample
+    state: str
+
+
+class PathFollower:
+    """Follow a predecessor's trail ``gap`` m of arc behind it (see the module docstring).
+
+    Args:
+        spec: the follower's robot (limits).
+        gap: desired arc-length gap, m. For the leader topology pass ``i * gap`` and the leader's
+            pose: the trail window grows with the gap.
+        controller: the inner tracking law, ``kanayama`` (default) or ``smc`` or ``pursuit``.
+            Kanayama is the default because a follower's reference speed often passes through
+            zero (the predecessor stops and starts, or it holds), where the stateless law has
+            nothing to wind up and no singularity; in the ideal figure-eight test both keep the
+            lateral error well under 1 mm.
+        window: trail length kept, m (default ``gap + max(gap, 0.5) + 0.5``); must exceed gap.
+        k_gap: 1/s, gain of the gap correction added to the predecessor's speed.
+        v_corr_max: m/s, bound on that correction.
+        **gains: gains of the inner controller.
+    """
+
+    def __init__(
+        self,
+        spec: RobotSpec,
+        gap: float = 0.30,
+        controller: str = "kanayama",
+        *,
+        window: float | None = None,
+        k_gap: float = 0.5,
+        v_corr_max: float = 0.1,
+        **gains: float,
+    ) -> None:
+        self.spec = spec
+        self.gap = _positive("gap", gap)
+        self.window = gap + max(gap, 0.5) + 0.5 if window is None else _positive("window", window)
+        if self.window <= self.gap:
+            raise ConfigError(f"window ({self.window} m) must be longer than gap ({self.gap} m)")
+        self.k_gap = _positive("k_gap", k_gap)
+        self.v_corr_max = _positive("v_corr_max", v_corr_max)
+        self.controller: Controller = make_controller(controller, spec, **gains)
+        self._v_lim = spec.max_linear_speed
+        self._w_lim = spec.max_linear_speed / spec.half_track
+        self.trail: Trail | None = None
+        self._last = FollowerCommand(0.0, 0.0, 0.0, 0.0, RefSample(0.0, 0.0, 0.0), "holding")
+        self._holding = True
+        self._s_own: float | None = None
+        self._pred_v: float | None = None
+        self._dv = 0.0
+
+    def _progress(
+        self, trail: Trail, x: float, y: float, s_star: float, pred_s: float
+    ) -> tuple[float, float]:
+        # Search near the last projection (cheap), and around s* when that fails or lands on the
+        # search edge; never beyond +-0.5 m of s*, which keeps a figure-eight's crossing branch out.
+        lo_lim, hi_lim = s_star - _SEARCH, min(pred_s, s_star + _SEARCH)
+        prev = self._s_own
+        if prev is not None and lo_lim + 0.1 < prev < hi_lim - 0.1:
+            lo, hi = prev - 0.05, prev + 0.1
+            s_own, lateral = trail.project(x, y, lo, hi)
+            if lo + 0.01 < s_own < hi - 0.01:
+                self._s_own = s_own
+                return s_own, lateral
+        s_own, lateral = trail.project(x, y, lo_lim, hi_lim)
+        self._s_own = s_own
+        return s_own, lateral
+
+    def hold(self) -> FollowerCommand:
+        """A zero command in state ``holding`` (the caller's verdict: stale or lost predecessor).
+        The inner controller is reset so nothing winds up while holding."""
+        self._holding = True
+        self.controller.reset(0.0)
+        last = self._last
+        self._last = FollowerCommand(
+            0.0, 0.0, last.gap_error, last.lateral_error, last.reference, "holding"
+        )
+        return self._last
+
+    def compute(
+        self,
+        own_x: float,
+        own_y: float,
+        own_theta: float,
+        pred_x: float,
+        pred_y: float,
+        pred_theta: float,
+        pred_v: float,
+        pred_s: float,
+        dt: float,
+    ) -> FollowerCommand:
+        """One decision. Poses in m/rad, ``pred_v`` m/s, ``pred_s`` the predecessor's arc length
+        (m, signed: decreases when it reverses), ``dt`` s since the previous call."""
+        vals = (own_x, own_y, own_theta, pred_x, pred_y, pred_theta, pred_v, pred_s)
+        if not all(math.isfinite(v) for v in vals):
+            return self.hold()
+        if self.trail is None:
+            self.trail = Trail(pred_x, pred_y, pred_theta, pred_s, window=self.window)
+        trail = self.trail
+        if pred_v < -_REVERSE_TOL or pred_s < trail.latest_s - _REVERSE_TOL:
+            return self.hold()
+        trail.add(pred_x, pred_y, pred_theta, pred_s)
+        s_star = pred_s - self.gap
+        xr, yr, thr, kappa = trail.at(s_star)
+        s_own, lateral = self._progress(trail, own_x, own_y, s_star, pred_s)
+        gap_error = (pred_s - s_own) - self.gap
+        corr = max(-self.v_corr_max, min(self.v_corr_max, self.k_gap * gap_error))
+        v_ref = max(0.0, min(self._v_lim, max(0.0, pred_v) + corr))
+        # The reference acceleration (the SMC feeds it forward): the predecessor's, low-passed.
+        if self._pred_v is not None and dt > 0:
+            raw = (max(0.0, pred_v) - self._pred_v) / dt
+            self._dv += min(1.0, dt / _DV_TAU) * (raw - self._dv)
+        self._pred_v = max(0.0, pred_v)
+        dv = self._dv
+        ref = RefSample(xr, yr, thr, v_ref, kappa * v_ref, dv, kappa * dv, 0.0, s_star, kappa)
+        if self._holding:
+            self.controller.reset(0.0)
+            self._holding = False
+        v, w = self.controller.compute(own_x, own_y, own_theta, ref, dt)
+        if not (math.isfinite(v) and math.isfinite(w)):
+            return self.hold()
+        v = max(0.0, min(self._v_lim, v))  # never backwards (see the module docstring)
+        w = max(-self._w_lim, min(self._w_lim, w))
+        self._last = FollowerCommand(v, w, gap_error, lateral, ref, "tracking")
+        return self._last
+
+
+class MimicFollower:
+    """The paper's open-loop slave: replays the leader's wheel motion ``gap`` m of arc later.
+
+    ``on_leader_feedback`` records the leader's cumulative encoder counts (converted to wheel angles
+    with this robot's nominal ticks per revolution). The follower starts ``gap`` behind the leader,
+    in line with its start heading, so its own motion is a straight ``gap`` to the leader's start
+    pose followed by the leader's wheel-angle increments. At every ``command(robot_time)`` its
+    target is that motion advanced to ``leader_travel - gap`` (travel: the wheels' mean |arc|),
+    and the wheel speeds are the angle still to go divided by the time since the previous call,
+    saturated (open loop: the follower's own wheel angles are its commands' integral, never
+    measured).
+
+    Deviation from "a replay delayed by the time the leader took to cover the gap": the delay is
+    the gap in arc, not in seconds. At constant speed they are the same replay; at starts and stops
+    this one starts and stops with the leader, where a fixed time delay would keep the follower
+    standing at first and then drive it into the stopped leader. ``delay`` reports the time the
+    leader took to cover the gap.
+    """
+
+    def __init__(self, spec: RobotSpec, gap: float = 0.30) -> None:
+        self.spec = spec
+        self.gap = _positive("gap", gap)
+        self._rad_per_tick = 2.0 * math.pi / spec.ticks_per_rev
+        self._origin: tuple[int, int] | None = None
+        self._t0: float | None = None
+        # Leader history: (travel m, left angle rad, right angle rad), travel increasing.
+        self._hist: deque[tuple[float, float, float]] = deque()
+        self._travel = 0.0
+        self._last_pl = 0.0
+        self._last_pr = 0.0
+        self._cmd_l = 0.0  # the follower's commanded wheel angles so far, rad
+        self._cmd_r = 0.0
+        self._last_time: float | None = None
+        self.delay: float | None = None
+
+    def on_leader_feedback(self, left_ticks: int, right_ticks: int, robot_time: float) -> None:
+        """Record one leader encoder sample (cumulative counts, leader robot time in s)."""
+        if self._origin is None:
+            self._origin = (left_ticks, right_ticks)
+            self._t0 = robot_time
+            self._hist.append((0.0, 0.0, 0.0))
+            return
+        pl = (left_ticks - self._origin[0]) * self._rad_per_tick
+        pr = (right_ticks - self._origin[1]) * self._rad_per_tick
+        # Travel = mean of the wheels' |arc|: the arc length when both roll forward, and still
+        # increasing through a spin or a reversal, so the history stays ordered.
+        step = 0.5 * self.spec.wheel_radius * (abs(pl - self._last_pl) + abs(pr - self._last_pr))
+        self._last_pl, self._last_pr = pl, pr
+        if step <= 0.0:
+            return
+        self._travel += step
+        self._hist.append((self._travel, pl, pr))
+        if self.delay is None and self._travel >= self.gap and self._t0 is not None:
+            self.delay = robot_time - self._t0
+        # Keep just enough history: the replay point trails the newest sample by the gap.
+        keep_from = self._travel - self.gap - 0.05
+        while len(self._hist) > 2 and self._hist[1][0] < keep_from:
+            self._hist.popleft()
+
+    def _target(self) -> tuple[float, float]:
+        """The follower's wheel angles (rad) for a replay point ``gap`` behind the leader."""
+        c = self._travel - self.gap
+        lead_in = self.gap / self.spec.wheel_radius  # the straight gap, in wheel angle
+        if c <= 0.0 or len(self._hist) < 2:
+            phi = (c + self.gap) / self.spec.wheel_radius if c <= 0.0 else lead_in
+            return phi, phi
+        h = self._hist
+        lo, hi = 0, len(h) - 1
+        while hi - lo > 1:  # bisect on travel
+            mid = (lo + hi) // 2
+            if h[mid][0] <= c:
+                lo = mid
+            else:
+                hi = mid
+        c0, l0, r0 = h[lo]
+        c1, l1, r1 = h[hi]
+        f = min(1.0, max(0.0, (c - c0) / (c1 - c0))) if c1 > c0 else 1.0
+        return lead_in + l0 + f * (l1 - l0), lead_in + r0 + f * (r1 - r0)
+
+    def command(self, robot_time: float) -> tuple[float, float]:
+        """(left, right) wheel speeds, rad/s, saturated, for this follower's robot time (s)."""
+        if self._last_time is None or not math.isfinite(robot_time):
+            self._last_time = robot_time if math.isfinite(robot_time) else None
+            return 0.0, 0.0
+        dt = robot_time - self._last_time
+        if dt <= 0.0:
+            return 0.0, 0.0
+        self._last_time = robot_time
+        tl, tr = self._target()
+        left, right = saturate_wheels(self.spec, (tl - self._cmd_l) / dt, (tr - self._cmd_r) / dt)
+        self._cmd_l += left * dt
+        self._cmd_r += right * dt
+        return left, right

@@ -309,7 +309,7 @@ _TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
 
 
 class _Plan:
-    __slots__ = ("cls", "fields", "names", "post_init", "schema")
+    __slots__ = ("cls", "fast_float", "fast_int", "fields", "names", "post_init", "schema")
 
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
@@ -319,6 +319,11 @@ class _Plan:
             for name, spec in wire_fields(cls)
         )
         self.names = frozenset(name for name, _, _ in self.fields)
+        # (name, lo, hi) of float and int fields, for encode's fast path; anything unusual
+        # (NaN, numpy scalars, out of bounds) falls through to the checked path.
+        fast = [(name, spec.lo, spec.hi, spec.kind) for name, spec in wire_fields(cls)]
+        self.fast_float = tuple((n, lo, hi) for n, lo, hi, kind in fast if kind == "float")
+        self.fast_int = tuple((n, lo, hi) for n, lo, hi, kind in fast if kind == "int")
         self.post_init: Callable[[Message], None] | None = getattr(cls, "__post_init__", None)
 
 
@@ -386,7 +391,19 @@ def encode(msg: Message) -> bytes:
     if plan is None:
         raise TypeError(f"not a convoy message type: {type(msg).__name__}")
     body: dict[str, Any] = {}
+    values = msg.__dict__
+    # Hot path of every publish: a plain float (int) within bounds needs no function call.
+    for name, lo, hi in plan.fast_float:
+        value = values[name]
+        if type(value) is float and lo <= value <= hi:
+            body[name] = value
+    for name, lo, hi in plan.fast_int:
+        value = values[name]
+        if type(value) is int and lo <= value <= hi:
+            body[name] = value
     for name, check, to_wire in plan.fields:
+        if name in body:
+            continue
         try:
             value = to_wire(getattr(msg, name))
             check(value)

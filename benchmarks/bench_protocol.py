@@ -1,0 +1,184 @@
+"""Protocol benchmark: codec cost, and one-way Pose latency through the bus vs raw zenoh.
+
+Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.002]``
+
+1. encode + decode time per Pose and per 1,000-waypoint Path (best of 5 timeit repeats).
+2. A child process publishes, interleaved at a fixed period, a Pose through ``Bus.publish`` and the
+   same encoded bytes through a raw zenoh publisher on the same session (with the send time in the
+   attachment). The parent measures one-way latency on its receiving side, both on one machine and
+   so one wall clock:
+   - raw:       raw zenoh callback time - time just before ``put``;
+   - bus:       ``Received.recv_ns`` - ``header.stamp_ns`` (stamp, encode, put, zenoh);
+   - bus->slot: when the decoded message is stored in the subscription (adds decode);
+   - bus->loop: the parent's own loop, woken by ``bus.wakeup``, after ``take()`` - stamp_ns.
+   The target is bus median < 1.25 x raw median. This file imports zenoh only for the raw baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import struct
+import subprocess
+import sys
+import threading
+import time
+import timeit
+from functools import partial
+from typing import Any
+
+import zenoh
+
+from protocol import keys
+from protocol.bus import QoS, Received
+from protocol.codec import decode, encode
+from protocol.config import free_port, loopback_peer
+from protocol.messages import EStop, Message, Path, Pose
+from protocol.zenoh_bus import _QOS, open_bus
+
+FLEET = "bench"
+RAW_KEY = f"convoy/v1/{FLEET}/raw/pose"
+BUS_KEY = keys.pose_key(FLEET, "child")
+
+
+def codec_figures() -> None:
+    pose = Pose(x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, quality=0.9, arc_length=3.0, step=7)
+    pts = tuple((0.01 * i, 0.5 * (i % 7)) for i in range(1000))
+    path = Path(path_id=1, shape="waypoints", size=0.0, speed=0.2, points=pts)
+    cases: tuple[tuple[str, Message, int], ...] = (
+        ("Pose", pose, 20_000),
+        ("Path(1000 pts)", path, 200),
+    )
+    for name, msg, number in cases:
+        payload = encode(msg)
+        enc = min(timeit.repeat(partial(encode, msg), number=number, repeat=5)) / number
+        dec = min(timeit.repeat(partial(decode, payload), number=number, repeat=5)) / number
+        print(
+            f"codec {name:15s} {len(payload):7d} B   encode {enc * 1e6:8.1f} us   "
+            f"decode {dec * 1e6:8.1f} us   encode+decode {(enc + dec) * 1e6:8.1f} us"
+        )
+
+
+def child(port: int, pairs: int, period: float) -> None:
+    with open_bus(loopback_peer(None, [port]), "child") as bus:
+        session: Any = bus._session  # benchmark only: the raw baseline shares the bus's session
+        raw_pub = session.declare_publisher(RAW_KEY, **_QOS[QoS.STATE])
+        watch = bus.watch_alive(keys.alive_key(FLEET, "ground", "parent"))
+        deadline = time.monotonic() + 20
+        while not watch.alive() and time.monotonic() < deadline:
+            bus.wakeup.wait(0.05)
+            bus.wakeup.clear()
+        pose = Pose(x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, quality=0.9, arc_length=3.0, step=7)
+        raw_payload = encode(bus.publish(BUS_KEY, pose))  # same bytes as a bus Pose
+        for i in range(pairs):
+            # Alternate which goes first so neither always follows the same sleep.
+            first_bus = i % 2 == 0
+            for step in (0, 1):
+                if (step == 0) == first_bus:
+                    bus.publish(BUS_KEY, pose)
+                else:
+                    raw_pub.put(raw_payload, attachment=struct.pack("<q", time.time_ns()))
+                time.sleep(period / 2)
+        bus.publish(keys.estop_key(FLEET), EStop(reason="done"), QoS.COMMAND)
+        time.sleep(0.2)  # let the last message leave before the session closes
+
+
+def pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def parent(pairs: int, period: float) -> None:
+    port = free_port()
+    raw_lat: list[float] = []
+    lock = threading.Lock()
+    with open_bus(loopback_peer(port), "parent") as bus:
+        session: Any = bus._session
+
+        def on_raw(sample: zenoh.Sample) -> None:
+            t1 = time.time_ns()
+            att = sample.attachment
+            if att is not None:
+                (t0,) = struct.unpack("<q", att.to_bytes())
+                with lock:
+                    raw_lat.append((t1 - t0) / 1e3)
+
+        raw_sub = session.declare_subscriber(RAW_KEY, zenoh.handlers.Callback(on_raw))
+        poses = bus.subscribe(BUS_KEY, Pose)
+        slot_lat: list[float] = []
+        deliver = poses.deliver
+
+        def timed_deliver(item: Received[Pose]) -> None:  # instrumentation: decoded and stored
+            deliver(item)
+            slot_lat.append((time.time_ns() - item.message.header.stamp_ns) / 1e3)
+
+        poses.deliver = timed_deliver  # type: ignore[method-assign]
+        done = bus.subscribe(keys.estop_key(FLEET), EStop)
+        bus.declare_token(keys.alive_key(FLEET, "ground", "parent"))
+        proc = subprocess.Popen(
+            [sys.executable, __file__, "--child", str(port), "--pairs", str(pairs),
+             "--period", str(period)],
+            start_new_session=True,
+        )  # fmt: skip
+        bus_lat: list[float] = []
+        loop_lat: list[float] = []
+        try:
+            deadline = time.monotonic() + 30 + pairs * period * 2
+            while done.latest() is None and time.monotonic() < deadline:
+                bus.wakeup.wait(0.5)
+                bus.wakeup.clear()
+                item = poses.take()
+                if item is not None:
+                    now = time.time_ns()
+                    stamp = item.message.header.stamp_ns
+                    bus_lat.append((item.recv_ns - stamp) / 1e3)
+                    loop_lat.append((now - stamp) / 1e3)
+            proc.wait(timeout=10)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+            raw_sub.undeclare()
+    warm = 100  # discard the start: connection set-up, first allocations
+    raw, bus_only, loop = raw_lat[warm:], bus_lat[warm:], loop_lat[warm:]
+    slot = slot_lat[warm:]
+    if not raw or not bus_only:
+        raise SystemExit("no latency samples: did the child connect?")
+    size = len(encode(Pose(x=0, y=0, theta=0)))
+    print(
+        f"latency one way, Pose {size} B, {len(raw)} raw / {len(bus_only)} bus samples, "
+        f"period {period * 1e3:.1f} ms:"
+    )
+    rows = (("raw zenoh", raw), ("bus", bus_only), ("bus->slot", slot), ("bus->loop", loop))
+    for name, data in rows:
+        print(
+            f"  {name:10s} median {statistics.median(data):7.1f} us   p99 {pct(data, 0.99):7.1f} us"
+        )
+    for name, data in (("bus", bus_only), ("bus->slot", slot)):
+        ratio = statistics.median(data) / statistics.median(raw)
+        ratio99 = pct(data, 0.99) / pct(raw, 0.99)
+        verdict = "OK" if ratio < 1.25 else "ABOVE TARGET"
+        print(
+            f"  {name} / raw: median x{ratio:.2f} (target < x1.25: {verdict}), p99 x{ratio99:.2f}"
+        )
+    loop_ratio = statistics.median(loop) / statistics.median(raw)
+    print(f"  bus->loop / raw: median x{loop_ratio:.2f} (includes the wake-up of the agent loop)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--pairs", type=int, default=2000)
+    parser.add_argument("--period", type=float, default=0.002, help="s between bus messages")
+    parser.add_argument("--child", type=int, metavar="PORT", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child is not None:
+        child(args.child, args.pairs, args.period)
+        return
+    codec_figures()
+    parent(args.pairs, args.period)
+
+
+if __name__ == "__main__":
+    main()

@@ -219,6 +219,7 @@ class World:
         self._y: F64 = pose[:, 1].copy()
         self._theta: F64 = wrap_angles(pose[:, 2].copy())
         self._v: F64 = np.zeros(n)
+        self._s: F64 = np.zeros(n)
         self._w: F64 = np.zeros(n)
 
         params = [draw_params(spec, noise, seed, first_index + j) for j in range(n)]
@@ -283,6 +284,11 @@ class World:
     @property
     def w(self) -> F64:
         return self._ro(self._w)  # type: ignore[return-value]
+
+    @property
+    def s(self) -> F64:
+        """True signed arc length travelled by each robot since the start, m."""
+        return self._ro(self._s)  # type: ignore[return-value]
 
     @property
     def wheel_speed(self) -> F64:
@@ -354,6 +360,23 @@ class World:
     def set_command(self, i: int, left: float, right: float) -> None:
         """Command robot ``i`` alone (through :func:`protocol.robot.saturate_wheels` itself)."""
         self._cmd[i] = saturate_wheels(self.spec, float(left), float(right))
+
+    def brake(self, i: int | None = None) -> None:
+        """Stop robot ``i`` (all if None) at once: command and wheel speed to zero, bypassing the
+        motor lag (an e-stop's brake, not a ramp)."""
+        sel = slice(None) if i is None else i
+        self._cmd[sel] = 0.0
+        self._speed[sel] = 0.0
+
+    def brake(self) -> None:
+        """Emergency brake: every wheel stops now (a shorted motor), commands cleared.
+
+        The motor lag models a driven wheel; a braked one does not coast through it.
+        """
+        self._cmd[...] = 0.0
+        self._speed[...] = 0.0
+        self._v[...] = 0.0
+        self._w[...] = 0.0
 
     def set_pose(self, i: int, x: float, y: float, theta: float) -> None:
         """Teleport robot ``i`` (test set-up; wheels and encoders are untouched)."""
@@ -465,6 +488,7 @@ class World:
             c -= sm * sin_h
             np.multiply(sm, cos_h, out=s)
             s += cm * sin_h
+        self._s += ds
         np.divide(ds, dt, out=self._v)
         np.divide(dth, dt, out=self._w)
         if need_compass:

@@ -213,6 +213,19 @@ def test_motor_lag_is_first_order() -> None:
     assert w.wheel_speed[0, 0] == pytest.approx(10.0)
 
 
+def test_brake_stops_wheels_at_once() -> None:
+    w = World(SPEC, 3, dataclasses.replace(IDEAL, motor_tau=0.5))
+    w.set_commands(np.full(3, 10.0), np.full(3, 10.0))
+    w.step(100)
+    w.brake(1)
+    assert w.wheel_speed[1].tolist() == [0.0, 0.0] and w.command[1].tolist() == [0.0, 0.0]
+    assert w.wheel_speed[0, 0] > 5.0
+    w.brake()
+    x = w.x.copy()
+    w.step(10)
+    assert np.array_equal(w.x, x) and not w.wheel_speed.any()
+
+
 def test_disturbance_is_bounded_and_offset_applies() -> None:
     d = dataclasses.replace(IDEAL, disturbance_v=0.05, disturbance_w=0.1, speed_offset=0.01)
     w = World(SPEC, 20, d, seed=2)

@@ -362,21 +362,14 @@ class World:
         self._cmd[i] = saturate_wheels(self.spec, float(left), float(right))
 
     def brake(self, i: int | None = None) -> None:
-        """Stop robot ``i`` (all if None) at once: command and wheel speed to zero, bypassing the
-        motor lag (an e-stop's brake, not a ramp)."""
+        """Emergency brake of robot ``i`` (every robot if None): its wheels stop now (a shorted
+        motor), its command is cleared. The motor lag models a driven wheel; a braked one does not
+        coast through it."""
         sel = slice(None) if i is None else i
         self._cmd[sel] = 0.0
         self._speed[sel] = 0.0
-
-    def brake(self) -> None:
-        """Emergency brake: every wheel stops now (a shorted motor), commands cleared.
-
-        The motor lag models a driven wheel; a braked one does not coast through it.
-        """
-        self._cmd[...] = 0.0
-        self._speed[...] = 0.0
-        self._v[...] = 0.0
-        self._w[...] = 0.0
+        self._v[sel] = 0.0
+        self._w[sel] = 0.0
 
     def set_pose(self, i: int, x: float, y: float, theta: float) -> None:
         """Teleport robot ``i`` (test set-up; wheels and encoders are untouched)."""

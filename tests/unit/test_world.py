@@ -77,6 +77,7 @@ def test_ideal_constant_curvature_matches_closed_form() -> None:
     assert np.abs(np.angle(np.exp(1j * (w.theta - th)))).max() < 1e-9
     assert np.allclose(w.compass(), w.theta)  # ideal compass is exact
     assert np.allclose(w.v, v) and np.allclose(w.w, om)
+    assert np.allclose(w.s, v * t)  # true arc length
 
 
 def test_ideal_straight_line_and_spin() -> None:

@@ -118,7 +118,7 @@ def _seeded_path(series: RobotSeries, which: str, behind: float) -> NDArray[np.f
 def _point_behind(
     path_s: NDArray[np.float64], path_xyh: NDArray[np.float64], s_query: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """Interpolate (x, y, heading) on a path given by arc length samples (monotone non-decreasing)."""
+    """Interpolate (x, y, heading) on a path sampled by (non-decreasing) arc length."""
     s = np.maximum.accumulate(path_s)
     x = np.interp(s_query, s, path_xyh[:, 0])
     y = np.interp(s_query, s, path_xyh[:, 1])
@@ -202,7 +202,18 @@ class MetricsRecorder:
             "rms_gap_error_m": _rms(gap_err),
         }
 
-    def report(self) -> dict[str, Any]:
+    def trails(self, max_points: int = 1500) -> dict[str, list[list[float]]]:
+        """Every robot's true trail as [t, x, y, theta] rows, thinned to at most ``max_points``."""
+        out: dict[str, list[list[float]]] = {}
+        for rid, s in self.series.items():
+            arr = s.arrays("truth")
+            t = np.asarray(s.t, dtype=np.float64)
+            step = max(1, -(-len(arr) // max_points))
+            rows = np.column_stack([t, arr[:, :3]])[::step] if len(arr) else np.zeros((0, 4))
+            out[rid] = np.round(rows, 5).tolist()
+        return out
+
+    def report(self, *, trails: bool = True) -> dict[str, Any]:
         robots: dict[str, Any] = {}
         for rid, s in self.series.items():
             fn = self._leader if s.role == "leader" else self._follower
@@ -211,7 +222,13 @@ class MetricsRecorder:
             entry["est"] = fn(s, "est")
             entry["samples"] = len(s.t)
             robots[rid] = entry
-        return {"robots": robots}
+        out: dict[str, Any] = {"robots": robots}
+        if trails:
+            out["trails"] = self.trails()
+            for traj in self.lateral_ref.values():
+                out["reference"] = np.round(np.asarray(traj.points(600))[:, :2], 5).tolist()
+                break
+        return out
 
     def comparison_series(self, leader: str, follower: str) -> NDArray[np.float64]:
         """The paper's figures 4-6: columns t, x_L - x_F, y_L - y_F, wrap(theta_L - theta_F)."""

@@ -34,6 +34,7 @@ __all__ = [
     "parse_key",
     "path_key",
     "pose_key",
+    "ref_key",
     "spec_key",
     "status_key",
     "truth_key",
@@ -42,7 +43,7 @@ __all__ = [
 
 PREFIX: Final = "convoy/v1"
 #: Per-robot streams, in the order of docs/wire.md.
-STREAMS: Final = ("path", "encoder", "pose", "cmd", "status", "truth", "spec")
+STREAMS: Final = ("path", "encoder", "pose", "ref", "cmd", "status", "truth", "spec")
 #: Sentinel for "any robot / role / id" in a builder: yields the one-chunk wildcard ``*``.
 ANY: Final = "*"
 
@@ -92,6 +93,11 @@ def encoder_key(fleet: str, robot: str) -> str:
 def pose_key(fleet: str, robot: str) -> str:
     """Estimated pose (agent -> followers, ground)."""
     return _robot_key(fleet, robot, "pose")
+
+
+def ref_key(fleet: str, robot: str) -> str:
+    """The reference point the robot tracks this step, as a Pose (agent -> ground, dashboard)."""
+    return _robot_key(fleet, robot, "ref")
 
 
 def cmd_key(fleet: str, robot: str) -> str:

@@ -14,6 +14,7 @@ ROBOT_BUILDERS: list[tuple[Callable[[str, str], str], str]] = [
     (keys.path_key, "path"),
     (keys.encoder_key, "encoder"),
     (keys.pose_key, "pose"),
+    (keys.ref_key, "ref"),
     (keys.cmd_key, "cmd"),
     (keys.status_key, "status"),
     (keys.truth_key, "truth"),

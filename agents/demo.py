@@ -1,0 +1,307 @@
+"""``convoy demo``: the whole convoy as separate processes on one loopback Zenoh network.
+
+Order of events (each step waits for a condition, never for a fixed time):
+
+1. the ground station starts and listens on a free loopback port; everyone else connects to it
+   (peer mode, gossip on, multicast off: nothing leaves the machine, no router needed);
+2. the leader and followers start; the demo waits for their liveliness tokens;
+3. the path is sent and acknowledged by the leader (refused paths stop the demo before anything
+   moves);
+4. the simulator starts (lockstep or real time) and runs ``--duration`` simulated seconds;
+5. at the end, or on Ctrl-C, an e-stop stops every robot first, then every child process is
+   terminated (SIGTERM to its process group, SIGKILL after a grace period): no orphans.
+
+The ground station writes the metrics; the demo adds the pids of every process it started and
+prints the ``convoy track`` table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from agents.cli import Progress, add_run_args, run_spec_from_args
+from agents.track import RunSpec, chain_layout, start_poses
+from protocol import keys
+from protocol.config import free_port, loopback_peer
+from protocol.errors import ConfigError, ConvoyError
+from protocol.messages import EStop
+from protocol.zenoh_bus import open_bus
+
+__all__ = ["Demo", "run_demo"]
+
+
+def _pose_arg(p: tuple[float, float, float]) -> str:
+    import math
+
+    return f"{p[0]:.9g},{p[1]:.9g},{math.degrees(p[2]):.12g}"
+
+
+def _tail(path: str, n: int = 2000) -> str:
+    with open(path, errors="replace") as fh:
+        return fh.read()[-n:]
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log: str
+
+
+@dataclass
+class Demo:
+    run: RunSpec
+    lockstep: bool
+    fleet: str = "demo"
+    log_dir: str = ""
+    rrd: str | None = None
+    quiet: bool = False
+    children: list[Child] = field(default_factory=list)
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def __post_init__(self) -> None:
+        if not self.log_dir:
+            self.log_dir = tempfile.mkdtemp(prefix="convoy-demo-")
+        os.makedirs(self.log_dir, exist_ok=True)
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+
+    # -- processes ------------------------------------------------------------------------------
+    def spawn(self, name: str, args: list[str]) -> Child:
+        log = os.path.join(self.log_dir, f"{name}.log")
+        fh = open(log, "wb")  # noqa: SIM115 - owned by the child for its lifetime
+        cmd = [sys.executable, "-m", "agents.cli", *args, "--fleet", self.fleet]
+        proc = subprocess.Popen(
+            cmd,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        fh.close()
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def check_children(self) -> None:
+        for c in self.children:
+            code = c.proc.poll()
+            if code is not None and c.name != "sim":
+                tail = _tail(c.log)
+                raise ConvoyError(f"{c.name} exited early with code {code}; its log:\n{tail}")
+
+    def terminate(self, grace: float = 10.0) -> None:
+        """SIGTERM every child's process group (ground station last), then SIGKILL stragglers."""
+        order = [c for c in self.children if c.name != "ground"] + [
+            c for c in self.children if c.name == "ground"
+        ]
+        for group in (order[:-1], order[-1:]):
+            for c in group:
+                if c.proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(c.proc.pid, signal.SIGTERM)
+            give_up = time.monotonic() + grace
+            for c in group:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    c.proc.wait(timeout=max(0.1, give_up - time.monotonic()))
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                c.proc.wait()
+
+    # -- the run --------------------------------------------------------------------------------
+    def execute(self, report_path: str | None = None) -> dict[str, Any]:
+        from agents.ground import GroundStation, send_path
+
+        run = self.run
+        layout = chain_layout(run.followers, run.gap, run.topology)
+        poses = start_poses(run.followers, run.gap, run.start)
+        report_file = report_path or os.path.join(self.log_dir, "ground-report.json")
+        ground_args = ["ground", "run", "--listen", self.endpoint, "--report", report_file]
+        for rid, follows, gap in layout:
+            ground_args += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap:.9g}"]
+        if self.rrd:
+            ground_args += ["--rrd", self.rrd]
+        # Everyone listens on loopback only: a peer's default listener binds every interface.
+        connect = ["--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0"]
+        lock = ["--lockstep"] if self.lockstep else []
+        self.spawn("ground", ground_args)
+        config = loopback_peer(connect_ports=[self.port])
+        with open_bus(config, source="demo") as bus:
+            station = GroundStation(bus, self.fleet, spec=run.spec, serve=False)
+            self._wait_alive(station, {"ground"}, 30.0)
+            for i, (rid, follows, gap) in enumerate(layout):
+                args = [
+                    "--id",
+                    rid,
+                    "--start",
+                    _pose_arg(poses[i]),
+                    "--no-bootstrap",
+                    *connect,
+                    *lock,
+                ]
+                if follows is None:
+                    self.spawn(rid, ["leader", *args, "--controller", run.controller])
+                else:
+                    window = max(2.0, gap + 1.5)
+                    self.spawn(
+                        rid,
+                        [
+                            "follower",
+                            *args,
+                            "--follow",
+                            follows,
+                            "--gap",
+                            f"{gap:.9g}",
+                            "--follower-mode",
+                            run.follower_mode,
+                            "--window",
+                            f"{window:.9g}",
+                        ],
+                    )
+            self._wait_alive(station, {rid for rid, _, _ in layout}, 60.0)
+            send_path(station, layout[0][0], run.path(), wait=10.0)
+            sim_args = [
+                "sim",
+                *connect,
+                *lock,
+                "--seed",
+                str(run.seed),
+                "--duration",
+                f"{run.duration:.9g}",
+                "--dt",
+                f"{run.sim_dt:.9g}",
+                "--control-dt",
+                f"{run.control_dt:.9g}",
+            ]
+            sim_args += self._noise_args()
+            for i, (rid, _, _) in enumerate(layout):
+                sim_args += ["--robot", f"{rid}@{_pose_arg(poses[i])}"]
+            sim = self.spawn("sim", sim_args)
+            progress = Progress(run.duration, quiet=self.quiet, label="demo")
+            states: dict[str, str] = {}
+            while sim.proc.poll() is None and not self.stop.is_set():
+                station.poll()
+                self.check_children()
+                simv = station.robots.get("sim")
+                if simv is not None and simv.status is not None:
+                    progress(simv.status.robot_time)
+                bus.wakeup.wait(0.2)
+                bus.wakeup.clear()
+            progress.done()
+            station.poll()
+            states = {
+                rid: (v.status.state if v.status else "?")
+                for rid, v in station.robots.items()
+                if rid in {r for r, _, _ in layout}
+            }
+            # Stop every robot first, then the processes.
+            for _ in range(3):
+                bus.publish(keys.estop_key(self.fleet), EStop(reason="demo finished"))
+            sim_code = sim.proc.wait(timeout=30) if not self.stop.is_set() else None
+        self.terminate()
+        if self.stop.is_set():
+            raise KeyboardInterrupt
+        if sim_code not in (0, None):
+            tail = _tail(sim.log)
+            raise ConvoyError(f"simulator failed with code {sim_code}:\n{tail}")
+        with open(report_file) as fh:
+            report: dict[str, Any] = json.load(fh)
+        report["pids"] = {c.name: c.proc.pid for c in self.children}
+        report["final_states"] = states
+        report["mode"] = "lockstep" if self.lockstep else "realtime"
+        report["logs"] = self.log_dir
+        return report
+
+    def _noise_args(self) -> list[str]:
+        from dataclasses import fields
+
+        prof = self.run.profile()
+        out = ["--noise", "ideal"]
+        for f in fields(prof):
+            v = getattr(prof, f.name)
+            if v is None:
+                continue
+            out += [
+                "--noise-set",
+                f"{f.name}={v!r}" if not isinstance(v, bool) else f"{f.name}={v}",
+            ]
+        return out
+
+    def _wait_alive(self, station: Any, want: set[str], timeout: float) -> None:
+        give_up = time.monotonic() + timeout
+        while not want <= set(station.alive_robots()):
+            self.check_children()
+            if self.stop.is_set():
+                raise KeyboardInterrupt
+            if time.monotonic() > give_up:
+                missing = sorted(want - set(station.alive_robots()))
+                raise ConvoyError(
+                    f"agents {missing} did not come up within {timeout:.0f} s "
+                    f"(logs in {self.log_dir})"
+                )
+            station.poll()
+            station.bus.wakeup.wait(0.1)
+            station.bus.wakeup.clear()
+
+
+def run_demo(ns: argparse.Namespace) -> int:
+    from agents.metrics import format_table
+
+    run = run_spec_from_args(ns)
+    if ns.rrd:
+        try:
+            import rerun  # noqa: F401
+        except ImportError:
+            raise ConfigError(
+                "--rrd needs the Rerun SDK: pip install 'zenoh-convoy[viz]'"
+            ) from None
+    demo = Demo(
+        run,
+        ns.lockstep,
+        fleet=ns.fleet,
+        log_dir=ns.log_dir or "",
+        rrd=ns.rrd,
+        quiet=ns.quiet or ns.json,
+    )
+
+    def on_signal(signum: int, frame: Any) -> None:
+        demo.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        report = demo.execute(ns.report)
+    except BaseException:
+        demo.terminate(grace=5.0)
+        raise
+    if ns.report:
+        with open(ns.report, "w") as fh:
+            json.dump(report, fh, indent=2)
+    if ns.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(format_table(report))
+        print(f"({report['mode']}, {report.get('steps', 0)} steps; logs in {report['logs']})")
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("demo", help="sim, leader, followers and ground station as processes")
+    add_run_args(p, duration=20.0)
+    p.add_argument("--lockstep", action="store_true", help="deterministic, as fast as possible")
+    p.add_argument("--report", metavar="JSON", help="write the report (with pids) here")
+    p.add_argument("--rrd", metavar="FILE", help="record a Rerun file (needs the viz extra)")
+    p.add_argument("--fleet", default="demo")
+    p.add_argument("--log-dir", default=None, help="where child logs go (default: a temp dir)")
+    p.set_defaults(func=run_demo)

@@ -1,0 +1,463 @@
+"""The ground station: choose the path, watch every robot, stop and resume the fleet, record runs.
+
+Two kinds of command share this module:
+
+* one-shot tools (``convoy ground path|status|watch|estop|resume``) that open a session, act, and
+  leave;
+* the station (``convoy ground run``, also ``record`` and ``view``), a long-running process that
+  serves the current path of every leader on a queryable (a leader starting late picks it up) and
+  the last pose of every robot (an agent restarting mid-run resumes from it), collects every robot's
+  truth, estimate and reference by step for the run's metrics, and feeds the optional Rerun
+  dashboard.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+from agents.runtime import add_agent_args, install_stop_signals, open_bus_from_args
+from protocol import keys
+from protocol.bus import Bus, QoS, Received, Subscription
+from protocol.errors import ConfigError, ConvoyError
+from protocol.messages import EStop, Message, Path, Pose, Resume, Status, WheelCommand
+from protocol.robot import PROFILES, RobotSpec
+
+__all__ = ["GroundStation", "RobotEntry", "parse_robot_entry", "send_path"]
+
+log = logging.getLogger("convoy.ground")
+
+
+@dataclass(frozen=True)
+class RobotEntry:
+    """A robot the station expects, for metrics: id, whom it follows, and its desired gap."""
+
+    robot_id: str
+    follows: str | None = None
+    gap: float = 0.0
+
+
+def parse_robot_entry(text: str) -> RobotEntry:
+    """'ID' (a leader) or 'ID:FOLLOWS:GAP' (a follower, gap in m of arc)."""
+    parts = text.split(":")
+    rid = keys.validate_id(parts[0])
+    if len(parts) == 1:
+        return RobotEntry(rid)
+    if len(parts) != 3:
+        raise ConfigError(f"--robot expects ID or ID:FOLLOWS:GAP, got {text!r}")
+    try:
+        gap = float(parts[2])
+    except ValueError:
+        raise ConfigError(f"--robot {text!r}: GAP must be a number of metres") from None
+    if not (math.isfinite(gap) and gap > 0):
+        raise ConfigError(f"--robot {text!r}: GAP must be positive")
+    return RobotEntry(rid, keys.validate_id(parts[1], "followed id"), gap)
+
+
+@dataclass
+class RobotView:
+    status: Status | None = None
+    status_ns: int = 0
+    pose: Pose | None = None
+    pose_ns: int = 0
+    truth: Pose | None = None
+    cmd: WheelCommand | None = None
+    by_step: dict[int, dict[str, Pose]] = field(default_factory=lambda: defaultdict(dict))
+
+
+class GroundStation:
+    """Subscribes to every robot's streams of one fleet; keeps what the tools and metrics need."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        fleet: str,
+        *,
+        spec: RobotSpec | None = None,
+        record_steps: bool = False,
+        serve: bool = True,
+    ) -> None:
+        self.bus = bus
+        self.fleet = fleet
+        self.spec = spec or RobotSpec()
+        self.record_steps = record_steps
+        self.serve_state = serve
+        any_ = keys.ANY
+        self.subs: dict[str, Subscription[Any]] = {
+            "pose": bus.subscribe(keys.pose_key(fleet, any_), Pose, mode="queue", maxlen=4096),
+            "truth": bus.subscribe(keys.truth_key(fleet, any_), Pose, mode="queue", maxlen=4096),
+            "ref": bus.subscribe(keys.ref_key(fleet, any_), Pose, mode="queue", maxlen=4096),
+            "status": bus.subscribe(
+                keys.status_key(fleet, any_), Status, mode="queue", maxlen=1024
+            ),
+            "cmd": bus.subscribe(
+                keys.cmd_key(fleet, any_), WheelCommand, mode="queue", maxlen=4096
+            ),
+            "path": bus.subscribe(keys.path_key(fleet, any_), Path, mode="queue", maxlen=64),
+        }
+        self.estop_sub: Subscription[Any] = bus.subscribe(
+            keys.estop_key(fleet), (EStop, Resume), mode="queue"
+        )
+        self.alive = bus.watch_alive(keys.alive_key(fleet, any_, any_))
+        self.robots: dict[str, RobotView] = defaultdict(RobotView)
+        self.paths: dict[str, Path] = {}
+        self._served: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self.events: list[tuple[float, str]] = []
+        self.listeners: list[Any] = []
+
+    # -- serving --------------------------------------------------------------------------------
+    def _serve(self, key: str, getter: Any) -> None:
+        if self.serve_state and key not in self._served:
+            self._served[key] = self.bus.serve(key, getter)
+
+    def remember_path(self, robot: str, path: Path) -> None:
+        with self._lock:
+            self.paths[robot] = path
+        self._serve(keys.path_key(self.fleet, robot), lambda: self.paths.get(robot))
+
+    def _last_pose(self, robot: str) -> Pose | None:
+        with self._lock:
+            return self.robots[robot].pose if robot in self.robots else None
+
+    # -- ingest ---------------------------------------------------------------------------------
+    def poll(self) -> None:
+        """Apply everything received since the last poll."""
+        for stream, sub in self.subs.items():
+            for rec in sub.drain():
+                self._ingest(stream, rec)
+        for rec in self.estop_sub.drain():
+            msg = rec.message
+            kind = "E-STOP" if isinstance(msg, EStop) else "RESUME"
+            self.events.append((time.time(), f"{kind} from {msg.header.source}: {msg.reason}"))
+            for lst in self.listeners:
+                lst.on_event(kind, msg)
+
+    def _ingest(self, stream: str, rec: Received[Any]) -> None:
+        try:
+            parts = keys.parse_key(rec.key)
+        except ConvoyError:
+            return
+        rid = parts.robot or "?"
+        msg: Message = rec.message
+        view = self.robots[rid]
+        if stream == "path":
+            self.remember_path(rid, rec.message)
+        elif stream == "pose":
+            with self._lock:
+                view.pose, view.pose_ns = rec.message, rec.recv_ns
+            self._serve(keys.pose_key(self.fleet, rid), lambda: self._last_pose(rid))
+        elif stream == "truth":
+            view.truth = rec.message
+        elif stream == "status":
+            old = view.status
+            view.status, view.status_ns = rec.message, rec.recv_ns
+            if old is None or old.state != rec.message.state:
+                self.events.append(
+                    (
+                        time.time(),
+                        f"{rid}: {old.state if old else '-'} -> {rec.message.state} "
+                        f"({rec.message.detail})",
+                    )
+                )
+        elif stream == "cmd":
+            view.cmd = rec.message
+        if self.record_steps and stream in ("pose", "truth", "ref"):
+            view.by_step[getattr(msg, "step", 0)][stream] = rec.message
+        for lst in self.listeners:
+            lst.on_message(stream, rid, rec)
+
+    def alive_robots(self) -> dict[str, str]:
+        """id -> role of every live agent."""
+        out: dict[str, str] = {}
+        for k in self.alive.alive():
+            try:
+                p = keys.parse_key(k)
+            except ConvoyError:
+                continue
+            if p.robot:
+                out[p.robot] = p.role or "?"
+        return out
+
+    # -- metrics --------------------------------------------------------------------------------
+    def report(self, layout: list[RobotEntry]) -> dict[str, Any]:
+        """The ``convoy track`` report from the steps every robot recorded (truth and estimate)."""
+        from agents.control.trajectories import trajectory_from_path
+        from agents.metrics import MetricsRecorder
+
+        rec = MetricsRecorder()
+        steps: set[int] | None = None
+        for e in layout:
+            have = {
+                k
+                for k, v in self.robots[e.robot_id].by_step.items()
+                if "truth" in v and "pose" in v
+            }
+            steps = have if steps is None else steps & have
+        common = sorted(steps or ())
+        for e in layout:
+            traj = None
+            if e.follows is None and e.robot_id in self.paths:
+                traj = trajectory_from_path(self.paths[e.robot_id], self.spec)
+            s = rec.robot(
+                e.robot_id,
+                "leader" if e.follows is None else "follower",
+                e.follows,
+                gap=e.gap,
+                start_gap=e.gap,
+                reference=traj,
+            )
+            by = self.robots[e.robot_id].by_step
+            for k in common:
+                t, p = by[k]["truth"], by[k]["pose"]
+                r = by[k].get("ref")
+                ref = (r.x, r.y, r.theta) if (r is not None and e.follows is None) else None
+                s.add(
+                    t.robot_time,
+                    (t.x, t.y, t.theta, t.arc_length),
+                    (p.x, p.y, p.theta, p.arc_length),
+                    ref,
+                )
+        out = rec.report()
+        out["steps"] = len(common)
+        return out
+
+
+# -- one-shot tools -------------------------------------------------------------------------------
+def wait_for(predicate: Any, station: GroundStation, timeout: float) -> bool:
+    give_up = time.monotonic() + timeout
+    while True:
+        station.poll()
+        if predicate():
+            return True
+        if time.monotonic() > give_up:
+            return False
+        station.bus.wakeup.wait(0.05)
+        station.bus.wakeup.clear()
+
+
+def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 5.0) -> Path:
+    """Validate ``path`` for the robot, check the leader is alive, send it, wait for the ack.
+
+    Raises ConfigError/InfeasibleError (before anything is sent) with a message for the user.
+    """
+    from agents.control.trajectories import trajectory_from_path
+
+    trajectory_from_path(path, station.spec)  # refuses an infeasible path with the limit
+    if not wait_for(lambda: station.alive_robots().get(leader) == "leader", station, wait):
+        alive = station.alive_robots()
+        seen = ", ".join(f"{k} ({v})" for k, v in sorted(alive.items())) or "none"
+        raise ConfigError(
+            f"no leader {leader!r} alive in fleet {station.fleet!r} after {wait:.1f} s "
+            f"(alive agents: {seen})"
+        )
+    station.remember_path(leader, path)
+    sent = station.bus.publish(keys.path_key(station.fleet, leader), path, QoS.COMMAND)
+
+    def acked() -> bool:
+        st = station.robots[leader].status
+        return st is not None and st.detail.startswith(f"path {path.path_id}")
+
+    if not wait_for(acked, station, wait):
+        raise ConfigError(f"leader {leader!r} did not acknowledge path {path.path_id}")
+    st = station.robots[leader].status
+    if st is not None and st.state == "fault":
+        raise ConfigError(f"leader {leader!r} refused the path: {st.detail}")
+    return sent  # type: ignore[return-value]
+
+
+def path_from_args(ns: argparse.Namespace) -> Path:
+    from agents.control.trajectories import load_waypoints
+
+    points: tuple[tuple[float, float], ...] = ()
+    shape = ns.shape
+    if ns.waypoints:
+        shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
+    try:
+        return Path(
+            path_id=time.time_ns() // 1000,
+            shape=shape,
+            size=ns.size,
+            speed=ns.speed,
+            repetitions=max(1, ns.repetitions),
+            points=points,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def _station(ns: argparse.Namespace, source: str, **kw: Any) -> tuple[Bus, GroundStation]:
+    bus = open_bus_from_args(ns, source=source)
+    return bus, GroundStation(bus, ns.fleet, spec=PROFILES[ns.robot_profile], **kw)
+
+
+def cmd_path(ns: argparse.Namespace) -> int:
+    path = path_from_args(ns)
+    from agents.control.trajectories import trajectory_from_path
+
+    traj = trajectory_from_path(path, PROFILES[ns.robot_profile])  # refuse before connecting
+    bus, st = _station(ns, "ground-cli", serve=False)
+    with bus:
+        send_path(st, keys.validate_id(ns.leader), path, wait=ns.wait)
+    print(
+        f"path {path.path_id} ({path.shape}, size {path.size} m, {path.speed} m/s, "
+        f"{traj.length:.2f} m, {traj.duration:.1f} s) accepted by {ns.leader}"
+    )
+    return 0
+
+
+def _status_rows(st: GroundStation) -> list[str]:
+    alive = st.alive_robots()
+    ids = sorted(set(alive) | {k for k, v in st.robots.items() if v.status is not None})
+    rows = [f"{'id':<8} {'role':<9} {'alive':<6} {'state':<9} {'follows':<8} {'error':>9}  detail"]
+    for rid in ids:
+        s = st.robots[rid].status if rid in st.robots else None
+        rows.append(
+            f"{rid:<8} {(s.role if s else alive.get(rid, '?')):<9} "
+            f"{'yes' if rid in alive else 'NO':<6} {(s.state if s else '?'):<9} "
+            f"{((s.follows or '-') if s else '-'):<8} "
+            f"{(f'{1000 * s.tracking_error:7.1f}mm' if s else '-'):>9}  {(s.detail if s else '')}"
+        )
+    return rows
+
+
+def cmd_status(ns: argparse.Namespace) -> int:
+    bus, st = _station(ns, "ground-cli", serve=False)
+    with bus:
+        wait_for(lambda: False, st, ns.wait)
+        print("\n".join(_status_rows(st)))
+    return 0
+
+
+def cmd_watch(ns: argparse.Namespace) -> int:
+    bus, st = _station(ns, "ground-watch", serve=False)
+    stop = threading.Event()
+    install_stop_signals(stop, bus)
+    end = None if ns.duration is None else time.monotonic() + ns.duration
+    tty = sys.stdout.isatty()
+    with bus:
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            wait_for(lambda: stop.is_set(), st, ns.period)
+            rows = _status_rows(st)
+            rows.insert(0, f"fleet {ns.fleet}  {time.strftime('%H:%M:%S')}")
+            for rid, v in sorted(st.robots.items()):
+                if v.pose is not None:
+                    p = v.pose
+                    rows.append(
+                        f"  {rid:<6} x {p.x:+7.3f} y {p.y:+7.3f} "
+                        f"th {math.degrees(p.theta):+7.1f}deg"
+                        f" v {p.v:+5.2f} s {p.arc_length:7.2f} q {p.quality:.2f}"
+                    )
+            out = "\n".join(rows)
+            print(("\x1b[2J\x1b[H" if tty else "") + out, flush=True)
+    return 0
+
+
+def cmd_estop(ns: argparse.Namespace, resume: bool) -> int:
+    bus, _st = _station(ns, "ground-cli", serve=False)
+    with bus:
+        msg: Message = Resume(reason=ns.reason) if resume else EStop(reason=ns.reason)
+        # Sent a few times: a wireless stop request must survive a lost packet; agents latch.
+        for _ in range(3):
+            bus.publish(keys.estop_key(ns.fleet), msg, QoS.COMMAND)
+    print(("resume" if resume else "e-stop") + f" sent to fleet {ns.fleet}")
+    return 0
+
+
+def cmd_run(ns: argparse.Namespace) -> int:
+    layout = [parse_robot_entry(r) for r in ns.robot]
+    sink = None
+    if ns.rrd or ns.serve is not None:
+        from agents.dashboard import open_sink
+
+        sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
+    bus, st = _station(ns, "ground", record_steps=bool(ns.report))
+    stop = threading.Event()
+    install_stop_signals(stop, bus)
+    if sink is not None:
+        st.listeners.append(sink)
+    end = None if ns.duration is None else time.monotonic() + ns.duration
+    with bus:
+        token = bus.declare_token(keys.alive_key(ns.fleet, "ground", "ground"))
+        try:
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                st.poll()
+                bus.wakeup.wait(0.1)
+                bus.wakeup.clear()
+            st.poll()
+        finally:
+            token.close()
+            if ns.report:
+                rep = st.report(layout)
+                with open(ns.report, "w") as fh:
+                    json.dump(rep, fh, indent=2)
+            if sink is not None:
+                sink.close()
+    return 0
+
+
+def register(sub: Any) -> None:
+    from agents.cli import add_path_args
+
+    g = sub.add_parser("ground", help="ground station: path, status, watch, estop, resume, run")
+    gs = g.add_subparsers(dest="ground_command", required=True, metavar="ACTION")
+
+    def common(p: argparse.ArgumentParser) -> None:
+        add_agent_args(p)
+        p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
+
+    p = gs.add_parser("path", help="send a path to a leader (refused if none alive or infeasible)")
+    common(p)
+    add_path_args(p)
+    p.add_argument("--leader", default="L", help="leader id (default L)")
+    p.add_argument("--wait", type=float, default=5.0, help="s to wait for the leader")
+    p.set_defaults(func=cmd_path)
+
+    p = gs.add_parser("status", help="live robots, roles, who follows whom, state, error")
+    common(p)
+    p.add_argument("--wait", type=float, default=1.5, help="s to listen before printing")
+    p.set_defaults(func=cmd_status)
+
+    p = gs.add_parser("watch", help="live terminal view of every robot")
+    common(p)
+    p.add_argument("--period", type=float, default=0.5)
+    p.add_argument("--duration", type=float, default=None)
+    p.set_defaults(func=cmd_watch)
+
+    for name, resume in (("estop", False), ("resume", True)):
+        p = gs.add_parser(name, help=("stop every robot" if not resume else "explicit resume"))
+        common(p)
+        p.add_argument("--reason", default="operator")
+        p.set_defaults(func=lambda ns, r=resume: cmd_estop(ns, r))
+
+    for name, helptext in (
+        ("run", "the station: serve path and last poses, record metrics and dashboard"),
+        ("record", "the station, recording a Rerun file: convoy ground record FILE.rrd"),
+        ("view", "the station, hosting a Rerun server a viewer connects to"),
+    ):
+        p = gs.add_parser(name, help=helptext)
+        common(p)
+        if name == "record":
+            p.add_argument("rrd", metavar="FILE.rrd")
+        else:
+            p.add_argument("--rrd", metavar="FILE.rrd", default=None)
+        p.add_argument(
+            "--serve",
+            nargs="?",
+            const="127.0.0.1:9876",
+            default="127.0.0.1:9876" if name == "view" else None,
+            metavar="ADDR",
+            help="host a Rerun gRPC server on ADDR (default 127.0.0.1:9876)",
+        )
+        p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
+        p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
+        p.add_argument("--duration", type=float, default=None)
+        p.set_defaults(func=cmd_run)

@@ -1,0 +1,356 @@
+"""``convoy launch FLEET.toml --host NAME``: start and supervise one machine's agents.
+
+A fleet file names the hosts and the agents each runs. It is validated whole before anything
+starts; an error names the file and the entry. Example (see ``deploy/fleet.example.toml``)::
+
+    [fleet]
+    name = "yard"
+    [vars]
+    ROUTER = "tcp/base.local:7447"      # override with --var ROUTER=tcp/127.0.0.1:7447
+    [defaults]
+    mode = "client"
+    connect = ["${ROUTER}"]
+    [[host]]
+    name = "base"
+      [[host.agent]]
+      role = "router"
+      listen = ["tcp/0.0.0.0:7447"]
+    [[host]]
+    name = "robot-1"
+      [[host.agent]]
+      role = "leader"
+      id = "L"
+
+Each agent becomes ``convoy <role> ...`` in its own process group, its output in
+``<log-dir>/<host>-<name>.log``. Restart policy per agent: ``never``, ``on-failure`` (default) or
+``always``, at most ``max_restarts`` times with a doubling back-off. Ctrl-C/SIGTERM stops robots'
+agents first, then the ground station and simulator, then the router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocol import keys
+from protocol.errors import ConfigError
+
+__all__ = ["AgentSpec", "FleetFile", "Supervisor", "load_fleet"]
+
+ROLES = ("router", "sim", "leader", "follower", "ground")
+RESTART = ("never", "on-failure", "always")
+_STOP_ORDER = {"leader": 0, "follower": 0, "sim": 1, "ground": 1, "router": 2}
+_AGENT_KEYS = {
+    "role",
+    "id",
+    "follow",
+    "gap",
+    "start",
+    "driver",
+    "robots",
+    "mode",
+    "connect",
+    "listen",
+    "config",
+    "cfg",
+    "restart",
+    "max_restarts",
+    "args",
+    "name",
+    "lockstep",
+    "controller",
+    "follower_mode",
+    "noise",
+    "seed",
+    "duration",
+    "port",
+    "baud",
+}
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    host: str
+    name: str
+    role: str
+    argv: tuple[str, ...]
+    restart: str = "on-failure"
+    max_restarts: int = 5
+
+
+@dataclass(frozen=True)
+class FleetFile:
+    path: str
+    fleet: str
+    hosts: dict[str, tuple[AgentSpec, ...]]
+
+
+def _subst(value: Any, env: dict[str, str], where: str) -> Any:
+    if isinstance(value, str):
+
+        def rep(m: re.Match[str]) -> str:
+            if m.group(1) not in env:
+                raise ConfigError(
+                    f"{where}: undefined variable ${{{m.group(1)}}} (set it in [vars] "
+                    f"or with --var {m.group(1)}=...)"
+                )
+            return env[m.group(1)]
+
+        return _VAR.sub(rep, value)
+    if isinstance(value, list):
+        return [_subst(v, env, where) for v in value]
+    return value
+
+
+def _agent_argv(a: dict[str, Any], defaults: dict[str, Any], fleet: str, where: str) -> list[str]:
+    role = a["role"]
+    merged = {**defaults, **a}
+    argv: list[str] = [role] if role != "ground" else ["ground", "run"]
+    if role != "router":
+        argv += ["--fleet", fleet]
+    mode = merged.get("mode")
+    if role == "router":
+        mode = "router"
+    elif mode:
+        argv += ["--mode", str(mode)]
+    for ep in merged.get("connect", []) if role != "router" or "connect" in a else []:
+        argv += ["--connect", str(ep)]
+    for ep in merged.get("listen", []) if (role == "router" or "listen" in a) else []:
+        argv += ["--listen", str(ep)]
+    if merged.get("config"):
+        argv += ["--config", str(merged["config"])]
+    for kv in merged.get("cfg", []):
+        argv += ["--cfg", str(kv)]
+    if role in ("leader", "follower"):
+        if "id" not in a:
+            raise ConfigError(f"{where}: a {role} needs an 'id'")
+        argv += ["--id", keys.validate_id(str(a["id"]))]
+        if role == "follower":
+            if "follow" not in a:
+                raise ConfigError(f"{where}: a follower needs 'follow' (the id it follows)")
+            argv += ["--follow", keys.validate_id(str(a["follow"]), "follow")]
+            if "gap" in a:
+                gap = a["gap"]
+                if not isinstance(gap, (int, float)) or gap <= 0:
+                    raise ConfigError(f"{where}: 'gap' must be a positive number of metres")
+                argv += ["--gap", str(gap)]
+            if "follower_mode" in a:
+                argv += ["--follower-mode", str(a["follower_mode"])]
+        if "start" in a:
+            argv += ["--start", str(a["start"])]
+        if "controller" in a:
+            argv += ["--controller", str(a["controller"])]
+        driver = a.get("driver", "sim")
+        if driver not in ("sim", "serial"):
+            raise ConfigError(f"{where}: 'driver' must be 'sim' or 'serial', got {driver!r}")
+    if role == "sim":
+        robots = a.get("robots", [])
+        if not isinstance(robots, list) or not robots:
+            raise ConfigError(f"{where}: a sim needs 'robots' = [\"ID@x,y,deg\", ...]")
+        for r in robots:
+            argv += ["--robot", str(r)]
+        for k in ("noise", "seed", "duration"):
+            if k in a:
+                argv += [f"--{k}", str(a[k])]
+    if a.get("lockstep"):
+        argv.append("--lockstep")
+    if role == "ground":
+        for r in a.get("robots", []):
+            argv += ["--robot", str(r)]
+        if "duration" in a:
+            argv += ["--duration", str(a["duration"])]
+    argv += [str(x) for x in a.get("args", [])]
+    return argv
+
+
+def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
+    """Parse and validate a fleet file; ConfigError names the file and the offending entry."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"fleet file {path} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    fleet = str(data.get("fleet", {}).get("name", ""))
+    keys.validate_id(fleet, f"{path}: [fleet] name")
+    env = {str(k): str(v) for k, v in data.get("vars", {}).items()}
+    env.update(variables or {})
+    defaults = data.get("defaults", {})
+    hosts: dict[str, tuple[AgentSpec, ...]] = {}
+    raw_hosts = data.get("host", [])
+    if not isinstance(raw_hosts, list) or not raw_hosts:
+        raise ConfigError(f"{path}: no [[host]] entries")
+    for hi, h in enumerate(raw_hosts):
+        hname = str(h.get("name", ""))
+        if not hname:
+            raise ConfigError(f"{path}: host #{hi + 1} has no name")
+        agents: list[AgentSpec] = []
+        for ai, a in enumerate(h.get("agent", [])):
+            where = f"{path}: host {hname!r} agent #{ai + 1}"
+            unknown = set(a) - _AGENT_KEYS
+            if unknown:
+                raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}")
+            role = a.get("role")
+            if role not in ROLES:
+                raise ConfigError(
+                    f"{where}: 'role' must be one of {', '.join(ROLES)}, got {role!r}"
+                )
+            a = {k: _subst(v, env, where) for k, v in a.items()}
+            d = {k: _subst(v, env, where) for k, v in defaults.items()}
+            restart = a.get("restart", "on-failure")
+            if restart not in RESTART:
+                raise ConfigError(f"{where}: 'restart' must be one of {', '.join(RESTART)}")
+            mr = a.get("max_restarts", 5)
+            if not isinstance(mr, int) or mr < 0:
+                raise ConfigError(f"{where}: 'max_restarts' must be a whole number >= 0")
+            name = str(a.get("name") or a.get("id") or role)
+            agents.append(
+                AgentSpec(hname, name, role, tuple(_agent_argv(a, d, fleet, where)), restart, mr)
+            )
+        if hname in hosts:
+            raise ConfigError(f"{path}: host {hname!r} appears twice")
+        hosts[hname] = tuple(agents)
+    return FleetFile(path, fleet, hosts)
+
+
+@dataclass
+class Supervised:
+    spec: AgentSpec
+    proc: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    done: bool = False
+    log: str = ""
+
+
+@dataclass
+class Supervisor:
+    """Starts a host's agents, restarts them by policy, stops them in a safe order."""
+
+    agents: list[AgentSpec]
+    log_dir: str
+    stop: threading.Event = field(default_factory=threading.Event)
+    items: list[Supervised] = field(default_factory=list)
+
+    def _start(self, it: Supervised) -> None:
+        os.makedirs(self.log_dir, exist_ok=True)
+        it.log = os.path.join(self.log_dir, f"{it.spec.host}-{it.spec.name}.log")
+        fh = open(it.log, "ab")  # noqa: SIM115 - handed to the child
+        it.proc = subprocess.Popen(
+            [sys.executable, "-m", "agents.cli", *it.spec.argv],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        fh.close()
+        print(f"launch: started {it.spec.name} ({it.spec.role}) pid {it.proc.pid}", flush=True)
+
+    def run(self, duration: float | None = None) -> int:
+        self.items = [Supervised(a) for a in self.agents]
+        # Routers first, so clients find them; robots last.
+        for it in sorted(self.items, key=lambda i: -_STOP_ORDER[i.spec.role]):
+            self._start(it)
+        end = None if duration is None else time.monotonic() + duration
+        try:
+            while not self.stop.is_set() and (end is None or time.monotonic() < end):
+                self._supervise()
+                if all(i.done for i in self.items):
+                    break
+                self.stop.wait(0.2)
+        finally:
+            self.shutdown()
+        failed = [i for i in self.items if i.done and i.proc is not None and i.proc.returncode]
+        return 1 if failed else 0
+
+    def _supervise(self) -> None:
+        now = time.monotonic()
+        for it in self.items:
+            if it.done or it.proc is None:
+                continue
+            code = it.proc.poll()
+            if code is None:
+                continue
+            if it.next_start == 0.0:
+                policy = it.spec.restart
+                again = policy == "always" or (policy == "on-failure" and code != 0)
+                if not again or it.restarts >= it.spec.max_restarts:
+                    print(f"launch: {it.spec.name} exited with {code}; not restarting", flush=True)
+                    it.done = True
+                    continue
+                it.next_start = now + min(30.0, 0.5 * 2**it.restarts)
+                print(
+                    f"launch: {it.spec.name} exited with {code}; restart #{it.restarts + 1}",
+                    flush=True,
+                )
+            elif now >= it.next_start:
+                it.restarts += 1
+                it.next_start = 0.0
+                self._start(it)
+
+    def shutdown(self, grace: float = 10.0) -> None:
+        for level in sorted(set(_STOP_ORDER.values())):
+            group = [i for i in self.items if _STOP_ORDER[i.spec.role] == level and i.proc]
+            for it in group:
+                assert it.proc is not None
+                if it.proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(it.proc.pid, signal.SIGTERM)
+            give_up = time.monotonic() + grace
+            for it in group:
+                assert it.proc is not None
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    it.proc.wait(timeout=max(0.1, give_up - time.monotonic()))
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(it.proc.pid, signal.SIGKILL)
+                it.proc.wait()
+
+
+def cmd_launch(ns: argparse.Namespace) -> int:
+    variables: dict[str, str] = {}
+    for item in ns.var:
+        k, sep, v = item.partition("=")
+        if not sep or not k:
+            raise ConfigError(f"--var expects NAME=VALUE, got {item!r}")
+        variables[k] = v
+    fleet = load_fleet(ns.fleet_file, variables)
+    if ns.host not in fleet.hosts:
+        raise ConfigError(
+            f"{ns.fleet_file}: no host {ns.host!r} (hosts: {', '.join(sorted(fleet.hosts))})"
+        )
+    agents = list(fleet.hosts[ns.host])
+    if ns.dry_run:
+        for a in agents:
+            print("convoy " + " ".join(a.argv))
+        return 0
+    sup = Supervisor(agents, ns.log_dir)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        sup.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return sup.run(ns.duration)
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("launch", help="start and supervise one host's agents from a fleet file")
+    p.add_argument("fleet_file", metavar="FLEET.toml")
+    p.add_argument("--host", required=True, help="which host of the fleet file this machine is")
+    p.add_argument("--var", action="append", default=[], metavar="NAME=VALUE")
+    p.add_argument("--log-dir", default="convoy-logs")
+    p.add_argument("--duration", type=float, default=None, help="stop everything after s")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
+    p.set_defaults(func=cmd_launch)

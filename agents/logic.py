@@ -1,0 +1,221 @@
+"""The per-robot decision logic that every runner shares.
+
+``convoy track`` (in-process, no middleware) and the leader/follower processes (over the bus) both
+drive these classes, so a distributed run executes exactly the code of the deterministic in-process
+run. The logic is pure: feedback and predecessor poses in, a pose and a wheel command out; the
+caller owns the clock, the transport and the failsafes' inputs (staleness, liveliness, e-stop).
+
+State machine of a robot's logic::
+
+    idle --path--> tracking --e-stop--> stopped --resume--> tracking (or idle if no path)
+                     |  ^                                 (never automatic: only an explicit resume)
+     pred stale/lost |  | fresh predecessor data (followers)
+                     v  |
+                   holding
+
+A leader whose reference has ended returns to ``idle`` with zero wheel speeds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from agents.control.controllers import make_controller, to_wheels
+from agents.control.follower import MimicFollower, PathFollower
+from agents.control.trajectories import Trajectory, trajectory_from_path
+from agents.estimator import Estimate, Estimator
+from protocol.messages import EncoderFeedback, Path, Pose
+from protocol.robot import RobotSpec
+
+__all__ = ["Decision", "FollowerLogic", "LeaderLogic", "pose_from_estimate"]
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What a robot's logic decided for one feedback: the pose to publish and the wheel command."""
+
+    pose: Pose
+    left: float
+    right: float
+    state: str
+    tracking_error: float
+    step: int
+    ref: tuple[float, float, float] | None = None
+    detail: str = ""
+    gap_error: float = 0.0
+
+
+def pose_from_estimate(est: Estimate, step: int) -> Pose:
+    return Pose(
+        x=est.x,
+        y=est.y,
+        theta=est.theta,
+        v=est.v,
+        w=est.w,
+        quality=min(1.0, max(0.0, est.quality)),
+        arc_length=est.arc_length,
+        robot_time=est.robot_time,
+        step=step,
+    )
+
+
+class _RobotLogic:
+    def __init__(self, spec: RobotSpec, start: tuple[float, float, float]) -> None:
+        self.spec = spec
+        self.estimator = Estimator(spec, *start)
+        self.stopped = False
+        self.stop_reason = ""
+        self._last_time: float | None = None
+
+    def estop(self, reason: str = "") -> None:
+        """Enter ``stopped``: every later decision is a zero command until :meth:`resume`."""
+        self.stopped = True
+        self.stop_reason = reason
+
+    def resume(self) -> None:
+        self.stopped = False
+        self.stop_reason = ""
+
+    def _estimate(self, fb: EncoderFeedback) -> tuple[Estimate, float]:
+        est = self.estimator.update(fb.left_ticks, fb.right_ticks, fb.heading, fb.robot_time)
+        dt = 0.0 if self._last_time is None else max(0.0, fb.robot_time - self._last_time)
+        self._last_time = fb.robot_time
+        return est, dt
+
+    @staticmethod
+    def _zero(pose: Pose, state: str, step: int, detail: str, err: float = 0.0) -> Decision:
+        return Decision(pose, 0.0, 0.0, state, err, step, detail=detail)
+
+
+class LeaderLogic(_RobotLogic):
+    """The leader: tracks a time-parameterised reference under the chosen controller.
+
+    The reference clock advances only while tracking, so an e-stop pauses the reference instead of
+    letting it run away from the stopped robot.
+    """
+
+    def __init__(
+        self,
+        spec: RobotSpec,
+        *,
+        controller: str = "smc",
+        start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2),
+        gains: dict[str, float] | None = None,
+    ) -> None:
+        super().__init__(spec, start)
+        self.controller_name = controller
+        self.controller = make_controller(controller, spec, **(gains or {}))
+        self.trajectory: Trajectory | None = None
+        self.path_id: int | None = None
+        self.t_ref = 0.0
+        self.finished = False
+
+    def set_path(self, path: Path) -> Trajectory:
+        """Adopt a new path (raises InfeasibleError/ConfigError before changing anything)."""
+        traj = trajectory_from_path(path, self.spec)
+        self.trajectory = traj
+        self.path_id = path.path_id
+        self.t_ref = 0.0
+        self.finished = False
+        self.controller.reset(self.estimator_speed())
+        return traj
+
+    def estimator_speed(self) -> float:
+        return 0.0
+
+    def on_feedback(self, fb: EncoderFeedback) -> Decision:
+        est, dt = self._estimate(fb)
+        pose = pose_from_estimate(est, fb.step)
+        if self.stopped:
+            return self._zero(pose, "stopped", fb.step, self.stop_reason or "e-stop")
+        traj = self.trajectory
+        if traj is None:
+            return self._zero(pose, "idle", fb.step, "no path")
+        if self.finished:
+            return self._zero(pose, "idle", fb.step, "path complete")
+        self.t_ref += dt
+        ref = traj.sample(self.t_ref)
+        err = math.hypot(est.x - ref.x, est.y - ref.y)
+        if self.t_ref > traj.duration and err < 0.05 and abs(est.v) < 0.01:
+            self.finished = True
+            return self._zero(pose, "idle", fb.step, "path complete", err)
+        v, w = self.controller.compute(est.x, est.y, est.theta, ref, dt if dt > 0 else 1e-3)
+        left, right = to_wheels(self.spec, v, w)
+        return Decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
+
+
+class FollowerLogic(_RobotLogic):
+    """A follower: closed-loop path following a gap behind its predecessor (``track``, default), or
+    the paper's open-loop replay of the leader's wheel motion (``mimic``).
+
+    The caller passes the predecessor pose to use (the one of the previous step in lockstep, the
+    newest in real time) and whether it is fresh; a stale or lost predecessor makes it hold.
+    """
+
+    def __init__(
+        self,
+        spec: RobotSpec,
+        *,
+        gap: float = 0.30,
+        mode: str = "track",
+        start: tuple[float, float, float] = (0.0, -0.30, math.pi / 2),
+        controller: str | None = None,
+        window: float | None = None,
+        gains: dict[str, float] | None = None,
+    ) -> None:
+        super().__init__(spec, start)
+        if mode not in ("track", "mimic"):
+            raise ValueError(f"follower mode must be 'track' or 'mimic', got {mode!r}")
+        self.mode = mode
+        self.gap = gap
+        kwargs: dict[str, object] = {}
+        if controller is not None:
+            kwargs["controller"] = controller
+        if window is not None:
+            kwargs["window"] = window
+        self.follower = PathFollower(spec, gap=gap, **kwargs, **(gains or {}))  # type: ignore[arg-type]
+        self.mimic = MimicFollower(spec, gap=gap)
+
+    def on_leader_feedback(self, fb: EncoderFeedback) -> None:
+        """Mimic mode: the leader's encoder feedback, in order."""
+        self.mimic.on_leader_feedback(fb.left_ticks, fb.right_ticks, fb.robot_time)
+
+    def on_feedback(self, fb: EncoderFeedback, pred: Pose | None, fresh: bool) -> Decision:
+        est, dt = self._estimate(fb)
+        pose = pose_from_estimate(est, fb.step)
+        if self.stopped:
+            return self._zero(pose, "stopped", fb.step, self.stop_reason or "e-stop")
+        if self.mode == "mimic":
+            if not fresh:
+                return self._zero(pose, "holding", fb.step, "leader feedback stale")
+            left, right = self.mimic.command(fb.robot_time)
+            return Decision(pose, left, right, "tracking", 0.0, fb.step)
+        if pred is None or not fresh:
+            return self._zero(pose, "holding", fb.step, "predecessor stale or lost")
+        out = self.follower.compute(
+            est.x,
+            est.y,
+            est.theta,
+            pred.x,
+            pred.y,
+            pred.theta,
+            pred.v,
+            pred.arc_length,
+            dt if dt > 0 else 1e-3,
+        )
+        if out.state != "tracking":
+            return self._zero(pose, out.state, fb.step, "predecessor reversing or stopped")
+        left, right = to_wheels(self.spec, out.v, out.w)
+        ref = out.reference
+        err = math.hypot(est.x - ref.x, est.y - ref.y)
+        return Decision(
+            pose,
+            left,
+            right,
+            "tracking",
+            err,
+            fb.step,
+            (ref.x, ref.y, ref.theta),
+            gap_error=out.gap_error,
+        )

@@ -1,0 +1,223 @@
+"""``convoy report RUN -o DIR``: the paper's figures and the metrics table from a run.
+
+RUN is a report JSON written by ``convoy track --report`` or ``convoy demo --report`` (they carry
+the robots' trails), or a Rerun recording (``.rrd``) written by ``convoy demo --rrd`` or
+``convoy ground record``. Output:
+
+* ``map.png``: the reference path and every robot's true trail (leader red stars, followers blue
+  squares, as in the paper's GUI);
+* ``error_x.png``, ``error_y.png``, ``error_theta.png``: leader minus follower x, y and heading
+  over time (the paper's figures 4-6);
+* ``metrics.md``: the metrics table as Markdown.
+
+Plotting uses matplotlib (the ``viz`` extra) with the non-interactive Agg backend, so it runs on a
+headless machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import ConfigError
+
+__all__ = ["load_run", "markdown_table", "write_report"]
+
+Trails = dict[str, NDArray[np.float64]]  # id -> columns t, x, y, theta
+
+
+def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.asarray(np.arctan2(np.sin(a), np.cos(a)), dtype=np.float64)
+
+
+def _trails_from_rrd(path: str) -> Trails:
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    store = reader.store() if callable(getattr(reader, "store", None)) else reader.store
+    for chunk in _chunks(store):
+        ent = str(chunk.entity_path)
+        if not (ent.startswith("/world/robots/") and ent.endswith("/trail")):
+            continue
+        rid = ent.split("/")[3]
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        tcol = next((n for n in names if "sim_time" in n), None)
+        pcol = next((n for n in names if "positions" in n.lower()), None)
+        if tcol is None or pcol is None:
+            continue
+        times = batch.column(names.index(tcol)).to_pylist()
+        pos = batch.column(names.index(pcol)).to_pylist()
+        for t, p in zip(times, pos, strict=False):
+            if p:
+                tt = t.total_seconds() if hasattr(t, "total_seconds") else float(t) / 1e9
+                rows.setdefault(rid, []).append((tt, float(p[0][0]), float(p[0][1])))
+    out: Trails = {}
+    for rid, r in rows.items():
+        arr = np.array(sorted(r), dtype=np.float64)
+        theta = np.zeros(len(arr))
+        if len(arr) > 1:
+            d = np.diff(arr[:, 1:3], axis=0)
+            theta[1:] = np.arctan2(d[:, 1], d[:, 0])
+            theta[0] = theta[1]
+        out[rid] = np.column_stack([arr, theta])
+    return out
+
+
+def _chunks(store: Any) -> Any:
+    for attr in ("chunks", "stream"):
+        fn = getattr(store, attr, None)
+        if callable(fn):
+            res = fn()
+            return res.to_list() if hasattr(res, "to_list") else res
+    return list(store)
+
+
+def load_run(path: str) -> tuple[dict[str, Any], Trails]:
+    """(report, trails) from a report JSON or a Rerun recording."""
+    if not os.path.exists(path):
+        raise ConfigError(f"convoy report: {path} does not exist")
+    if path.endswith(".rrd"):
+        try:
+            trails = _trails_from_rrd(path)
+        except ImportError:
+            raise ConfigError("reading .rrd files needs the viz extra (rerun-sdk)") from None
+        return {"robots": {}}, trails
+    try:
+        with open(path) as fh:
+            report = json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not a JSON report ({exc})") from exc
+    if not isinstance(report, dict) or "robots" not in report:
+        raise ConfigError(f"{path}: not a convoy report (no 'robots')")
+    trails = {
+        rid: np.asarray(v, dtype=np.float64).reshape(-1, 4)
+        for rid, v in report.get("trails", {}).items()
+    }
+    return report, trails
+
+
+def markdown_table(report: dict[str, Any]) -> str:
+    head = (
+        "| robot | role | follows | rms pos (mm) | max pos (mm) | rms lat (mm) | max lat (mm) "
+        "| rms heading (deg) | rms gap (mm) |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for rid, r in report.get("robots", {}).items():
+
+        def mm(key: str, r: dict[str, Any] = r) -> str:
+            v = r.get(key)
+            return f"{1000 * v:.1f}" if isinstance(v, (int, float)) else "-"
+
+        deg = r.get("rms_heading_rad")
+        lines.append(
+            f"| {rid} | {r.get('role', '?')} | {r.get('follows') or '-'} | {mm('rms_position_m')} "
+            f"| {mm('max_position_m')} | {mm('rms_lateral_m')} | {mm('max_lateral_m')} "
+            f"| {math.degrees(deg):.2f} | {mm('rms_gap_error_m')} |"
+            if isinstance(deg, (int, float))
+            else f"| {rid} | {r.get('role', '?')} | - | - | - | - | - | - | - |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[str]:
+    """Write the PNG figures and metrics.md; returns the files written."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise ConfigError(
+            "convoy report needs matplotlib: pip install 'zenoh-convoy[viz]'"
+        ) from None
+    if not trails:
+        raise ConfigError("the run holds no trails to plot")
+    os.makedirs(out_dir, exist_ok=True)
+    written: list[str] = []
+    roles = {rid: r.get("role") for rid, r in report.get("robots", {}).items()}
+    ids = list(trails)
+    leader = next((r for r in ids if roles.get(r) == "leader"), ids[0])
+    followers = [r for r in ids if r != leader]
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ref = report.get("reference")
+    if ref:
+        r = np.asarray(ref)
+        ax.plot(r[:, 0], r[:, 1], color="0.6", lw=1, label="reference")
+    lt = trails[leader]
+    step = max(1, len(lt) // 150)
+    ax.plot(lt[:, 1], lt[:, 2], color="red", lw=0.8)
+    ax.plot(lt[::step, 1], lt[::step, 2], "r*", ms=6, label=f"leader {leader}")
+    for i, fid in enumerate(followers):
+        ft = trails[fid]
+        shade = 0.0 if len(followers) <= 1 else i / (len(followers) - 1)
+        colour = (0.1 + 0.5 * shade, 0.3 + 0.5 * shade, 0.9)
+        ax.plot(ft[:, 1], ft[:, 2], color=colour, lw=0.8)
+        ax.plot(
+            ft[::step, 1],
+            ft[::step, 2],
+            "s",
+            color=colour,
+            ms=3,
+            mfc="none",
+            label=f"follower {fid}",
+        )
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("leader (red stars) and followers (blue squares)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    path = os.path.join(out_dir, "map.png")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    written.append(path)
+
+    columns: tuple[tuple[int, str, str], ...] = ((1, "x", "m"), (2, "y", "m"), (3, "theta", "rad"))
+    for col, name, unit in columns:
+        fig, ax = plt.subplots(figsize=(8, 3.2))
+        for fid in followers:
+            ft = trails[fid]
+            n = min(len(lt), len(ft))
+            d = lt[:n, col] - ft[:n, col]
+            if col == 3:
+                d = _wrap(d)
+            ax.plot(lt[:n, 0], d, lw=1, label=f"{leader} - {fid}")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"{name} difference ({unit})")
+        ax.set_title(f"leader minus follower {name}")
+        ax.grid(alpha=0.3)
+        if followers:
+            ax.legend(fontsize=8)
+        path = os.path.join(out_dir, f"error_{name}.png")
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+
+    md = os.path.join(out_dir, "metrics.md")
+    with open(md, "w") as fh:
+        fh.write(markdown_table(report))
+    written.append(md)
+    return written
+
+
+def cmd_report(ns: argparse.Namespace) -> int:
+    report, trails = load_run(ns.run)
+    for f in write_report(report, trails, ns.output):
+        print(f)
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("report", help="PNG figures and a Markdown table from a run")
+    p.add_argument("run", metavar="RUN", help="report JSON (track/demo --report) or .rrd")
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_report)

@@ -1,0 +1,358 @@
+"""``convoy leader`` and ``convoy follower``: the robot agents, one OS process each.
+
+The loop is driven by the robot's encoder feedback: on each feedback the agent updates its estimate,
+publishes its pose (and the reference point it tracks), computes the wheel command and publishes it
+with a time-to-live. Everything else arrives as an event the same loop handles:
+
+* ``path`` (leader): a new reference; an infeasible one is refused (status ``fault``) and the old
+  one kept.
+* ``estop``/``resume``: stop at once (a zero command is published immediately, not at the next
+  feedback) and stay ``stopped`` until an explicit resume.
+* predecessor pose (follower): buffered by step. In lockstep the follower uses its predecessor's
+  pose of step k-1 for its own step k (waiting for it up to a reported timeout), so runs are
+  reproducible; in real time it uses the newest. It holds when that pose is older than the deadline
+  (default 0.5 s) or the predecessor's liveliness token is gone, and rejoins on fresh data.
+* stale feedback (older than the deadline on receipt) is counted and not acted on: no command goes
+  out, so the robot's own time-to-live stops it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from collections import OrderedDict
+from typing import Any
+
+from agents.logic import Decision, FollowerLogic, LeaderLogic
+from agents.runtime import (
+    AgentContext,
+    EStopLatch,
+    StatusPublisher,
+    add_agent_args,
+    install_stop_signals,
+    open_bus_from_args,
+)
+from protocol import keys
+from protocol.bus import Bus, QoS, Received
+from protocol.errors import ConfigError, ConvoyError
+from protocol.messages import EncoderFeedback, Path, Pose, WheelCommand
+from protocol.robot import PROFILES, RobotSpec
+
+__all__ = ["RobotAgent", "add_robot_args", "parse_pose", "run_robot_agent"]
+
+log = logging.getLogger("convoy.agent")
+NS = 1_000_000_000
+
+
+def parse_pose(text: str, flag: str = "--start") -> tuple[float, float, float]:
+    """'x,y,theta_deg' -> (x m, y m, theta rad)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        x, y, deg = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"{flag} expects x,y,heading_deg (m, m, degrees), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, deg)):
+        raise ConfigError(f"{flag}: values must be finite, got {text!r}")
+    return x, y, math.radians(deg)
+
+
+def add_robot_args(p: argparse.ArgumentParser) -> None:
+    add_agent_args(p)
+    p.add_argument("--id", required=True, help="this robot's id")
+    p.add_argument("--start", default=None, help="initial pose x,y,heading_deg")
+    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
+    p.add_argument("--ttl", type=float, default=0.3, help="command time-to-live, s (default 0.3)")
+    p.add_argument("--deadline", type=float, default=0.5, help="staleness deadline, s")
+    p.add_argument("--lockstep", action="store_true", help="answer every feedback in step order")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for a step")
+    p.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default=None)
+
+
+class RobotAgent:
+    """One robot's agent loop around a :class:`LeaderLogic` or :class:`FollowerLogic`."""
+
+    def __init__(
+        self,
+        ctx: AgentContext,
+        logic: LeaderLogic | FollowerLogic,
+        *,
+        follows: str | None = None,
+        ttl: float = 0.3,
+        deadline: float = 0.5,
+        lockstep: bool = False,
+        lockstep_timeout: float = 5.0,
+    ) -> None:
+        self.ctx = ctx
+        self.logic = logic
+        self.follows = follows
+        self.ttl = ttl
+        self.deadline_ns = int(deadline * NS)
+        self.lockstep = lockstep
+        self.lockstep_timeout = lockstep_timeout
+        bus, fleet, rid = ctx.bus, ctx.fleet, ctx.robot_id
+        self.is_leader = isinstance(logic, LeaderLogic)
+        self.token = bus.declare_token(keys.alive_key(fleet, ctx.role, rid))
+        self.estop = EStopLatch(bus, fleet)
+        self.enc_sub = bus.subscribe(
+            keys.encoder_key(fleet, rid), EncoderFeedback, mode="queue", maxlen=256
+        )
+        self.path_sub = (
+            bus.subscribe(keys.path_key(fleet, rid), Path, mode="queue", maxlen=16)
+            if self.is_leader
+            else None
+        )
+        self.pred_sub = None
+        self.pred_alive = None
+        self.lead_enc_sub = None
+        if follows is not None:
+            self.pred_sub = bus.subscribe(keys.pose_key(fleet, follows), Pose, mode="queue")
+            self.pred_alive = bus.watch_alive(keys.alive_key(fleet, keys.ANY, follows))
+            if isinstance(logic, FollowerLogic) and logic.mode == "mimic":
+                self.lead_enc_sub = bus.subscribe(
+                    keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024
+                )
+        self.pose_pub = bus.publisher(keys.pose_key(fleet, rid), QoS.STATE)
+        self.ref_pub = bus.publisher(keys.ref_key(fleet, rid), QoS.STATE)
+        self.cmd_pub = bus.publisher(keys.cmd_key(fleet, rid), QoS.STATE)
+        self.status = StatusPublisher(ctx, "leader" if self.is_leader else "follower", follows)
+        self.pred_buf: OrderedDict[int, Received[Pose]] = OrderedDict()
+        self.pred_latest: Received[Pose] | None = None
+        self.lead_fb_step = -1
+        self.lead_fb_recv_ns = 0
+        self.lead_pending: list[EncoderFeedback] = []
+        self.last: Decision | None = None
+        self.last_step = 0
+        self.steps_answered = 0
+
+    # -- start-up -------------------------------------------------------------------------------
+    def bootstrap(self, timeout: float = 0.5) -> None:
+        """Late start: fetch our last published pose and (leader) the current path if served."""
+        bus, fleet, rid = self.ctx.bus, self.ctx.fleet, self.ctx.robot_id
+        try:
+            poses = bus.get(keys.pose_key(fleet, rid), Pose, timeout=timeout)
+            if poses:
+                p = poses[-1].message
+                self.logic.estimator.reset(p.x, p.y, p.theta)
+                log.info("resumed from last known pose %.3f %.3f", p.x, p.y)
+            if self.is_leader:
+                paths = bus.get(keys.path_key(fleet, rid), Path, timeout=timeout)
+                if paths:
+                    self._set_path(paths[-1].message)
+        except ConvoyError as exc:
+            log.warning("bootstrap query failed: %s", exc)
+
+    # -- events ---------------------------------------------------------------------------------
+    def _set_path(self, path: Path) -> None:
+        assert isinstance(self.logic, LeaderLogic)
+        if self.logic.path_id == path.path_id:
+            return
+        try:
+            self.logic.set_path(path)
+            self.status.update(
+                "idle" if self.logic.stopped else "tracking", detail=f"path {path.path_id}"
+            )
+        except (ConvoyError, ValueError) as exc:
+            self.ctx.app_rejected["infeasible_path"] += 1
+            self.status.update("fault", detail=f"path {path.path_id} refused: {exc}")
+
+    def _stop_now(self) -> None:
+        self.cmd_pub.put(WheelCommand(left=0.0, right=0.0, ttl=self.ttl, step=self.last_step))
+
+    def _poll_events(self) -> None:
+        change = self.estop.poll()
+        if change == "estop":
+            self.logic.estop(self.estop.reason)
+            self._stop_now()
+            self.status.update("stopped", detail=self.estop.reason)
+        elif change == "resume":
+            self.logic.resume()
+            self.status.update("idle", detail="resumed")
+        if self.path_sub is not None:
+            for prec in self.path_sub.drain():
+                self._set_path(prec.message)
+        if self.pred_sub is not None:
+            for rec in self.pred_sub.drain():
+                self.pred_buf[rec.message.step] = rec
+                self.pred_latest = rec
+                while len(self.pred_buf) > 256:
+                    self.pred_buf.popitem(last=False)
+        if self.lead_enc_sub is not None and isinstance(self.logic, FollowerLogic):
+            for erec in self.lead_enc_sub.drain():
+                self.lead_pending.append(erec.message)
+                self.lead_fb_step = max(self.lead_fb_step, erec.message.step)
+                self.lead_fb_recv_ns = erec.recv_ns
+
+    def _feed_leader(self, up_to: int | None) -> None:
+        """Mimic: hand the leader's feedback to the replay, in lockstep only up to step k-1."""
+        assert isinstance(self.logic, FollowerLogic)
+        keep: list[EncoderFeedback] = []
+        for fb in self.lead_pending:
+            if up_to is None or fb.step <= up_to:
+                self.logic.on_leader_feedback(fb)
+            else:
+                keep.append(fb)
+        self.lead_pending = keep
+
+    def _pred_alive(self) -> bool:
+        return self.pred_alive is not None and bool(self.pred_alive.alive())
+
+    def _predecessor_for(self, step: int) -> tuple[Pose | None, bool]:
+        """The predecessor pose to use for our step, and whether it is fresh."""
+        now = time.time_ns()
+        if self.lockstep:
+            if step == 0:
+                return None, False
+            rec = self.pred_buf.get(step - 1)
+            if rec is None:
+                return None, False
+            return rec.message, self._pred_alive()
+        rec = self.pred_latest
+        if rec is None:
+            return None, False
+        fresh = (now - rec.recv_ns) <= self.deadline_ns and self._pred_alive()
+        return rec.message, fresh
+
+    def _wait_for_predecessor(self, step: int) -> None:
+        """Lockstep: wait until the predecessor's step-1 data is here (or it is gone)."""
+        if step == 0 or self.follows is None:
+            return
+        mimic = self.lead_enc_sub is not None
+        give_up = time.monotonic() + self.lockstep_timeout
+        while not self.ctx.stop.is_set():
+            self._poll_events()
+            have = self.lead_fb_step >= step - 1 if mimic else (step - 1) in self.pred_buf
+            if have or self.logic.stopped or not self._pred_alive():
+                return
+            if time.monotonic() > give_up:
+                self.ctx.app_rejected["lockstep_timeout"] += 1
+                log.warning(
+                    "step %d: no predecessor data after %.1f s", step, self.lockstep_timeout
+                )
+                return
+            self.ctx.bus.wakeup.wait(0.05)
+            self.ctx.bus.wakeup.clear()
+
+    def _decide(self, fb: EncoderFeedback) -> Decision:
+        if isinstance(self.logic, LeaderLogic):
+            return self.logic.on_feedback(fb)
+        if self.lead_enc_sub is not None:
+            self._feed_leader(fb.step - 1 if self.lockstep else None)
+            if self.lockstep:
+                fresh = self.lead_fb_step >= fb.step - 1 and fb.step > 0
+            else:
+                fresh = time.time_ns() - self.lead_fb_recv_ns <= self.deadline_ns
+            fresh = fresh and self._pred_alive()
+            return self.logic.on_feedback(fb, None, fresh)
+        pred, fresh = self._predecessor_for(fb.step)
+        return self.logic.on_feedback(fb, pred, fresh)
+
+    def handle_feedback(self, rec: Received[EncoderFeedback]) -> None:
+        fb = rec.message
+        if rec.recv_ns - fb.header.stamp_ns > self.deadline_ns and not self.lockstep:
+            self.ctx.app_rejected["stale_feedback"] += 1
+            return
+        if self.lockstep:
+            self._wait_for_predecessor(fb.step)
+        d = self._decide(fb)
+        self.last, self.last_step = d, fb.step
+        self.pose_pub.put(d.pose)
+        if d.ref is not None:
+            self.ref_pub.put(
+                Pose(x=d.ref[0], y=d.ref[1], theta=d.ref[2], robot_time=fb.robot_time, step=fb.step)
+            )
+        self.cmd_pub.put(WheelCommand(left=d.left, right=d.right, ttl=self.ttl, step=fb.step))
+        self.steps_answered += 1
+        self.status.update(
+            d.state, detail=d.detail, error=d.tracking_error, robot_time=fb.robot_time
+        )
+
+    def run(self, duration: float | None = None) -> None:
+        end = None if duration is None else time.monotonic() + duration
+        self.status.update("idle", detail="started")
+        while not self.ctx.stop.is_set():
+            if end is not None and time.monotonic() > end:
+                break
+            self.ctx.bus.wakeup.wait(0.1)
+            self.ctx.bus.wakeup.clear()
+            try:
+                self._poll_events()
+                pending = self.enc_sub.drain()
+                if not self.lockstep:
+                    pending = pending[-1:]  # cumulative ticks: the newest feedback supersedes
+                for rec in pending:
+                    self.handle_feedback(rec)
+                if self.last is not None:
+                    self.status.update(
+                        self.last.state, detail=self.last.detail, error=self.last.tracking_error
+                    )
+            except Exception:  # one bad event must not stop the robot's agent loop
+                self.ctx.app_rejected["internal_error"] += 1
+                log.exception("agent loop error; stopping the robot and carrying on")
+                self._stop_now()
+        self._stop_now()
+        self.status.update("stopped", detail="agent exiting")
+
+
+def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
+    rid = keys.validate_id(ns.id)
+    follows = keys.validate_id(ns.follow, "--follow") if role == "follower" else None
+    for name in ("ttl", "deadline", "lockstep_timeout"):
+        v = getattr(ns, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
+    spec: RobotSpec = PROFILES[ns.robot_profile]
+    logic: LeaderLogic | FollowerLogic
+    if role == "leader":
+        start = parse_pose(ns.start) if ns.start else (0.0, 0.0, math.pi / 2)
+        logic = LeaderLogic(spec, controller=ns.controller or "smc", start=start)
+    else:
+        if not (math.isfinite(ns.gap) and ns.gap > 0):
+            raise ConfigError("--gap must be a positive number of metres")
+        start = parse_pose(ns.start) if ns.start else (0.0, -ns.gap, math.pi / 2)
+        logic = FollowerLogic(
+            spec,
+            gap=ns.gap,
+            mode=ns.follower_mode,
+            start=start,
+            controller=ns.controller,
+            window=ns.window,
+        )
+    bus: Bus = open_bus_from_args(ns, source=rid)
+    with bus:
+        ctx = AgentContext(bus, ns.fleet, role, rid)
+        install_stop_signals(ctx.stop, bus)
+        agent = RobotAgent(
+            ctx,
+            logic,
+            follows=follows,
+            ttl=ns.ttl,
+            deadline=ns.deadline,
+            lockstep=ns.lockstep,
+            lockstep_timeout=ns.lockstep_timeout,
+        )
+        if not ns.no_bootstrap:
+            agent.bootstrap()
+        agent.run(ns.duration)
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("leader", help="run a leader robot's agent")
+    add_robot_args(p)
+    p.add_argument("--duration", type=float, default=None, help="exit after this many s")
+    p.add_argument("--no-bootstrap", action="store_true", help="do not query last pose/path")
+    p.set_defaults(func=lambda ns: run_robot_agent(ns, "leader"))
+
+    p = sub.add_parser("follower", help="run a follower robot's agent")
+    add_robot_args(p)
+    p.add_argument("--follow", required=True, help="id of the robot to follow")
+    p.add_argument("--gap", type=float, default=0.30, help="m of arc behind it (default 0.30)")
+    p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
+    p.add_argument("--window", type=float, default=None, help="m of predecessor trail to keep")
+    p.add_argument("--duration", type=float, default=None, help="exit after this many s")
+    p.add_argument("--no-bootstrap", action="store_true", help="do not query last pose")
+    p.set_defaults(func=lambda ns: run_robot_agent(ns, "follower"))

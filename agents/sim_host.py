@@ -1,0 +1,325 @@
+"""``convoy sim``: a process hosting 1..N simulated robots behind the same keys as real ones.
+
+For each hosted robot it obeys ``cmd`` and publishes ``encoder`` (every control period, or every
+N encoder ticks of either wheel as the paper's robot does) and ``truth``. A real robot replaces a
+simulated one by running a driver that does the same on the same keys: nothing else changes.
+
+Robot obligations it implements (the same a firmware author must, see docs/wire.md):
+
+* a command is obeyed for its time-to-live after receipt; with no fresh command the wheels ramp to
+  zero through the motor lag;
+* on an e-stop every wheel brakes to zero at once, and commands are ignored until a resume.
+
+Modes:
+
+* real time: the world steps at ``dt`` paced by the wall clock;
+* lockstep (``--lockstep``): after publishing the feedback of step k the host waits until every
+  robot's agent has answered step k (a command echoing step k), then advances. A robot whose answer
+  does not come within ``--step-timeout`` gets a zero command for that step and the timeout is
+  counted in the host's status and logged, never hidden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from agents.runtime import (
+    AgentContext,
+    EStopLatch,
+    StatusPublisher,
+    add_agent_args,
+    install_stop_signals,
+    open_bus_from_args,
+)
+from protocol import keys
+from protocol.bus import Bus, QoS, Subscription
+from protocol.errors import ConfigError
+from protocol.messages import EncoderFeedback, Pose, WheelCommand
+from protocol.robot import PROFILES, RobotSpec, saturate_wheels
+from sim.noise import NoiseProfile, load_profile
+from sim.world import World
+
+__all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
+
+log = logging.getLogger("convoy.sim")
+NS = 1_000_000_000
+
+
+def parse_robot(text: str) -> tuple[str, tuple[float, float, float]]:
+    """'ID' or 'ID@x,y,heading_deg' -> (id, pose)."""
+    rid, _, pose = text.partition("@")
+    rid = keys.validate_id(rid)
+    if not pose:
+        return rid, (0.0, 0.0, math.pi / 2)
+    parts = pose.split(",")
+    try:
+        x, y, deg = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"--robot expects ID@x,y,heading_deg, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, deg)):
+        raise ConfigError(f"--robot {text!r}: pose values must be finite")
+    return rid, (x, y, math.radians(deg))
+
+
+@dataclass
+class HostedRobot:
+    robot_id: str
+    cmd_sub: Subscription[WheelCommand]
+    enc_pub: Any
+    truth_pub: Any
+    left: float = 0.0
+    right: float = 0.0
+    expires_ns: int = 0
+    answered_step: int = -1
+    ticks_at_last_report: tuple[int, int] = (0, 0)
+
+
+class SimHost:
+    """The world plus its robots' wiring. ``advance()`` is the lockstep hook: one control period."""
+
+    def __init__(
+        self,
+        ctx: AgentContext,
+        robots: list[tuple[str, tuple[float, float, float]]],
+        spec: RobotSpec,
+        noise: NoiseProfile,
+        *,
+        dt: float = 0.01,
+        control_dt: float = 0.02,
+        seed: int = 0,
+        every_ticks: int = 0,
+        lockstep: bool = False,
+        step_timeout: float = 5.0,
+    ) -> None:
+        self.ctx = ctx
+        bus, fleet = ctx.bus, ctx.fleet
+        poses = np.array([p for _, p in robots], dtype=np.float64)
+        self.world = World(spec, len(robots), noise, dt=dt, seed=seed, poses=poses)
+        self.spec = spec
+        self.substeps = max(1, round(control_dt / dt))
+        self.every_ticks = every_ticks
+        self.lockstep = lockstep
+        self.step_timeout = step_timeout
+        self.robots = [
+            HostedRobot(
+                rid,
+                bus.subscribe(keys.cmd_key(fleet, rid), WheelCommand, mode="queue", maxlen=64),
+                bus.publisher(keys.encoder_key(fleet, rid), QoS.STATE),
+                bus.publisher(keys.truth_key(fleet, rid), QoS.STATE),
+            )
+            for rid, _ in robots
+        ]
+        self.token = bus.declare_token(keys.alive_key(fleet, "sim", ctx.robot_id))
+        self.estop = EStopLatch(bus, fleet)
+        self.status = StatusPublisher(ctx, "sim", None)
+        self.step = 0
+        self.timeouts = 0
+        self.feedback_step = [0] * len(robots)
+
+    # -- commands -------------------------------------------------------------------------------
+    def _poll(self) -> None:
+        change = self.estop.poll()
+        if change == "estop":
+            self.world.brake()
+            for r in self.robots:
+                r.left = r.right = 0.0
+                r.expires_ns = 0
+            log.info("e-stop: all wheels braked")
+        now = time.time_ns()
+        for r in self.robots:
+            for rec in r.cmd_sub.drain():
+                cmd = rec.message
+                r.answered_step = max(r.answered_step, cmd.step)
+                if self.estop.stopped:
+                    continue
+                r.left, r.right = saturate_wheels(self.spec, cmd.left, cmd.right)
+                r.expires_ns = now + int(cmd.ttl * NS)
+
+    def _apply(self) -> None:
+        now = time.time_ns()
+        left = np.zeros(len(self.robots))
+        right = np.zeros(len(self.robots))
+        for i, r in enumerate(self.robots):
+            # Lockstep: each command is valid for its step only; real time: for its ttl.
+            live = (r.answered_step >= self.step) if self.lockstep else now < r.expires_ns
+            if live and not self.estop.stopped:
+                left[i], right[i] = r.left, r.right
+        self.world.set_commands(left, right)
+
+    # -- feedback -------------------------------------------------------------------------------
+    def publish(self) -> None:
+        w = self.world
+        compass = w.compass()
+        for i, r in enumerate(self.robots):
+            lt, rt = int(w.left_ticks[i]), int(w.right_ticks[i])
+            if self.every_ticks > 0 and not self.lockstep:
+                last = r.ticks_at_last_report
+                moved = max(abs(lt - last[0]), abs(rt - last[1]))
+                if moved < self.every_ticks:
+                    continue
+                r.ticks_at_last_report = (lt, rt)
+            heading = float(compass[i])
+            r.enc_pub.put(
+                EncoderFeedback(
+                    left_ticks=lt,
+                    right_ticks=rt,
+                    ticks_per_rev=w.ticks_per_rev,
+                    robot_time=float(w.t),
+                    step=self.step,
+                    heading=heading if math.isfinite(heading) else None,
+                    left_speed=float(w.wheel_speed[i, 0]),
+                    right_speed=float(w.wheel_speed[i, 1]),
+                )
+            )
+            r.truth_pub.put(
+                Pose(
+                    x=float(w.x[i]),
+                    y=float(w.y[i]),
+                    theta=float(w.theta[i]),
+                    v=float(w.v[i]),
+                    w=float(w.w[i]),
+                    arc_length=float(w.s[i]),
+                    robot_time=float(w.t),
+                    step=self.step,
+                )
+            )
+
+    def wait_answers(self) -> None:
+        """Lockstep: block until every robot answered the current step, or the step timeout."""
+        give_up = time.monotonic() + self.step_timeout
+        while not self.ctx.stop.is_set():
+            self._poll()
+            missing = [r.robot_id for r in self.robots if r.answered_step < self.step]
+            if not missing:
+                return
+            if time.monotonic() > give_up:
+                self.timeouts += 1
+                self.ctx.app_rejected["lockstep_timeout"] += 1
+                log.warning(
+                    "step %d: no answer from %s within %.1f s",
+                    self.step,
+                    missing,
+                    self.step_timeout,
+                )
+                return
+            self.ctx.bus.wakeup.wait(0.05)
+            self.ctx.bus.wakeup.clear()
+
+    def advance(self) -> None:
+        """One control period: publish step k, (lockstep: wait for answers), apply, step."""
+        self.publish()
+        if self.lockstep:
+            self.wait_answers()
+        else:
+            self._poll()
+        self._apply()
+        self.world.step(self.substeps)
+        self.step += 1
+        state = "stopped" if self.estop.stopped else "tracking"
+        self.status.update(
+            state,
+            detail=f"step {self.step} timeouts {self.timeouts}",
+            robot_time=float(self.world.t),
+        )
+
+    def wait_for_agents(self, timeout: float) -> None:
+        """Lockstep start: every hosted robot's agent must be alive before step 0 goes out."""
+        watch = self.ctx.bus.watch_alive(keys.alive_key(self.ctx.fleet, keys.ANY, keys.ANY))
+        give_up = time.monotonic() + timeout
+        want = {r.robot_id for r in self.robots}
+        while not self.ctx.stop.is_set():
+            alive = {keys.parse_key(k).robot for k in watch.alive()}
+            if want <= alive:
+                return
+            if time.monotonic() > give_up:
+                raise ConfigError(
+                    f"lockstep: agents for {sorted(want - alive)} not alive after {timeout:.0f} s"
+                )
+            self.ctx.bus.wakeup.wait(0.1)
+            self.ctx.bus.wakeup.clear()
+
+    def run(self, duration: float | None, realtime_factor: float = 1.0) -> None:
+        period = self.substeps * self.world.dt
+        t0 = time.monotonic()
+        end_step = None if duration is None else round(duration / period)
+        while not self.ctx.stop.is_set():
+            if end_step is not None and self.step >= end_step:
+                break
+            self.advance()
+            if not self.lockstep:
+                # Pacing the simulated plant against the wall clock (not synchronisation).
+                lag = t0 + self.step * period / realtime_factor - time.monotonic()
+                if lag > 0:
+                    self.ctx.stop.wait(lag)
+        self.world.brake()
+        self.world.set_commands(np.zeros(len(self.robots)), np.zeros(len(self.robots)))
+        self.publish()
+
+
+def run_sim(ns: argparse.Namespace) -> int:
+    if not ns.robot:
+        raise ConfigError("convoy sim needs at least one --robot ID[@x,y,heading_deg]")
+    robots = [parse_robot(r) for r in ns.robot]
+    ids = [r for r, _ in robots]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"--robot ids must be unique, got {ids}")
+    for name in ("dt", "control_dt", "step_timeout"):
+        v = getattr(ns, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
+    overrides: dict[str, str] = {}
+    for item in ns.noise_set:
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--noise-set expects FIELD=VALUE, got {item!r}")
+        overrides[k.strip()] = v.strip()
+    noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
+    spec = PROFILES[ns.robot_profile]
+    sim_id = keys.validate_id(ns.id)
+    bus: Bus = open_bus_from_args(ns, source=sim_id)
+    with bus:
+        ctx = AgentContext(bus, ns.fleet, "sim", sim_id)
+        install_stop_signals(ctx.stop, bus)
+        host = SimHost(
+            ctx,
+            robots,
+            spec,
+            noise,
+            dt=ns.dt,
+            control_dt=ns.control_dt,
+            seed=ns.seed,
+            every_ticks=ns.every_ticks,
+            lockstep=ns.lockstep,
+            step_timeout=ns.step_timeout,
+        )
+        if ns.lockstep:
+            host.wait_for_agents(ns.start_timeout)
+        host.run(ns.duration)
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("sim", help="host simulated robots (encoder + truth out, cmd in)")
+    add_agent_args(p)
+    p.add_argument("--id", default="sim", help="this simulator's id (default sim)")
+    p.add_argument("--robot", action="append", default=[], metavar="ID[@x,y,deg]")
+    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
+    p.add_argument("--noise", default="realistic")
+    p.add_argument("--noise-file", metavar="TOML")
+    p.add_argument("--noise-set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dt", type=float, default=0.01, help="simulation step, s")
+    p.add_argument("--control-dt", type=float, default=0.02, help="feedback period, s")
+    p.add_argument("--every-ticks", type=int, default=0, help="report every N ticks instead")
+    p.add_argument("--lockstep", action="store_true")
+    p.add_argument("--step-timeout", type=float, default=5.0)
+    p.add_argument("--start-timeout", type=float, default=30.0)
+    p.add_argument("--duration", type=float, default=None, help="simulated s, then exit")
+    p.set_defaults(func=run_sim)

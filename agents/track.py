@@ -1,0 +1,229 @@
+"""``convoy track``: a deterministic in-process closed-loop run, no middleware.
+
+The same estimator, controllers, follower logic and simulator as the distributed agents, stepped in
+one process in a fixed order, so it is the reference the distributed runs are compared against.
+
+Step order (shared with lockstep runs, which is what makes them comparable): at control step k
+every robot gets its encoder feedback of step k; the leader decides on it; a follower decides on it
+with its predecessor's pose of step k-1 (none at k = 0: it holds); then the world advances one
+control period.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agents.logic import Decision, FollowerLogic, LeaderLogic
+from agents.metrics import MetricsRecorder
+from protocol.errors import ConfigError
+from protocol.messages import SHAPES, EncoderFeedback, Path, Pose
+from protocol.robot import RobotSpec
+from sim.noise import NoiseProfile, load_profile
+from sim.world import World
+
+__all__ = ["RunSpec", "TrackResult", "chain_layout", "run_track", "start_poses"]
+
+CONTROLLERS = ("smc", "kanayama", "pursuit")
+TOPOLOGIES = ("predecessor", "leader")
+FOLLOWER_MODES = ("track", "mimic")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunSpec:
+    """Everything that defines a run; validated at construction with errors naming the field."""
+
+    shape: str = "circle"
+    size: float = 1.0
+    speed: float = 0.2
+    points: tuple[tuple[float, float], ...] = ()
+    repetitions: int = 1
+    controller: str = "smc"
+    followers: int = 2
+    gap: float = 0.30
+    topology: str = "predecessor"
+    follower_mode: str = "track"
+    noise: str = "realistic"
+    noise_profile: NoiseProfile | None = None
+    duration: float = 60.0
+    seed: int = 0
+    control_dt: float = 0.02
+    sim_dt: float = 0.01
+    spec: RobotSpec = field(default_factory=RobotSpec)
+    start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2)
+
+    def __post_init__(self) -> None:
+        if self.shape not in SHAPES:
+            raise ConfigError(f"--shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
+        if self.controller not in CONTROLLERS:
+            raise ConfigError(
+                f"--controller must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
+            )
+        if self.topology not in TOPOLOGIES:
+            raise ConfigError(f"--topology must be one of {', '.join(TOPOLOGIES)}")
+        if self.follower_mode not in FOLLOWER_MODES:
+            raise ConfigError(f"--follower-mode must be one of {', '.join(FOLLOWER_MODES)}")
+        if not 0 <= self.followers <= 200:
+            raise ConfigError(f"--followers must be in 0..200, got {self.followers}")
+        for name in ("size", "speed", "gap", "duration"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"--{name} must be a positive number, got {v}")
+        if self.duration > 24 * 3600:
+            raise ConfigError("--duration must be at most 86400 s")
+        ratio = self.control_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError("control period must be a whole number of simulator steps")
+
+    @property
+    def substeps(self) -> int:
+        return round(self.control_dt / self.sim_dt)
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration / self.control_dt)
+
+    def profile(self) -> NoiseProfile:
+        return self.noise_profile if self.noise_profile is not None else load_profile(self.noise)
+
+    def path(self) -> Path:
+        return Path(
+            path_id=1,
+            shape=self.shape,
+            size=self.size,
+            speed=self.speed,
+            start_x=self.start[0],
+            start_y=self.start[1],
+            start_theta=self.start[2],
+            repetitions=self.repetitions,
+            points=self.points,
+        )
+
+
+def robot_ids(followers: int) -> list[str]:
+    return ["L"] + [f"F{i}" for i in range(1, followers + 1)]
+
+
+def chain_layout(followers: int, gap: float, topology: str) -> list[tuple[str, str | None, float]]:
+    """(id, follows, gap along its reference) for the leader and each follower."""
+    ids = robot_ids(followers)
+    out: list[tuple[str, str | None, float]] = [(ids[0], None, 0.0)]
+    for i in range(1, followers + 1):
+        if topology == "leader":
+            out.append((ids[i], ids[0], i * gap))
+        else:
+            out.append((ids[i], ids[i - 1], gap))
+    return out
+
+
+def start_poses(
+    followers: int, gap: float, start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2)
+) -> list[tuple[float, float, float]]:
+    """The leader at ``start``; follower i at i * gap straight behind it, same heading (paper)."""
+    x0, y0, th = start
+    return [
+        (x0 - i * gap * math.cos(th), y0 - i * gap * math.sin(th), th) for i in range(followers + 1)
+    ]
+
+
+def feedback_of(world: World, i: int, step: int) -> EncoderFeedback:
+    heading = float(world.compass()[i])
+    return EncoderFeedback(
+        left_ticks=int(world.left_ticks[i]),
+        right_ticks=int(world.right_ticks[i]),
+        ticks_per_rev=world.ticks_per_rev,
+        robot_time=float(world.t),
+        step=step,
+        heading=heading if math.isfinite(heading) else None,
+        left_speed=float(world.wheel_speed[i, 0]),
+        right_speed=float(world.wheel_speed[i, 1]),
+    )
+
+
+@dataclass
+class TrackResult:
+    report: dict[str, Any]
+    recorder: MetricsRecorder
+    layout: list[tuple[str, str | None, float]]
+
+
+def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> TrackResult:
+    """Run the whole convoy in-process and return the metrics report."""
+    layout = chain_layout(run.followers, run.gap, run.topology)
+    poses = start_poses(run.followers, run.gap, run.start)
+    n = len(layout)
+    world = World(run.spec, n, run.profile(), dt=run.sim_dt, seed=run.seed, poses=np.array(poses))
+    leader = LeaderLogic(run.spec, controller=run.controller, start=poses[0])
+    traj = leader.set_path(run.path())
+    window = max(2.0, run.gap * (n + 2)) if run.topology == "leader" else None
+    followers = [
+        FollowerLogic(run.spec, gap=g, mode=run.follower_mode, start=poses[i], window=window)
+        for i, (_, _, g) in enumerate(layout)
+        if i > 0
+    ]
+    rec = MetricsRecorder()
+    series = []
+    index = {rid: i for i, (rid, _, _) in enumerate(layout)}
+    for i, (rid, follows, g) in enumerate(layout):
+        series.append(
+            rec.robot(
+                rid,
+                "leader" if i == 0 else "follower",
+                follows,
+                gap=g,
+                start_gap=g,
+                reference=traj if i == 0 else None,
+            )
+        )
+    prev_poses: list[Pose | None] = [None] * n
+    prev_leader_fb: EncoderFeedback | None = None
+    left = np.zeros(n)
+    right = np.zeros(n)
+    report_every = max(1, run.steps // 100)
+    for k in range(run.steps):
+        fbs = [feedback_of(world, i, k) for i in range(n)]
+        decisions: list[Decision] = [leader.on_feedback(fbs[0])]
+        for j, fl in enumerate(followers, start=1):
+            pred_i = index[layout[j][1] or "L"]
+            if run.follower_mode == "mimic" and prev_leader_fb is not None:
+                fl.on_leader_feedback(prev_leader_fb)
+            pred = prev_poses[pred_i]
+            fresh = (
+                (prev_leader_fb is not None) if run.follower_mode == "mimic" else pred is not None
+            )
+            decisions.append(fl.on_feedback(fbs[j], pred, fresh))
+        for i, d in enumerate(decisions):
+            left[i], right[i] = d.left, d.right
+            p = d.pose
+            series[i].add(
+                fbs[i].robot_time,
+                (float(world.x[i]), float(world.y[i]), float(world.theta[i]), float(world.s[i])),
+                (p.x, p.y, p.theta, p.arc_length),
+                d.ref,
+                (float(world.wheel_speed[i, 0]), float(world.wheel_speed[i, 1])),
+            )
+            prev_poses[i] = p
+        prev_leader_fb = fbs[0]
+        world.set_commands(left, right)
+        world.step(run.substeps)
+        if progress is not None and k % report_every == 0:
+            progress(world.t)
+    return TrackResult(rec.report(), rec, layout)
+
+
+def write_series(result: TrackResult, path: str) -> None:
+    """The paper's comparison series: leader minus each follower, x, y, theta over time (CSV)."""
+    leader = result.layout[0][0]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "follower", "dx_m", "dy_m", "dtheta_rad"])
+        for rid, _, _ in result.layout[1:]:
+            for row in result.recorder.comparison_series(leader, rid):
+                w.writerow(
+                    [f"{row[0]:.3f}", rid, f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.6f}"]
+                )

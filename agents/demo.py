@@ -144,8 +144,7 @@ class Demo:
                 args = [
                     "--id",
                     rid,
-                    "--start",
-                    _pose_arg(poses[i]),
+                    f"--start={_pose_arg(poses[i])}",
                     "--no-bootstrap",
                     *connect,
                     *lock,

@@ -397,6 +397,7 @@ def cmd_run(ns: argparse.Namespace) -> int:
             token.close()
             if ns.report:
                 rep = st.report(layout)
+                rep["ground_rejected"] = bus.rejected()
                 with open(ns.report, "w") as fh:
                     json.dump(rep, fh, indent=2)
             if sink is not None:

@@ -115,9 +115,10 @@ class RobotAgent:
                 self.lead_enc_sub = bus.subscribe(
                     keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024
                 )
-        self.pose_pub = bus.publisher(keys.pose_key(fleet, rid), QoS.STATE)
-        self.ref_pub = bus.publisher(keys.ref_key(fleet, rid), QoS.STATE)
-        self.cmd_pub = bus.publisher(keys.cmd_key(fleet, rid), QoS.STATE)
+        qos = QoS.LOCKSTEP if lockstep else QoS.STATE
+        self.pose_pub = bus.publisher(keys.pose_key(fleet, rid), qos)
+        self.ref_pub = bus.publisher(keys.ref_key(fleet, rid), qos)
+        self.cmd_pub = bus.publisher(keys.cmd_key(fleet, rid), qos)
         self.status = StatusPublisher(ctx, "leader" if self.is_leader else "follower", follows)
         self.pred_buf: OrderedDict[int, Received[Pose]] = OrderedDict()
         self.pred_latest: Received[Pose] | None = None

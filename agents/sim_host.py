@@ -107,12 +107,13 @@ class SimHost:
         self.every_ticks = every_ticks
         self.lockstep = lockstep
         self.step_timeout = step_timeout
+        qos = QoS.LOCKSTEP if lockstep else QoS.STATE
         self.robots = [
             HostedRobot(
                 rid,
                 bus.subscribe(keys.cmd_key(fleet, rid), WheelCommand, mode="queue", maxlen=64),
-                bus.publisher(keys.encoder_key(fleet, rid), QoS.STATE),
-                bus.publisher(keys.truth_key(fleet, rid), QoS.STATE),
+                bus.publisher(keys.encoder_key(fleet, rid), qos),
+                bus.publisher(keys.truth_key(fleet, rid), qos),
             )
             for rid, _ in robots
         ]

@@ -66,10 +66,14 @@ class QoS(enum.Enum):
         replaces a lost one; never stall the publisher), best-effort, normal priority, express.
     COMMAND: rare commands (estop, resume, path). Reliable, congestion BLOCK, highest priority,
         express (no batching delay).
+    LOCKSTEP: periodic state in a lockstep run, where every sample counts and back-pressure is
+        the point (the simulator waits for the slowest process anyway). Reliable, congestion
+        BLOCK, normal priority.
     """
 
     STATE = "state"
     COMMAND = "command"
+    LOCKSTEP = "lockstep"
 
 
 @dataclass(frozen=True)
@@ -292,7 +296,10 @@ class SubscriptionState(Generic[M]):
                 self._pending.append(item)
         if overflow:
             self._rejects.count("overflow", item.key, "subscription queue full, oldest dropped")
-        self._wakeup.set()
+        # Already set: the loop has not cleared it yet and will read after clearing, so skipping
+        # the (condition-variable) set is safe and saves a lock round trip per message.
+        if not self._wakeup.is_set():
+            self._wakeup.set()
 
     def latest(self) -> Received[M] | None:
         with self._lock:

@@ -14,6 +14,7 @@ QoS per :class:`~protocol.bus.QoS`:
 QoS        reliability    congestion   priority     express
 =========  =============  ===========  ===========  =======
 STATE      best effort    DROP         DATA         yes
+LOCKSTEP   reliable       BLOCK        DATA         yes
 COMMAND    reliable       BLOCK        REAL_TIME    yes
 =========  =============  ===========  ===========  =======
 """
@@ -57,6 +58,12 @@ _QOS: dict[QoS, dict[str, Any]] = {
     QoS.STATE: {
         "reliability": zenoh.Reliability.BEST_EFFORT,
         "congestion_control": zenoh.CongestionControl.DROP,
+        "priority": zenoh.Priority.DATA,
+        "express": True,
+    },
+    QoS.LOCKSTEP: {
+        "reliability": zenoh.Reliability.RELIABLE,
+        "congestion_control": zenoh.CongestionControl.BLOCK,
         "priority": zenoh.Priority.DATA,
         "express": True,
     },

@@ -309,7 +309,9 @@ _TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
 
 
 class _Plan:
-    __slots__ = ("cls", "fast_float", "fast_int", "fields", "names", "post_init", "schema")
+    __slots__ = (
+        "cls", "decoders", "fast_float", "fast_int", "fields", "names", "post_init", "schema",
+    )  # fmt: skip
 
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
@@ -324,11 +326,21 @@ class _Plan:
         fast = [(name, spec.lo, spec.hi, spec.kind) for name, spec in wire_fields(cls)]
         self.fast_float = tuple((n, lo, hi) for n, lo, hi, kind in fast if kind == "float")
         self.fast_int = tuple((n, lo, hi) for n, lo, hi, kind in fast if kind == "int")
+        # decode: (name, checker, exact Python type of the fast path or None, lo, hi)
+        fast_type = {"float": float, "int": int}
+        self.decoders: tuple[tuple[str, _Check, type | None, float, float], ...] = tuple(
+            (name, check, fast_type.get(spec.kind), spec.lo, spec.hi)
+            for (name, check, _), (_, spec) in zip(self.fields, wire_fields(cls), strict=True)
+        )
         self.post_init: Callable[[Message], None] | None = getattr(cls, "__post_init__", None)
 
 
 _PLANS: Final[dict[type[Message], _Plan]] = {cls: _Plan(cls) for cls in MESSAGE_TYPES.values()}
 _BY_SCHEMA: Final[dict[str, _Plan]] = {p.schema: p for p in _PLANS.values()}
+
+
+#: Header sources already validated (a fleet has few), so the hot path skips validate_id.
+_KNOWN_SOURCES: set[str] = {""}
 
 
 def _header_check(h: Any, schema: str) -> Header:
@@ -337,6 +349,17 @@ def _header_check(h: Any, schema: str) -> Header:
     if len(h) != 4:
         raise DecodeError(f"expected 4 items, got {len(h)}", "h", "length", schema=schema)
     source, epoch, seq, stamp_ns = h
+    if (
+        type(epoch) is int
+        and type(seq) is int
+        and type(stamp_ns) is int
+        and 0 <= epoch <= _MAX_INT
+        and 0 <= seq <= _MAX_INT
+        and 0 <= stamp_ns <= _MAX_INT
+        and type(source) is str  # before the set lookup: a list is unhashable
+        and source in _KNOWN_SOURCES
+    ):
+        return _make_header(source, epoch, seq, stamp_ns)  # the common case, checked cheaply
     if type(source) is not str:
         raise DecodeError("expected a str", "h.source", "type", schema=schema)
     if source:
@@ -344,6 +367,8 @@ def _header_check(h: Any, schema: str) -> Header:
             validate_id(source, "source")
         except InvalidKeyError as exc:
             raise DecodeError(str(exc), "h.source", "invalid", schema=schema) from None
+        if len(_KNOWN_SOURCES) < 1024:  # bounded: a flood of distinct ids is not a leak
+            _KNOWN_SOURCES.add(source)
     for name, value in (("epoch", epoch), ("seq", seq), ("stamp_ns", stamp_ns)):
         if type(value) is not int:
             raise DecodeError(f"expected an int, got {_tname(value)}", f"h.{name}", "type",
@@ -485,11 +510,16 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
     if type(body) is not dict:
         raise DecodeError(f"expected a map, got {_tname(body)}", "b", "type", schema=schema)
     values: dict[str, Any] = {}
-    for name, check, _ in plan.fields:
+    for name, check, kind, lo, hi in plan.decoders:
         try:
             raw = body[name]
         except KeyError:
             raise DecodeError("field missing", name, "missing", schema=schema) from None
+        # Inline fast path for the common case (a plain in-bounds number); the checker handles
+        # everything else and produces the precise error.
+        if type(raw) is kind and lo <= raw <= hi:  # type: ignore[operator]
+            values[name] = raw
+            continue
         try:
             values[name] = check(raw)
         except _Invalid as exc:

@@ -2,9 +2,9 @@
 with ``raise ... from exc`` so callers catch only these::
 
     ConvoyError
-     +-- ConfigError          a config file field, CLI flag or fleet file entry is wrong (names it)
-     +-- InvalidKeyError      a fleet/robot id or received key breaks the key schema (names the rule)
-     +-- DecodeError          a received payload is not a valid message (names message, field, reason)
+     +-- ConfigError          a config field, CLI flag or fleet file entry is wrong (names it)
+     +-- InvalidKeyError      an id or received key breaks the key schema (names the rule)
+     +-- DecodeError          a payload is not a valid message (names message, field, reason)
      +-- InfeasibleError      a requested path exceeds the robot's limits (gives the limit)
      +-- BusError             the transport could not open, declare or publish
 """

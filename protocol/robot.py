@@ -51,7 +51,9 @@ class RobotSpec:
         for name in ("wheel_radius", "half_track", "max_wheel_speed"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"RobotSpec.{name} must be a positive finite number, got {value!r}")
+                raise ValueError(
+                    f"RobotSpec.{name} must be a positive finite number, got {value!r}"
+                )
         if self.wheel_radius > 1.0 or self.half_track > 2.0:
             raise ValueError("RobotSpec: wheel_radius must be <= 1 m and half_track <= 2 m")
         if self.max_wheel_speed > 1000.0:

@@ -7,29 +7,15 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
-from protocol.bus import Bus
 from protocol.config import free_port, loopback_peer
 from protocol.zenoh_bus import ZenohBus, open_bus
 
 PEER_SCRIPT = Path(__file__).with_name("wire_peer.py")
-
-
-def wait_for(bus: Bus, cond: Callable[[], bool], timeout: float, what: str) -> float:
-    """Wait until ``cond()`` holds, waking on ``bus.wakeup`` (re-checking at least every 50 ms);
-    return the time waited. Fails the test with ``what`` on timeout."""
-    start = time.monotonic()
-    while not cond():
-        if time.monotonic() - start > timeout:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        bus.wakeup.wait(0.05)
-        bus.wakeup.clear()
-    return time.monotonic() - start
 
 
 @pytest.fixture

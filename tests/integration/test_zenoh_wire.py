@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 import zenoh
-from conftest import wait_for
+from wire_helpers import wait_for
 
 from protocol import keys
 from protocol.bus import QoS, Subscription

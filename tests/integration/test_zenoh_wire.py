@@ -73,6 +73,7 @@ def cases() -> list[tuple[str, Message]]:
         ),
         (keys.pose_key(FLEET, "a"), Pose(x=1.0, y=-1.0, theta=0.5, v=0.1, step=3)),
         (keys.truth_key(FLEET, "a"), Pose(x=1.01, y=-1.0, theta=0.49)),
+        (keys.ref_key(FLEET, "a"), Pose(x=1.02, y=-1.0, theta=0.5, robot_time=1.5, step=3)),
         (keys.cmd_key(FLEET, "a"), WheelCommand(left=2.0, right=-2.0, ttl=0.5, step=3)),
         (
             keys.status_key(FLEET, "a"),

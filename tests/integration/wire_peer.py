@@ -24,6 +24,7 @@ ROBOT_KEYS: dict[str, Callable[[str, str], str]] = {
     "path": keys.path_key,
     "encoder": keys.encoder_key,
     "pose": keys.pose_key,
+    "ref": keys.ref_key,
     "cmd": keys.cmd_key,
     "status": keys.status_key,
     "truth": keys.truth_key,

@@ -160,15 +160,17 @@ def _points_check(spec: FieldSpec) -> _Check:
     coord = _float_check(spec)
 
     def slow(i: int, p: Any) -> tuple[float, float]:
-        if type(p) is not list or len(p) != 2:
+        if (type(p) is not list and type(p) is not tuple) or len(p) != 2:
             raise _Invalid("type", f"point {i}: expected an [x, y] pair, got {_tname(p)}")
         try:
             return coord(p[0]), coord(p[1])
         except _Invalid as exc:
             raise _Invalid(exc.reason, f"point {i}: {exc.detail}") from None
 
+    # Tuples are accepted so encode can check (and msgpack pack) a Path's points as they are;
+    # decode only ever sees lists.
     def check(v: Any) -> tuple[tuple[float, float], ...]:
-        if type(v) is not list:
+        if type(v) is not list and type(v) is not tuple:
             raise _Invalid("type", f"expected an array of [x, y], got {_tname(v)}")
         if len(v) > max_len:
             raise _Invalid("length", f"{len(v)} points, at most {max_len}")
@@ -176,7 +178,7 @@ def _points_check(spec: FieldSpec) -> _Check:
         append = out.append
         for i, p in enumerate(v):
             # Fast path for the common case; anything unusual (ints, NaN, bad shape) goes slow.
-            if type(p) is list and len(p) == 2:
+            if (type(p) is list or type(p) is tuple) and len(p) == 2:
                 x, y = p
                 if type(x) is float and type(y) is float and lo <= x <= hi and lo <= y <= hi:
                     append((x, y))
@@ -271,7 +273,7 @@ def _to_int(v: Any) -> Any:
         raise _Invalid("type", f"expected an int, got {_tname(v)}") from None
 
 
-def _to_points(v: Any) -> Any:
+def _to_points_slow(v: Any) -> Any:
     try:
         return [[_to_float(x), _to_float(y)] for x, y in v]
     except (TypeError, ValueError):
@@ -291,6 +293,9 @@ def _to_spec(v: Any) -> Any:
     return {name: getattr(v, name) for name in _SPEC_FIELDS}
 
 
+_SLOW_TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {"points": _to_points_slow}
+
+
 def _identity(v: Any) -> Any:
     return v
 
@@ -299,7 +304,6 @@ _TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
     "float": _to_float,
     "opt_float": _to_float,
     "int": _to_int,
-    "points": _to_points,
     "counts": _to_counts,
     "spec": _to_spec,
 }
@@ -311,6 +315,7 @@ _TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
 class _Plan:
     __slots__ = (
         "cls", "decoders", "fast_float", "fast_int", "fields", "names", "post_init", "schema",
+        "slow",
     )  # fmt: skip
 
     def __init__(self, cls: type[Message]) -> None:
@@ -321,6 +326,12 @@ class _Plan:
             for name, spec in wire_fields(cls)
         )
         self.names = frozenset(name for name, _, _ in self.fields)
+        # encode: converters tried only when a value fails its check as is (numpy arrays, lists)
+        self.slow: dict[str, Callable[[Any], Any]] = {
+            name: _SLOW_TO_WIRE[spec.kind]
+            for name, spec in wire_fields(cls)
+            if spec.kind in _SLOW_TO_WIRE
+        }
         # (name, lo, hi) of float and int fields, for encode's fast path; anything unusual
         # (NaN, numpy scalars, out of bounds) falls through to the checked path.
         fast = [(name, spec.lo, spec.hi, spec.kind) for name, spec in wire_fields(cls)]
@@ -431,7 +442,14 @@ def encode(msg: Message) -> bytes:
             continue
         try:
             value = to_wire(getattr(msg, name))
-            check(value)
+            try:
+                check(value)
+            except _Invalid:
+                slow = plan.slow.get(name)
+                if slow is None:
+                    raise
+                value = slow(value)
+                check(value)
         except _Invalid as exc:
             sub = f".{exc.sub}" if exc.sub else ""
             raise ValueError(

@@ -250,3 +250,13 @@ def test_encode_accepts_numpy_scalars() -> None:
 
 def test_every_registered_type_has_a_sample() -> None:
     assert {type(m) for m in samples()} == set(MESSAGE_TYPES.values())
+
+
+def test_encode_converts_point_sequences() -> None:
+    np = pytest.importorskip("numpy")
+    for points in (np.array([[0, 1], [2, 3.5]]), [[0, 1], [2, 3.5]]):
+        path = Path(path_id=1, shape="waypoints", size=0.0, speed=1.0, points=points)
+        assert decode(encode(path), Path).points == ((0.0, 1.0), (2.0, 3.5))
+    bad = Path(path_id=1, shape="waypoints", size=0.0, speed=1.0, points=((0.0, math.nan), (1, 1)))
+    with pytest.raises(ValueError, match="nonfinite"):
+        encode(bad)

@@ -254,7 +254,8 @@ def test_every_registered_type_has_a_sample() -> None:
 
 def test_encode_converts_point_sequences() -> None:
     np = pytest.importorskip("numpy")
-    for points in (np.array([[0, 1], [2, 3.5]]), [[0, 1], [2, 3.5]]):
+    candidates: list[Any] = [np.array([[0, 1], [2, 3.5]]), [[0, 1], [2, 3.5]]]
+    for points in candidates:
         path = Path(path_id=1, shape="waypoints", size=0.0, speed=1.0, points=points)
         assert decode(encode(path), Path).points == ((0.0, 1.0), (2.0, 3.5))
     bad = Path(path_id=1, shape="waypoints", size=0.0, speed=1.0, points=((0.0, math.nan), (1, 1)))

@@ -20,6 +20,7 @@ bound to the address the user gives, loopback by default).
 
 from __future__ import annotations
 
+import json
 import math
 from collections import defaultdict
 from typing import Any
@@ -115,6 +116,21 @@ class RerunSink:
         )
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         self.rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        # Who follows whom, so `convoy report` can read roles back from the recording alone.
+        roles = [
+            {
+                "id": e.robot_id,
+                "follows": getattr(e, "follows", None),
+                "gap": getattr(e, "gap", 0.0),
+            }
+            for e in layout
+        ]
+        self.rec.log(
+            "run/layout",
+            rr.TextDocument(json.dumps({"robots": roles}), media_type="text/plain"),
+            static=True,
+        )
+        self.step_time: dict[int, float] = {}
         self.truth_by_step: dict[int, dict[str, Pose]] = defaultdict(dict)
         self.ref_by_step: dict[str, dict[int, Pose]] = defaultdict(dict)
         self.last_rejected: dict[str, tuple[tuple[str, int], ...]] = {}
@@ -144,6 +160,10 @@ class RerunSink:
             )
         elif stream == "truth" and isinstance(msg, Pose):
             self._time(msg.robot_time)
+            self.step_time[msg.step] = msg.robot_time
+            if len(self.step_time) > 4096:
+                for k in sorted(self.step_time)[:2048]:
+                    del self.step_time[k]
             col = self._colour(rid)
             self.rec.log(
                 f"world/robots/{rid}/trail",
@@ -174,6 +194,10 @@ class RerunSink:
                 for k in sorted(self.ref_by_step[rid])[:256]:
                     del self.ref_by_step[rid][k]
         elif stream == "cmd" and isinstance(msg, WheelCommand):
+            t = self.step_time.get(msg.step)
+            if t is None:
+                return  # a command is plotted at the time of the feedback it answers
+            self._time(t)
             self.rec.log(f"wheels/{rid}/left", rr.Scalars(msg.left))
             self.rec.log(f"wheels/{rid}/right", rr.Scalars(msg.right))
         elif stream == "status" and isinstance(msg, Status):
@@ -219,6 +243,15 @@ class RerunSink:
         self.rec.log(
             "log",
             self.rr.TextLog(f"{kind} from {msg.header.source}: {msg.reason}", level="WARN"),
+        )
+
+    def log_report(self, report: dict[str, Any]) -> None:
+        """Store the run's metrics in the recording (static), for ``convoy report``."""
+        slim = {"robots": report.get("robots", {}), "steps": report.get("steps")}
+        self.rec.log(
+            "run/report",
+            self.rr.TextDocument(json.dumps(slim), media_type="text/plain"),
+            static=True,
         )
 
     def close(self) -> None:

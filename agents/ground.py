@@ -379,7 +379,7 @@ def cmd_run(ns: argparse.Namespace) -> int:
         from agents.dashboard import open_sink
 
         sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
-    bus, st = _station(ns, "ground", record_steps=bool(ns.report))
+    bus, st = _station(ns, "ground", record_steps=bool(ns.report) or bool(layout and sink))
     stop = threading.Event()
     install_stop_signals(stop, bus)
     if sink is not None:
@@ -395,12 +395,14 @@ def cmd_run(ns: argparse.Namespace) -> int:
             st.poll()
         finally:
             token.close()
-            if ns.report:
-                rep = st.report(layout)
+            rep = st.report(layout) if (ns.report or sink is not None) and layout else None
+            if rep is not None and ns.report:
                 rep["ground_rejected"] = bus.rejected()
                 with open(ns.report, "w") as fh:
                     json.dump(rep, fh, indent=2)
             if sink is not None:
+                if rep is not None:
+                    sink.log_report(rep)
                 sink.close()
     return 0
 

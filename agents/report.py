@@ -36,21 +36,47 @@ def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(np.arctan2(np.sin(a), np.cos(a)), dtype=np.float64)
 
 
-def _trails_from_rrd(path: str) -> Trails:
+def _from_rrd(path: str) -> tuple[dict[str, Any], Trails]:
     from rerun.chunk import RrdReader
 
     reader = RrdReader(path)
     rows: dict[str, list[tuple[float, float, float]]] = {}
+    report: dict[str, Any] = {"robots": {}}
     store = reader.store() if callable(getattr(reader, "store", None)) else reader.store
     for chunk in _chunks(store):
         ent = str(chunk.entity_path)
+        if ent == "/run/layout":
+            batch = chunk.to_record_batch()
+            col = next((n for n in batch.schema.names if n.endswith(":text")), None)
+            if col is not None:
+                for text in batch.column(batch.schema.names.index(col)).to_pylist():
+                    for r in json.loads(text[0] if isinstance(text, list) else text)["robots"]:
+                        role = "follower" if r.get("follows") else "leader"
+                        report["robots"][r["id"]] = {"role": role, "follows": r.get("follows")}
+            continue
+        if ent == "/run/report":
+            batch = chunk.to_record_batch()
+            col = next((n for n in batch.schema.names if n.endswith(":text")), None)
+            if col is not None:
+                for text in batch.column(batch.schema.names.index(col)).to_pylist():
+                    saved = json.loads(text[0] if isinstance(text, list) else text)
+                    report["robots"].update(saved.get("robots", {}))
+            continue
+        if ent.startswith("/world/reference/"):
+            batch = chunk.to_record_batch()
+            col = next((n for n in batch.schema.names if n.endswith(":strips")), None)
+            if col is not None:
+                strips = batch.column(batch.schema.names.index(col)).to_pylist()
+                if strips and strips[0]:
+                    report["reference"] = strips[0][0]
+            continue
         if not (ent.startswith("/world/robots/") and ent.endswith("/trail")):
             continue
         rid = ent.split("/")[3]
         batch = chunk.to_record_batch()
         names = batch.schema.names
         tcol = next((n for n in names if "sim_time" in n), None)
-        pcol = next((n for n in names if "positions" in n.lower()), None)
+        pcol = next((n for n in names if n.endswith(":positions")), None)
         if tcol is None or pcol is None:
             continue
         times = batch.column(names.index(tcol)).to_pylist()
@@ -68,7 +94,7 @@ def _trails_from_rrd(path: str) -> Trails:
             theta[1:] = np.arctan2(d[:, 1], d[:, 0])
             theta[0] = theta[1]
         out[rid] = np.column_stack([arr, theta])
-    return out
+    return report, out
 
 
 def _chunks(store: Any) -> Any:
@@ -86,10 +112,9 @@ def load_run(path: str) -> tuple[dict[str, Any], Trails]:
         raise ConfigError(f"convoy report: {path} does not exist")
     if path.endswith(".rrd"):
         try:
-            trails = _trails_from_rrd(path)
+            return _from_rrd(path)
         except ImportError:
             raise ConfigError("reading .rrd files needs the viz extra (rerun-sdk)") from None
-        return {"robots": {}}, trails
     try:
         with open(path) as fh:
             report = json.load(fh)

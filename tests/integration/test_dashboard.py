@@ -1,0 +1,160 @@
+"""The ground station's Rerun recording and ``convoy report``, from a real multi-process demo."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.integration
+
+rerun = pytest.importorskip("rerun")
+matplotlib = pytest.importorskip("matplotlib")
+
+DURATION = 4.0
+STEPS = int(DURATION / 0.02) + 1  # steps 0..N: the simulator publishes the final state too
+
+
+def _convoy(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "agents.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("dash")
+    rrd, report = d / "run.rrd", d / "run.json"
+    res = _convoy(
+        "demo", "--lockstep", "--followers", "2", "--duration", str(DURATION),
+        "--rrd", str(rrd), "--report", str(report), "--quiet", "--log-dir", str(d / "logs"),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr + res.stdout
+    return {"rrd": rrd, "report": report, "dir": d}
+
+
+def _entities(path: Path) -> dict[str, list[Any]]:
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(path)).store
+    store = store() if callable(store) else store
+    from agents.report import _chunks
+
+    out: dict[str, list[Any]] = {}
+    for chunk in _chunks(store):
+        out.setdefault(str(chunk.entity_path), []).append(chunk)
+    return out
+
+
+def _rows(chunks: list[Any], suffix: str) -> list[Any]:
+    rows: list[Any] = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        names = batch.schema.names
+        col = next((n for n in names if n.endswith(suffix)), None)
+        if col is not None:
+            rows.extend(batch.column(names.index(col)).to_pylist())
+    return rows
+
+
+def test_recording_reads_back_with_expected_entities(demo_run: dict[str, Path]) -> None:
+    ents = _entities(demo_run["rrd"])
+    for rid in ("L", "F1", "F2"):
+        for part in ("trail", "body", "heading", "estimate"):
+            assert f"/world/robots/{rid}/{part}" in ents, sorted(ents)
+    assert "/world/reference/L" in ents
+    for fid in ("F1", "F2"):
+        for series in ("dx", "dy", "dtheta"):
+            assert f"/paper/{series}/{fid}" in ents
+    assert "/errors/L/position" in ents
+    assert "/log" in ents
+    assert "/run/layout" in ents and "/run/report" in ents
+
+
+def test_series_have_one_sample_per_step(demo_run: dict[str, Path]) -> None:
+    ents = _entities(demo_run["rrd"])
+    for fid in ("F1", "F2"):
+        values = _rows(ents[f"/paper/dx/{fid}"], ":scalars")
+        assert len(values) == STEPS
+    trail = _rows(ents["/world/robots/L/trail"], ":positions")
+    assert len(trail) == STEPS
+    # The map is y-up: the world entity flips y.
+    scale = _rows(ents["/world"], ":scale")
+    assert scale and list(scale[0][0]) == [1.0, -1.0, 1.0]
+
+
+def test_recording_is_valid_for_rerun_itself(demo_run: dict[str, Path]) -> None:
+    exe = Path(sys.executable).with_name("rerun")
+    res = subprocess.run(
+        [str(exe), "rrd", "verify", str(demo_run["rrd"])],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        start_new_session=True,
+    )
+    assert res.returncode == 0, res.stderr
+
+
+def _map_colours(png: Path) -> tuple[float, int, int]:
+    import matplotlib.image as mpimg
+
+    img = np.asarray(mpimg.imread(str(png)))[..., :3]
+    red = int(np.sum((img[..., 0] > 0.8) & (img[..., 1] < 0.3) & (img[..., 2] < 0.3)))
+    blue = int(np.sum((img[..., 2] > 0.7) & (img[..., 0] < 0.4)))
+    return float(img.std()), red, blue
+
+
+@pytest.mark.parametrize("source", ["report", "rrd"])
+def test_report_writes_figures_that_show_the_trails(demo_run: dict[str, Path], source: str) -> None:
+    out = demo_run["dir"] / f"figs-{source}"
+    res = _convoy("report", str(demo_run[source]), "-o", str(out))
+    assert res.returncode == 0, res.stderr
+    for name in ("map.png", "error_x.png", "error_y.png", "error_theta.png"):
+        spread, _, _ = _map_colours(out / name)
+        assert spread > 0.02, f"{name} looks blank"
+    _, red, blue = _map_colours(out / "map.png")
+    assert red > 200, "no leader trail (red) on the map"
+    assert blue > 200, "no follower trail (blue) on the map"
+    table = (out / "metrics.md").read_text()
+    assert "| L | leader |" in table and "| F1 | follower | L |" in table
+    report = json.loads(demo_run["report"].read_text())
+    rms = report["robots"]["L"]["rms_position_m"]
+    assert f"{1000 * rms:.1f}" in table
+
+
+def _without_rerun(*args: str) -> subprocess.CompletedProcess[str]:
+    code = (
+        "import sys; sys.modules['rerun'] = None; "
+        "from agents.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    return subprocess.run(
+        [sys.executable, "-c", code, *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def test_without_rerun_the_station_runs_and_recording_says_it_needs_viz(tmp_path: Path) -> None:
+    ok = _without_rerun("ground", "run", "--duration", "0.5", "--listen", "tcp/127.0.0.1:0")
+    assert ok.returncode == 0, ok.stderr
+    refused = _without_rerun(
+        "ground", "record", str(tmp_path / "x.rrd"), "--duration", "0.5",
+        "--listen", "tcp/127.0.0.1:0",
+    )  # fmt: skip
+    assert refused.returncode == 2
+    assert "viz" in refused.stderr and "Rerun" in refused.stderr
+    assert not (tmp_path / "x.rrd").exists()
+    demo = _without_rerun("demo", "--rrd", str(tmp_path / "y.rrd"), "--duration", "1")
+    assert demo.returncode == 2 and "viz" in demo.stderr

@@ -45,8 +45,8 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def _entities(path: Path) -> dict[str, list[Any]]:
     from rerun.chunk import RrdReader
 
-    store = RrdReader(str(path)).store
-    store = store() if callable(store) else store
+    raw: Any = RrdReader(str(path)).store
+    store = raw() if callable(raw) else raw
     from agents.report import _chunks
 
     out: dict[str, list[Any]] = {}

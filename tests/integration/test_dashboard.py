@@ -158,3 +158,56 @@ def test_without_rerun_the_station_runs_and_recording_says_it_needs_viz(tmp_path
     assert not (tmp_path / "x.rrd").exists()
     demo = _without_rerun("demo", "--rrd", str(tmp_path / "y.rrd"), "--duration", "1")
     assert demo.returncode == 2 and "viz" in demo.stderr
+
+
+def _listeners(port: int) -> set[str]:
+    """Local addresses (hex, as in /proc/net/tcp) listening on ``port``."""
+    out: set[str] = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            parts = line.split()
+            addr, hexport = parts[1].rsplit(":", 1)
+            if int(hexport, 16) == port and parts[3] == "0A":  # 0A = LISTEN
+                out.add(addr)
+    return out
+
+
+def test_view_serves_a_viewer_on_loopback_only_and_does_not_block(tmp_path: Path) -> None:
+    import os
+    import signal
+    import socket
+    import time
+
+    from protocol.config import free_port
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable, "-m", "agents.cli", "ground", "view", "--serve", f"127.0.0.1:{port}",
+            "--duration", "30", "--listen", "tcp/127.0.0.1:0",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        give_up = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+                assert time.monotonic() < give_up, "the Rerun server never listened"
+                time.sleep(0.05)  # polling interval while the server starts
+        assert _listeners(port) == {"0100007F"}, "the viewer server must bind loopback only"
+        os.killpg(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()

@@ -1,0 +1,547 @@
+"""``convoy serial``: the host side of a real robot whose firmware talks a line protocol on a serial
+port (docs/serial.md). It stands where ``convoy sim`` stands for a simulated robot, on the same
+keys, so the robot's agent cannot tell them apart.
+
+What it does for robot ``<id>`` (the robot obligations of docs/wire.md section 6):
+
+* firmware ``E`` lines become :class:`EncoderFeedback` on ``robot/<id>/encoder`` (``step`` counts
+  published feedback from 0; ``robot_time`` is the firmware clock, unwrapped);
+* each valid :class:`WheelCommand` on ``robot/<id>/cmd`` newer than the last one of its sender is
+  saturated to the robot's ``max_wheel_speed`` and sent as a ``C`` line with its ttl; when the ttl
+  lapses without a newer command, or at an e-stop, it sends ``S`` and repeats ``S`` every
+  ``stop_period`` while stopped, so a firmware that missed one still hears it;
+* e-stop (:class:`~agents.runtime.EStopLatch`): ``S`` at once, commands ignored until a Resume,
+  then stopped until the next command (no automatic restart);
+* malformed lines (bad syntax, bad checksum, out of range, overlong) are counted by reason in the
+  status ``rejected`` counts and dropped, never half-used;
+* it serves the robot's spec on ``robot/<id>/spec``, holds the liveliness token
+  ``@alive/robot/<driver id>`` and publishes Status (role ``robot``) on
+  ``robot/<driver id>/status``; the driver id defaults to ``driver-<id>`` so that it never shadows
+  the agent's own token and status (``@alive/leader/<id>``, ``robot/<id>/status``).
+
+States (Status.state): ``idle`` (no live command, wheels stopped), ``tracking`` (a command is
+live), ``stopped`` (e-stop latched), ``fault`` (no valid encoder line for ``silence`` s).
+
+Threads: one reader thread turns bytes from the port into lines and hands them over (bounded
+deque + ``bus.wakeup``); the driver's own loop does everything else, including every write.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import logging
+import math
+import os
+import re
+import select
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from agents.runtime import (
+    AgentContext,
+    EStopLatch,
+    StatusPublisher,
+    add_agent_args,
+    install_stop_signals,
+    open_bus_from_args,
+)
+from protocol import keys
+from protocol.angles import wrap_angle
+from protocol.bus import Bus, QoS, Subscription
+from protocol.errors import ConfigError
+from protocol.messages import EncoderFeedback, SpecMessage, WheelCommand
+from protocol.robot import PROFILES, RobotSpec, saturate_wheels
+
+__all__ = [
+    "MAX_LINE",
+    "EncoderLine",
+    "FdPort",
+    "LineError",
+    "Port",
+    "SerialDriver",
+    "checksum",
+    "format_command",
+    "format_stop",
+    "open_pyserial",
+    "parse_line",
+    "register",
+]
+
+log = logging.getLogger("convoy.serial")
+NS = 1_000_000_000
+#: Longest accepted line in bytes, without the newline; longer ones are dropped as ``overlong``.
+MAX_LINE = 128
+_U32 = 2**32
+_E_LINE = re.compile(r"E (\d{1,10}) (-?\d{1,19}) (-?\d{1,19}) (\d{1,10})(?: (-?\d{1,7}))?")
+_CHECKED = re.compile(r"(.*)\*([0-9A-Fa-f]{2})")
+
+
+class Port(Protocol):
+    """The byte transport under the driver: a serial device, or a pty in tests."""
+
+    def read(self, timeout: float) -> bytes:
+        """Bytes available within ``timeout`` s (possibly none)."""
+        ...
+
+    def write(self, data: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class FdPort:
+    """A :class:`Port` over a POSIX file descriptor (a tty or a pty); needs no pyserial.
+
+    ``raw=True`` puts a terminal into raw mode (no echo, no line editing, 8-bit clean).
+    """
+
+    def __init__(self, fd: int, *, raw: bool = True, baud: int | None = None) -> None:
+        self.fd = fd
+        if raw and os.isatty(fd):
+            import termios
+            import tty
+
+            tty.setraw(fd)
+            if baud is not None:
+                speed = getattr(termios, f"B{baud}", None)
+                if speed is None:
+                    raise ConfigError(f"--baud {baud}: not a standard terminal speed")
+                attrs = termios.tcgetattr(fd)
+                attrs[4] = attrs[5] = speed
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
+
+    @classmethod
+    def open(cls, path: str, baud: int | None = None) -> FdPort:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+        except OSError as exc:
+            raise ConfigError(f"--port {path}: cannot open: {exc.strerror}") from exc
+        return cls(fd, baud=baud)
+
+    def read(self, timeout: float) -> bytes:
+        ready, _, _ = select.select([self.fd], [], [], timeout)
+        if not ready:
+            return b""
+        try:
+            return os.read(self.fd, 4096)
+        except OSError:  # the other end closed (a pty's master, an unplugged adapter)
+            return b""
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.fd, view)
+            view = view[n:]
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
+
+
+class _PySerialPort:
+    def __init__(self, ser: Any) -> None:
+        self._ser = ser
+
+    def read(self, timeout: float) -> bytes:
+        self._ser.timeout = timeout
+        data: bytes = self._ser.read(max(1, self._ser.in_waiting))
+        return data
+
+    def write(self, data: bytes) -> None:
+        self._ser.write(data)
+
+    def close(self) -> None:
+        self._ser.close()
+
+
+def open_pyserial(path: str, baud: int) -> Port:
+    """Open ``path`` at ``baud`` 8N1 with pyserial (the optional ``serial`` extra)."""
+    try:
+        import serial  # pyserial
+    except ImportError:
+        raise ConfigError(
+            "convoy serial needs pyserial: pip install 'zenoh-convoy[serial]' "
+            "(or pass --tty-raw to drive a POSIX tty without it)"
+        ) from None
+    try:
+        ser = serial.Serial(path, baudrate=baud, timeout=0.05)
+    except (serial.SerialException, ValueError) as exc:
+        raise ConfigError(f"--port {path}: cannot open at {baud} baud: {exc}") from exc
+    return _PySerialPort(ser)
+
+
+# --- the line protocol ---------------------------------------------------------------------------
+
+
+class LineError(ValueError):
+    """A line that breaks docs/serial.md; ``reason`` is the count key (``serial_<reason>``)."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class EncoderLine:
+    """One firmware ``E`` line, in the firmware's units."""
+
+    seq: int
+    left_ticks: int
+    right_ticks: int
+    t_ms: int
+    heading_mdeg: int | None
+
+
+def checksum(body: str) -> str:
+    """XOR of the body's bytes as two upper-case hex digits (the NMEA checksum)."""
+    x = 0
+    for b in body.encode("ascii"):
+        x ^= b
+    return f"{x:02X}"
+
+
+def _frame(body: str, with_checksum: bool) -> bytes:
+    return (f"{body}*{checksum(body)}\n" if with_checksum else f"{body}\n").encode("ascii")
+
+
+def format_command(left: float, right: float, ttl: float, *, with_checksum: bool = False) -> bytes:
+    """``C <left_mrad_s> <right_mrad_s> <ttl_ms>``: wheel speeds in mrad/s, ttl in ms."""
+    ttl_ms = max(0, min(60_000, round(ttl * 1000)))
+    return _frame(f"C {round(left * 1000)} {round(right * 1000)} {ttl_ms}", with_checksum)
+
+
+def format_stop(*, with_checksum: bool = False) -> bytes:
+    """``S``: stop both wheels now."""
+    return _frame("S", with_checksum)
+
+
+def parse_line(raw: bytes, *, require_checksum: bool = False) -> EncoderLine | None:
+    """Parse one firmware line (without its newline).
+
+    Returns the :class:`EncoderLine` of an ``E`` line, None for a blank line or a ``#`` comment
+    (firmware log output); raises :class:`LineError` for anything else. A ``*HH`` checksum is
+    verified when present and required when ``require_checksum``.
+    """
+    if len(raw) > MAX_LINE:
+        raise LineError("overlong", f"{len(raw)} bytes")
+    try:
+        text = raw.decode("ascii").rstrip("\r")
+    except UnicodeDecodeError:
+        raise LineError("malformed", "not ASCII") from None
+    if not text.strip() or text.startswith("#"):
+        return None
+    m = _CHECKED.fullmatch(text)
+    if m is not None:
+        text, given = m.group(1), m.group(2).upper()
+        if checksum(text) != given:
+            raise LineError("checksum", f"{raw!r}: expected *{checksum(text)}")
+    elif require_checksum:
+        raise LineError("checksum", f"{raw!r}: no *HH checksum")
+    e = _E_LINE.fullmatch(text)
+    if e is None:
+        raise LineError("malformed", repr(raw))
+    seq, t_ms = int(e.group(1)), int(e.group(4))
+    left, right = int(e.group(2)), int(e.group(3))
+    heading = None if e.group(5) is None else int(e.group(5))
+    if seq >= _U32 or t_ms >= _U32:
+        raise LineError("range", f"{raw!r}: seq and t_ms are 32-bit unsigned")
+    if not (-(2**63) <= left < 2**63 and -(2**63) <= right < 2**63):
+        raise LineError("range", f"{raw!r}: ticks beyond 64 bits")
+    if heading is not None and abs(heading) > 360_000:
+        raise LineError("range", f"{raw!r}: heading beyond +-360000 mdeg")
+    return EncoderLine(seq, left, right, t_ms, heading)
+
+
+# --- the driver ----------------------------------------------------------------------------------
+
+
+class _LineReader(threading.Thread):
+    """Reads the port, splits lines, hands them to the loop; never parses or writes."""
+
+    def __init__(self, port: Port, wakeup: threading.Event, stop: threading.Event) -> None:
+        super().__init__(name="serial-reader", daemon=True)
+        self.port = port
+        self.wakeup = wakeup
+        self.stop = stop
+        self.lines: collections.deque[bytes] = collections.deque()
+        self.lock = threading.Lock()
+        self.overflow = 0
+        self.overlong = 0
+
+    def run(self) -> None:
+        buf = b""
+        while not self.stop.is_set():
+            data = self.port.read(0.05)
+            if not data:
+                continue
+            buf += data
+            *done, buf = buf.split(b"\n")
+            if len(buf) > MAX_LINE:  # no newline in sight: drop the garbage, count it once
+                buf = b""
+                self.overlong += 1
+            if not done:
+                continue
+            with self.lock:
+                for line in done:
+                    if len(self.lines) >= 1024:
+                        self.lines.popleft()
+                        self.overflow += 1
+                    self.lines.append(line)
+            self.wakeup.set()
+
+    def take(self) -> list[bytes]:
+        with self.lock:
+            out = list(self.lines)
+            self.lines.clear()
+            return out
+
+
+class SerialDriver:
+    """Bridge one robot's firmware (on ``port``) to the convoy keys of robot ``robot_id``.
+
+    Args:
+        ctx: the process context; ``ctx.robot_id`` is the driver id (status and token key).
+        robot_id: the robot whose ``encoder``/``cmd``/``spec`` keys this driver owns.
+        port: the byte transport to the firmware.
+        spec: geometry and limits; commands are saturated to ``spec.max_wheel_speed`` and
+            feedback carries ``spec.ticks_per_rev``.
+        stop_period: while stopped, repeat ``S`` every this many s.
+        silence: no valid encoder line for this long is a ``fault``.
+        with_checksum: append ``*HH`` to every line sent and require it on every line received.
+    """
+
+    def __init__(
+        self,
+        ctx: AgentContext,
+        robot_id: str,
+        port: Port,
+        spec: RobotSpec,
+        *,
+        stop_period: float = 0.5,
+        silence: float = 1.0,
+        with_checksum: bool = False,
+    ) -> None:
+        self.ctx = ctx
+        self.robot_id = keys.validate_id(robot_id)
+        self.port = port
+        self.spec = spec
+        self.stop_period = stop_period
+        self.silence = silence
+        self.with_checksum = with_checksum
+        bus, fleet = ctx.bus, ctx.fleet
+        self.cmd_sub: Subscription[WheelCommand] = bus.subscribe(
+            keys.cmd_key(fleet, robot_id), WheelCommand, mode="queue", maxlen=64
+        )
+        self.enc_pub = bus.publisher(keys.encoder_key(fleet, robot_id), QoS.STATE)
+        self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: SpecMessage(spec=spec))
+        self.token = bus.declare_token(keys.alive_key(fleet, "robot", ctx.robot_id))
+        self.estop = EStopLatch(bus, fleet)
+        self.status = StatusPublisher(ctx, "robot", None)
+        self.reader = _LineReader(port, bus.wakeup, ctx.stop)
+        self.counts: Counter[str] = Counter()  # lines and commands, for status and tests
+        self.step = 0
+        self.expires_ns = 0  # the live command's deadline (0: none)
+        self.stopped_sent_ns = 0  # when S was last sent (0: the wheels may be moving)
+        self.last_seq: dict[tuple[str, int], int] = {}
+        self.last_enc: EncoderLine | None = None
+        self.last_enc_ns = time.monotonic_ns()
+        self.t_offset_ms = 0
+        self.last_t_ms = 0  # firmware clock of the last feedback, unwrapped
+
+    # -- writes ---------------------------------------------------------------------------------
+    def _send(self, data: bytes) -> None:
+        try:
+            self.port.write(data)
+        except OSError as exc:
+            self.counts["write_error"] += 1
+            log.warning("serial write failed: %s", exc)
+
+    def _send_stop(self, now_ns: int) -> None:
+        self._send(format_stop(with_checksum=self.with_checksum))
+        self.counts["stop_sent"] += 1
+        self.stopped_sent_ns = now_ns
+        self.expires_ns = 0
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _handle_commands(self, now_ns: int) -> None:
+        for rec in self.cmd_sub.drain():
+            cmd, h = rec.message, rec.message.header
+            last = self.last_seq.get((h.source, h.epoch))
+            if last is not None and h.seq <= last:
+                self.counts["cmd_out_of_order"] += 1
+                continue
+            self.last_seq[(h.source, h.epoch)] = h.seq
+            if len(self.last_seq) > 64:  # senders restart with new epochs: keep the newest
+                del self.last_seq[next(iter(self.last_seq))]
+            if self.estop.stopped:
+                self.counts["cmd_during_estop"] += 1
+                continue
+            left, right = saturate_wheels(self.spec, cmd.left, cmd.right)
+            self._send(format_command(left, right, cmd.ttl, with_checksum=self.with_checksum))
+            self.counts["cmd_sent"] += 1
+            self.expires_ns = now_ns + int(cmd.ttl * NS)
+            self.stopped_sent_ns = 0
+
+    def _reject(self, reason: str) -> None:
+        self.ctx.app_rejected[f"serial_{reason}"] += 1
+
+    def _handle_lines(self, now_ns: int) -> None:
+        for raw in self.reader.take():
+            try:
+                line = parse_line(raw, require_checksum=self.with_checksum)
+            except LineError as exc:
+                self._reject(exc.reason)
+                log.debug("dropped firmware line: %s", exc)
+                continue
+            if line is None:
+                continue
+            self._publish(line)
+            self.last_enc_ns = time.monotonic_ns()
+        for name in ("overlong", "overflow"):
+            n = getattr(self.reader, name)
+            seen = self.counts[f"reader_{name}"]
+            if n > seen:
+                self.ctx.app_rejected[f"serial_{name}"] += n - seen
+                self.counts[f"reader_{name}"] = n
+
+    def _publish(self, e: EncoderLine) -> None:
+        prev = self.last_enc
+        if prev is not None:
+            if e.t_ms < prev.t_ms and prev.t_ms - e.t_ms > _U32 // 2:
+                self.t_offset_ms += _U32  # the 32-bit millisecond clock wrapped (every 49 days)
+            gap = (e.seq - prev.seq) % _U32
+            if gap != 1:
+                self._reject("seq_gap")
+        t_ms = e.t_ms + self.t_offset_ms
+        left_speed = right_speed = 0.0
+        if prev is not None:
+            dt = (t_ms - self.last_t_ms) / 1000.0
+            if dt > 0:
+                k = 2.0 * math.pi / self.spec.ticks_per_rev / dt
+                left_speed = max(-1e4, min(1e4, (e.left_ticks - prev.left_ticks) * k))
+                right_speed = max(-1e4, min(1e4, (e.right_ticks - prev.right_ticks) * k))
+        heading = None if e.heading_mdeg is None else wrap_angle(math.radians(e.heading_mdeg / 1e3))
+        self.enc_pub.put(
+            EncoderFeedback(
+                left_ticks=e.left_ticks,
+                right_ticks=e.right_ticks,
+                ticks_per_rev=self.spec.ticks_per_rev,
+                robot_time=min(t_ms / 1000.0, 1e9),
+                step=self.step,
+                heading=heading,
+                left_speed=left_speed,
+                right_speed=right_speed,
+            )
+        )
+        self.step += 1
+        self.last_enc = e
+        self.last_t_ms = t_ms
+
+    # -- the loop -------------------------------------------------------------------------------
+    def poll(self) -> None:
+        """One pass: e-stop, commands, firmware lines, the ttl, status."""
+        now = time.monotonic_ns()
+        if self.estop.poll() == "estop":
+            log.warning("e-stop (%s): wheels stopped", self.estop.reason)
+            self._send_stop(now)
+        self._handle_commands(now)
+        self._handle_lines(now)
+        if self.expires_ns and now >= self.expires_ns:
+            self._send_stop(now)  # the command's ttl lapsed with nothing newer
+        elif not self.expires_ns and now - self.stopped_sent_ns >= self.stop_period * NS:
+            self._send_stop(now)  # keep telling a stopped robot to stay stopped
+        if self.estop.stopped:
+            state, detail = "stopped", f"e-stop: {self.estop.reason}"
+        elif now - self.last_enc_ns > self.silence * NS:
+            state, detail = "fault", f"no encoder line for {self.silence:.1f} s"
+        elif self.expires_ns:
+            state, detail = "tracking", f"feedback {self.step}"
+        else:
+            state, detail = "idle", f"feedback {self.step}"
+        self.status.update(state, detail=detail, robot_time=self._robot_time())
+
+    def _robot_time(self) -> float:
+        return min(self.last_t_ms / 1000.0, 1e9)
+
+    def next_timeout(self) -> float:
+        """Seconds until the loop must act without being woken (ttl, stop repeat, status)."""
+        now = time.monotonic_ns()
+        due = self.expires_ns or (self.stopped_sent_ns + int(self.stop_period * NS))
+        return max(0.0, min(self.status.period, (due - now) / NS))
+
+    def run(self, duration: float | None = None) -> None:
+        """Run until ``ctx.stop`` (or ``duration`` s); always leaves the firmware told to stop."""
+        self.reader.start()
+        end = None if duration is None else time.monotonic() + duration
+        wakeup = self.ctx.bus.wakeup
+        try:
+            self._send_stop(time.monotonic_ns())
+            while not self.ctx.stop.is_set() and (end is None or time.monotonic() < end):
+                self.poll()
+                wakeup.wait(self.next_timeout())
+                wakeup.clear()
+        finally:
+            self._send_stop(time.monotonic_ns())
+            self.ctx.stop.set()
+            self.reader.join(timeout=1.0)
+
+
+def run_serial(ns: argparse.Namespace) -> int:
+    robot = keys.validate_id(ns.robot)
+    driver_id = keys.validate_id(ns.id or f"driver-{robot}", "--id")
+    spec = PROFILES[ns.robot_profile]
+    if ns.ticks_per_rev is not None:
+        try:
+            spec = RobotSpec(
+                wheel_radius=spec.wheel_radius,
+                half_track=spec.half_track,
+                ticks_per_rev=ns.ticks_per_rev,
+                max_wheel_speed=spec.max_wheel_speed,
+            )
+        except ValueError as exc:
+            raise ConfigError(f"--ticks-per-rev: {exc}") from exc
+    for name in ("stop_period", "silence"):
+        v = getattr(ns, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
+    port: Port = FdPort.open(ns.port, ns.baud) if ns.tty_raw else open_pyserial(ns.port, ns.baud)
+    try:
+        bus: Bus = open_bus_from_args(ns, source=driver_id)
+        with bus:
+            ctx = AgentContext(bus, ns.fleet, "robot", driver_id)
+            install_stop_signals(ctx.stop, bus)
+            driver = SerialDriver(
+                ctx,
+                robot,
+                port,
+                spec,
+                stop_period=ns.stop_period,
+                silence=ns.silence,
+                with_checksum=ns.checksum,
+            )
+            print(f"convoy serial: robot {robot} on {ns.port} as {driver_id}", flush=True)
+            driver.run(ns.duration)
+    finally:
+        port.close()
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("serial", help="drive a real robot's firmware over a serial line")
+    add_agent_args(p)
+    p.add_argument("--robot", required=True, metavar="ID", help="the robot id this port drives")
+    p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyUSB0")
+    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--id", default=None, help="driver id for status/token (default driver-ID)")
+    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
+    p.add_argument("--ticks-per-rev", type=int, default=None, help="override the profile's")
+    p.add_argument("--checksum", action="store_true", help="send and require *HH checksums")
+    p.add_argument("--tty-raw", action="store_true", help="open a POSIX tty without pyserial")
+    p.add_argument("--stop-period", type=float, default=0.5, help="repeat S every s when stopped")
+    p.add_argument("--silence", type=float, default=1.0, help="fault after s without feedback")
+    p.add_argument("--duration", type=float, default=None, help="exit after s")
+    p.set_defaults(func=run_serial)

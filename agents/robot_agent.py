@@ -271,6 +271,27 @@ class RobotAgent:
             d.state, detail=d.detail, error=d.tracking_error, robot_time=fb.robot_time
         )
 
+    def spin_once(self) -> None:
+        """One pass of the loop: events, then pending feedback (component tests call it)."""
+        try:
+            self._poll_events()
+            pending = self.enc_sub.drain()
+            if not self.lockstep:
+                pending = pending[-1:]  # cumulative ticks: the newest feedback supersedes
+            for rec in pending:
+                self.handle_feedback(rec)
+            if self.last is not None:
+                self.status.update(
+                    self.last.state,
+                    detail=self.last.detail,
+                    error=self.last.tracking_error,
+                    robot_time=self.last.pose.robot_time,
+                )
+        except Exception:  # one bad event must not stop the robot's agent loop
+            self.ctx.app_rejected["internal_error"] += 1
+            log.exception("agent loop error; stopping the robot and carrying on")
+            self._stop_now()
+
     def run(self, duration: float | None = None) -> None:
         end = None if duration is None else time.monotonic() + duration
         self.status.update("idle", detail="started")
@@ -279,32 +300,23 @@ class RobotAgent:
                 break
             self.ctx.bus.wakeup.wait(0.1)
             self.ctx.bus.wakeup.clear()
-            try:
-                self._poll_events()
-                pending = self.enc_sub.drain()
-                if not self.lockstep:
-                    pending = pending[-1:]  # cumulative ticks: the newest feedback supersedes
-                for rec in pending:
-                    self.handle_feedback(rec)
-                if self.last is not None:
-                    self.status.update(
-                        self.last.state, detail=self.last.detail, error=self.last.tracking_error
-                    )
-            except Exception:  # one bad event must not stop the robot's agent loop
-                self.ctx.app_rejected["internal_error"] += 1
-                log.exception("agent loop error; stopping the robot and carrying on")
-                self._stop_now()
+            self.spin_once()
         self._stop_now()
         self.status.update("stopped", detail="agent exiting")
 
 
 def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
-    rid = keys.validate_id(ns.id)
+    rid = keys.validate_id(ns.id, "--id")
     follows = keys.validate_id(ns.follow, "--follow") if role == "follower" else None
     for name in ("ttl", "deadline", "lockstep_timeout"):
         v = getattr(ns, name)
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
+    if ns.duration is not None and not (math.isfinite(ns.duration) and ns.duration > 0):
+        raise ConfigError("--duration must be a positive number of seconds")
+    window = ns.window if role == "follower" else None
+    if window is not None and not (math.isfinite(window) and window > 0):
+        raise ConfigError("--window must be a positive number of metres")
     spec: RobotSpec = PROFILES[ns.robot_profile]
     logic: LeaderLogic | FollowerLogic
     if role == "leader":

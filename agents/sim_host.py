@@ -55,7 +55,7 @@ NS = 1_000_000_000
 def parse_robot(text: str) -> tuple[str, tuple[float, float, float]]:
     """'ID' or 'ID@x,y,heading_deg' -> (id, pose)."""
     rid, _, pose = text.partition("@")
-    rid = keys.validate_id(rid)
+    rid = keys.validate_id(rid, "--robot id")
     if not pose:
         return rid, (0.0, 0.0, math.pi / 2)
     parts = pose.split(",")
@@ -271,10 +271,16 @@ def run_sim(ns: argparse.Namespace) -> int:
     ids = [r for r, _ in robots]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"--robot ids must be unique, got {ids}")
-    for name in ("dt", "control_dt", "step_timeout"):
+    for name in ("dt", "control_dt", "step_timeout", "start_timeout"):
         v = getattr(ns, name)
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
+    if ns.duration is not None and not (math.isfinite(ns.duration) and ns.duration > 0):
+        raise ConfigError("--duration must be a positive number of simulated seconds")
+    if ns.every_ticks < 0:
+        raise ConfigError(f"--every-ticks must be >= 0, got {ns.every_ticks}")
+    if not 0 <= ns.seed < 2**32:
+        raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
     overrides: dict[str, str] = {}
     for item in ns.noise_set:
         k, sep, v = item.partition("=")
@@ -283,7 +289,7 @@ def run_sim(ns: argparse.Namespace) -> int:
         overrides[k.strip()] = v.strip()
     noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     spec = PROFILES[ns.robot_profile]
-    sim_id = keys.validate_id(ns.id)
+    sim_id = keys.validate_id(ns.id, "--id")
     bus: Bus = open_bus_from_args(ns, source=sim_id)
     with bus:
         ctx = AgentContext(bus, ns.fleet, "sim", sim_id)

@@ -1,0 +1,301 @@
+"""Helpers for the multi-process agent tests: start ``convoy`` processes in their own process
+groups (always killed as a whole), a watcher session in the test process that the children connect
+to, and condition waits with timeouts (never a sleep as synchronisation)."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any
+
+from agents.track import chain_layout, start_poses
+from protocol import keys
+from protocol.bus import QoS, Received, Subscription
+from protocol.config import free_port, loopback_peer
+from protocol.messages import Path, Pose, Status
+from protocol.zenoh_bus import ZenohBus, open_bus
+
+REPO = FsPath(__file__).resolve().parents[2]
+NS = 1_000_000_000
+
+
+def convoy_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "agents.cli", *args]
+
+
+def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> float:
+    """Poll ``pred`` until it holds; return the time waited. Fails the test on timeout."""
+    start = time.monotonic()
+    while not pred():
+        if time.monotonic() - start > timeout:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(poll)  # polling interval of a condition wait, not synchronisation
+    return time.monotonic() - start
+
+
+def run_convoy(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """Run a one-shot ``convoy`` command to completion in its own process group."""
+    proc = subprocess.Popen(
+        convoy_argv(*args),
+        cwd=REPO,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def pid_gone(pid: int) -> bool:
+    """True when no process (not even a zombie) has this pid."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return not os.path.exists(f"/proc/{pid}")
+
+
+def rss_kib(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
+@dataclass
+class Procs:
+    """Child processes of one test; :meth:`close` kills every process group (call it in finally)."""
+
+    log_dir: FsPath
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    logs: dict[str, FsPath] = field(default_factory=dict)
+
+    def spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        log = self.log_dir / f"{name}.log"
+        with log.open("ab") as fh:
+            proc = subprocess.Popen(
+                convoy_argv(*args),
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        self.procs[name], self.logs[name] = proc, log
+        return proc
+
+    def log(self, name: str) -> str:
+        return self.logs[name].read_text(errors="replace")[-3000:]
+
+    def check_running(self, *names: str) -> None:
+        for n in names or tuple(self.procs):
+            code = self.procs[n].poll()
+            assert code is None, f"{n} exited with {code}:\n{self.log(n)}"
+
+    def kill9(self, name: str) -> int:
+        """SIGKILL one child's process group; return the kill time (time.time_ns())."""
+        proc = self.procs[name]
+        os.killpg(proc.pid, signal.SIGKILL)
+        t = time.time_ns()
+        proc.wait(timeout=10)
+        return t
+
+    def signal(self, name: str, sig: int) -> None:
+        os.killpg(self.procs[name].pid, sig)
+
+    def close(self, grace: float = 5.0) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGTERM)
+        give_up = time.monotonic() + grace
+        for proc in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(0.1, give_up - time.monotonic()))
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+class Watcher:
+    """A zenoh session in the test process: the hub the children connect to (peer, loopback,
+    gossip on, multicast off), recording truth and status of one fleet with receive times."""
+
+    def __init__(self, fleet: str, *, port: int | None = None, client_of: str | None = None):
+        from protocol.config import ZenohConfig
+
+        self.fleet = fleet
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        if client_of is None:
+            config = loopback_peer(self.port)
+        else:
+            config = ZenohConfig(mode="client", connect=(client_of,))
+        self.bus: ZenohBus = open_bus(config, source="watcher")
+        any_ = keys.ANY
+        self.truth_sub: Subscription[Pose] = self.bus.subscribe(
+            keys.truth_key(fleet, any_), Pose, mode="queue", maxlen=200_000
+        )
+        self.status_sub: Subscription[Status] = self.bus.subscribe(
+            keys.status_key(fleet, any_), Status, mode="queue", maxlen=100_000
+        )
+        self.alive = self.bus.watch_alive(keys.alive_key(fleet, any_, any_))
+        self.truth: dict[str, list[Received[Pose]]] = defaultdict(list)
+        self.status: dict[str, list[Received[Status]]] = defaultdict(list)
+
+    def connect_args(self) -> list[str]:
+        return ["--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0"]
+
+    def poll(self) -> None:
+        for rec in self.truth_sub.drain():
+            self.truth[keys.parse_key(rec.key).robot or "?"].append(rec)
+        for srec in self.status_sub.drain():
+            self.status[keys.parse_key(srec.key).robot or "?"].append(srec)
+
+    def wait(self, pred: Callable[[], bool], timeout: float, what: str) -> float:
+        def check() -> bool:
+            self.poll()
+            return pred()
+
+        return wait_until(check, timeout, what)
+
+    def alive_ids(self) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for k in self.alive.alive():
+            p = keys.parse_key(k)
+            if p.robot:
+                out[p.robot] = p.role or "?"
+        return out
+
+    def state(self, rid: str) -> str | None:
+        s = self.status.get(rid)
+        return s[-1].message.state if s else None
+
+    def last_truth(self, rid: str) -> Pose | None:
+        t = self.truth.get(rid)
+        return t[-1].message if t else None
+
+    def moving(self, rid: str, since_ns: int, speed: float = 0.02) -> bool:
+        return any(r.message.v > speed for r in self.truth.get(rid, []) if r.recv_ns >= since_ns)
+
+    def stopped_at(self, rid: str, since_ns: int, eps: float = 0.005) -> int | None:
+        """recv time of the first truth sample after ``since_ns`` from which |v| stays < eps."""
+        recs = [r for r in self.truth.get(rid, []) if r.recv_ns >= since_ns]
+        first: int | None = None
+        for r in recs:
+            if abs(r.message.v) < eps:
+                if first is None:
+                    first = r.recv_ns
+            else:
+                first = None
+        return first
+
+    def travel(self, rid: str, t0_ns: int, t1_ns: int) -> float:
+        """Distance between the first and last truth position in [t0, t1]."""
+        recs = [r.message for r in self.truth.get(rid, []) if t0_ns <= r.recv_ns <= t1_ns]
+        if len(recs) < 2:
+            return 0.0
+        return math.hypot(recs[-1].x - recs[0].x, recs[-1].y - recs[0].y)
+
+    def send_path(self, leader: str, path: Path, timeout: float = 15.0) -> None:
+        self.bus.publish(keys.path_key(self.fleet, leader), path, QoS.COMMAND)
+
+        def acked() -> bool:
+            s = self.status.get(leader)
+            return s is not None and s[-1].message.detail.startswith(f"path {path.path_id}")
+
+        self.wait(acked, timeout, f"{leader} to acknowledge path {path.path_id}")
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def long_circle(path_id: int = 7, repetitions: int = 20) -> Path:
+    return Path(
+        path_id=path_id,
+        shape="circle",
+        size=1.0,
+        speed=0.2,
+        start_x=0.0,
+        start_y=0.0,
+        start_theta=math.pi / 2,
+        repetitions=repetitions,
+    )
+
+
+def pose_arg(p: tuple[float, float, float]) -> str:
+    return f"{p[0]:.9g},{p[1]:.9g},{math.degrees(p[2]):.12g}"
+
+
+def start_convoy(
+    procs: Procs,
+    watcher: Watcher,
+    followers: int,
+    *,
+    lockstep: bool = False,
+    ground: bool = False,
+    sim_duration: float | None = None,
+    extra: Sequence[str] = (),
+    path: Path | None = None,
+) -> list[tuple[str, str | None, float]]:
+    """Leader + followers (+ ground station), wait for them, send a path, start the simulator."""
+    fleet = ["--fleet", watcher.fleet]
+    conn = watcher.connect_args()
+    lock = ["--lockstep"] if lockstep else []
+    layout = chain_layout(followers, 0.30, "predecessor")
+    poses = start_poses(followers, 0.30, (0.0, 0.0, math.pi / 2))
+    if ground:
+        procs.spawn("ground", "ground", "run", *fleet, *conn)
+    for i, (rid, follows, gap) in enumerate(layout):
+        common = ["--id", rid, f"--start={pose_arg(poses[i])}", *fleet, *conn, *lock, *extra]
+        if not ground:
+            common.append("--no-bootstrap")
+        if follows is None:
+            procs.spawn(rid, "leader", *common)
+        else:
+            procs.spawn(rid, "follower", *common, "--follow", follows, "--gap", f"{gap:.9g}")
+    want = {rid for rid, _, _ in layout} | ({"ground"} if ground else set())
+
+    def up() -> bool:
+        procs.check_running()
+        return want <= set(watcher.alive_ids())
+
+    watcher.wait(up, 60.0, f"agents {sorted(want)} alive")
+    watcher.send_path(layout[0][0], path or long_circle())
+    sim = ["sim", *fleet, *conn, *lock, "--seed", "3"]
+    if sim_duration is not None:
+        sim += ["--duration", f"{sim_duration:g}"]
+    for i, (rid, _, _) in enumerate(layout):
+        sim += ["--robot", f"{rid}@{pose_arg(poses[i])}"]
+    procs.spawn("sim", *sim)
+    return layout
+
+
+def status_rejected(rec: Received[Status]) -> dict[str, int]:
+    return dict(rec.message.rejected)
+
+
+def all_tracking(watcher: Watcher, ids: Sequence[str]) -> bool:
+    return all(watcher.state(r) == "tracking" for r in ids)
+
+
+def describe(watcher: Watcher, ids: Sequence[str]) -> dict[str, Any]:
+    return {r: (watcher.state(r), watcher.last_truth(r)) for r in ids}

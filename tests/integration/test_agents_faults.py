@@ -1,0 +1,145 @@
+"""Faults across real processes: kill -9 the leader, kill and restart a follower, e-stop/resume.
+
+Every timing is measured from the simulator's truth stream (what the wheels really did), received
+by a watcher session in the test process, against the time the test acted.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from agent_helpers import (
+    NS,
+    Procs,
+    Watcher,
+    all_tracking,
+    describe,
+    start_convoy,
+)
+
+from protocol import keys
+from protocol.bus import QoS
+from protocol.messages import EStop, Resume
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture
+def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Procs, Watcher]]:
+    fleet = "t" + request.node.name.replace("_", "")[-12:]
+    procs = Procs(tmp_path)
+    watcher = Watcher(fleet)
+    try:
+        yield procs, watcher
+    finally:
+        procs.close()
+        watcher.close()
+
+
+def _running(procs: Procs, watcher: Watcher, ids: list[str], timeout: float = 30.0) -> None:
+    def ok() -> bool:
+        procs.check_running()
+        return all_tracking(watcher, ids) and all(
+            watcher.moving(r, time.time_ns() - NS // 2) for r in ids
+        )
+
+    try:
+        watcher.wait(ok, timeout, f"{ids} tracking and moving")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {describe(watcher, ids)}") from None
+
+
+@pytest.mark.slow
+def test_kill9_leader_stops_every_follower_within_half_a_second(
+    rig: tuple[Procs, Watcher],
+) -> None:
+    procs, w = rig
+    start_convoy(procs, w, 2)
+    ids = ["L", "F1", "F2"]
+    _running(procs, w, ids)
+    kill_ns = procs.kill9("L")
+    w.wait(lambda: "L" not in w.alive_ids(), 5.0, "the leader's token to vanish")
+    settle = kill_ns + int(1.5 * NS)
+    w.wait(lambda: time.time_ns() > settle, 5.0, "1.5 s of truth after the kill")
+    for rid in ("F1", "F2"):
+        stop = w.stopped_at(rid, kill_ns)
+        assert stop is not None, f"{rid} never stopped: {describe(w, ids)}"
+        assert (stop - kill_ns) / NS < 0.5, f"{rid} stopped {(stop - kill_ns) / NS:.3f} s after"
+        # and its position stops changing
+        assert w.travel(rid, kill_ns + NS // 2, settle) < 0.002
+    # The leader's direct follower holds (token gone); the one behind it stands behind a stopped
+    # predecessor.
+    assert w.state("F1") == "holding", [(r.message.state, r.message.detail) for r in w.status["F1"]]
+
+
+@pytest.mark.slow
+def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
+    rig: tuple[Procs, Watcher],
+) -> None:
+    procs, w = rig
+    start_convoy(procs, w, 2, ground=True)  # the station serves F1's last pose to its restart
+    ids = ["L", "F1", "F2"]
+    _running(procs, w, ids)
+    f1_args = [str(a) for a in procs.procs["F1"].args][3:]  # type: ignore[union-attr]
+    kill_ns = procs.kill9("F1")
+    w.wait(lambda: "F1" not in w.alive_ids(), 5.0, "F1's token to vanish")
+    w.wait(lambda: w.state("F2") == "holding", 2.0, "F2 to hold")
+    settle = kill_ns + NS
+    w.wait(lambda: time.time_ns() > settle, 5.0, "1 s of truth after the kill")
+    stop = w.stopped_at("F2", kill_ns)
+    assert stop is not None and (stop - kill_ns) / NS < 0.5, describe(w, ids)
+    assert w.moving("L", kill_ns + NS // 2), "the leader ahead of the failure keeps going"
+
+    # Freeze the leader (token stays, no poses), then restart F1: with no fresh predecessor
+    # data it must hold; it tracks only once the leader publishes again.
+    procs.signal("L", signal.SIGSTOP)
+    try:
+        freeze_ns = time.time_ns()
+        w.wait(lambda: time.time_ns() > freeze_ns + NS // 5, 2.0, "the leader's last pose to age")
+        n_before = len(w.status["F1"])
+        procs.spawn("F1", *f1_args)
+        w.wait(lambda: "F1" in w.alive_ids(), 30.0, "F1 restarted")
+        w.wait(
+            lambda: any(r.message.state == "holding" for r in w.status["F1"][n_before:]),
+            10.0,
+            "the restarted F1 to hold",
+        )
+        hold_until = time.time_ns() + NS
+        w.wait(lambda: time.time_ns() > hold_until, 3.0, "1 s with the leader frozen")
+        after = [r.message.state for r in w.status["F1"][n_before:]]
+        assert "tracking" not in after, f"F1 tracked without fresh predecessor data: {after}"
+        assert not w.moving("F1", freeze_ns + NS // 2)
+    finally:
+        procs.signal("L", signal.SIGCONT)
+    cont_ns = time.time_ns()
+    _running(procs, w, ids)
+    assert all(w.moving(r, cont_ns) for r in ("F1", "F2"))
+    states = [r.message.state for r in w.status["F1"][n_before:]]
+    assert states.index("holding") < states.index("tracking"), states
+
+
+@pytest.mark.slow
+def test_estop_stops_every_wheel_within_100ms_until_resume(rig: tuple[Procs, Watcher]) -> None:
+    procs, w = rig
+    start_convoy(procs, w, 2)
+    ids = ["L", "F1", "F2"]
+    _running(procs, w, ids)
+    w.bus.publish(keys.estop_key(w.fleet), EStop(reason="test"), QoS.COMMAND)
+    stop_ns = time.time_ns()
+    window_end = stop_ns + int(1.5 * NS)
+    w.wait(lambda: time.time_ns() > window_end, 5.0, "1.5 s of truth after the e-stop")
+    for rid in ids:
+        first = w.stopped_at(rid, stop_ns, eps=1e-6)
+        assert first is not None, f"{rid} did not stop: {describe(w, ids)}"
+        assert (first - stop_ns) / NS < 0.1, f"{rid}: {(first - stop_ns) / NS:.3f} s"
+        assert w.travel(rid, first, window_end) < 1e-4, f"{rid} moved while e-stopped"
+        assert w.state(rid) == "stopped"
+    # Stays stopped: no automatic restart, even though commands keep being computed.
+    resume_ns = time.time_ns()
+    w.bus.publish(keys.estop_key(w.fleet), Resume(reason="test"), QoS.COMMAND)
+    _running(procs, w, ids)
+    assert all(w.moving(r, resume_ns) for r in ids)

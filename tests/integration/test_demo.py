@@ -1,0 +1,84 @@
+"""``convoy demo`` end to end: every process up, path delivered, metrics, clean shutdown."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from agent_helpers import pid_gone, run_convoy, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+def _demo(tmp_path: Path, *flags: str, timeout: float = 120.0) -> dict[str, Any]:
+    report = tmp_path / "demo.json"
+    res = run_convoy(
+        "demo", *flags, "--report", str(report), "--log-dir", str(tmp_path / "logs"),
+        "--fleet", f"d{tmp_path.name[-8:].replace('_', '')}", timeout=timeout,
+    )  # fmt: skip
+    assert res.returncode == 0, f"demo failed:\n{res.stdout}\n{res.stderr}"
+    data: dict[str, Any] = json.loads(report.read_text())
+    return data
+
+
+def _track(tmp_path: Path, *flags: str) -> dict[str, Any]:
+    report = tmp_path / "track.json"
+    res = run_convoy("track", *flags, "--report", str(report), "--quiet", timeout=60.0)
+    assert res.returncode == 0, res.stderr
+    data: dict[str, Any] = json.loads(report.read_text())
+    return data
+
+
+def _assert_clean_exit(rep: dict[str, Any]) -> None:
+    pids = rep["pids"]
+    assert {"ground", "sim", "L"} <= set(pids)
+    # Every child was reaped by the demo: no process, not even a zombie, is left.
+    wait_until(lambda: all(pid_gone(p) for p in pids.values()), 5.0, f"pids {pids} gone")
+
+
+@pytest.mark.slow
+def test_lockstep_demo_three_followers_matches_track(tmp_path: Path) -> None:
+    flags = ("--followers", "3", "--duration", "10")
+    rep = _demo(tmp_path, "--lockstep", *flags)
+    ref = _track(tmp_path, *flags)
+    ids = {"L", "F1", "F2", "F3"}
+    assert set(rep["pids"]) == ids | {"ground", "sim"}
+    assert rep["final_states"] == dict.fromkeys(ids, "tracking")
+    # Lockstep delivers every step to the ground station: the whole run is in the metrics.
+    assert rep["steps"] >= 500
+    for rid in ids:
+        got, want = rep["robots"][rid], ref["robots"][rid]
+        assert got["samples"] >= 500
+        for metric in ("rms_position_m", "rms_lateral_m"):
+            assert got[metric] == pytest.approx(want[metric], rel=0.10), (rid, metric)
+            # In fact nearly identical: the same code in the same step order.
+            assert got[metric] == pytest.approx(want[metric], rel=0.02, abs=5e-4), (rid, metric)
+    assert rep["robots"]["L"]["rms_position_m"] < 0.1
+    _assert_clean_exit(rep)
+
+
+@pytest.mark.slow
+def test_realtime_demo_twenty_seconds_every_robot_tracking(tmp_path: Path) -> None:
+    rep = _demo(tmp_path, "--duration", "20", "--followers", "2")
+    assert rep["mode"] == "realtime"
+    assert rep["final_states"] == {"L": "tracking", "F1": "tracking", "F2": "tracking"}
+    # 1000 control steps at 50 Hz; best-effort state may lose a few on the way to the station.
+    assert rep["steps"] >= 800
+    for rid in ("L", "F1", "F2"):
+        assert rep["robots"][rid]["rms_position_m"] < 0.15, rid
+    _assert_clean_exit(rep)
+
+
+@pytest.mark.slow
+def test_lockstep_chain_of_five_followers_in_five_processes(tmp_path: Path) -> None:
+    rep = _demo(tmp_path, "--lockstep", "--followers", "5", "--duration", "4")
+    ids = {"L", "F1", "F2", "F3", "F4", "F5"}
+    assert set(rep["pids"]) == ids | {"ground", "sim"}
+    assert len(set(rep["pids"].values())) == len(ids) + 2  # one process per robot
+    assert rep["final_states"] == dict.fromkeys(ids, "tracking")
+    assert rep["steps"] >= 200
+    assert rep["robots"]["F5"]["follows"] == "F4"
+    assert rep["robots"]["F5"]["rms_position_m"] < 0.1
+    _assert_clean_exit(rep)

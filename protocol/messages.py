@@ -154,11 +154,12 @@ class EncoderFeedback(Message):
     """Wheel encoder (and compass) feedback from a robot, simulated or real.
 
     ``left_ticks``/``right_ticks`` are cumulative counts (signed; they may wrap at 32 bits on small
-    firmware: the estimator unwraps). ``heading`` is the compass heading in rad (REP 103, None when
-    the robot has no compass). ``robot_time`` is the robot's own clock in s (sim time in simulation).
-    ``step`` counts feedback messages of this robot from 0; in lockstep the agent echoes it in its
-    :class:`WheelCommand` so the simulator knows the step was answered.
-    ``left_speed``/``right_speed`` are the wheel speeds the robot measured, rad/s (0 when the firmware does not measure them).
+    firmware: the estimator unwraps). ``heading`` is the compass heading in rad (REP 103, None
+    when the robot has no compass). ``robot_time`` is the robot's own clock in s (sim time in
+    simulation). ``step`` counts feedback messages of this robot from 0; in lockstep the agent
+    echoes it in its :class:`WheelCommand` so the simulator knows the step was answered.
+    ``left_speed``/``right_speed`` are the wheel speeds the robot measured, rad/s (0 when the
+    firmware does not measure them).
     """
 
     SCHEMA: ClassVar[str] = "convoy/encoder"
@@ -235,9 +236,9 @@ class Status(Message):
     """Agent state, errors and counters, published periodically and on every state change.
 
     ``state`` is idle | tracking | holding | stopped | fault; ``follows`` the id of the robot this
-    one follows (None for a leader); ``tracking_error`` the current position error in m (leader: to the
-    reference point; follower: to its place a gap behind); ``rejected`` counts dropped messages by
-    reason; ``detail`` a short human-readable reason for the state.
+    one follows (None for a leader); ``tracking_error`` the current position error in m (leader:
+    to the reference point; follower: to its place a gap behind); ``rejected`` counts dropped
+    messages by reason; ``detail`` a short human-readable reason for the state.
     """
 
     SCHEMA: ClassVar[str] = "convoy/status"

@@ -47,9 +47,10 @@ from protocol.errors import ConfigError
 
 __all__ = ["AgentSpec", "FleetFile", "Supervisor", "load_fleet"]
 
-ROLES = ("router", "sim", "leader", "follower", "ground")
+ROLES = ("router", "sim", "serial", "leader", "follower", "ground")
 RESTART = ("never", "on-failure", "always")
-_STOP_ORDER = {"leader": 0, "follower": 0, "sim": 1, "ground": 1, "router": 2}
+# Agents stop first (their robots' commands lapse), then drivers and the station, the router last.
+_STOP_ORDER = {"leader": 0, "follower": 0, "sim": 1, "serial": 1, "ground": 1, "router": 2}
 _AGENT_KEYS = {
     "role",
     "id",
@@ -113,7 +114,9 @@ def _subst(value: Any, env: dict[str, str], where: str) -> Any:
     return value
 
 
-def _agent_argv(a: dict[str, Any], defaults: dict[str, Any], fleet: str, where: str) -> list[str]:
+def _agent_argv(
+    a: dict[str, Any], defaults: dict[str, Any], fleet: str, where: str, name: str
+) -> list[str]:
     role = a["role"]
     merged = {**defaults, **a}
     argv: list[str] = [role] if role != "ground" else ["ground", "run"]
@@ -148,13 +151,22 @@ def _agent_argv(a: dict[str, Any], defaults: dict[str, Any], fleet: str, where: 
             if "follower_mode" in a:
                 argv += ["--follower-mode", str(a["follower_mode"])]
         if "start" in a:
-            argv += ["--start", str(a["start"])]
+            argv.append(f"--start={a['start']}")  # "=" form: a pose may start with "-"
         if "controller" in a:
             argv += ["--controller", str(a["controller"])]
         driver = a.get("driver", "sim")
         if driver not in ("sim", "serial"):
             raise ConfigError(f"{where}: 'driver' must be 'sim' or 'serial', got {driver!r}")
+    if role == "serial":
+        if "id" not in a or "port" not in a:
+            raise ConfigError(f"{where}: a serial driver needs 'id' (the robot) and 'port'")
+        argv += ["--robot", keys.validate_id(str(a["id"])), "--port", str(a["port"])]
+        argv += ["--id", keys.validate_id(name, "name")] if "name" in a else []
+        if "baud" in a:
+            argv += ["--baud", str(a["baud"])]
     if role == "sim":
+        # Each simulator needs its own id: two on one fleet must not share a token or status key.
+        argv += ["--id", keys.validate_id(name, "name")]
         robots = a.get("robots", [])
         if not isinstance(robots, list) or not robots:
             raise ConfigError(f"{where}: a sim needs 'robots' = [\"ID@x,y,deg\", ...]")
@@ -216,9 +228,8 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
             if not isinstance(mr, int) or mr < 0:
                 raise ConfigError(f"{where}: 'max_restarts' must be a whole number >= 0")
             name = str(a.get("name") or a.get("id") or role)
-            agents.append(
-                AgentSpec(hname, name, role, tuple(_agent_argv(a, d, fleet, where)), restart, mr)
-            )
+            argv = _agent_argv(a, d, fleet, where, name)
+            agents.append(AgentSpec(hname, name, role, tuple(argv), restart, mr))
         if hname in hosts:
             raise ConfigError(f"{path}: host {hname!r} appears twice")
         hosts[hname] = tuple(agents)

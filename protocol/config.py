@@ -61,7 +61,8 @@ class ZenohConfig:
     """Settings of one Zenoh session.
 
     Attributes:
-        mode: ``peer`` (talks to every peer it learns of), ``client`` (talks through one router) or
+        mode: None to take the config file's mode; otherwise
+            ``peer`` (talks to every peer it learns of), ``client`` (talks through one router) or
             ``router`` (forwards for clients).
         connect: endpoints to connect to, e.g. ``("tcp/127.0.0.1:7447",)``.
         listen: endpoints to listen on; empty means Zenoh's default for the mode.
@@ -75,7 +76,7 @@ class ZenohConfig:
         lease_ms: link lease in ms (how fast a frozen peer is declared gone; Zenoh default ~10 s).
     """
 
-    mode: str = "peer"
+    mode: str | None = "peer"
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
@@ -86,7 +87,9 @@ class ZenohConfig:
     lease_ms: int | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
+        if self.mode is None and self.config_file is None:
+            raise ConfigError("mode: give a mode, or a config_file that sets one")
+        if self.mode is not None and self.mode not in MODES:
             raise ConfigError(f"mode: {self.mode!r} is not one of {', '.join(MODES)}")
         for name in ("connect", "listen"):
             value = getattr(self, name)
@@ -156,7 +159,10 @@ def free_port() -> int:
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """Add the zenoh-python examples' standard flags to ``parser``."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("-m", "--mode", choices=MODES, default="peer", help="session mode")
+    group.add_argument(
+        "-m", "--mode", choices=MODES, default=None,
+        help="session mode (default: the config file's, else peer)",
+    )  # fmt: skip
     group.add_argument(
         "-e", "--connect", action="append", default=[], metavar="ENDPOINT",
         help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
@@ -189,7 +195,7 @@ def zenoh_config_from_args(ns: argparse.Namespace) -> ZenohConfig:
             raise ConfigError(f"--cfg: {item!r} must be KEY:VALUE (VALUE in JSON5)")
         overrides.append((key, value))
     return ZenohConfig(
-        mode=ns.mode,
+        mode=ns.mode if ns.mode is not None or ns.config else "peer",
         connect=tuple(ns.connect or ()),
         listen=tuple(ns.listen or ()),
         multicast_scouting=not ns.no_multicast_scouting,

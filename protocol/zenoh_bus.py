@@ -89,7 +89,8 @@ def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
         except zenoh.ZError as exc:
             raise ConfigError(f"{field}: zenoh refused {key} = {value}: {exc}") from exc
 
-    insert("mode", "mode", json.dumps(config.mode))
+    if config.mode is not None:
+        insert("mode", "mode", json.dumps(config.mode))
     if config.connect:
         insert("connect", "connect/endpoints", json.dumps(list(config.connect)))
     if config.listen:

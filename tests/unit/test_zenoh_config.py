@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -91,3 +92,18 @@ def test_bad_cfg_flag() -> None:
 
 def test_other_endpoint_protocols() -> None:
     assert ZenohConfig(connect=("unixsock-stream//tmp/z.sock", "udp/10.0.0.1:7447")).connect
+
+
+def test_config_file_mode_is_kept_unless_a_flag_overrides_it(tmp_path: Path) -> None:
+    from protocol.zenoh_bus import to_zenoh_config
+
+    cfg = tmp_path / "client.json5"
+    cfg.write_text('{ mode: "client" }')
+    parser = argparse.ArgumentParser()
+    add_zenoh_args(parser)
+    from_file = zenoh_config_from_args(parser.parse_args(["-c", str(cfg)]))
+    assert from_file.mode is None
+    assert '"client"' in to_zenoh_config(from_file).get_json("mode")
+    flagged = zenoh_config_from_args(parser.parse_args(["-c", str(cfg), "-m", "peer"]))
+    assert '"peer"' in to_zenoh_config(flagged).get_json("mode")
+    assert zenoh_config_from_args(parser.parse_args([])).mode == "peer"

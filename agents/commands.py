@@ -23,7 +23,7 @@ def cmd_router(ns: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from agents import demo, ground, launch, robot_agent, serial_driver, sim_host
+    from agents import demo, ground, launch, multi_agent, robot_agent, serial_driver, sim_host
     from protocol.config import add_zenoh_args
 
     sim_host.register(sub)
@@ -31,6 +31,7 @@ def register(sub: Any) -> None:
     ground.register(sub)
     demo.register(sub)
     launch.register(sub)
+    multi_agent.register(sub)
     serial_driver.register(sub)
 
     p = sub.add_parser("router", help="a Zenoh router (the Python library; no extra binary)")

@@ -281,11 +281,8 @@ class RobotAgent:
             for rec in pending:
                 self.handle_feedback(rec)
             if self.last is not None:
-                self.status.update(
-                    self.last.state,
-                    detail=self.last.detail,
-                    error=self.last.tracking_error,
-                    robot_time=self.last.pose.robot_time,
+                self.status.refresh(
+                    error=self.last.tracking_error, robot_time=self.last.pose.robot_time
                 )
         except Exception:  # one bad event must not stop the robot's agent loop
             self.ctx.app_rejected["internal_error"] += 1
@@ -301,6 +298,10 @@ class RobotAgent:
             self.ctx.bus.wakeup.wait(0.1)
             self.ctx.bus.wakeup.clear()
             self.spin_once()
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        """Leave with the robot commanded to stop and a last status saying so."""
         self._stop_now()
         self.status.update("stopped", detail="agent exiting")
 

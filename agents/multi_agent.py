@@ -1,0 +1,146 @@
+"""``convoy agents``: many robots' agents in one process, on one Zenoh session.
+
+One process per robot is the design card's default and what a real fleet runs (an agent beside each
+robot). A large simulated convoy does not need hundreds of Python processes and Zenoh sessions,
+though: this host runs any number of :class:`~agents.robot_agent.RobotAgent` loops in one loop,
+each with its own liveliness token, status and subscriptions, so to every other process they look
+exactly like separate agents.
+
+Agents are served in chain order (a robot after the one it follows), so in lockstep the pose of
+step k-1 a follower needs was published by its predecessor in the previous pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from typing import Any
+
+from agents.logic import FollowerLogic, LeaderLogic
+from agents.robot_agent import RobotAgent, parse_pose
+from agents.runtime import AgentContext, add_agent_args, install_stop_signals, open_bus_from_args
+from protocol import keys
+from protocol.errors import ConfigError
+from protocol.robot import PROFILES
+
+__all__ = ["AgentEntry", "parse_entry", "run_agents"]
+
+
+class AgentEntry:
+    """``ID`` (a leader) or ``ID:FOLLOWS[:GAP]``, optionally ``@x,y,heading_deg``."""
+
+    def __init__(self, text: str, default_gap: float) -> None:
+        body, _, pose = text.partition("@")
+        parts = body.split(":")
+        if not 1 <= len(parts) <= 3:
+            raise ConfigError(f"--robot expects ID[:FOLLOWS[:GAP]][@x,y,deg], got {text!r}")
+        self.robot_id = keys.validate_id(parts[0], "--robot id")
+        self.follows = keys.validate_id(parts[1], "--robot FOLLOWS") if len(parts) > 1 else None
+        try:
+            self.gap = float(parts[2]) if len(parts) > 2 else default_gap
+        except ValueError:
+            raise ConfigError(f"--robot {text!r}: GAP must be a number of metres") from None
+        if not (math.isfinite(self.gap) and self.gap > 0):
+            raise ConfigError(f"--robot {text!r}: GAP must be positive")
+        self.start = parse_pose(pose, "--robot ...@") if pose else None
+
+
+def parse_entry(text: str, default_gap: float = 0.30) -> AgentEntry:
+    return AgentEntry(text, default_gap)
+
+
+def _chain_order(entries: list[AgentEntry]) -> list[AgentEntry]:
+    by_id = {e.robot_id: e for e in entries}
+    if len(by_id) != len(entries):
+        raise ConfigError("--robot ids must be unique")
+    order: list[AgentEntry] = []
+    placed: set[str] = set()
+
+    def place(e: AgentEntry, seen: tuple[str, ...]) -> None:
+        if e.robot_id in placed:
+            return
+        if e.robot_id in seen:
+            raise ConfigError(f"--robot: following loop through {' -> '.join(seen)}")
+        if e.follows in by_id:
+            place(by_id[e.follows], (*seen, e.robot_id))
+        placed.add(e.robot_id)
+        order.append(e)
+
+    for e in entries:
+        place(e, ())
+    return order
+
+
+def run_agents(ns: argparse.Namespace) -> int:
+    if not ns.robot:
+        raise ConfigError("convoy agents needs at least one --robot ID[:FOLLOWS[:GAP]][@x,y,deg]")
+    for name in ("ttl", "deadline", "lockstep_timeout", "gap"):
+        v = getattr(ns, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number")
+    entries = _chain_order([parse_entry(r, ns.gap) for r in ns.robot])
+    spec = PROFILES[ns.robot_profile]
+    source = keys.validate_id(ns.id, "--id")
+    bus = open_bus_from_args(ns, source=source)
+    stop = threading.Event()
+    with bus:
+        install_stop_signals(stop, bus)
+        agents: list[RobotAgent] = []
+        for e in entries:
+            logic: LeaderLogic | FollowerLogic
+            if e.follows is None:
+                start = e.start or (0.0, 0.0, math.pi / 2)
+                logic = LeaderLogic(spec, controller=ns.controller or "smc", start=start)
+            else:
+                start = e.start or (0.0, -e.gap, math.pi / 2)
+                logic = FollowerLogic(
+                    spec,
+                    gap=e.gap,
+                    mode=ns.follower_mode,
+                    start=start,
+                    controller=ns.controller,
+                    window=max(2.0, e.gap + 1.5),
+                )
+            role = "leader" if e.follows is None else "follower"
+            ctx = AgentContext(bus, ns.fleet, role, e.robot_id, stop=stop)
+            agents.append(
+                RobotAgent(
+                    ctx,
+                    logic,
+                    follows=e.follows,
+                    ttl=ns.ttl,
+                    deadline=ns.deadline,
+                    lockstep=ns.lockstep,
+                    lockstep_timeout=ns.lockstep_timeout,
+                )
+            )
+        for a in agents:
+            a.status.update("idle", detail="started")
+        end = None if ns.duration is None else time.monotonic() + ns.duration
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            bus.wakeup.wait(0.1)
+            bus.wakeup.clear()
+            for a in agents:
+                a.spin_once()
+        for a in agents:
+            a.shutdown()
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("agents", help="many robots' agents in one process (large simulations)")
+    add_agent_args(p)
+    p.add_argument("--id", default="agents", help="this host's id (its session source)")
+    p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS[:GAP]][@x,y,deg]")
+    p.add_argument("--gap", type=float, default=0.30, help="default gap, m of arc")
+    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
+    p.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default=None)
+    p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
+    p.add_argument("--ttl", type=float, default=0.3)
+    p.add_argument("--deadline", type=float, default=0.5)
+    p.add_argument("--lockstep", action="store_true")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0)
+    p.add_argument("--duration", type=float, default=None)
+    p.set_defaults(func=run_agents)

@@ -70,6 +70,9 @@ class RobotView:
     pose_ns: int = 0
     truth: Pose | None = None
     cmd: WheelCommand | None = None
+    #: path_id -> the status that answered it ("path N" or "path N refused: ..."), kept because
+    #: the next status (one control period later) replaces the acknowledgement.
+    path_acks: dict[int, Status] = field(default_factory=dict)
     by_step: dict[int, dict[str, Pose]] = field(default_factory=lambda: defaultdict(dict))
 
 
@@ -160,6 +163,9 @@ class GroundStation:
         elif stream == "status":
             old = view.status
             view.status, view.status_ns = rec.message, rec.recv_ns
+            words = rec.message.detail.split(maxsplit=2)
+            if len(words) >= 2 and words[0] == "path" and words[1].isdigit():
+                view.path_acks[int(words[1])] = rec.message
             if old is None or old.state != rec.message.state:
                 self.events.append(
                     (
@@ -260,16 +266,21 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
             f"(alive agents: {seen})"
         )
     station.remember_path(leader, path)
-    sent = station.bus.publish(keys.path_key(station.fleet, leader), path, QoS.COMMAND)
 
     def acked() -> bool:
-        st = station.robots[leader].status
-        return st is not None and st.detail.startswith(f"path {path.path_id}")
+        return path.path_id in station.robots[leader].path_acks
 
-    if not wait_for(acked, station, wait):
-        raise ConfigError(f"leader {leader!r} did not acknowledge path {path.path_id}")
-    st = station.robots[leader].status
-    if st is not None and st.state == "fault":
+    # A just-started leader's subscription may not have reached us yet, so a put can find no
+    # route: resend until acknowledged (the leader ignores a path_id it already has).
+    give_up = time.monotonic() + wait
+    while True:
+        sent = station.bus.publish(keys.path_key(station.fleet, leader), path, QoS.COMMAND)
+        if wait_for(acked, station, min(0.5, max(0.0, give_up - time.monotonic()))):
+            break
+        if time.monotonic() >= give_up:
+            raise ConfigError(f"leader {leader!r} did not acknowledge path {path.path_id}")
+    st = station.robots[leader].path_acks[path.path_id]
+    if st.state == "fault":
         raise ConfigError(f"leader {leader!r} refused the path: {st.detail}")
     return sent  # type: ignore[return-value]
 

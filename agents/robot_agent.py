@@ -150,6 +150,9 @@ class RobotAgent:
     def _set_path(self, path: Path) -> None:
         assert isinstance(self.logic, LeaderLogic)
         if self.logic.path_id == path.path_id:
+            # A resend: the sender did not see our acknowledgement, so say it again.
+            state = "stopped" if self.logic.stopped else "tracking"
+            self.status.update(state, detail=f"path {path.path_id}", force=True)
             return
         try:
             self.logic.set_path(path)

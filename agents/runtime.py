@@ -125,14 +125,30 @@ class StatusPublisher:
         self._detail = ""
 
     def update(
-        self, state: str, *, detail: str = "", error: float = 0.0, robot_time: float = 0.0
+        self,
+        state: str,
+        *,
+        detail: str = "",
+        error: float = 0.0,
+        robot_time: float = 0.0,
+        force: bool = False,
     ) -> None:
         now = time.monotonic()
-        if state == self._state and detail == self._detail and now - self._last < self.period:
+        same = state == self._state and detail == self._detail
+        if same and now - self._last < self.period and not force:
             return
         if state != self._state:
             log.info("state %s -> %s (%s)", self._state or "-", state, detail)
-        self._state, self._detail, self._last = state, detail, now
+        self._publish(state, detail, error, robot_time)
+
+    def refresh(self, *, error: float = 0.0, robot_time: float = 0.0) -> None:
+        """Heartbeat: re-publish the current state and detail once ``period`` has passed. Never
+        changes the state, so a stale decision cannot overwrite a newer event's status."""
+        if self._state and time.monotonic() - self._last >= self.period:
+            self._publish(self._state, self._detail, error, robot_time)
+
+    def _publish(self, state: str, detail: str, error: float, robot_time: float) -> None:
+        self._state, self._detail, self._last = state, detail, time.monotonic()
         rejected = tuple(sorted(self.ctx.rejected().items()))[:64]
         self.pub.put(
             Status(

@@ -1,0 +1,94 @@
+"""``convoy agents``: a whole chain's agents in one process reproduces ``convoy track`` in lockstep."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from agents.track import RunSpec, run_track
+from protocol.config import free_port
+
+pytestmark = pytest.mark.integration
+
+FLEET = "multi"
+DURATION = 6.0
+
+
+def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    fh = log.open("wb")
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-m", "agents.cli", *args, "--fleet", FLEET],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+    finally:
+        fh.close()
+
+
+@pytest.fixture
+def procs() -> Iterator[list[subprocess.Popen[bytes]]]:
+    started: list[subprocess.Popen[bytes]] = []
+    try:
+        yield started
+    finally:
+        for p in started:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in started:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def test_one_process_hosting_a_chain_matches_track(
+    tmp_path: Path, procs: list[subprocess.Popen[bytes]]
+) -> None:
+    port = free_port()
+    here = f"tcp/127.0.0.1:{port}"
+    net = ["--connect", here, "--listen", "tcp/127.0.0.1:0"]
+    layout = ["L", "F1:L:0.3", "F2:F1:0.3", "F3:F2:0.3"]
+    poses = ["0,0,90", "0,-0.3,90", "0,-0.6,90", "0,-0.9,90"]
+    report = tmp_path / "report.json"
+    ground = ["ground", "run", "--listen", here, "--report", str(report)]
+    for r in layout:
+        ground += ["--robot", r]
+    procs.append(_start(ground, tmp_path / "ground.log"))
+    host = ["agents", *net, "--lockstep"]
+    for r, p in zip(layout, poses, strict=True):
+        ident = r.split(":")[0] + (":" + r.split(":")[1] if ":" in r else "")
+        host += ["--robot", f"{ident}@{p}"]
+    agents = _start(host, tmp_path / "agents.log")
+    procs.append(agents)
+    path = subprocess.run(
+        [sys.executable, "-m", "agents.cli", "ground", "path", *net, "--fleet", FLEET,
+         "--leader", "L", "--wait", "30"],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert path.returncode == 0, path.stderr
+    sim = ["sim", *net, "--lockstep", "--duration", str(DURATION)]
+    for r, p in zip(layout, poses, strict=True):
+        sim += ["--robot", f"{r.split(':')[0]}@{p}"]
+    simp = _start(sim, tmp_path / "sim.log")
+    procs.append(simp)
+    assert simp.wait(timeout=120) == 0, (tmp_path / "sim.log").read_text()
+    assert agents.poll() is None, "the agents host died"
+    os.killpg(procs[0].pid, signal.SIGTERM)  # the station writes its report on the way out
+    assert procs[0].wait(timeout=30) == 0
+    got = json.loads(report.read_text())
+    assert got["steps"] == int(DURATION / 0.02) + 1
+    want = run_track(RunSpec(followers=3, duration=DURATION)).report
+    for rid in ("L", "F1", "F2", "F3"):
+        for key in ("rms_position_m", "rms_lateral_m"):
+            a, b = got["robots"][rid][key], want["robots"][rid][key]
+            assert abs(a - b) <= 0.1 * b + 1e-4, (rid, key, a, b)

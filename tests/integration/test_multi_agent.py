@@ -1,4 +1,4 @@
-"""``convoy agents``: a whole chain's agents in one process reproduces ``convoy track`` in lockstep."""
+"""``convoy agents``: a chain's agents in one process reproduce ``convoy track`` in lockstep."""
 
 from __future__ import annotations
 

@@ -214,7 +214,11 @@ class SimHost:
             self.ctx.bus.wakeup.clear()
 
     def advance(self) -> None:
-        """One control period: publish step k, (lockstep: wait for answers), apply, step."""
+        """One control period: events, publish step k, (lockstep: wait for answers), apply, step.
+
+        Events (e-stop, commands) are read before publishing too, so the feedback and truth of
+        step k already show a brake that arrived during the previous period."""
+        self._poll()
         self.publish()
         if self.lockstep:
             self.wait_answers()

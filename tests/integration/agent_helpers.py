@@ -219,8 +219,8 @@ class Watcher:
         self.bus.publish(keys.path_key(self.fleet, leader), path, QoS.COMMAND)
 
         def acked() -> bool:
-            s = self.status.get(leader)
-            return s is not None and s[-1].message.detail.startswith(f"path {path.path_id}")
+            want = f"path {path.path_id}"
+            return any(r.message.detail == want for r in self.status.get(leader, []))
 
         self.wait(acked, timeout, f"{leader} to acknowledge path {path.path_id}")
 

@@ -1,0 +1,224 @@
+"""Component tests: a leader and a follower agent wired to a SimHost on the in-memory bus, stepped
+by hand. The clocks (``time.time_ns``, which stamps headers and receipts and times commands' TTL,
+and ``time.monotonic``, the status heartbeat's) are a fake that advances one control period per
+step, so staleness is exact and repeatable."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import pytest
+
+from agents.logic import FollowerLogic, LeaderLogic
+from agents.robot_agent import RobotAgent
+from agents.runtime import AgentContext
+from agents.sim_host import SimHost
+from protocol import keys
+from protocol.bus import QoS, Subscription
+from protocol.codec import encode, with_header
+from protocol.memory import MemoryBus, MemoryNetwork
+from protocol.messages import EncoderFeedback, EStop, Header, Path, Pose, Resume, Status
+from protocol.messages import WheelCommand as Cmd
+from protocol.robot import RobotSpec
+from sim.noise import load_profile
+
+FLEET = "comp"
+NS = 1_000_000_000
+PERIOD_NS = 20_000_000  # the control period, 0.02 s
+START_L = (0.0, 0.0, math.pi / 2)
+START_F = (0.0, -0.30, math.pi / 2)
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.ns = 1_700_000_000 * NS
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def monotonic(self) -> float:
+        return self.ns / NS
+
+
+@dataclass
+class Rig:
+    net: MemoryNetwork
+    clock: FakeClock
+    host: SimHost
+    leader: RobotAgent
+    follower: RobotAgent
+    ground: MemoryBus
+    status: Subscription[Status]
+    cmds: Subscription[Cmd]
+    truth: Subscription[Pose]
+
+    def step(self, n: int = 1, agents: tuple[RobotAgent, ...] | None = None) -> None:
+        run = (self.leader, self.follower) if agents is None else agents
+        for _ in range(n):
+            self.host.advance()
+            for a in run:
+                a.spin_once()
+            self.clock.ns += PERIOD_NS
+
+    def state(self, rid: str) -> str:
+        rec = self.status.snapshot().get(keys.status_key(FLEET, rid))
+        assert rec is not None, f"no status from {rid}"
+        return rec.message.state
+
+    def truth_of(self, rid: str) -> Pose:
+        rec = self.truth.snapshot()[keys.truth_key(FLEET, rid)]
+        return rec.message
+
+    def send_path(self) -> None:
+        path = Path(path_id=1, shape="circle", size=1.0, speed=0.2, repetitions=5)
+        self.ground.publish(keys.path_key(FLEET, "L"), path, QoS.COMMAND)
+
+
+@pytest.fixture
+def rig(monkeypatch: pytest.MonkeyPatch) -> Iterator[Rig]:
+    clock = FakeClock()
+    monkeypatch.setattr(time, "time_ns", clock)
+    monkeypatch.setattr(time, "monotonic", clock.monotonic)  # status heartbeat period
+    net = MemoryNetwork()
+    spec = RobotSpec()
+    ground = net.bus("ground")
+    any_ = keys.ANY
+    status: Subscription[Status] = ground.subscribe(
+        keys.status_key(FLEET, any_), Status, mode="queue", maxlen=10_000
+    )
+    cmds: Subscription[Cmd] = ground.subscribe(
+        keys.cmd_key(FLEET, any_), Cmd, mode="queue", maxlen=10_000
+    )
+    truth: Subscription[Pose] = ground.subscribe(keys.truth_key(FLEET, any_), Pose)
+    host = SimHost(
+        AgentContext(net.bus("sim"), FLEET, "sim", "sim"),
+        [("L", START_L), ("F1", START_F)],
+        spec,
+        load_profile("ideal"),
+        seed=1,
+    )
+    leader = RobotAgent(
+        AgentContext(net.bus("L"), FLEET, "leader", "L"), LeaderLogic(spec, start=START_L)
+    )
+    follower = RobotAgent(
+        AgentContext(net.bus("F1"), FLEET, "follower", "F1"),
+        FollowerLogic(spec, gap=0.30, start=START_F),
+        follows="L",
+    )
+    yield Rig(net, clock, host, leader, follower, ground, status, cmds, truth)
+    for b in (ground, host.ctx.bus, leader.ctx.bus, follower.ctx.bus):
+        b.close()
+
+
+def _cmds_of(rig: Rig, rid: str) -> list[Cmd]:
+    key = keys.cmd_key(FLEET, rid)
+    return [r.message for r in rig.cmds.drain() if r.key == key]
+
+
+def test_path_then_tracking(rig: Rig) -> None:
+    rig.step(5)
+    assert rig.state("L") == "idle"
+    assert rig.truth_of("L").v == 0.0
+    rig.send_path()
+    rig.leader.spin_once()
+    st = rig.status.snapshot()[keys.status_key(FLEET, "L")].message
+    assert (st.state, st.detail) == ("tracking", "path 1")
+    rig.step(250)  # 5 s
+    assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
+    lt, ft = rig.truth_of("L"), rig.truth_of("F1")
+    assert lt.v == pytest.approx(0.2, abs=0.03) and ft.v == pytest.approx(0.2, abs=0.05)
+    # On the unit circle centred at (-1, 0) (start heading +y, turning left).
+    assert math.hypot(lt.x + 1.0, lt.y) == pytest.approx(1.0, abs=0.03)
+    assert math.hypot(ft.x + 1.0, ft.y) == pytest.approx(1.0, abs=0.05)
+    # 30 cm of arc behind (a 0.2989 m chord on this circle); both drove about as far.
+    assert math.hypot(lt.x - ft.x, lt.y - ft.y) == pytest.approx(0.299, abs=0.04)
+    assert lt.arc_length == pytest.approx(ft.arc_length, abs=0.05)
+
+
+def test_estop_zero_command_at_once_and_stays_stopped_until_resume(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(100)
+    assert rig.truth_of("L").v > 0.1
+    rig.cmds.drain()
+    rig.ground.publish(keys.estop_key(FLEET), EStop(reason="test"), QoS.COMMAND)
+    # No feedback in between: the e-stop event alone makes the agents command zero.
+    rig.leader.spin_once()
+    rig.follower.spin_once()
+    sent_now = rig.cmds.drain()
+    for rid in ("L", "F1"):
+        got = [r.message for r in sent_now if r.key == keys.cmd_key(FLEET, rid)]
+        assert got and (got[-1].left, got[-1].right) == (0.0, 0.0), rid
+        assert rig.state(rid) == "stopped"
+    rig.step(1)
+    assert rig.truth_of("L").v == 0.0 and rig.truth_of("F1").v == 0.0  # the host braked too
+    held = (rig.truth_of("L").x, rig.truth_of("L").y)
+    rig.cmds.drain()
+    rig.step(100)  # 2 s: no automatic restart
+    sent = [r.message for r in rig.cmds.drain()]
+    assert len(sent) >= 200 and all(c.left == 0.0 and c.right == 0.0 for c in sent)
+    assert (rig.truth_of("L").x, rig.truth_of("L").y) == held
+    assert rig.state("L") == "stopped" and rig.state("F1") == "stopped"
+    # A delayed, older EStop after the resume must not undo it.
+    old = with_header(EStop(reason="late"), Header(source="x", stamp_ns=rig.clock.ns - NS))
+    rig.ground.publish(keys.estop_key(FLEET), Resume(reason="go"), QoS.COMMAND)
+    rig.net.inject(keys.estop_key(FLEET), encode(old))
+    rig.step(50)
+    assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
+    assert rig.truth_of("L").v > 0.1
+
+
+def test_stale_feedback_counted_and_not_acted_on(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(20)
+    rig.cmds.drain()
+    fb = EncoderFeedback(left_ticks=0, right_ticks=0, ticks_per_rev=1000, robot_time=9.0, step=999)
+    old = with_header(fb, Header(source="sim", seq=1, stamp_ns=rig.clock.ns - NS))
+    rig.net.inject(keys.encoder_key(FLEET, "L"), encode(old))
+    rig.leader.spin_once()
+    assert rig.leader.ctx.rejected().get("stale_feedback") == 1
+    assert _cmds_of(rig, "L") == []  # nothing sent: the robot's TTL is what stops it
+    assert rig.leader.last_step != 999
+    rig.clock.ns += NS  # the next status carries the count
+    rig.step(1)
+    st = rig.status.snapshot()[keys.status_key(FLEET, "L")].message
+    assert dict(st.rejected).get("stale_feedback") == 1
+
+
+def test_follower_holds_on_old_predecessor_pose_and_rejoins_on_fresh(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(50)
+    assert rig.state("F1") == "tracking"
+    # The leader's loop freezes (token still there): its last pose ages past the 0.5 s deadline.
+    rig.step(24, agents=(rig.follower,))
+    assert rig.state("F1") == "tracking"  # 0.48 s old: still fresh
+    rig.step(3, agents=(rig.follower,))
+    assert rig.state("F1") == "holding"
+    rig.cmds.drain()
+    rig.step(5, agents=(rig.follower,))
+    assert all(c.left == 0.0 == c.right for c in _cmds_of(rig, "F1"))
+    rig.step(2)  # fresh leader data again
+    assert rig.state("F1") == "tracking"
+    rig.step(10)
+    assert rig.truth_of("F1").v > 0.05
+
+
+def test_follower_holds_when_predecessor_token_vanishes_and_rejoins(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(50)
+    rig.leader.token.close()  # poses still flow, but the process is not reachable any more
+    rig.step(1)
+    assert rig.state("F1") == "holding"
+    rig.step(10)
+    assert rig.state("F1") == "holding"
+    assert rig.truth_of("F1").v < 0.05
+    bus = rig.leader.ctx.bus
+    rig.leader.token = bus.declare_token(keys.alive_key(FLEET, "leader", "L"))
+    rig.step(2)
+    assert rig.state("F1") == "tracking"
+    # A closed bus is what a process exit looks like: the follower holds again.
+    bus.close()
+    rig.step(1, agents=(rig.follower,))
+    assert rig.state("F1") == "holding"

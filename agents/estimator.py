@@ -20,6 +20,24 @@ fell only slowly with gain (it is set by the compass's bias and distortion, whic
 such filter), and on the ``paper`` 2 pulses/rev encoder, whose 0.8 rad heading jump per tick wants
 a fast filter, 2 /s was within 3 % of the best. These bound the accuracy to a few degrees.
 
+Kalman fusion (``fusion="kalman"``, or ``"auto"``: chosen when one tick turns the robot by at most
+0.02 rad and the compass is not declared exact). An extended Kalman filter over
+``[x, y, theta, b, eps, c, d1, d2]``: the pose, the odometric heading drift per metre ``b`` (a
+wheel-radius mismatch: 2.3 % on a 12 cm track is 0.19 rad/m), a turn-scale error ``eps`` (half
+track), the compass bias ``c`` and its first-harmonic (hard-iron) distortion
+``d1 sin(theta) + d2 cos(theta)``. Because the position is a state, a compass fix that revises the
+heading or the drift also revises the position it was integrated into (the complementary filter
+cannot undo a past heading error). On ``realistic`` (6 seeds, 60 s, 1 m, 0.2 m/s, SMC leader) the
+leader's true rms lateral error fell from 23.5 mm mean on the circle and 30.9 mm on the figure
+eight to 12.4 and 13.5 mm. ``heading_noise`` (rad/sqrt(m)) is the heading random walk of slip: the
+sim's 2 % per-step slip is 0.01; the default 0.03 was best of 0.01-0.05 in that sweep (it also
+covers what the model lacks). ``compass_std`` is the compass accuracy the robot's configuration
+states; tick quantisation is added to it. What no filter here can see: a common wheel-radius
+error scales every distance (a 0.3 % error is 3 mm on a 1 m circle), and the slip's heading walk
+(~2 deg per 60 s) is told apart from the compass bias only through the known start heading. With
+a 2 pulses/rev encoder ``auto`` keeps the complementary filter: the EKF takes odometry increments
+as exact but for slip, and a 0.8 rad tick is not.
+
 Speed. Per wheel, speed is ticks over the time between tick *changes* (the newest change and the
 latest one at least ``speed_window`` s before it), never ticks per update: a 360 count/rev encoder
 then resolves ~2.6 mm/s at the default 0.2 s window, and a 2 pulses/rev encoder, which ticks every
@@ -39,14 +57,20 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Final
 
+import numpy as np
+
 from protocol.angles import arc_step, wrap_angle
 from protocol.robot import RobotSpec
 
-__all__ = ["DEFAULT_COMPASS_GAIN", "Estimate", "Estimator"]
+__all__ = ["DEFAULT_COMPASS_GAIN", "FUSIONS", "Estimate", "Estimator"]
 
 DEFAULT_COMPASS_GAIN: Final = 2.0
 _QUALITY_SCALE: Final = 0.1  # rad of heading doubt at which quality is 1/e
 _MAX_EVENTS: Final = 4096  # bound on the per-wheel tick-change history (a runaway-time guard)
+FUSIONS: Final = ("complementary", "kalman", "auto")
+#: ``auto`` uses the Kalman filter when one tick turns the robot by at most this (rad): its model
+#: takes odometry increments as exact but for slip, which a coarse encoder's quantisation is not.
+AUTO_MAX_TICK_TURN: Final = 0.02
 
 
 @dataclass(frozen=True)
@@ -100,6 +124,89 @@ class _WheelSpeed:
         return rate
 
 
+class _PoseKF:
+    """Pose and odometry/compass calibration: an extended Kalman filter (see the module doc).
+
+    State ``[x, y, theta, b, eps, c, d1, d2]``. Prediction per odometry step (travel ``ds``,
+    encoder turn ``dth``): ``theta += (1 + eps) dth + b ds`` and the pose moves along that arc, with
+    a heading random walk of ``q_theta`` rad^2 per metre (slip) and an along-track one of
+    ``q_along`` m^2 per metre. Measurement: the compass reads
+    ``theta + c + d1 sin(theta) + d2 cos(theta)``.
+    """
+
+    # Prior standard deviations of b, eps, c, d1, d2: a 2.5 % wheel mismatch on a 12 cm track,
+    # a 2 % track error, 2 deg of bias and 2 deg of distortion.
+    PRIOR_STD: tuple[float, ...] = (
+        0.2,
+        0.02,
+        math.radians(2.0),
+        math.radians(2.0),
+        math.radians(2.0),
+    )
+
+    def __init__(self, q_theta: float, compass_std: float, tick_turn: float) -> None:
+        self.q_theta = q_theta
+        self.q_along = 1e-6
+        # The odometric heading is quantised to a tick's turn (two wheels, each off by [0, 1) tick):
+        # seen against the compass, that is measurement noise of std tick_turn / sqrt(6).
+        self.r = compass_std * compass_std + tick_turn * tick_turn / 6.0
+        self.s = np.zeros(8)
+        self.p = np.diag(np.array([0.0, 0.0, 0.0, *(v * v for v in self.PRIOR_STD)]))
+        self._f = np.eye(8)
+
+    def reset(self, x: float, y: float, theta: float) -> None:
+        """A known pose: its variance and correlations go; calibration and its covariance stay."""
+        self.s[:3] = (x, y, theta)
+        self.p[:3, :] = 0.0
+        self.p[:, :3] = 0.0
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return float(self.s[0]), float(self.s[1]), float(self.s[2])
+
+    def predict(self, ds: float, dth_odo: float) -> None:
+        s = self.s
+        b, eps = float(s[3]), float(s[4])
+        dth = (1.0 + eps) * dth_odo + b * ds
+        x, y, th = arc_step(float(s[0]), float(s[1]), float(s[2]), ds, dth)
+        mid = float(s[2]) + 0.5 * dth
+        cm, sm = math.cos(mid), math.sin(mid)
+        f = self._f
+        # d(x, y)/d(theta, b, eps) through the mid-step heading; d(theta)/d(b, eps).
+        f[0, 2], f[0, 3], f[0, 4] = -ds * sm, -0.5 * ds * ds * sm, -0.5 * ds * dth_odo * sm
+        f[1, 2], f[1, 3], f[1, 4] = ds * cm, 0.5 * ds * ds * cm, 0.5 * ds * dth_odo * cm
+        f[2, 3], f[2, 4] = ds, dth_odo
+        p = f @ self.p @ f.T
+        a = abs(ds)
+        qa = self.q_along * a
+        p[0, 0] += qa * cm * cm
+        p[0, 1] += qa * cm * sm
+        p[1, 0] += qa * cm * sm
+        p[1, 1] += qa * sm * sm
+        p[2, 2] += self.q_theta * a
+        self.p = p
+        s[0], s[1], s[2] = x, y, th
+
+    def fix(self, heading: float) -> float:
+        """Fold in one compass reading (rad); returns the gain it had on the heading."""
+        s = self.s
+        th, c, d1, d2 = float(s[2]), float(s[5]), float(s[6]), float(s[7])
+        st, ct = math.sin(th), math.cos(th)
+        h = np.zeros(8)
+        h[2], h[5], h[6], h[7] = 1.0 + d1 * ct - d2 * st, 1.0, st, ct
+        p = self.p
+        ph = p @ h
+        hph = float(h @ ph)
+        innov = wrap_angle(heading - (th + c + d1 * st + d2 * ct))
+        var = hph + self.r
+        k = ph / var
+        s += k * innov
+        s[2] = wrap_angle(float(s[2]))
+        p -= np.outer(k, ph)
+        self.p = 0.5 * (p + p.T)
+        return float(k[2])
+
+
 class Estimator:
     """Encoder (and compass) dead reckoning for one robot.
 
@@ -129,7 +236,15 @@ class Estimator:
         counter_bits: int = 32,
         speed_window: float = 0.2,
         drift_per_metre: float | None = None,
+        fusion: str = "complementary",
+        heading_noise: float = 0.03,
+        compass_std: float = math.radians(2.0),
     ) -> None:
+        if fusion not in FUSIONS:
+            raise ValueError(f"Estimator: fusion must be one of {FUSIONS}, got {fusion!r}")
+        for name, value in (("heading_noise", heading_noise), ("compass_std", compass_std)):
+            if not (math.isfinite(value) and 0.0 <= value < 1.0):
+                raise ValueError(f"Estimator: {name} must be in (0, 1) rad, got {value}")
         if not (math.isfinite(compass_gain) and 0.0 <= compass_gain <= 1000.0):
             raise ValueError(
                 f"Estimator: compass_gain must be in [0, 1000] 1/s, got {compass_gain}"
@@ -150,6 +265,12 @@ class Estimator:
         self._drift = drift
         self._left = _WheelSpeed(speed_window)
         self._right = _WheelSpeed(speed_window)
+        tick_turn = spec.metres_per_tick / (2.0 * spec.half_track)
+        if fusion == "auto":
+            fine = tick_turn <= AUTO_MAX_TICK_TURN and compass_std > 0.0
+            fusion = "kalman" if fine else "complementary"
+        self.fusion = fusion
+        self._kf = _PoseKF(heading_noise**2, compass_std, tick_turn) if fusion == "kalman" else None
         self.reset(x, y, theta)
 
     def reset(self, x: float, y: float, theta: float) -> None:
@@ -166,18 +287,27 @@ class Estimator:
         self._time = 0.0
         self._left.clear()
         self._right.clear()
+        if self._kf is not None:
+            self._kf.reset(self._x, self._y, self._theta)
 
     def _delta(self, new: int, old: int) -> int:
         return (new - old + self._half) % self._modulus - self._half
 
     def update(
-        self, left_ticks: int, right_ticks: int, heading: float | None, robot_time: float
+        self,
+        left_ticks: int,
+        right_ticks: int,
+        heading: float | None,
+        robot_time: float,
+        wheel_speeds: tuple[float, float] | None = None,
     ) -> Estimate:
         """Fold in one feedback sample and return the new estimate.
 
         ``heading`` (rad) is the compass reading, or None / NaN without one. ``robot_time`` should
         not decrease; if it does (the robot restarted its clock) the speed history is dropped and
-        no time is taken to have passed.
+        no time is taken to have passed. ``wheel_speeds`` (left, right, rad/s), when the robot
+        measures them, give ``v`` and ``w`` directly (no tick-timing lag); the pose still comes from
+        the ticks.
         """
         if not math.isfinite(robot_time):
             raise ValueError(f"Estimator: non-finite robot_time {robot_time!r}")
@@ -202,19 +332,30 @@ class Estimator:
         mpt, two_l = self._m_per_tick, 2.0 * self.spec.half_track
         sl, sr = dl * mpt, dr * mpt
         ds = 0.5 * (sl + sr)
-        self._x, self._y, self._theta = arc_step(
-            self._x, self._y, self._theta, ds, (sr - sl) / two_l
-        )
+        dth = (sr - sl) / two_l
+        kf = self._kf
+        if kf is not None:
+            kf.predict(ds, dth)
+            self._x, self._y, self._theta = kf.pose
+        else:
+            self._x, self._y, self._theta = arc_step(self._x, self._y, self._theta, ds, dth)
         self._arc += ds
         self._doubt += self._drift * abs(ds)
 
         if heading is not None and math.isfinite(heading) and self.compass_gain > 0.0 and dt > 0:
-            alpha = 1.0 - math.exp(-self.compass_gain * dt)
-            self._theta = wrap_angle(self._theta + alpha * wrap_angle(heading - self._theta))
+            if kf is not None:
+                alpha = kf.fix(heading)
+                self._x, self._y, self._theta = kf.pose
+            else:
+                alpha = 1.0 - math.exp(-self.compass_gain * dt)
+                self._theta = wrap_angle(self._theta + alpha * wrap_angle(heading - self._theta))
             self._doubt *= 1.0 - alpha
 
         vl = self._left.update(robot_time, self._total_left) * mpt
         vr = self._right.update(robot_time, self._total_right) * mpt
+        if wheel_speeds is not None and all(math.isfinite(u) for u in wheel_speeds):
+            radius = self.spec.wheel_radius
+            vl, vr = wheel_speeds[0] * radius, wheel_speeds[1] * radius
         self._v, self._w = 0.5 * (vl + vr), (vr - vl) / two_l
         return self._estimate()
 

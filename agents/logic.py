@@ -30,6 +30,11 @@ from protocol.robot import RobotSpec
 
 __all__ = ["Decision", "FollowerLogic", "LeaderLogic", "pose_from_estimate"]
 
+#: How every robot fuses its encoders and compass (see :mod:`agents.estimator`).
+ESTIMATOR_FUSION = "auto"
+#: The compass accuracy a robot's configuration states (rad; 0 = exact: no calibration model).
+DEFAULT_COMPASS_STD = math.radians(2.0)
+
 
 @dataclass(frozen=True)
 class Decision:
@@ -61,12 +66,18 @@ def pose_from_estimate(est: Estimate, step: int) -> Pose:
 
 
 class _RobotLogic:
-    def __init__(self, spec: RobotSpec, start: tuple[float, float, float]) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        start: tuple[float, float, float],
+        compass_std: float = DEFAULT_COMPASS_STD,
+    ) -> None:
         self.spec = spec
-        self.estimator = Estimator(spec, *start)
+        self.estimator = Estimator(spec, *start, fusion=ESTIMATOR_FUSION, compass_std=compass_std)
         self.stopped = False
         self.stop_reason = ""
         self._last_time: float | None = None
+        self._measures_speed = False
 
     def estop(self, reason: str = "") -> None:
         """Enter ``stopped``: every later decision is a zero command until :meth:`resume`."""
@@ -78,7 +89,12 @@ class _RobotLogic:
         self.stop_reason = ""
 
     def _estimate(self, fb: EncoderFeedback) -> tuple[Estimate, float]:
-        est = self.estimator.update(fb.left_ticks, fb.right_ticks, fb.heading, fb.robot_time)
+        # Firmware that does not measure wheel speeds reports 0: trust them once one was nonzero.
+        self._measures_speed = self._measures_speed or fb.left_speed != 0.0 or fb.right_speed != 0.0
+        speeds = (fb.left_speed, fb.right_speed) if self._measures_speed else None
+        est = self.estimator.update(
+            fb.left_ticks, fb.right_ticks, fb.heading, fb.robot_time, speeds
+        )
         dt = 0.0 if self._last_time is None else max(0.0, fb.robot_time - self._last_time)
         self._last_time = fb.robot_time
         return est, dt
@@ -102,8 +118,9 @@ class LeaderLogic(_RobotLogic):
         controller: str = "smc",
         start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2),
         gains: dict[str, float] | None = None,
+        compass_std: float = DEFAULT_COMPASS_STD,
     ) -> None:
-        super().__init__(spec, start)
+        super().__init__(spec, start, compass_std)
         self.controller_name = controller
         self.controller = make_controller(controller, spec, **(gains or {}))
         self.trajectory: Trajectory | None = None
@@ -163,8 +180,9 @@ class FollowerLogic(_RobotLogic):
         controller: str | None = None,
         window: float | None = None,
         gains: dict[str, float] | None = None,
+        compass_std: float = DEFAULT_COMPASS_STD,
     ) -> None:
-        super().__init__(spec, start)
+        super().__init__(spec, start, compass_std)
         if mode not in ("track", "mimic"):
             raise ValueError(f"follower mode must be 'track' or 'mimic', got {mode!r}")
         self.mode = mode

@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -131,6 +131,13 @@ def start_poses(
     ]
 
 
+def compass_accuracy(profile: NoiseProfile) -> float:
+    """The compass accuracy (rad) a robot's configuration would state for this plant, as from a
+    datasheet: bias, noise and distortion combined. The estimator sizes its trust in the compass
+    with it (0: an exact compass, followed directly)."""
+    return math.hypot(profile.compass_bias, profile.compass_noise_std, profile.compass_distortion)
+
+
 def feedback_of(world: World, i: int, step: int) -> EncoderFeedback:
     heading = float(world.compass()[i])
     return EncoderFeedback(
@@ -158,11 +165,17 @@ def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> 
     poses = start_poses(run.followers, run.gap, run.start)
     n = len(layout)
     world = World(run.spec, n, run.profile(), dt=run.sim_dt, seed=run.seed, poses=np.array(poses))
-    leader = LeaderLogic(run.spec, controller=run.controller, start=poses[0])
+    # The robots' logic gets the encoder resolution the feedback really has (a profile may
+    # override the spec's: ``paper`` has 2 pulses/rev).
+    spec = replace(run.spec, ticks_per_rev=world.ticks_per_rev)
+    cstd = compass_accuracy(run.profile())
+    leader = LeaderLogic(spec, controller=run.controller, start=poses[0], compass_std=cstd)
     traj = leader.set_path(run.path())
     window = max(2.0, run.gap * (n + 2)) if run.topology == "leader" else None
     followers = [
-        FollowerLogic(run.spec, gap=g, mode=run.follower_mode, start=poses[i], window=window)
+        FollowerLogic(
+            spec, gap=g, mode=run.follower_mode, start=poses[i], window=window, compass_std=cstd
+        )
         for i, (_, _, g) in enumerate(layout)
         if i > 0
     ]

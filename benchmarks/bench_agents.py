@@ -1,0 +1,395 @@
+"""Agent-level benchmark (a script that prints numbers, not a test).
+
+In one run:
+
+1. pose publish -> receive latency between two processes through the Bus (``protocol.zenoh_bus``,
+   STATE QoS, one-way: receiver's ``recv_ns`` minus the header's ``stamp_ns``, one machine so one
+   clock), against raw zenoh ping-pong of the same payload size (RTT and RTT/2);
+2. lockstep speed of ``convoy demo --lockstep`` with 1 leader + 3 followers, in simulated seconds
+   per wall second (marginal: the difference of two durations, so process start-up is excluded);
+3. the longest chain that holds 50 Hz real time with one process per robot (real-time demos of
+   increasing length; a length holds when the ground station received >= 95 % of the steps from
+   every robot and every robot ends ``tracking``);
+4. RSS per agent process (VmRSS of the demo's children while running, the maximum seen).
+
+Many robots per agent process is not built (one RobotAgent per process; only the simulator hosts
+many robots in one process), so it is not measured.
+
+    .venv/bin/python benchmarks/bench_agents.py            # full (about 3 minutes)
+    .venv/bin/python benchmarks/bench_agents.py --tiny     # smoke sizes
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from protocol import keys  # noqa: E402
+from protocol.codec import encode  # noqa: E402
+from protocol.config import free_port, loopback_peer  # noqa: E402
+from protocol.messages import Pose  # noqa: E402
+
+FLEET = "bench"
+
+
+def _pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else float("nan")
+
+
+def _spawn(args: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, *args],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def _reap(proc: subprocess.Popen[str], timeout: float = 10.0) -> tuple[str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            out, err = proc.communicate()
+    return out, err
+
+
+def _pose() -> Pose:
+    return Pose(x=1.234, y=-0.5, theta=0.7, v=0.2, w=0.1, arc_length=3.2, robot_time=12.3, step=615)
+
+
+# -- 1. latency ------------------------------------------------------------------------------------
+def child_bus_recv(port: int, count: int) -> None:
+    from protocol.zenoh_bus import open_bus
+
+    with open_bus(loopback_peer(None, [port]), source="recv") as bus:
+        sub = bus.subscribe(keys.pose_key(FLEET, "L"), Pose, mode="queue", maxlen=100_000)
+        token = bus.declare_token(keys.alive_key(FLEET, "follower", "recv"))
+        lat: list[float] = []
+        give_up = time.monotonic() + 60
+        while len(lat) < count and time.monotonic() < give_up:
+            bus.wakeup.wait(0.1)
+            bus.wakeup.clear()
+            for rec in sub.drain():
+                if rec.message.step >= 1:
+                    lat.append((rec.recv_ns - rec.message.header.stamp_ns) / 1e3)
+        token.close()
+    print(json.dumps(lat))
+
+
+def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
+    from protocol.zenoh_bus import open_bus
+
+    port = free_port()
+    warm = 50
+    with open_bus(loopback_peer(port), source="pub") as bus:
+        alive = bus.watch_alive(keys.alive_key(FLEET, keys.ANY, "recv"))
+        proc = _spawn([__file__, "--child", "bus-recv", str(port), str(n)])
+        try:
+            give_up = time.monotonic() + 30
+            while not alive.alive():
+                if time.monotonic() > give_up:
+                    raise RuntimeError("receiver did not come up")
+                bus.wakeup.wait(0.1)
+                bus.wakeup.clear()
+            pub = bus.publisher(keys.pose_key(FLEET, "L"))
+            base = _pose()
+            from dataclasses import replace
+
+            for _ in range(warm):
+                pub.put(replace(base, step=0))
+                time.sleep(1 / rate)
+            t0 = time.perf_counter()
+            for i in range(n + n // 10):  # a few spare: STATE is best effort
+                pub.put(base)
+                # pacing the publisher at `rate` (not synchronisation)
+                lag = t0 + (i + 1) / rate - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
+                if proc.poll() is not None:
+                    break
+            out, _err = _reap(proc, 30)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    lat = json.loads(out or "[]")
+    return {
+        "n": len(lat),
+        "p50_us": _pct(lat, 0.5),
+        "p99_us": _pct(lat, 0.99),
+        "mean_us": statistics.fmean(lat) if lat else float("nan"),
+    }
+
+
+def child_raw_pong(port: int) -> None:
+    import zenoh
+
+    from protocol.zenoh_bus import to_zenoh_config
+
+    with zenoh.open(to_zenoh_config(loopback_peer(None, [port]))) as s:
+        pub = s.declare_publisher("bench/pong", express=True)
+
+        def on(sample: zenoh.Sample) -> None:
+            pub.put(sample.payload)  # the zenoh z_pong example's way
+
+        sub = s.declare_subscriber("bench/ping", zenoh.handlers.Callback(on))
+        tok = s.liveliness().declare_token("bench/@alive/pong")
+        sys.stdin.read()  # until the parent closes our stdin
+        del sub, tok
+
+
+def bench_raw_pingpong(n: int, size: int) -> dict[str, float]:
+    import zenoh
+
+    from protocol.zenoh_bus import to_zenoh_config
+
+    port = free_port()
+    got = threading.Event()
+    with zenoh.open(to_zenoh_config(loopback_peer(port))) as s:
+
+        def on_pong(_sample: zenoh.Sample) -> None:
+            got.set()
+
+        sub = s.declare_subscriber("bench/pong", zenoh.handlers.Callback(on_pong))
+        proc = subprocess.Popen(
+            [sys.executable, __file__, "--child", "raw-pong", str(port)],
+            cwd=ROOT,
+            stdin=subprocess.PIPE,
+            start_new_session=True,
+        )
+        try:
+            pub = s.declare_publisher("bench/ping", express=True)
+            payload = b"\x01" * size
+            give_up = time.monotonic() + 30
+            # Ping until the first pong: the subscription has propagated.
+            while not got.wait(0.05):
+                if time.monotonic() > give_up:
+                    raise RuntimeError("no pong")
+                pub.put(payload)
+            rtt: list[float] = []
+            for _ in range(n + 50):
+                got.clear()
+                t = time.perf_counter_ns()
+                pub.put(payload)
+                if got.wait(1.0):
+                    rtt.append((time.perf_counter_ns() - t) / 1e3)
+            rtt = rtt[50:]
+        finally:
+            if proc.stdin is not None:
+                proc.stdin.close()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        del sub
+    return {"n": len(rtt), "rtt_p50_us": _pct(rtt, 0.5), "rtt_p99_us": _pct(rtt, 0.99)}
+
+
+# -- 2-4. demos ------------------------------------------------------------------------------------
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == pid:
+                out.append(int(d))
+    return out
+
+
+def _name(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            argv = fh.read().decode(errors="replace").split("\0")
+    except OSError:
+        return "?"
+    if "--id" in argv:
+        return argv[argv.index("--id") + 1]
+    for role in ("sim", "ground"):
+        if role in argv:
+            return role
+    return "?"
+
+
+def _rss_kib(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def run_demo(followers: int, duration: float, lockstep: bool) -> dict[str, Any]:
+    """One ``convoy demo``; returns its report plus wall time and max RSS per child."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report = os.path.join(tmp, "r.json")
+        args = ["-m", "agents.cli", "demo", "--followers", str(followers), "--duration",
+                f"{duration:g}", "--report", report, "--log-dir", os.path.join(tmp, "logs"),
+                "--fleet", f"b{os.getpid()}", "--quiet"]  # fmt: skip
+        if lockstep:
+            args.append("--lockstep")
+        t0 = time.perf_counter()
+        proc = _spawn(args)
+        rss: dict[str, int] = {}
+        try:
+            while proc.poll() is None:
+                for c in _children(proc.pid):
+                    name, kib = _name(c), _rss_kib(c)
+                    if name != "?" and kib > 0:
+                        rss[name] = max(rss.get(name, 0), kib)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=0.5)  # sampling interval
+            wall = time.perf_counter() - t0
+            _out, err = _reap(proc, 60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        if proc.returncode != 0:
+            raise RuntimeError(f"demo failed ({proc.returncode}):\n{err[-2000:]}")
+        with open(report) as fh:
+            rep: dict[str, Any] = json.load(fh)
+    rep["wall_s"] = wall
+    rep["rss_kib"] = rss
+    return rep
+
+
+def bench_lockstep(short: float, long: float) -> dict[str, float]:
+    a = run_demo(3, short, lockstep=True)
+    b = run_demo(3, long, lockstep=True)
+    marginal = (long - short) / max(1e-9, b["wall_s"] - a["wall_s"])
+    return {
+        "short_wall_s": a["wall_s"],
+        "long_wall_s": b["wall_s"],
+        "overall_x": long / b["wall_s"],
+        "marginal_x": marginal,
+        "steps_long": b["steps"],
+    }
+
+
+def bench_chain(lengths: list[int], duration: float) -> tuple[list[dict[str, Any]], dict[str, int]]:
+    rows: list[dict[str, Any]] = []
+    rss: dict[str, int] = {}
+    for n in lengths:
+        rep = run_demo(n, duration, lockstep=False)
+        want = round(duration / 0.02)
+        states = rep["final_states"]
+        ok_states = all(s == "tracking" for s in states.values()) and len(states) == n + 1
+        frac = rep["steps"] / want
+        worst = max(r["rms_position_m"] for r in rep["robots"].values())
+        rows.append(
+            {
+                "followers": n,
+                "processes": n + 3,
+                "steps": rep["steps"],
+                "steps_per_s": rep["steps"] / duration,
+                "delivered": frac,
+                "all_tracking": ok_states,
+                "worst_rms_mm": 1000 * worst,
+                "holds": frac >= 0.95 and ok_states,
+            }
+        )
+        if not rss:
+            rss = rep["rss_kib"]
+        if not rows[-1]["holds"]:
+            break
+    return rows, rss
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--tiny", action="store_true", help="smoke-test sizes")
+    ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
+    ns = ap.parse_args()
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise SystemExit(143)  # unwind so every finally kills the children it started
+
+    signal.signal(signal.SIGTERM, on_term)
+    if ns.child:
+        if ns.child[0] == "bus-recv":
+            child_bus_recv(int(ns.child[1]), int(ns.child[2]))
+        else:
+            child_raw_pong(int(ns.child[1]))
+        return
+    size = len(encode(_pose()))
+    n = 100 if ns.tiny else 3000
+    print(f"== pose latency, two processes, {size} B payload, n={n}")
+    bus = bench_bus_latency(n, rate=500.0)
+    raw = bench_raw_pingpong(n, size)
+    print(
+        f"bus one-way (publish -> receive): p50 {bus['p50_us']:.0f} us  p99 {bus['p99_us']:.0f} us"
+        f"  (n={bus['n']})"
+    )
+    print(
+        f"raw zenoh ping-pong RTT:          p50 {raw['rtt_p50_us']:.0f} us  "
+        f"p99 {raw['rtt_p99_us']:.0f} us  (RTT/2 p50 {raw['rtt_p50_us'] / 2:.0f} us)"
+    )
+    print(
+        f"ratio bus one-way / raw RTT/2:    p50 {bus['p50_us'] / (raw['rtt_p50_us'] / 2):.2f}x  "
+        f"p99 {bus['p99_us'] / (raw['rtt_p99_us'] / 2):.2f}x"
+    )
+
+    short, long = (1.0, 3.0) if ns.tiny else (5.0, 30.0)
+    print(f"\n== lockstep speed, 1 leader + 3 followers ({short:g} s and {long:g} s runs)")
+    lk = bench_lockstep(short, long)
+    print(
+        f"{long:g} s simulated in {lk['long_wall_s']:.1f} s wall: {lk['overall_x']:.1f}x overall "
+        f"(with start-up); marginal {lk['marginal_x']:.1f}x sim s per wall s (target >= 10x); "
+        f"{lk['steps_long']} steps"
+    )
+
+    lengths = [1, 2] if ns.tiny else [2, 4, 6, 8, 12, 16, 24]
+    duration = 3.0 if ns.tiny else 10.0
+    print(f"\n== real-time 50 Hz chains, one process per robot ({duration:g} s each)")
+    rows, rss = bench_chain(lengths, duration)
+    print("followers  procs  steps/s  delivered  tracking  worst rms  holds")
+    for r in rows:
+        print(
+            f"{r['followers']:>9}  {r['processes']:>5}  {r['steps_per_s']:7.1f}  "
+            f"{100 * r['delivered']:8.1f}%  {('yes' if r['all_tracking'] else 'NO'):>8}  "
+            f"{r['worst_rms_mm']:7.1f}mm  {'yes' if r['holds'] else 'NO'}"
+        )
+    held = [r["followers"] for r in rows if r["holds"]]
+    limit = "limit not reached" if rows and rows[-1]["holds"] else "the next length failed"
+    print(f"longest chain holding 50 Hz: {max(held) if held else 0} followers ({limit})")
+    print("many robots per agent process: not built (one RobotAgent per process)")
+
+    print(f"\n== RSS per process (max VmRSS during the {lengths[0]}-follower real-time run)")
+    for name, kib in sorted(rss.items()):
+        print(f"{name:<8} {kib / 1024:6.1f} MiB")
+    agents = [v for k, v in rss.items() if k not in ("sim", "ground")]
+    if agents:
+        print(f"agent mean {statistics.fmean(agents) / 1024:.1f} MiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -34,6 +34,9 @@ __all__ = ["Decision", "FollowerLogic", "LeaderLogic", "pose_from_estimate"]
 ESTIMATOR_FUSION = "auto"
 #: The compass accuracy a robot's configuration states (rad; 0 = exact: no calibration model).
 DEFAULT_COMPASS_STD = math.radians(2.0)
+#: Largest predecessor-pose age (s) a follower extrapolates over.
+MAX_PRED_AGE = 0.1
+PRED_STALE = "predecessor stale or lost"
 
 
 @dataclass(frozen=True)
@@ -210,7 +213,14 @@ class FollowerLogic(_RobotLogic):
             left, right = self.mimic.command(fb.robot_time)
             return Decision(pose, left, right, "tracking", 0.0, fb.step)
         if pred is None or not fresh:
-            return self._zero(pose, "holding", fb.step, "predecessor stale or lost")
+            hold = self.follower.hold()  # resets the inner law: nothing winds up while holding
+            left, right = to_wheels(self.spec, hold.v, hold.w)
+            return Decision(pose, left, right, "holding", 0.0, fb.step, detail=PRED_STALE)
+        # The predecessor's pose is older than this feedback (by one control period in lockstep):
+        # carry its arc length forward by its speed over that age. The age assumes the two robots'
+        # clocks agree (one sim clock; synchronised clocks on hardware); it is clamped to
+        # [0, MAX_PRED_AGE], so an unsynchronised clock costs at most that much extrapolation.
+        age = min(MAX_PRED_AGE, max(0.0, fb.robot_time - pred.robot_time))
         out = self.follower.compute(
             est.x,
             est.y,
@@ -221,6 +231,7 @@ class FollowerLogic(_RobotLogic):
             pred.v,
             pred.arc_length,
             dt if dt > 0 else 1e-3,
+            age=age,
         )
         if out.state != "tracking":
             return self._zero(pose, out.state, fb.step, "predecessor reversing or stopped")

@@ -56,8 +56,13 @@ class RunSpec:
     sim_dt: float = 0.01
     spec: RobotSpec = field(default_factory=RobotSpec)
     start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2)
+    #: The leader robot's true start pose minus the reference start (m, m, rad), known to its
+    #: estimator: a tracking-convergence test. Followers start behind the reference start.
+    robot_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        if len(self.robot_offset) != 3 or not all(math.isfinite(v) for v in self.robot_offset):
+            raise ConfigError(f"robot_offset must be 3 finite numbers, got {self.robot_offset!r}")
         if self.shape not in SHAPES:
             raise ConfigError(f"--shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
         if self.controller not in CONTROLLERS:
@@ -163,6 +168,8 @@ def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> 
     """Run the whole convoy in-process and return the metrics report."""
     layout = chain_layout(run.followers, run.gap, run.topology)
     poses = start_poses(run.followers, run.gap, run.start)
+    dx, dy, dth = run.robot_offset
+    poses[0] = (poses[0][0] + dx, poses[0][1] + dy, poses[0][2] + dth)
     n = len(layout)
     world = World(run.spec, n, run.profile(), dt=run.sim_dt, seed=run.seed, poses=np.array(poses))
     # The robots' logic gets the encoder resolution the feedback really has (a profile may

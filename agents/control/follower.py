@@ -294,9 +294,14 @@ class PathFollower:
         pred_v: float,
         pred_s: float,
         dt: float,
+        *,
+        age: float = 0.0,
     ) -> FollowerCommand:
         """One decision. Poses in m/rad, ``pred_v`` m/s, ``pred_s`` the predecessor's arc length
-        (m, signed: decreases when it reverses), ``dt`` s since the previous call."""
+        (m, signed: decreases when it reverses), ``dt`` s since the previous call. ``age`` (s,
+        >= 0) is how old the predecessor's pose is: its arc length and speed are carried forward
+        over it (speed plus the low-passed acceleration times the age) for the reference point,
+        the gap error and the speed feed-forward; the trail records the pose as measured."""
         vals = (own_x, own_y, own_theta, pred_x, pred_y, pred_theta, pred_v, pred_s)
         if not all(math.isfinite(v) for v in vals):
             return self.hold()
@@ -306,12 +311,15 @@ class PathFollower:
         if pred_v < -_REVERSE_TOL or pred_s < trail.latest_s - _REVERSE_TOL:
             return self.hold()
         trail.add(pred_x, pred_y, pred_theta, pred_s)
-        s_star = pred_s - self.gap
+        age = max(0.0, age) if math.isfinite(age) else 0.0
+        v_now = max(0.0, pred_v + self._dv * age)
+        pred_s_now = pred_s + 0.5 * (max(0.0, pred_v) + v_now) * age
+        s_star = min(pred_s, pred_s_now - self.gap)
         xr, yr, thr, kappa = trail.at(s_star)
         s_own, lateral = self._progress(trail, own_x, own_y, s_star, pred_s)
-        gap_error = (pred_s - s_own) - self.gap
+        gap_error = (pred_s_now - s_own) - self.gap
         corr = max(-self.v_corr_max, min(self.v_corr_max, self.k_gap * gap_error))
-        v_ref = max(0.0, min(self._v_lim, max(0.0, pred_v) + corr))
+        v_ref = max(0.0, min(self._v_lim, v_now + corr))
         # The reference acceleration (the SMC feeds it forward): the predecessor's, low-passed.
         if self._pred_v is not None and dt > 0:
             raw = (max(0.0, pred_v) - self._pred_v) / dt

@@ -1,0 +1,72 @@
+"""agents/logic.py: the follower's hold goes through PathFollower.hold(), and its predecessor
+extrapolation depends only on the poses and clocks it is given (so lockstep runs reproduce)."""
+
+from __future__ import annotations
+
+import math
+
+from agents.control.follower import FollowerCommand
+from agents.logic import MAX_PRED_AGE, PRED_STALE, FollowerLogic
+from protocol.messages import EncoderFeedback, Pose
+from protocol.robot import RobotSpec
+
+SPEC = RobotSpec()
+
+
+def _fb(step: int, ticks: int = 0, t: float | None = None) -> EncoderFeedback:
+    return EncoderFeedback(
+        left_ticks=ticks,
+        right_ticks=ticks,
+        ticks_per_rev=SPEC.ticks_per_rev,
+        robot_time=0.02 * step if t is None else t,
+        step=step,
+        heading=math.pi / 2,
+    )
+
+
+def _pred(s: float, t: float, v: float = 0.2) -> Pose:
+    return Pose(
+        x=0.0, y=s, theta=math.pi / 2, v=v, w=0.0, quality=1.0, arc_length=s, robot_time=t, step=0
+    )
+
+
+def test_stale_predecessor_calls_hold_and_resets_the_inner_law() -> None:
+    fl = FollowerLogic(SPEC, gap=0.3, start=(0.0, -0.3, math.pi / 2), controller="smc")
+    calls: list[int] = []
+    orig = fl.follower.hold
+
+    def spy() -> FollowerCommand:
+        calls.append(1)
+        return orig()
+
+    fl.follower.hold = spy  # type: ignore[method-assign]
+    for k in range(5):
+        d = fl.on_feedback(_fb(k), _pred(0.004 * k, 0.02 * k), True)
+        assert d.state == "tracking" or k == 0
+    d = fl.on_feedback(_fb(5), _pred(0.02, 0.1), False)
+    assert calls == [1]
+    assert (d.state, d.left, d.right, d.detail) == ("holding", 0.0, 0.0, PRED_STALE)
+    assert fl.follower._holding  # the next fresh pose resets the SMC before it integrates
+    d = fl.on_feedback(_fb(6), None, True)
+    assert d.state == "holding" and calls == [1, 1]
+
+
+def test_extrapolation_is_a_function_of_the_given_clocks() -> None:
+    def run(ages: list[float]) -> list[float]:
+        fl = FollowerLogic(SPEC, gap=0.3, start=(0.0, -0.3, math.pi / 2))
+        out = []
+        for k, age in enumerate(ages):
+            t = 0.02 * k
+            out.append(fl.on_feedback(_fb(k, t=t), _pred(0.2 * (t - age), t - age), True).left)
+        return out
+
+    a = run([0.02] * 20)
+    assert a == run([0.02] * 20)  # the same inputs, the same commands, bit for bit
+    # An unsynchronised clock (pose 5 s "old") extrapolates no more than MAX_PRED_AGE.
+    far = FollowerLogic(SPEC, gap=0.3, start=(0.0, -0.3, math.pi / 2))
+    near = FollowerLogic(SPEC, gap=0.3, start=(0.0, -0.3, math.pi / 2))
+    for k in range(3):
+        t = 0.02 * k
+        df = far.on_feedback(_fb(k, t=t + 5.0), _pred(0.0, 0.0), True)
+        dn = near.on_feedback(_fb(k, t=t + MAX_PRED_AGE), _pred(0.0, 0.0), True)
+    assert df.gap_error == dn.gap_error

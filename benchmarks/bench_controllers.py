@@ -1,0 +1,58 @@
+"""smc / kanayama / pursuit across shapes and noise profiles, in-process (``run_track``).
+
+Prints a Markdown table of the leader's rms lateral and position error and the first follower's
+rms lateral and gap error, in mm against ground truth (seed 0, one follower, 60 s of sim time,
+size 1 m, 0.2 m/s). Runs on two worker processes.
+
+    .venv/bin/python benchmarks/bench_controllers.py [--duration S] [--workers N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from multiprocessing import Pool
+
+from agents.track import RunSpec, run_track
+
+SHAPES = ("line", "circle", "square", "figure8", "sine")
+NOISES = ("ideal", "realistic", "paper")
+CONTROLLERS = ("smc", "kanayama", "pursuit")
+
+
+def one(job: tuple[str, str, str, float]) -> tuple[str, str, str, list[float]]:
+    shape, noise, controller, duration = job
+    robots = run_track(
+        RunSpec(shape=shape, noise=noise, controller=controller, followers=1, duration=duration)
+    ).report["robots"]
+    lead, fol = robots["L"], robots["F1"]
+    keys = [
+        (lead, "rms_lateral_m"),
+        (lead, "rms_position_m"),
+        (fol, "rms_lateral_m"),
+        (fol, "rms_gap_error_m"),
+    ]
+    return shape, noise, controller, [1000.0 * float(r[k]) for r, k in keys]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ns = ap.parse_args()
+    jobs = [(s, n, c, ns.duration) for n in NOISES for s in SHAPES for c in CONTROLLERS]
+    t0 = time.perf_counter()
+    with Pool(ns.workers) as pool:
+        rows = pool.map(one, jobs)
+    print(
+        "| noise | shape | controller | leader lat mm | leader pos mm | follower lat mm "
+        "| follower gap mm |"
+    )
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: |")
+    for shape, noise, controller, v in rows:
+        print(f"| {noise} | {shape} | {controller} | " + " | ".join(f"{x:.1f}" for x in v) + " |")
+    print(f"\n{len(jobs)} runs of {ns.duration:g} s in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

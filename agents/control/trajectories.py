@@ -82,6 +82,7 @@ DEFAULT_ACCEL: Final = (
 )
 _DS: Final = 0.002  # target arc-length grid, m
 _MAX_SAMPLES: Final = 200_000  # memory bound (~16 MB of arrays) on very long paths
+_MIN_PATH: Final = 0.02  # m: shorter waypoint paths are refused (nothing to track)
 _SMOOTH: Final = 0.05  # m, curvature moving-average length (straight-to-arc transitions)
 _CORNER_USE: Final = 0.8  # square / waypoint corners use at most this share of the wheel range
 _WAYPOINT_MARGIN: Final = 0.9  # waypoint speed cap: share of the wheel limit (headroom)
@@ -529,7 +530,13 @@ def make_trajectory(
             pts = [q for i, q in enumerate(pts) if i == 0 or q != pts[i - 1]]
         radius = size if size > 0 else max(0.05, _r_lim(spec, speed) / _CORNER_USE)
         pieces, head0 = _fillets(pts, radius)
-        turn, ds = _pieces_turn(pieces, sum(p[0] for p in pieces))
+        total = sum(p[0] for p in pieces)
+        if total < _MIN_PATH:
+            raise ConfigError(
+                f"waypoints: the path is {1000 * total:.1f} mm long once its corners are "
+                f"rounded; it needs at least {1000 * _MIN_PATH:.0f} mm"
+            )
+        turn, ds = _pieces_turn(pieces, total)
         turn = _smooth(turn, ds)
         x, y = _integrate(turn, ds, (start[0], start[1], head0))
         th = head0 + turn

@@ -269,7 +269,7 @@ def test_random_waypoints_give_feasible_continuous_references(
         assert "turns back" in str(exc)
         return
     except ConfigError as exc:
-        assert "coincide" in str(exc)
+        assert "coincide" in str(exc) or "long once its corners" in str(exc)
         return
     a = samples(traj, dt=0.02)
     assert np.all(np.isfinite(a))
@@ -317,3 +317,9 @@ def test_load_waypoints_errors_name_file_and_line(
 def test_load_waypoints_missing_file(tmp_path: FsPath) -> None:
     with pytest.raises(ConfigError, match=r"missing\.csv: cannot read"):
         load_waypoints(str(tmp_path / "missing.csv"))
+
+
+def test_a_waypoint_path_too_short_to_track_is_refused_with_its_length() -> None:
+    # Found by property testing: an 8 mm path that turns back on itself left nothing to sample.
+    with pytest.raises(ConfigError, match="mm long once its corners"):
+        make_trajectory("waypoints", 0.0, 0.3, spec=SPEC, points=[(0.0, 0.0078125), (0.0, 0.0)])

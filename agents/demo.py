@@ -138,7 +138,9 @@ class Demo:
         self.spawn("ground", ground_args)
         config = loopback_peer(connect_ports=[self.port])
         with open_bus(config, source="demo") as bus:
-            station = GroundStation(bus, self.fleet, spec=run.spec, serve=False)
+            station = GroundStation(
+                bus, self.fleet, spec=run.spec, serve=False, streams=("status",)
+            )
             self._wait_alive(station, {"ground"}, 30.0)
             for i, (rid, follows, gap) in enumerate(layout):
                 args = [

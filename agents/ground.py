@@ -35,6 +35,9 @@ __all__ = ["GroundStation", "RobotEntry", "parse_robot_entry", "send_path"]
 
 log = logging.getLogger("convoy.ground")
 
+#: The per-robot streams a station can follow.
+STREAMS = ("pose", "truth", "ref", "status", "cmd", "path")
+
 
 @dataclass(frozen=True)
 class RobotEntry:
@@ -87,6 +90,7 @@ class GroundStation:
         spec: RobotSpec | None = None,
         record_steps: bool = False,
         serve: bool = True,
+        streams: tuple[str, ...] = STREAMS,
     ) -> None:
         self.bus = bus
         self.fleet = fleet
@@ -94,17 +98,22 @@ class GroundStation:
         self.record_steps = record_steps
         self.serve_state = serve
         any_ = keys.ANY
+        table: dict[str, tuple[Any, Any, int]] = {
+            "pose": (keys.pose_key, Pose, 4096),
+            "truth": (keys.truth_key, Pose, 4096),
+            "ref": (keys.ref_key, Pose, 4096),
+            "status": (keys.status_key, Status, 1024),
+            "cmd": (keys.cmd_key, WheelCommand, 4096),
+            "path": (keys.path_key, Path, 64),
+        }
+        unknown = set(streams) - set(table)
+        if unknown:
+            raise ValueError(f"GroundStation: unknown streams {sorted(unknown)}")
+        # Each stream costs a decode per message: a tool that only needs statuses asks for those.
         self.subs: dict[str, Subscription[Any]] = {
-            "pose": bus.subscribe(keys.pose_key(fleet, any_), Pose, mode="queue", maxlen=4096),
-            "truth": bus.subscribe(keys.truth_key(fleet, any_), Pose, mode="queue", maxlen=4096),
-            "ref": bus.subscribe(keys.ref_key(fleet, any_), Pose, mode="queue", maxlen=4096),
-            "status": bus.subscribe(
-                keys.status_key(fleet, any_), Status, mode="queue", maxlen=1024
-            ),
-            "cmd": bus.subscribe(
-                keys.cmd_key(fleet, any_), WheelCommand, mode="queue", maxlen=4096
-            ),
-            "path": bus.subscribe(keys.path_key(fleet, any_), Path, mode="queue", maxlen=64),
+            name: bus.subscribe(builder(fleet, any_), cls, mode="queue", maxlen=maxlen)
+            for name, (builder, cls, maxlen) in table.items()
+            if name in streams
         }
         self.estop_sub: Subscription[Any] = bus.subscribe(
             keys.estop_key(fleet), (EStop, Resume), mode="queue"
@@ -315,7 +324,7 @@ def cmd_path(ns: argparse.Namespace) -> int:
     from agents.control.trajectories import trajectory_from_path
 
     traj = trajectory_from_path(path, PROFILES[ns.robot_profile])  # refuse before connecting
-    bus, st = _station(ns, "ground-cli", serve=False)
+    bus, st = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         send_path(st, keys.validate_id(ns.leader), path, wait=ns.wait)
     print(
@@ -341,7 +350,7 @@ def _status_rows(st: GroundStation) -> list[str]:
 
 
 def cmd_status(ns: argparse.Namespace) -> int:
-    bus, st = _station(ns, "ground-cli", serve=False)
+    bus, st = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         wait_for(lambda: False, st, ns.wait)
         print("\n".join(_status_rows(st)))
@@ -349,7 +358,7 @@ def cmd_status(ns: argparse.Namespace) -> int:
 
 
 def cmd_watch(ns: argparse.Namespace) -> int:
-    bus, st = _station(ns, "ground-watch", serve=False)
+    bus, st = _station(ns, "ground-watch", serve=False, streams=("status", "pose"))
     stop = threading.Event()
     install_stop_signals(stop, bus)
     end = None if ns.duration is None else time.monotonic() + ns.duration
@@ -373,7 +382,7 @@ def cmd_watch(ns: argparse.Namespace) -> int:
 
 
 def cmd_estop(ns: argparse.Namespace, resume: bool) -> int:
-    bus, _st = _station(ns, "ground-cli", serve=False)
+    bus, _st = _station(ns, "ground-cli", serve=False, streams=())
     with bus:
         msg: Message = Resume(reason=ns.reason) if resume else EStop(reason=ns.reason)
         # Sent a few times: a wireless stop request must survive a lost packet; agents latch.
@@ -390,7 +399,10 @@ def cmd_run(ns: argparse.Namespace) -> int:
         from agents.dashboard import open_sink
 
         sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
-    bus, st = _station(ns, "ground", record_steps=bool(ns.report) or bool(layout and sink))
+    streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
+    bus, st = _station(
+        ns, "ground", record_steps=bool(ns.report) or bool(layout and sink), streams=streams
+    )
     stop = threading.Event()
     install_stop_signals(stop, bus)
     if sink is not None:

@@ -230,7 +230,7 @@ class SimHost:
         state = "stopped" if self.estop.stopped else "tracking"
         self.status.update(
             state,
-            detail=f"step {self.step} timeouts {self.timeouts}",
+            detail=f"lockstep timeouts {self.timeouts}" if self.lockstep else "",
             robot_time=float(self.world.t),
         )
 

@@ -67,6 +67,7 @@ class Demo:
     log_dir: str = ""
     rrd: str | None = None
     quiet: bool = False
+    one_agent_process: bool = False
     children: list[Child] = field(default_factory=list)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -142,7 +143,16 @@ class Demo:
                 bus, self.fleet, spec=run.spec, serve=False, streams=("status",)
             )
             self._wait_alive(station, {"ground"}, 30.0)
+            if self.one_agent_process:
+                host = ["agents", *connect, *lock, "--controller", run.controller,
+                        "--follower-mode", run.follower_mode]  # fmt: skip
+                for i, (rid, follows, gap) in enumerate(layout):
+                    who = rid if follows is None else f"{rid}:{follows}:{gap:.9g}"
+                    host += ["--robot", f"{who}@{_pose_arg(poses[i])}"]
+                self.spawn("agents", host)
             for i, (rid, follows, gap) in enumerate(layout):
+                if self.one_agent_process:
+                    break
                 args = [
                     "--id",
                     rid,
@@ -274,6 +284,7 @@ def run_demo(ns: argparse.Namespace) -> int:
         log_dir=ns.log_dir or "",
         rrd=ns.rrd,
         quiet=ns.quiet or ns.json,
+        one_agent_process=ns.one_agent_process,
     )
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -304,5 +315,10 @@ def register(sub: Any) -> None:
     p.add_argument("--report", metavar="JSON", help="write the report (with pids) here")
     p.add_argument("--rrd", metavar="FILE", help="record a Rerun file (needs the viz extra)")
     p.add_argument("--fleet", default="demo")
+    p.add_argument(
+        "--one-agent-process",
+        action="store_true",
+        help="run every robot's agent in one process (convoy agents) instead of one each",
+    )
     p.add_argument("--log-dir", default=None, help="where child logs go (default: a temp dir)")
     p.set_defaults(func=run_demo)

@@ -100,7 +100,6 @@ def run_agents(ns: argparse.Namespace) -> int:
                     gap=e.gap,
                     mode=ns.follower_mode,
                     start=start,
-                    controller=ns.controller,
                     window=max(2.0, e.gap + 1.5),
                 )
             role = "leader" if e.follows is None else "follower"
@@ -136,7 +135,9 @@ def register(sub: Any) -> None:
     p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS[:GAP]][@x,y,deg]")
     p.add_argument("--gap", type=float, default=0.30, help="default gap, m of arc")
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default=None)
+    p.add_argument(
+        "--controller", choices=["smc", "kanayama", "pursuit"], default=None, help="the leaders'"
+    )
     p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
     p.add_argument("--ttl", type=float, default=0.3)
     p.add_argument("--deadline", type=float, default=0.5)

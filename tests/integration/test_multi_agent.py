@@ -92,3 +92,22 @@ def test_one_process_hosting_a_chain_matches_track(
         for key in ("rms_position_m", "rms_lateral_m"):
             a, b = got["robots"][rid][key], want["robots"][rid][key]
             assert abs(a - b) <= 0.1 * b + 1e-4, (rid, key, a, b)
+
+
+def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
+    report = tmp_path / "r.json"
+    res = subprocess.run(
+        [sys.executable, "-m", "agents.cli", "demo", "--lockstep", "--one-agent-process",
+         "--followers", "2", "--duration", "3", "--report", str(report), "--quiet",
+         "--log-dir", str(tmp_path / "logs")],
+        capture_output=True, text=True, timeout=180, check=False,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    got = json.loads(report.read_text())
+    assert set(got["pids"]) == {"ground", "agents", "sim"}
+    for pid in got["pids"].values():
+        assert not Path(f"/proc/{pid}").exists(), f"process {pid} left behind"
+    want = run_track(RunSpec(followers=2, duration=3.0)).report
+    for rid in ("L", "F1", "F2"):
+        a, b = got["robots"][rid]["rms_lateral_m"], want["robots"][rid]["rms_lateral_m"]
+        assert abs(a - b) <= 0.1 * b + 1e-4, (rid, a, b)

@@ -12,8 +12,8 @@ In one run:
    every robot and every robot ends ``tracking``);
 4. RSS per agent process (VmRSS of the demo's children while running, the maximum seen).
 
-Many robots per agent process is not built (one RobotAgent per process; only the simulator hosts
-many robots in one process), so it is not measured.
+5. the same chains with every robot's agent in one ``convoy agents`` process
+   (``convoy demo --one-agent-process``).
 
     .venv/bin/python benchmarks/bench_agents.py            # full (about 3 minutes)
     .venv/bin/python benchmarks/bench_agents.py --tiny     # smoke sizes
@@ -247,7 +247,9 @@ def _rss_kib(pid: int) -> int:
     return 0
 
 
-def run_demo(followers: int, duration: float, lockstep: bool) -> dict[str, Any]:
+def run_demo(
+    followers: int, duration: float, lockstep: bool, one_process: bool = False
+) -> dict[str, Any]:
     """One ``convoy demo``; returns its report plus wall time and max RSS per child."""
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
@@ -256,6 +258,8 @@ def run_demo(followers: int, duration: float, lockstep: bool) -> dict[str, Any]:
                 "--fleet", f"b{os.getpid()}", "--quiet"]  # fmt: skip
         if lockstep:
             args.append("--lockstep")
+        if one_process:
+            args.append("--one-agent-process")
         t0 = time.perf_counter()
         proc = _spawn(args)
         rss: dict[str, int] = {}
@@ -295,11 +299,13 @@ def bench_lockstep(short: float, long: float) -> dict[str, float]:
     }
 
 
-def bench_chain(lengths: list[int], duration: float) -> tuple[list[dict[str, Any]], dict[str, int]]:
+def bench_chain(
+    lengths: list[int], duration: float, one_process: bool = False
+) -> tuple[list[dict[str, Any]], dict[str, int]]:
     rows: list[dict[str, Any]] = []
     rss: dict[str, int] = {}
     for n in lengths:
-        rep = run_demo(n, duration, lockstep=False)
+        rep = run_demo(n, duration, lockstep=False, one_process=one_process)
         want = round(duration / 0.02)
         states = rep["final_states"]
         ok_states = all(s == "tracking" for s in states.values()) and len(states) == n + 1
@@ -308,7 +314,7 @@ def bench_chain(lengths: list[int], duration: float) -> tuple[list[dict[str, Any
         rows.append(
             {
                 "followers": n,
-                "processes": n + 3,
+                "processes": 3 if one_process else n + 3,
                 "steps": rep["steps"],
                 "steps_per_s": rep["steps"] / duration,
                 "delivered": frac,
@@ -381,7 +387,21 @@ def main() -> None:
     held = [r["followers"] for r in rows if r["holds"]]
     limit = "limit not reached" if rows and rows[-1]["holds"] else "the next length failed"
     print(f"longest chain holding 50 Hz: {max(held) if held else 0} followers ({limit})")
-    print("many robots per agent process: not built (one RobotAgent per process)")
+
+    many = [1, 2] if ns.tiny else [4, 8, 12, 16, 24, 32, 48]
+    print(f"\n== real-time 50 Hz chains, every agent in one process ({duration:g} s each)")
+    mrows, _ = bench_chain(many, duration, one_process=True)
+    print("followers  procs  steps/s  delivered  tracking  worst rms  holds")
+    for r in mrows:
+        print(
+            f"{r['followers']:>9}  {r['processes']:>5}  {r['steps_per_s']:7.1f}  "
+            f"{100 * r['delivered']:8.1f}%  {('yes' if r['all_tracking'] else 'NO'):>8}  "
+            f"{r['worst_rms_mm']:7.1f}mm  {'yes' if r['holds'] else 'NO'}"
+        )
+    mheld = [r["followers"] for r in mrows if r["holds"]]
+    mlimit = "limit not reached" if mrows and mrows[-1]["holds"] else "the next length failed"
+    print(f"longest chain holding 50 Hz in one agent process: {max(mheld) if mheld else 0} "
+          f"followers ({mlimit})")  # fmt: skip
 
     print(f"\n== RSS per process (max VmRSS during the {lengths[0]}-follower real-time run)")
     for name, kib in sorted(rss.items()):

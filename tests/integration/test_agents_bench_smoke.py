@@ -39,6 +39,7 @@ def test_bench_agents_tiny_prints_every_section() -> None:
         "raw zenoh ping-pong RTT",
         "sim s per wall s",
         "longest chain holding 50 Hz:",
+        "longest chain holding 50 Hz in one agent process:",
         "agent mean",
     ):
         assert needle in out, out

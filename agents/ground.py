@@ -35,6 +35,9 @@ __all__ = ["GroundStation", "RobotEntry", "parse_robot_entry", "send_path"]
 
 log = logging.getLogger("convoy.ground")
 
+#: Steps of every robot kept for the run's metrics: 2 h at 50 Hz, a few hundred MB at most.
+MAX_RECORDED_STEPS = 360_000
+
 #: The per-robot streams a station can follow.
 STREAMS = ("pose", "truth", "ref", "status", "cmd", "path")
 
@@ -96,6 +99,7 @@ class GroundStation:
         self.fleet = fleet
         self.spec = spec or RobotSpec()
         self.record_steps = record_steps
+        self.recording_full = False
         self.serve_state = serve
         any_ = keys.ANY
         table: dict[str, tuple[Any, Any, int]] = {
@@ -186,7 +190,11 @@ class GroundStation:
         elif stream == "cmd":
             view.cmd = rec.message
         if self.record_steps and stream in ("pose", "truth", "ref"):
-            view.by_step[getattr(msg, "step", 0)][stream] = rec.message
+            if len(view.by_step) < MAX_RECORDED_STEPS:
+                view.by_step[getattr(msg, "step", 0)][stream] = rec.message
+            elif not self.recording_full:
+                self.recording_full = True
+                log.warning("metrics cover the first %d steps only", MAX_RECORDED_STEPS)
         for lst in self.listeners:
             lst.on_message(stream, rid, rec)
 

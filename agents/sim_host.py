@@ -121,6 +121,7 @@ class SimHost:
         self.estop = EStopLatch(bus, fleet)
         self.status = StatusPublisher(ctx, "sim", None)
         self.step = 0
+        self.lapsed: list[str] = []
         self.timeouts = 0
         self.feedback_step = [0] * len(robots)
 
@@ -147,11 +148,15 @@ class SimHost:
         now = time.time_ns()
         left = np.zeros(len(self.robots))
         right = np.zeros(len(self.robots))
+        lapsed: list[str] = []
         for i, r in enumerate(self.robots):
             # Lockstep: each command is valid for its step only; real time: for its ttl.
             live = (r.answered_step >= self.step) if self.lockstep else now < r.expires_ns
             if live and not self.estop.stopped:
                 left[i], right[i] = r.left, r.right
+            elif not live and not self.lockstep:
+                lapsed.append(r.robot_id)
+        self.lapsed = lapsed
         self.world.set_commands(left, right)
 
     # -- feedback -------------------------------------------------------------------------------
@@ -228,11 +233,12 @@ class SimHost:
         self.world.step(self.substeps)
         self.step += 1
         state = "stopped" if self.estop.stopped else "tracking"
-        self.status.update(
-            state,
-            detail=f"lockstep timeouts {self.timeouts}" if self.lockstep else "",
-            robot_time=float(self.world.t),
-        )
+        if self.lockstep:
+            detail = f"lockstep timeouts {self.timeouts}"
+        else:
+            # The failsafe in action: robots whose command's time-to-live has lapsed coast to 0.
+            detail = f"no fresh command: {','.join(self.lapsed)}" if self.lapsed else ""
+        self.status.update(state, detail=detail, robot_time=float(self.world.t))
 
     def wait_for_agents(self, timeout: float) -> None:
         """Lockstep start: every hosted robot's agent must be alive before step 0 goes out."""

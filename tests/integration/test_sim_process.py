@@ -15,7 +15,7 @@ import pytest
 from protocol import keys
 from protocol.bus import Bus, QoS
 from protocol.config import free_port, loopback_peer
-from protocol.messages import EncoderFeedback, EStop, Pose, Resume, WheelCommand
+from protocol.messages import EncoderFeedback, EStop, Pose, Resume, Status, WheelCommand
 from protocol.zenoh_bus import open_bus
 
 pytestmark = pytest.mark.integration
@@ -63,6 +63,7 @@ def test_commands_in_encoder_and_truth_out_silence_stops(
     proc, bus = sim_and_bus
     enc = bus.subscribe(keys.encoder_key(FLEET, "R1"), EncoderFeedback)
     truth = bus.subscribe(keys.truth_key(FLEET, "R1"), Pose)
+    status = bus.subscribe(keys.status_key(FLEET, "sim"), Status)
     wait_until(lambda: truth.latest() is not None, 20, "truth from the sim process")
     first = enc.latest()
     assert first is not None and first.message.ticks_per_rev > 0
@@ -92,6 +93,12 @@ def test_commands_in_encoder_and_truth_out_silence_stops(
     silent_at = time.monotonic()
     wait_until(lambda: (r := truth.latest()) is not None and abs(r.message.v) < 1e-3, 2.0, "stop")
     assert time.monotonic() - silent_at < 1.0
+    # ... and the simulator's status says which robot has no fresh command.
+    wait_until(
+        lambda: (s := status.latest()) is not None and "no fresh command: R1" in s.message.detail,
+        3.0,
+        "the lapsed time-to-live in the sim's status",
+    )
     assert proc.poll() is None
 
 

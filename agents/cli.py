@@ -9,28 +9,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
-from typing import Any, NoReturn
+from typing import Any
 
+from agents.runtime import parse_assignments, positive
 from protocol.errors import ConvoyError
 from protocol.messages import SHAPES
 
-__all__ = ["add_path_args", "add_run_args", "build_parser", "main"]
-
-
-def _positive(name: str) -> Any:
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not math.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be a positive number, got {text!r}")
-        return v
-
-    return conv
+__all__ = ["Progress", "add_path_args", "add_run_args", "build_parser", "main"]
 
 
 def _count(name: str, hi: int) -> Any:
@@ -54,11 +41,11 @@ def add_path_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--shape", choices=[s for s in SHAPES if s != "waypoints"], default="circle")
     g.add_argument(
         "--size",
-        type=_positive("--size"),
+        type=positive("--size"),
         default=1.0,
         help="m: line length, circle radius, square side, figure-eight lobe radius, sine amplitude",
     )
-    g.add_argument("--speed", type=_positive("--speed"), default=0.2, help="m/s (default 0.2)")
+    g.add_argument("--speed", type=positive("--speed"), default=0.2, help="m/s (default 0.2)")
     g.add_argument("--waypoints", metavar="FILE", help="CSV 'x,y' per line, or JSON [[x,y],...]")
     g.add_argument("--repetitions", type=_count("--repetitions", 1000), default=1)
 
@@ -68,7 +55,7 @@ def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
     g = p.add_argument_group("convoy")
     g.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default="smc")
     g.add_argument("--followers", type=_count("--followers", 200), default=2)
-    g.add_argument("--gap", type=_positive("--gap"), default=0.30, help="m of arc (default 0.30)")
+    g.add_argument("--gap", type=positive("--gap"), default=0.30, help="m of arc (default 0.30)")
     g.add_argument("--topology", choices=["predecessor", "leader"], default="predecessor")
     g.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
     g.add_argument("--noise", default="realistic", help="ideal | realistic | paper (default)")
@@ -80,7 +67,7 @@ def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
         default=[],
         help="override one noise profile field (repeatable)",
     )
-    g.add_argument("--duration", type=_positive("--duration"), default=duration, help="s")
+    g.add_argument("--duration", type=positive("--duration"), default=duration, help="s")
     g.add_argument("--seed", type=_count("--seed", 2**32 - 1), default=0)
     g.add_argument("--json", action="store_true", help="print the JSON report instead of a table")
     g.add_argument("--quiet", action="store_true", help="no progress line")
@@ -92,12 +79,7 @@ def run_spec_from_args(ns: argparse.Namespace) -> Any:
     from agents.track import RunSpec
     from sim.noise import load_profile
 
-    overrides: dict[str, str] = {}
-    for item in ns.noise_set:
-        if "=" not in item:
-            raise_config(f"--noise-set expects FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        overrides[k.strip()] = v.strip()
+    overrides = parse_assignments(ns.noise_set, "--noise-set")
     profile = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     shape: str = ns.shape
     points: tuple[tuple[float, float], ...] = ()
@@ -119,12 +101,6 @@ def run_spec_from_args(ns: argparse.Namespace) -> Any:
         duration=ns.duration,
         seed=ns.seed,
     )
-
-
-def raise_config(msg: str) -> NoReturn:
-    from protocol.errors import ConfigError
-
-    raise ConfigError(msg)
 
 
 class Progress:

@@ -24,7 +24,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents.runtime import add_agent_args, install_stop_signals, open_bus_from_args
+from agents.runtime import add_agent_args, install_stop_signals, open_bus_from_args, positive
 from protocol import keys
 from protocol.bus import Bus, QoS, Received, Subscription
 from protocol.errors import ConfigError, ConvoyError
@@ -452,18 +452,20 @@ def register(sub: Any) -> None:
     common(p)
     add_path_args(p)
     p.add_argument("--leader", default="L", help="leader id (default L)")
-    p.add_argument("--wait", type=float, default=5.0, help="s to wait for the leader")
+    p.add_argument("--wait", type=positive("--wait"), default=5.0, help="s to wait for the leader")
     p.set_defaults(func=cmd_path)
 
     p = gs.add_parser("status", help="live robots, roles, who follows whom, state, error")
     common(p)
-    p.add_argument("--wait", type=float, default=1.5, help="s to listen before printing")
+    p.add_argument(
+        "--wait", type=positive("--wait"), default=1.5, help="s to listen before printing"
+    )
     p.set_defaults(func=cmd_status)
 
     p = gs.add_parser("watch", help="live terminal view of every robot")
     common(p)
-    p.add_argument("--period", type=float, default=0.5)
-    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--period", type=positive("--period"), default=0.5)
+    p.add_argument("--duration", type=positive("--duration"), default=None)
     p.set_defaults(func=cmd_watch)
 
     for name, resume in (("estop", False), ("resume", True)):
@@ -493,5 +495,5 @@ def register(sub: Any) -> None:
         )
         p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
         p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
-        p.add_argument("--duration", type=float, default=None)
+        p.add_argument("--duration", type=positive("--duration"), default=None)
         p.set_defaults(func=cmd_run)

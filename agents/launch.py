@@ -42,6 +42,7 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
+from agents.runtime import positive
 from protocol import keys
 from protocol.errors import ConfigError
 
@@ -362,6 +363,8 @@ def register(sub: Any) -> None:
     p.add_argument("--host", required=True, help="which host of the fleet file this machine is")
     p.add_argument("--var", action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--log-dir", default="convoy-logs")
-    p.add_argument("--duration", type=float, default=None, help="stop everything after s")
+    p.add_argument(
+        "--duration", type=positive("--duration"), default=None, help="stop everything after s"
+    )
     p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
     p.set_defaults(func=cmd_launch)

@@ -20,7 +20,13 @@ from typing import Any
 
 from agents.logic import FollowerLogic, LeaderLogic
 from agents.robot_agent import RobotAgent, parse_pose
-from agents.runtime import AgentContext, add_agent_args, install_stop_signals, open_bus_from_args
+from agents.runtime import (
+    AgentContext,
+    add_agent_args,
+    install_stop_signals,
+    open_bus_from_args,
+    positive,
+)
 from protocol import keys
 from protocol.errors import ConfigError
 from protocol.robot import PROFILES
@@ -76,10 +82,6 @@ def _chain_order(entries: list[AgentEntry]) -> list[AgentEntry]:
 def run_agents(ns: argparse.Namespace) -> int:
     if not ns.robot:
         raise ConfigError("convoy agents needs at least one --robot ID[:FOLLOWS[:GAP]][@x,y,deg]")
-    for name in ("ttl", "deadline", "lockstep_timeout", "gap"):
-        v = getattr(ns, name)
-        if not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number")
     entries = _chain_order([parse_entry(r, ns.gap) for r in ns.robot])
     spec = PROFILES[ns.robot_profile]
     source = keys.validate_id(ns.id, "--id")
@@ -133,15 +135,15 @@ def register(sub: Any) -> None:
     add_agent_args(p)
     p.add_argument("--id", default="agents", help="this host's id (its session source)")
     p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS[:GAP]][@x,y,deg]")
-    p.add_argument("--gap", type=float, default=0.30, help="default gap, m of arc")
+    p.add_argument("--gap", type=positive("--gap"), default=0.30, help="default gap, m of arc")
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
     p.add_argument(
         "--controller", choices=["smc", "kanayama", "pursuit"], default=None, help="the leaders'"
     )
     p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
-    p.add_argument("--ttl", type=float, default=0.3)
-    p.add_argument("--deadline", type=float, default=0.5)
+    p.add_argument("--ttl", type=positive("--ttl"), default=0.3)
+    p.add_argument("--deadline", type=positive("--deadline"), default=0.5)
     p.add_argument("--lockstep", action="store_true")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0)
-    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--lockstep-timeout", type=positive("--lockstep-timeout"), default=5.0)
+    p.add_argument("--duration", type=positive("--duration"), default=None)
     p.set_defaults(func=run_agents)

@@ -33,6 +33,7 @@ from agents.runtime import (
     add_agent_args,
     install_stop_signals,
     open_bus_from_args,
+    positive,
 )
 from protocol import keys
 from protocol.bus import Bus, QoS, Received
@@ -65,10 +66,19 @@ def add_robot_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="this robot's id")
     p.add_argument("--start", default=None, help="initial pose x,y,heading_deg")
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--ttl", type=float, default=0.3, help="command time-to-live, s (default 0.3)")
-    p.add_argument("--deadline", type=float, default=0.5, help="staleness deadline, s")
+    p.add_argument(
+        "--ttl", type=positive("--ttl"), default=0.3, help="command time-to-live, s (default 0.3)"
+    )
+    p.add_argument(
+        "--deadline", type=positive("--deadline"), default=0.5, help="staleness deadline, s"
+    )
     p.add_argument("--lockstep", action="store_true", help="answer every feedback in step order")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, help="s to wait for a step")
+    p.add_argument(
+        "--lockstep-timeout",
+        type=positive("--lockstep-timeout"),
+        default=5.0,
+        help="s to wait for a step",
+    )
     p.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default=None)
 
 
@@ -312,23 +322,12 @@ class RobotAgent:
 def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
     rid = keys.validate_id(ns.id, "--id")
     follows = keys.validate_id(ns.follow, "--follow") if role == "follower" else None
-    for name in ("ttl", "deadline", "lockstep_timeout"):
-        v = getattr(ns, name)
-        if not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
-    if ns.duration is not None and not (math.isfinite(ns.duration) and ns.duration > 0):
-        raise ConfigError("--duration must be a positive number of seconds")
-    window = ns.window if role == "follower" else None
-    if window is not None and not (math.isfinite(window) and window > 0):
-        raise ConfigError("--window must be a positive number of metres")
     spec: RobotSpec = PROFILES[ns.robot_profile]
     logic: LeaderLogic | FollowerLogic
     if role == "leader":
         start = parse_pose(ns.start) if ns.start else (0.0, 0.0, math.pi / 2)
         logic = LeaderLogic(spec, controller=ns.controller or "smc", start=start)
     else:
-        if not (math.isfinite(ns.gap) and ns.gap > 0):
-            raise ConfigError("--gap must be a positive number of metres")
         start = parse_pose(ns.start) if ns.start else (0.0, -ns.gap, math.pi / 2)
         logic = FollowerLogic(
             spec,
@@ -360,16 +359,24 @@ def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
 def register(sub: Any) -> None:
     p = sub.add_parser("leader", help="run a leader robot's agent")
     add_robot_args(p)
-    p.add_argument("--duration", type=float, default=None, help="exit after this many s")
+    p.add_argument(
+        "--duration", type=positive("--duration"), default=None, help="exit after this many s"
+    )
     p.add_argument("--no-bootstrap", action="store_true", help="do not query last pose/path")
     p.set_defaults(func=lambda ns: run_robot_agent(ns, "leader"))
 
     p = sub.add_parser("follower", help="run a follower robot's agent")
     add_robot_args(p)
     p.add_argument("--follow", required=True, help="id of the robot to follow")
-    p.add_argument("--gap", type=float, default=0.30, help="m of arc behind it (default 0.30)")
+    p.add_argument(
+        "--gap", type=positive("--gap"), default=0.30, help="m of arc behind it (default 0.30)"
+    )
     p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
-    p.add_argument("--window", type=float, default=None, help="m of predecessor trail to keep")
-    p.add_argument("--duration", type=float, default=None, help="exit after this many s")
+    p.add_argument(
+        "--window", type=positive("--window"), default=None, help="m of predecessor trail to keep"
+    )
+    p.add_argument(
+        "--duration", type=positive("--duration"), default=None, help="exit after this many s"
+    )
     p.add_argument("--no-bootstrap", action="store_true", help="do not query last pose")
     p.set_defaults(func=lambda ns: run_robot_agent(ns, "follower"))

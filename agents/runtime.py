@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import threading
 import time
@@ -19,6 +20,7 @@ from typing import Any
 from protocol import keys
 from protocol.bus import Bus, QoS, Subscription
 from protocol.config import add_zenoh_args, zenoh_config_from_args
+from protocol.errors import ConfigError
 from protocol.messages import EStop, Resume, Status
 
 __all__ = [
@@ -28,9 +30,38 @@ __all__ = [
     "add_agent_args",
     "install_stop_signals",
     "open_bus_from_args",
+    "parse_assignments",
+    "positive",
 ]
 
 log = logging.getLogger("convoy")
+
+
+def positive(flag: str) -> Any:
+    """An argparse ``type`` for a flag that must be a positive finite number: a bad value is
+    refused while parsing (exit 2, the flag named), before anything opens or moves."""
+
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} must be a number, got {text!r}") from None
+        if not math.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive number, got {text!r}")
+        return v
+
+    return conv
+
+
+def parse_assignments(items: list[str], flag: str) -> dict[str, str]:
+    """``["FIELD=VALUE", ...]`` -> dict, refusing an item without ``=`` (names the flag)."""
+    out: dict[str, str] = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k.strip():
+            raise ConfigError(f"{flag} expects FIELD=VALUE, got {item!r}")
+        out[k.strip()] = v.strip()
+    return out
 
 
 def add_agent_args(p: argparse.ArgumentParser) -> None:

@@ -49,6 +49,7 @@ from agents.runtime import (
     add_agent_args,
     install_stop_signals,
     open_bus_from_args,
+    positive,
 )
 from protocol import keys
 from protocol.angles import wrap_angle
@@ -504,10 +505,6 @@ def run_serial(ns: argparse.Namespace) -> int:
             )
         except ValueError as exc:
             raise ConfigError(f"--ticks-per-rev: {exc}") from exc
-    for name in ("stop_period", "silence"):
-        v = getattr(ns, name)
-        if not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
     port: Port = FdPort.open(ns.port, ns.baud) if ns.tty_raw else open_pyserial(ns.port, ns.baud)
     try:
         bus: Bus = open_bus_from_args(ns, source=driver_id)
@@ -541,7 +538,14 @@ def register(sub: Any) -> None:
     p.add_argument("--ticks-per-rev", type=int, default=None, help="override the profile's")
     p.add_argument("--checksum", action="store_true", help="send and require *HH checksums")
     p.add_argument("--tty-raw", action="store_true", help="open a POSIX tty without pyserial")
-    p.add_argument("--stop-period", type=float, default=0.5, help="repeat S every s when stopped")
-    p.add_argument("--silence", type=float, default=1.0, help="fault after s without feedback")
-    p.add_argument("--duration", type=float, default=None, help="exit after s")
+    p.add_argument(
+        "--stop-period",
+        type=positive("--stop-period"),
+        default=0.5,
+        help="repeat S every s when stopped",
+    )
+    p.add_argument(
+        "--silence", type=positive("--silence"), default=1.0, help="fault after s without feedback"
+    )
+    p.add_argument("--duration", type=positive("--duration"), default=None, help="exit after s")
     p.set_defaults(func=run_serial)

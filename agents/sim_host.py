@@ -37,6 +37,8 @@ from agents.runtime import (
     add_agent_args,
     install_stop_signals,
     open_bus_from_args,
+    parse_assignments,
+    positive,
 )
 from protocol import keys
 from protocol.bus import Bus, QoS, Subscription
@@ -281,22 +283,11 @@ def run_sim(ns: argparse.Namespace) -> int:
     ids = [r for r, _ in robots]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"--robot ids must be unique, got {ids}")
-    for name in ("dt", "control_dt", "step_timeout", "start_timeout"):
-        v = getattr(ns, name)
-        if not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds")
-    if ns.duration is not None and not (math.isfinite(ns.duration) and ns.duration > 0):
-        raise ConfigError("--duration must be a positive number of simulated seconds")
     if ns.every_ticks < 0:
         raise ConfigError(f"--every-ticks must be >= 0, got {ns.every_ticks}")
     if not 0 <= ns.seed < 2**32:
         raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
-    overrides: dict[str, str] = {}
-    for item in ns.noise_set:
-        k, sep, v = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--noise-set expects FIELD=VALUE, got {item!r}")
-        overrides[k.strip()] = v.strip()
+    overrides = parse_assignments(ns.noise_set, "--noise-set")
     noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     spec = PROFILES[ns.robot_profile]
     sim_id = keys.validate_id(ns.id, "--id")
@@ -332,11 +323,15 @@ def register(sub: Any) -> None:
     p.add_argument("--noise-file", metavar="TOML")
     p.add_argument("--noise-set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dt", type=float, default=0.01, help="simulation step, s")
-    p.add_argument("--control-dt", type=float, default=0.02, help="feedback period, s")
+    p.add_argument("--dt", type=positive("--dt"), default=0.01, help="simulation step, s")
+    p.add_argument(
+        "--control-dt", type=positive("--control-dt"), default=0.02, help="feedback period, s"
+    )
     p.add_argument("--every-ticks", type=int, default=0, help="report every N ticks instead")
     p.add_argument("--lockstep", action="store_true")
-    p.add_argument("--step-timeout", type=float, default=5.0)
-    p.add_argument("--start-timeout", type=float, default=30.0)
-    p.add_argument("--duration", type=float, default=None, help="simulated s, then exit")
+    p.add_argument("--step-timeout", type=positive("--step-timeout"), default=5.0)
+    p.add_argument("--start-timeout", type=positive("--start-timeout"), default=30.0)
+    p.add_argument(
+        "--duration", type=positive("--duration"), default=None, help="simulated s, then exit"
+    )
     p.set_defaults(func=run_sim)

@@ -140,17 +140,31 @@ class RobotAgent:
         self.steps_answered = 0
 
     # -- start-up -------------------------------------------------------------------------------
-    def bootstrap(self, timeout: float = 0.5) -> None:
-        """Late start: fetch our last published pose and (leader) the current path if served."""
+    def bootstrap(self, timeout: float = 2.0) -> None:
+        """Late start: fetch our last published pose and (leader) the current path if served.
+
+        Only a ground station serves them, so wait (up to ``timeout``) for one to be alive first:
+        a query sent before this new session has learned the station's queryables finds nothing.
+        """
         bus, fleet, rid = self.ctx.bus, self.ctx.fleet, self.ctx.robot_id
+        stations = bus.watch_alive(keys.alive_key(fleet, "ground", keys.ANY))
+        give_up = time.monotonic() + timeout
+        while not stations.alive() and time.monotonic() < give_up and not self.ctx.stop.is_set():
+            bus.wakeup.wait(0.05)
+            bus.wakeup.clear()
+        found = bool(stations.alive())
+        stations.close()
+        if not found:
+            log.info("no ground station alive: starting from the configured pose, no path")
+            return
         try:
-            poses = bus.get(keys.pose_key(fleet, rid), Pose, timeout=timeout)
+            poses = bus.get(keys.pose_key(fleet, rid), Pose, timeout=1.0)
             if poses:
                 p = poses[-1].message
                 self.logic.estimator.reset(p.x, p.y, p.theta)
                 log.info("resumed from last known pose %.3f %.3f", p.x, p.y)
             if self.is_leader:
-                paths = bus.get(keys.path_key(fleet, rid), Path, timeout=timeout)
+                paths = bus.get(keys.path_key(fleet, rid), Path, timeout=1.0)
                 if paths:
                     self._set_path(paths[-1].message)
         except ConvoyError as exc:
@@ -304,7 +318,8 @@ class RobotAgent:
 
     def run(self, duration: float | None = None) -> None:
         end = None if duration is None else time.monotonic() + duration
-        self.status.update("idle", detail="started")
+        if not self.status.state:  # a bootstrapped path has already said "tracking"
+            self.status.update("idle", detail="started")
         while not self.ctx.stop.is_set():
             if end is not None and time.monotonic() > end:
                 break

@@ -155,6 +155,11 @@ class StatusPublisher:
         self._state = ""
         self._detail = ""
 
+    @property
+    def state(self) -> str:
+        """The last state published ("" before the first)."""
+        return self._state
+
     def update(
         self,
         state: str,

@@ -54,6 +54,9 @@ log = logging.getLogger("convoy.zenoh")
 
 M = TypeVar("M", bound=Message)
 
+#: Seconds a new COMMAND publisher waits for a matching subscriber before its first put.
+COMMAND_MATCH_WAIT = 0.5
+
 _QOS: dict[QoS, dict[str, Any]] = {
     QoS.STATE: {
         "reliability": zenoh.Reliability.BEST_EFFORT,
@@ -140,6 +143,13 @@ class _ZenohPublisher:
         self.qos = qos
         self._stamper = Stamper(bus.source, bus.epoch)
         self._pub = bus._declare(lambda s: s.declare_publisher(key, **_QOS[qos]), key)
+        if qos is QoS.COMMAND:
+            # A put made before a fresh publisher has matched its subscribers can find no route
+            # and vanish; a rare command (path, e-stop) is worth a short wait for a match.
+            give_up = time.monotonic() + COMMAND_MATCH_WAIT
+            with contextlib.suppress(Exception):
+                while not self._pub.matching_status.matching and time.monotonic() < give_up:
+                    time.sleep(0.002)  # polling zenoh's matching status
 
     def put(self, msg: Message) -> Message:
         stamped = self._stamper.stamp(msg)

@@ -1,0 +1,102 @@
+"""A leader that starts (or restarts) after the path was sent fetches it from the ground station's
+queryable, and an agent resumes from the last pose the station holds for it."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from protocol import keys
+from protocol.config import free_port, loopback_peer
+from protocol.messages import Pose, Status
+from protocol.zenoh_bus import open_bus
+
+pytestmark = pytest.mark.integration
+
+FLEET = "late"
+
+
+def wait_until(pred: Callable[[], bool], timeout: float, what: str) -> None:
+    give_up = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > give_up:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.01)  # polling interval of the condition
+
+
+@pytest.fixture
+def started() -> Iterator[list[subprocess.Popen[bytes]]]:
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def _convoy(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    with log.open("wb") as fh:
+        return subprocess.Popen(
+            [sys.executable, "-m", "agents.cli", *args, "--fleet", FLEET],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+
+
+def test_restarted_leader_picks_up_the_current_path(
+    tmp_path: Path, started: list[subprocess.Popen[bytes]]
+) -> None:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    net = ["--connect", ep, "--listen", "tcp/127.0.0.1:0"]
+    started.append(_convoy(["ground", "run", "--listen", ep], tmp_path / "ground.log"))
+    with open_bus(loopback_peer(connect_ports=[port]), source="watcher") as bus:
+        status = bus.subscribe(keys.status_key(FLEET, "L"), Status, mode="queue", maxlen=256)
+        leader = _convoy(["leader", "--id", "L", *net], tmp_path / "L1.log")
+        started.append(leader)
+        sent = subprocess.run(
+            [sys.executable, "-m", "agents.cli", "ground", "path", *net, "--fleet", FLEET,
+             "--leader", "L", "--shape", "square", "--size", "1.5", "--wait", "30"],
+            capture_output=True, text=True, timeout=60, check=False,
+        )  # fmt: skip
+        assert sent.returncode == 0, sent.stderr
+        m = re.search(r"path (\d+)", sent.stdout)
+        assert m is not None, sent.stdout
+        path_id = m.group(1)
+
+        # A pose the station will hold for L (as if L had been driving), then L dies.
+        def station_holds_pose() -> bool:
+            # Published the way an agent does, periodically, until the station serves it.
+            bus.publish(keys.pose_key(FLEET, "L"), Pose(x=0.42, y=-0.17, theta=0.5))
+            return bool(bus.get(keys.pose_key(FLEET, "L"), Pose, timeout=0.5))
+
+        wait_until(station_holds_pose, 10, "the station to hold L's pose")
+        os.kill(leader.pid, signal.SIGKILL)
+        leader.wait()
+        status.drain()
+
+        restarted = _convoy(
+            ["leader", "--id", "L", *net, "--log-level", "INFO"], tmp_path / "L2.log"
+        )
+        started.append(restarted)
+        seen: list[Status] = []
+
+        def acknowledged() -> bool:
+            seen.extend(r.message for r in status.drain())
+            return any(s.detail == f"path {path_id}" for s in seen)
+
+        wait_until(acknowledged, 30, "the restarted leader to adopt the served path")
+        log = tmp_path / "L2.log"
+        wait_until(lambda: "resumed from last known pose" in log.read_text(), 10, "pose bootstrap")
+        assert "0.420 -0.170" in log.read_text()

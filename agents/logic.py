@@ -77,6 +77,7 @@ class _RobotLogic:
     ) -> None:
         self.spec = spec
         self.estimator = Estimator(spec, *start, fusion=ESTIMATOR_FUSION, compass_std=compass_std)
+        self.last_v = 0.0
         self.stopped = False
         self.stop_reason = ""
         self._last_time: float | None = None
@@ -98,6 +99,7 @@ class _RobotLogic:
         est = self.estimator.update(
             fb.left_ticks, fb.right_ticks, fb.heading, fb.robot_time, speeds
         )
+        self.last_v = est.v
         dt = 0.0 if self._last_time is None else max(0.0, fb.robot_time - self._last_time)
         self._last_time = fb.robot_time
         return est, dt
@@ -138,11 +140,9 @@ class LeaderLogic(_RobotLogic):
         self.path_id = path.path_id
         self.t_ref = 0.0
         self.finished = False
-        self.controller.reset(self.estimator_speed())
+        # The SMC integrates v: start that integral from the speed the robot has now.
+        self.controller.reset(self.last_v)
         return traj
-
-    def estimator_speed(self) -> float:
-        return 0.0
 
     def on_feedback(self, fb: EncoderFeedback) -> Decision:
         est, dt = self._estimate(fb)

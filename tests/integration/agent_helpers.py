@@ -216,11 +216,18 @@ class Watcher:
         return math.hypot(recs[-1].x - recs[0].x, recs[-1].y - recs[0].y)
 
     def send_path(self, leader: str, path: Path, timeout: float = 15.0) -> None:
-        self.bus.publish(keys.path_key(self.fleet, leader), path, QoS.COMMAND)
+        """Send until acknowledged, as ``convoy ground path`` does: a put made before the new
+        leader's subscription has reached this session finds no route."""
+        last_sent = [0.0]
 
         def acked() -> bool:
             want = f"path {path.path_id}"
-            return any(r.message.detail == want for r in self.status.get(leader, []))
+            if any(r.message.detail == want for r in self.status.get(leader, [])):
+                return True
+            if time.monotonic() - last_sent[0] > 0.5:
+                self.bus.publish(keys.path_key(self.fleet, leader), path, QoS.COMMAND)
+                last_sent[0] = time.monotonic()
+            return False
 
         self.wait(acked, timeout, f"{leader} to acknowledge path {path.path_id}")
 

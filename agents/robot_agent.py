@@ -31,12 +31,11 @@ from agents.runtime import (
     EStopLatch,
     StatusPublisher,
     add_agent_args,
-    install_stop_signals,
-    open_bus_from_args,
+    agent_session,
     positive,
 )
 from protocol import keys
-from protocol.bus import Bus, QoS, Received
+from protocol.bus import QoS, Received
 from protocol.errors import ConfigError, ConvoyError
 from protocol.messages import EncoderFeedback, Path, Pose, WheelCommand
 from protocol.robot import PROFILES, RobotSpec
@@ -352,10 +351,7 @@ def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
             controller=ns.controller,
             window=ns.window,
         )
-    bus: Bus = open_bus_from_args(ns, source=rid)
-    with bus:
-        ctx = AgentContext(bus, ns.fleet, role, rid)
-        install_stop_signals(ctx.stop, bus)
+    with agent_session(ns, role, rid) as ctx:
         agent = RobotAgent(
             ctx,
             logic,

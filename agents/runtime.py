@@ -8,12 +8,14 @@ lets an exception from one message stop the process.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import signal
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +30,7 @@ __all__ = [
     "EStopLatch",
     "StatusPublisher",
     "add_agent_args",
+    "agent_session",
     "install_stop_signals",
     "open_bus_from_args",
     "parse_assignments",
@@ -80,6 +83,16 @@ def open_bus_from_args(ns: argparse.Namespace, source: str) -> Bus:
     )
     keys.validate_id(ns.fleet, "fleet")
     return open_bus(zenoh_config_from_args(ns), source=source)
+
+
+@contextlib.contextmanager
+def agent_session(ns: argparse.Namespace, role: str, agent_id: str) -> Iterator[AgentContext]:
+    """Open the bus from the standard flags and yield the agent's context, with SIGTERM/SIGINT
+    wired to its stop event; the session closes on the way out."""
+    with open_bus_from_args(ns, source=agent_id) as bus:
+        ctx = AgentContext(bus, ns.fleet, role, agent_id)
+        install_stop_signals(ctx.stop, bus)
+        yield ctx
 
 
 def install_stop_signals(stop: threading.Event, bus: Bus | None = None) -> None:

@@ -47,13 +47,12 @@ from agents.runtime import (
     EStopLatch,
     StatusPublisher,
     add_agent_args,
-    install_stop_signals,
-    open_bus_from_args,
+    agent_session,
     positive,
 )
 from protocol import keys
 from protocol.angles import wrap_angle
-from protocol.bus import Bus, QoS, Subscription
+from protocol.bus import QoS, Subscription
 from protocol.errors import ConfigError
 from protocol.messages import EncoderFeedback, SpecMessage, WheelCommand
 from protocol.robot import PROFILES, RobotSpec, saturate_wheels
@@ -507,10 +506,7 @@ def run_serial(ns: argparse.Namespace) -> int:
             raise ConfigError(f"--ticks-per-rev: {exc}") from exc
     port: Port = FdPort.open(ns.port, ns.baud) if ns.tty_raw else open_pyserial(ns.port, ns.baud)
     try:
-        bus: Bus = open_bus_from_args(ns, source=driver_id)
-        with bus:
-            ctx = AgentContext(bus, ns.fleet, "robot", driver_id)
-            install_stop_signals(ctx.stop, bus)
+        with agent_session(ns, "robot", driver_id) as ctx:
             driver = SerialDriver(
                 ctx,
                 robot,

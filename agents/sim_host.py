@@ -35,13 +35,12 @@ from agents.runtime import (
     EStopLatch,
     StatusPublisher,
     add_agent_args,
-    install_stop_signals,
-    open_bus_from_args,
+    agent_session,
     parse_assignments,
     positive,
 )
 from protocol import keys
-from protocol.bus import Bus, QoS, Subscription
+from protocol.bus import QoS, Subscription
 from protocol.errors import ConfigError
 from protocol.messages import EncoderFeedback, Pose, WheelCommand
 from protocol.robot import PROFILES, RobotSpec, saturate_wheels
@@ -291,10 +290,7 @@ def run_sim(ns: argparse.Namespace) -> int:
     noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     spec = PROFILES[ns.robot_profile]
     sim_id = keys.validate_id(ns.id, "--id")
-    bus: Bus = open_bus_from_args(ns, source=sim_id)
-    with bus:
-        ctx = AgentContext(bus, ns.fleet, "sim", sim_id)
-        install_stop_signals(ctx.stop, bus)
+    with agent_session(ns, "sim", sim_id) as ctx:
         host = SimHost(
             ctx,
             robots,

@@ -38,10 +38,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from protocol import keys  # noqa: E402
-from protocol.codec import encode  # noqa: E402
-from protocol.config import free_port, loopback_peer  # noqa: E402
-from protocol.messages import Pose  # noqa: E402
+from convoy.protocol import keys  # noqa: E402
+from convoy.protocol.codec import encode  # noqa: E402
+from convoy.protocol.config import free_port, loopback_peer  # noqa: E402
+from convoy.protocol.messages import Pose  # noqa: E402
 
 FLEET = "bench"
 
@@ -80,7 +80,7 @@ def _pose() -> Pose:
 
 # -- 1. latency ------------------------------------------------------------------------------------
 def child_bus_recv(port: int, count: int) -> None:
-    from protocol.zenoh_bus import open_bus
+    from convoy.protocol.zenoh_bus import open_bus
 
     with open_bus(loopback_peer(None, [port]), source="recv") as bus:
         sub = bus.subscribe(keys.pose_key(FLEET, "L"), Pose, mode="queue", maxlen=100_000)
@@ -98,7 +98,7 @@ def child_bus_recv(port: int, count: int) -> None:
 
 
 def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
-    from protocol.zenoh_bus import open_bus
+    from convoy.protocol.zenoh_bus import open_bus
 
     port = free_port()
     warm = 50
@@ -144,8 +144,7 @@ def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
 
 def child_raw_pong(port: int) -> None:
     import zenoh
-
-    from protocol.zenoh_bus import to_zenoh_config
+    from convoy.protocol.zenoh_bus import to_zenoh_config
 
     with zenoh.open(to_zenoh_config(loopback_peer(None, [port]))) as s:
         pub = s.declare_publisher("bench/pong", express=True)
@@ -161,8 +160,7 @@ def child_raw_pong(port: int) -> None:
 
 def bench_raw_pingpong(n: int, size: int) -> dict[str, float]:
     import zenoh
-
-    from protocol.zenoh_bus import to_zenoh_config
+    from convoy.protocol.zenoh_bus import to_zenoh_config
 
     port = free_port()
     got = threading.Event()
@@ -253,7 +251,7 @@ def run_demo(
     """One ``convoy demo``; returns its report plus wall time and max RSS per child."""
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
-        args = ["-m", "agents.cli", "demo", "--followers", str(followers), "--duration",
+        args = ["-m", "convoy.agents.cli", "demo", "--followers", str(followers), "--duration",
                 f"{duration:g}", "--report", report, "--log-dir", os.path.join(tmp, "logs"),
                 "--fleet", f"b{os.getpid()}", "--quiet"]  # fmt: skip
         if lockstep:

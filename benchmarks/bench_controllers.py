@@ -13,7 +13,7 @@ import argparse
 import time
 from multiprocessing import Pool
 
-from agents.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSpec, run_track
 
 SHAPES = ("line", "circle", "square", "figure8", "sine")
 NOISES = ("ideal", "realistic", "paper")

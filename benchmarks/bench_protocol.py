@@ -30,13 +30,12 @@ from functools import partial
 from typing import Any
 
 import zenoh
-
-from protocol import keys
-from protocol.bus import QoS, Received
-from protocol.codec import decode, encode
-from protocol.config import free_port, loopback_peer
-from protocol.messages import EStop, Message, Path, Pose
-from protocol.zenoh_bus import _QOS, open_bus
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Received
+from convoy.protocol.codec import decode, encode
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.messages import EStop, Message, Path, Pose
+from convoy.protocol.zenoh_bus import _QOS, open_bus
 
 FLEET = "bench"
 RAW_KEY = f"convoy/v1/{FLEET}/raw/pose"

@@ -14,11 +14,10 @@ import argparse
 import time
 
 import numpy as np
-
-from protocol.robot import RobotSpec, unicycle_to_wheels
-from sim.noise import load_profile
-from sim.plain import PlainWorld
-from sim.world import World
+from convoy.protocol.robot import RobotSpec, unicycle_to_wheels
+from convoy.sim.noise import load_profile
+from convoy.sim.plain import PlainWorld
+from convoy.sim.world import World
 
 
 def _best(fn: object, repeat: int) -> float:

@@ -4,7 +4,7 @@ Nothing here imports zenoh. Two implementations satisfy :class:`Bus`:
 
 * :class:`protocol.memory.MemoryBus` (in-process, synchronous, for unit and component tests; it
   still encodes and decodes every message, so tests exercise the codec);
-* :class:`protocol.zenoh_bus.ZenohBus` (real Zenoh; the only module that imports ``zenoh``).
+* :class:`convoy.protocol.zenoh_bus.ZenohBus` (real Zenoh; the only module that imports ``zenoh``).
 
 Threading model. Transport callbacks (zenoh threads, or the publisher's thread for the memory bus)
 only decode, hand the message over to a lock-protected slot or bounded deque, and set
@@ -34,9 +34,9 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Generic, Literal, Protocol, TypeVar
 
-from protocol.codec import with_header
-from protocol.errors import InvalidKeyError
-from protocol.messages import Header, Message
+from convoy.protocol.codec import with_header
+from convoy.protocol.errors import InvalidKeyError
+from convoy.protocol.messages import Header, Message
 
 __all__ = [
     "AliveSet",

@@ -33,11 +33,10 @@ from collections.abc import Callable
 from typing import Any, Final, TypeVar, overload
 
 import msgpack
-
-from protocol.errors import DecodeError, InvalidKeyError
-from protocol.keys import validate_id
-from protocol.messages import MESSAGE_TYPES, FieldSpec, Header, Message, wire_fields
-from protocol.robot import RobotSpec
+from convoy.protocol.errors import DecodeError, InvalidKeyError
+from convoy.protocol.keys import validate_id
+from convoy.protocol.messages import MESSAGE_TYPES, FieldSpec, Header, Message, wire_fields
+from convoy.protocol.robot import RobotSpec
 
 __all__ = ["MAX_PAYLOAD", "REASONS", "decode", "encode", "with_header"]
 

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
-from protocol.errors import ConfigError
+from convoy.protocol.errors import ConfigError
 
 __all__ = [
     "MODES",
@@ -144,7 +144,7 @@ def client_of(endpoint: str) -> ZenohConfig:
 
 
 def router(listen: Sequence[str]) -> ZenohConfig:
-    """A router listening on ``listen`` (run it with ``protocol.zenoh_bus.run_router``)."""
+    """A router listening on ``listen`` (run it with ``convoy.protocol.zenoh_bus.run_router``)."""
     return ZenohConfig(mode="router", listen=tuple(listen))
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
-from protocol.errors import InvalidKeyError
+from convoy.protocol.errors import InvalidKeyError
 
 __all__ = [
     "ANY",

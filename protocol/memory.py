@@ -1,7 +1,7 @@
 """In-memory bus: every :class:`MemoryBus` of one :class:`MemoryNetwork` sees the others' traffic.
 
 For unit and component tests. Delivery is synchronous inside ``publish`` (on the publisher's
-thread), but every message still goes through :func:`~protocol.codec.encode` and
+thread), but every message still goes through :func:`~convoy.protocol.codec.encode` and
 :func:`~protocol.codec.decode`, so what a test sees is what the wire would carry, and hostile bytes
 can be injected with :meth:`MemoryNetwork.inject`. Key expressions match like Zenoh's for
 whole-chunk ``*`` (one chunk) and ``**`` (any number of chunks); neither matches a chunk starting
@@ -19,7 +19,7 @@ from collections.abc import Callable
 from types import TracebackType
 from typing import Any, Literal, TypeVar, cast
 
-from protocol.bus import (
+from convoy.protocol.bus import (
     QoS,
     Received,
     RejectCounter,
@@ -27,10 +27,10 @@ from protocol.bus import (
     SubscriptionState,
     check_key_expr,
 )
-from protocol.codec import decode, encode
-from protocol.errors import BusError, DecodeError
-from protocol.keys import validate_id
-from protocol.messages import Message
+from convoy.protocol.codec import decode, encode
+from convoy.protocol.errors import BusError, DecodeError
+from convoy.protocol.keys import validate_id
+from convoy.protocol.messages import Message
 
 __all__ = ["MemoryBus", "MemoryNetwork", "key_matches"]
 
@@ -196,7 +196,7 @@ class MemoryNetwork:
 
 
 class MemoryBus:
-    """A :class:`~protocol.bus.Bus` on a :class:`MemoryNetwork`. See the Bus protocol for the
+    """A :class:`~convoy.protocol.bus.Bus` on a :class:`MemoryNetwork`. See the Bus protocol for the
     semantics of each method; only delivery timing differs (synchronous, on the publisher's
     thread)."""
 

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Final
 
-from protocol.robot import RobotSpec
+from convoy.protocol.robot import RobotSpec
 
 __all__ = [
     "MAX_WAYPOINTS",

@@ -6,9 +6,9 @@ Every zenoh entity (publisher, subscriber, queryable, liveliness token and subsc
 decodes, hands the message to a lock-protected :class:`~protocol.bus.SubscriptionState` and sets
 ``wakeup``; nothing in a callback blocks or calls back into zenoh (except ``query.reply``, which is
 how a queryable answers). Zenoh errors are translated to :class:`~protocol.errors.BusError` here,
-and a config value zenoh refuses to :class:`~protocol.errors.ConfigError`.
+and a config value zenoh refuses to :class:`~convoy.protocol.errors.ConfigError`.
 
-QoS per :class:`~protocol.bus.QoS`:
+QoS per :class:`~convoy.protocol.bus.QoS`:
 
 =========  =============  ===========  ===========  =======
 QoS        reliability    congestion   priority     express
@@ -32,8 +32,7 @@ from types import TracebackType
 from typing import Any, Literal, TypeVar
 
 import zenoh
-
-from protocol.bus import (
+from convoy.protocol.bus import (
     AliveSet,
     QoS,
     Received,
@@ -42,11 +41,11 @@ from protocol.bus import (
     SubscriptionState,
     check_key_expr,
 )
-from protocol.codec import decode, encode
-from protocol.config import ZenohConfig
-from protocol.errors import BusError, ConfigError, DecodeError
-from protocol.keys import validate_id
-from protocol.messages import Message
+from convoy.protocol.codec import decode, encode
+from convoy.protocol.config import ZenohConfig
+from convoy.protocol.errors import BusError, ConfigError, DecodeError
+from convoy.protocol.keys import validate_id
+from convoy.protocol.messages import Message
 
 __all__ = ["ZenohBus", "open_bus", "run_router", "to_zenoh_config"]
 

@@ -15,8 +15,18 @@ fi
 stamp="$VENV/.convoy-installed-$EXTRAS"
 if [ ! -f "$stamp" ] || [ "$ROOT/pyproject.toml" -nt "$stamp" ]; then
   "$VENV/bin/python" -m pip install --quiet --upgrade pip >/dev/null 2>&1 || true
-  "$VENV/bin/python" -m pip install --quiet -e "$ROOT[$EXTRAS]"
+  # strict: the install is a link tree of exactly the packaged files (convoy.agents -> agents/ ...),
+  # so tests/, benchmarks/ and scripts/ are not importable from the installed package
+  "$VENV/bin/python" -m pip install --quiet -e "$ROOT[$EXTRAS]" --config-settings editable_mode=strict
   touch "$stamp"
+  rm -f "$VENV/.convoy-files"
+fi
+# A strict editable install links files, not folders: re-link when a module is added or removed.
+files=$(cd "$ROOT" && find agents protocol sim -name '*.py' -o -name py.typed | LC_ALL=C sort | cksum)
+if [ "$(cat "$VENV/.convoy-files" 2>/dev/null)" != "$files" ]; then
+  "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$ROOT" \
+    --config-settings editable_mode=strict
+  echo "$files" >"$VENV/.convoy-files"
 fi
 export PATH="$VENV/bin:$PATH"
 cd "$ROOT"

@@ -1,9 +1,9 @@
-"""How far the simulated plant departs from the nominal :class:`~protocol.robot.RobotSpec`.
+"""How far the simulated plant departs from the nominal :class:`~convoy.protocol.robot.RobotSpec`.
 
 A :class:`NoiseProfile` is the one object that says how imperfect a simulated robot is: geometry
 errors drawn once per robot, deterministic wheel gain errors, per-step wheel slip, motor lag, a
 smooth bounded disturbance, and the compass. The controllers and the estimator only ever see the
-nominal spec; the world (:mod:`sim.world`) applies the profile to the truth and the sensors.
+nominal spec; the world (:mod:`convoy.sim.world`) applies the profile to the truth and the sensors.
 
 Named profiles are in :data:`PROFILES`; :func:`load_profile` starts from one, applies a TOML file
 and then explicit overrides (CLI ``KEY=VALUE`` flags arrive here as strings), and validates the
@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any, Final
 
-from protocol.errors import ConfigError
+from convoy.protocol.errors import ConfigError
 
 __all__ = ["DEFAULT_PROFILE", "PROFILES", "NoiseProfile", "load_profile"]
 

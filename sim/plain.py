@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import math
 
-from protocol.angles import arc_step, wrap_angle
-from protocol.robot import RobotSpec, saturate_wheels
-from sim.noise import NoiseProfile
-from sim.world import DIST_WEIGHTS, draw_params, lag_coefficients, noise_units, noise_word
+from convoy.protocol.angles import arc_step, wrap_angle
+from convoy.protocol.robot import RobotSpec, saturate_wheels
+from convoy.sim.noise import NoiseProfile
+from convoy.sim.world import DIST_WEIGHTS, draw_params, lag_coefficients, noise_units, noise_word
 
 __all__ = ["PlainRobot", "PlainWorld"]
 

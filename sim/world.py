@@ -45,10 +45,9 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-
-from protocol.angles import TWO_PI, sinc_cos, wrap_angle, wrap_angles
-from protocol.robot import RobotSpec, saturate_wheels
-from sim.noise import NoiseProfile
+from convoy.protocol.angles import TWO_PI, sinc_cos, wrap_angle, wrap_angles
+from convoy.protocol.robot import RobotSpec, saturate_wheels
+from convoy.sim.noise import NoiseProfile
 
 __all__ = [
     "DIST_PERIODS",

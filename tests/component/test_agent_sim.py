@@ -11,19 +11,18 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
-
-from agents.logic import FollowerLogic, LeaderLogic
-from agents.robot_agent import RobotAgent
-from agents.runtime import AgentContext
-from agents.sim_host import SimHost
-from protocol import keys
-from protocol.bus import QoS, Subscription
-from protocol.codec import encode, with_header
-from protocol.memory import MemoryBus, MemoryNetwork
-from protocol.messages import EncoderFeedback, EStop, Header, Path, Pose, Resume, Status
-from protocol.messages import WheelCommand as Cmd
-from protocol.robot import RobotSpec
-from sim.noise import load_profile
+from convoy.agents.core.logic import FollowerLogic, LeaderLogic
+from convoy.agents.nodes.robot_agent import RobotAgent
+from convoy.agents.nodes.sim_host import SimHost
+from convoy.agents.runtime.agent import AgentContext
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.codec import encode, with_header
+from convoy.protocol.memory import MemoryBus, MemoryNetwork
+from convoy.protocol.messages import EncoderFeedback, EStop, Header, Path, Pose, Resume, Status
+from convoy.protocol.messages import WheelCommand as Cmd
+from convoy.protocol.robot import RobotSpec
+from convoy.sim.noise import load_profile
 
 FLEET = "comp"
 NS = 1_000_000_000

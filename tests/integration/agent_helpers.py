@@ -17,19 +17,19 @@ from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 from typing import Any
 
-from agents.track import chain_layout, start_poses
-from protocol import keys
-from protocol.bus import QoS, Received, Subscription
-from protocol.config import free_port, loopback_peer
-from protocol.messages import Path, Pose, Status
-from protocol.zenoh_bus import ZenohBus, open_bus
+from convoy.agents.tools.track import chain_layout, start_poses
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Received, Subscription
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.messages import Path, Pose, Status
+from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 
 REPO = FsPath(__file__).resolve().parents[2]
 NS = 1_000_000_000
 
 
 def convoy_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "agents.cli", *args]
+    return [sys.executable, "-m", "convoy.agents.cli", *args]
 
 
 def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> float:
@@ -140,7 +140,7 @@ class Watcher:
     gossip on, multicast off), recording truth and status of one fleet with receive times."""
 
     def __init__(self, fleet: str, *, port: int | None = None, client_of: str | None = None):
-        from protocol.config import ZenohConfig
+        from convoy.protocol.config import ZenohConfig
 
         self.fleet = fleet
         self.port = port or free_port()

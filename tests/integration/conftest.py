@@ -11,9 +11,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-from protocol.config import free_port, loopback_peer
-from protocol.zenoh_bus import ZenohBus, open_bus
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 
 PEER_SCRIPT = Path(__file__).with_name("wire_peer.py")
 

@@ -8,10 +8,9 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 from agent_helpers import Procs, Watcher, all_tracking, run_convoy, start_convoy
-
-from protocol import keys
-from protocol.config import free_port, loopback_peer
-from protocol.zenoh_bus import to_zenoh_config
+from convoy.protocol import keys
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.zenoh_bus import to_zenoh_config
 
 pytestmark = pytest.mark.integration
 

@@ -20,10 +20,9 @@ from agent_helpers import (
     describe,
     start_convoy,
 )
-
-from protocol import keys
-from protocol.bus import QoS
-from protocol.messages import EStop, Resume
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS
+from convoy.protocol.messages import EStop, Resume
 
 pytestmark = pytest.mark.integration
 

@@ -22,7 +22,7 @@ STEPS = int(DURATION / 0.02) + 1  # steps 0..N: the simulator publishes the fina
 
 def _convoy(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "agents.cli", *args],
+        [sys.executable, "-m", "convoy.agents.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -47,7 +47,7 @@ def _entities(path: Path) -> dict[str, list[Any]]:
 
     raw: Any = RrdReader(str(path)).store
     store = raw() if callable(raw) else raw
-    from agents.report import _chunks
+    from convoy.agents.tools.report import _chunks
 
     out: dict[str, list[Any]] = {}
     for chunk in _chunks(store):
@@ -135,7 +135,7 @@ def test_report_writes_figures_that_show_the_trails(demo_run: dict[str, Path], s
 def _without_rerun(*args: str) -> subprocess.CompletedProcess[str]:
     code = (
         "import sys; sys.modules['rerun'] = None; "
-        "from agents.cli import main; sys.exit(main(sys.argv[1:]))"
+        "from convoy.agents.cli.main import main; sys.exit(main(sys.argv[1:]))"
     )
     return subprocess.run(
         [sys.executable, "-c", code, *args],
@@ -182,12 +182,13 @@ def test_view_serves_a_viewer_on_loopback_only_and_does_not_block(tmp_path: Path
     import socket
     import time
 
-    from protocol.config import free_port
+    from convoy.protocol.config import free_port
 
     port = free_port()
     proc = subprocess.Popen(
         [
-            sys.executable, "-m", "agents.cli", "ground", "view", "--serve", f"127.0.0.1:{port}",
+            sys.executable, "-m", "convoy.agents.cli", "ground", "view",
+            "--serve", f"127.0.0.1:{port}",
             "--duration", "30", "--listen", "tcp/127.0.0.1:0",
         ],
         stdout=subprocess.DEVNULL,

@@ -13,11 +13,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-from protocol import keys
-from protocol.config import free_port, loopback_peer
-from protocol.messages import Pose, Status
-from protocol.zenoh_bus import open_bus
+from convoy.protocol import keys
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.messages import Pose, Status
+from convoy.protocol.zenoh_bus import open_bus
 
 pytestmark = pytest.mark.integration
 
@@ -47,7 +46,7 @@ def started() -> Iterator[list[subprocess.Popen[bytes]]]:
 def _convoy(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     with log.open("wb") as fh:
         return subprocess.Popen(
-            [sys.executable, "-m", "agents.cli", *args, "--fleet", FLEET],
+            [sys.executable, "-m", "convoy.agents.cli", *args, "--fleet", FLEET],
             stdout=fh,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -66,7 +65,7 @@ def test_restarted_leader_picks_up_the_current_path(
         leader = _convoy(["leader", "--id", "L", *net], tmp_path / "L1.log")
         started.append(leader)
         sent = subprocess.run(
-            [sys.executable, "-m", "agents.cli", "ground", "path", *net, "--fleet", FLEET,
+            [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
              "--leader", "L", "--shape", "square", "--size", "1.5", "--wait", "30"],
             capture_output=True, text=True, timeout=60, check=False,
         )  # fmt: skip

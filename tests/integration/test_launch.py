@@ -9,8 +9,7 @@ from pathlib import Path
 
 import pytest
 from agent_helpers import REPO, Procs, Watcher, pid_gone, run_convoy, wait_until
-
-from protocol.config import free_port
+from convoy.protocol.config import free_port
 
 pytestmark = pytest.mark.integration
 

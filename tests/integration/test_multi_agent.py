@@ -11,9 +11,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
-from agents.track import RunSpec, run_track
-from protocol.config import free_port
+from convoy.agents.tools.track import RunSpec, run_track
+from convoy.protocol.config import free_port
 
 pytestmark = pytest.mark.integration
 
@@ -25,7 +24,7 @@ def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     fh = log.open("wb")
     try:
         return subprocess.Popen(
-            [sys.executable, "-m", "agents.cli", *args, "--fleet", FLEET],
+            [sys.executable, "-m", "convoy.agents.cli", *args, "--fleet", FLEET],
             stdout=fh,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -71,7 +70,7 @@ def test_one_process_hosting_a_chain_matches_track(
     agents = _start(host, tmp_path / "agents.log")
     procs.append(agents)
     path = subprocess.run(
-        [sys.executable, "-m", "agents.cli", "ground", "path", *net, "--fleet", FLEET,
+        [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
          "--leader", "L", "--wait", "30"],
         capture_output=True, text=True, timeout=60, check=False,
     )  # fmt: skip
@@ -97,7 +96,7 @@ def test_one_process_hosting_a_chain_matches_track(
 def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
     report = tmp_path / "r.json"
     res = subprocess.run(
-        [sys.executable, "-m", "agents.cli", "demo", "--lockstep", "--one-agent-process",
+        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--one-agent-process",
          "--followers", "2", "--duration", "3", "--report", str(report), "--quiet",
          "--log-dir", str(tmp_path / "logs")],
         capture_output=True, text=True, timeout=180, check=False,

@@ -26,15 +26,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.config import ZenohConfig, free_port
+from convoy.protocol.errors import BusError
+from convoy.protocol.messages import MESSAGE_TYPES, EStop, Pose, Status, WheelCommand
+from convoy.protocol.messages import Path as PathMsg
+from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 from wire_helpers import wait_for
-
-from protocol import keys
-from protocol.bus import QoS, Subscription
-from protocol.config import ZenohConfig, free_port
-from protocol.errors import BusError
-from protocol.messages import MESSAGE_TYPES, EStop, Pose, Status, WheelCommand
-from protocol.messages import Path as PathMsg
-from protocol.zenoh_bus import ZenohBus, open_bus
 
 pytestmark = [
     pytest.mark.integration,
@@ -121,7 +120,14 @@ def start_router(
 
     def start(config_name: str) -> Router:
         endpoint = f"tls/127.0.0.1:{free_port()}"
-        argv = [sys.executable, "-m", "agents.cli", "router", "-c", str(SECURE / config_name)]
+        argv = [
+            sys.executable,
+            "-m",
+            "convoy.agents.cli",
+            "router",
+            "-c",
+            str(SECURE / config_name),
+        ]
         argv += ["-l", endpoint]
         for key, value in _tls(certs, "router", "listen"):
             argv += ["--cfg", f"{key}:{value}"]

@@ -11,12 +11,11 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-
-from protocol import keys
-from protocol.bus import Bus, QoS
-from protocol.config import free_port, loopback_peer
-from protocol.messages import EncoderFeedback, EStop, Pose, Resume, Status, WheelCommand
-from protocol.zenoh_bus import open_bus
+from convoy.protocol import keys
+from convoy.protocol.bus import Bus, QoS
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.messages import EncoderFeedback, EStop, Pose, Resume, Status, WheelCommand
+from convoy.protocol.zenoh_bus import open_bus
 
 pytestmark = pytest.mark.integration
 
@@ -37,7 +36,7 @@ def sim_and_bus() -> Iterator[tuple[subprocess.Popen[bytes], Bus]]:
     with open_bus(loopback_peer(listen_port=port), source="tester") as bus:
         proc = subprocess.Popen(
             [
-                sys.executable, "-m", "agents.cli", "sim", "--fleet", FLEET,
+                sys.executable, "-m", "convoy.agents.cli", "sim", "--fleet", FLEET,
                 "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
                 "--robot", "R1@0,0,90", "--noise", "ideal", "--duration", "60",
             ],

@@ -12,13 +12,11 @@ from typing import Any
 
 import pytest
 import zenoh
-from wire_helpers import wait_for
-
-from protocol import keys
-from protocol.bus import QoS, Subscription
-from protocol.codec import encode, with_header
-from protocol.config import client_of, free_port, loopback_peer, router
-from protocol.messages import (
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.codec import encode, with_header
+from convoy.protocol.config import client_of, free_port, loopback_peer, router
+from convoy.protocol.messages import (
     MESSAGE_TYPES,
     EncoderFeedback,
     EStop,
@@ -32,7 +30,8 @@ from protocol.messages import (
     Status,
     WheelCommand,
 )
-from protocol.zenoh_bus import ZenohBus, open_bus, run_router, to_zenoh_config
+from convoy.protocol.zenoh_bus import ZenohBus, open_bus, run_router, to_zenoh_config
+from wire_helpers import wait_for
 
 pytestmark = pytest.mark.integration
 

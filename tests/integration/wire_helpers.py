@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from protocol.bus import Bus
+from convoy.protocol.bus import Bus
 
 
 def wait_for(bus: Bus, cond: Callable[[], bool], timeout: float, what: str) -> float:

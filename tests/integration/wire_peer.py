@@ -13,11 +13,11 @@ import argparse
 import time
 from collections.abc import Callable
 
-from protocol import keys
-from protocol.bus import QoS, Subscription
-from protocol.config import add_zenoh_args, zenoh_config_from_args
-from protocol.messages import MESSAGE_TYPES, Message, Status
-from protocol.zenoh_bus import open_bus
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
+from convoy.protocol.messages import MESSAGE_TYPES, Message, Status
+from convoy.protocol.zenoh_bus import open_bus
 
 ALL_TYPES = tuple(MESSAGE_TYPES.values())
 ROBOT_KEYS: dict[str, Callable[[str, str], str]] = {

@@ -11,10 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-
-from agents.control.controllers import Controller, to_wheels, tracking_errors
-from agents.control.trajectories import Trajectory
-from protocol.robot import RobotSpec, wheels_to_unicycle
+from convoy.agents.core.controllers import Controller, to_wheels, tracking_errors
+from convoy.agents.core.trajectories import Trajectory
+from convoy.protocol.robot import RobotSpec, wheels_to_unicycle
 
 DT = 0.01
 

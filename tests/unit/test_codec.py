@@ -7,11 +7,9 @@ from typing import Any
 
 import msgpack
 import pytest
-from wire_samples import HEADER, big_path, samples
-
-from protocol.codec import MAX_PAYLOAD, REASONS, decode, encode
-from protocol.errors import DecodeError
-from protocol.messages import (
+from convoy.protocol.codec import MAX_PAYLOAD, REASONS, decode, encode
+from convoy.protocol.errors import DecodeError
+from convoy.protocol.messages import (
     MESSAGE_TYPES,
     EStop,
     Message,
@@ -23,6 +21,7 @@ from protocol.messages import (
     Status,
     WheelCommand,
 )
+from wire_samples import HEADER, big_path, samples
 
 
 def wire(msg: Message) -> dict[str, Any]:

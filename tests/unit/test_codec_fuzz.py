@@ -7,13 +7,12 @@ from typing import Any
 
 import msgpack
 import pytest
+from convoy.protocol.codec import MAX_PAYLOAD, REASONS, decode, encode
+from convoy.protocol.errors import DecodeError
+from convoy.protocol.messages import MESSAGE_TYPES, Message
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from wire_samples import samples
-
-from protocol.codec import MAX_PAYLOAD, REASONS, decode, encode
-from protocol.errors import DecodeError
-from protocol.messages import MESSAGE_TYPES, Message
 
 FUZZ = settings(
     max_examples=150,

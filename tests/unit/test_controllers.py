@@ -8,19 +8,18 @@ import math
 import numpy as np
 import pytest
 from control_sim import DT, Unicycle, track
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from agents.control.controllers import (
+from convoy.agents.core.controllers import (
     CONTROLLERS,
     Controller,
     SlidingModeController,
     make_controller,
     to_wheels,
 )
-from agents.control.trajectories import RefSample, Trajectory, make_trajectory
-from protocol.errors import ConfigError
-from protocol.robot import RobotSpec
+from convoy.agents.core.trajectories import RefSample, Trajectory, make_trajectory
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.robot import RobotSpec
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 SPEC = RobotSpec()
 W_LIM = SPEC.max_linear_speed / SPEC.half_track

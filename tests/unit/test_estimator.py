@@ -8,12 +8,11 @@ import math
 
 import numpy as np
 import pytest
-
-from agents.estimator import Estimate, Estimator
-from protocol.angles import wrap_angle
-from protocol.robot import RobotSpec, unicycle_to_wheels
-from sim.noise import PROFILES
-from sim.world import World
+from convoy.agents.core.estimator import Estimate, Estimator
+from convoy.protocol.angles import wrap_angle
+from convoy.protocol.robot import RobotSpec, unicycle_to_wheels
+from convoy.sim.noise import PROFILES
+from convoy.sim.world import World
 
 SPEC = RobotSpec()
 

@@ -9,12 +9,11 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 from control_sim import DT, Unicycle
-
-from agents.control.controllers import to_wheels
-from agents.control.follower import MimicFollower, PathFollower, Trail
-from agents.control.trajectories import Trajectory, make_trajectory
-from protocol.errors import ConfigError
-from protocol.robot import RobotSpec, unicycle_to_wheels
+from convoy.agents.core.controllers import to_wheels
+from convoy.agents.core.follower import MimicFollower, PathFollower, Trail
+from convoy.agents.core.trajectories import Trajectory, make_trajectory
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.robot import RobotSpec, unicycle_to_wheels
 
 SPEC = RobotSpec()
 GAP = 0.30

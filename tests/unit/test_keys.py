@@ -5,10 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import pytest
-
-from protocol import keys
-from protocol.errors import InvalidKeyError
-from protocol.keys import ANY, KeyParts
+from convoy.protocol import keys
+from convoy.protocol.errors import InvalidKeyError
+from convoy.protocol.keys import ANY, KeyParts
 
 ROBOT_BUILDERS: list[tuple[Callable[[str, str], str], str]] = [
     (keys.path_key, "path"),

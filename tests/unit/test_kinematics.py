@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from convoy.protocol.angles import arc_step, sinc, sinc_cos, wrap_angle, wrap_angles
+from convoy.protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels, wheels_to_unicycle
 from hypothesis import given
 from hypothesis import strategies as st
-
-from protocol.angles import arc_step, sinc, sinc_cos, wrap_angle, wrap_angles
-from protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels, wheels_to_unicycle
 
 SPEC = RobotSpec()
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import math
 
-from agents.control.follower import FollowerCommand
-from agents.logic import MAX_PRED_AGE, PRED_STALE, FollowerLogic
-from protocol.messages import EncoderFeedback, Pose
-from protocol.robot import RobotSpec
+from convoy.agents.core.follower import FollowerCommand
+from convoy.agents.core.logic import MAX_PRED_AGE, PRED_STALE, FollowerLogic
+from convoy.protocol.messages import EncoderFeedback, Pose
+from convoy.protocol.robot import RobotSpec
 
 SPEC = RobotSpec()
 

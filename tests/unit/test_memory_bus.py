@@ -6,15 +6,14 @@ from __future__ import annotations
 import logging
 
 import pytest
-
-from protocol import keys
-from protocol.bus import Bus, QoS, Subscription
-from protocol.codec import encode
-from protocol.errors import BusError, InvalidKeyError
-from protocol.keys import ANY
-from protocol.memory import MemoryBus, MemoryNetwork, key_matches
-from protocol.messages import EStop, Message, Path, Pose, Resume, SpecMessage, Status
-from protocol.robot import RobotSpec
+from convoy.protocol import keys
+from convoy.protocol.bus import Bus, QoS, Subscription
+from convoy.protocol.codec import encode
+from convoy.protocol.errors import BusError, InvalidKeyError
+from convoy.protocol.keys import ANY
+from convoy.protocol.memory import MemoryBus, MemoryNetwork, key_matches
+from convoy.protocol.messages import EStop, Message, Path, Pose, Resume, SpecMessage, Status
+from convoy.protocol.robot import RobotSpec
 
 F = "lab"
 

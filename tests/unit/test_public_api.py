@@ -7,14 +7,23 @@ import pkgutil
 
 import pytest
 
-PACKAGES = ("protocol", "sim", "agents", "agents.control")
+PACKAGES = (
+    "convoy.protocol",
+    "convoy.sim",
+    "convoy.agents",
+    "convoy.agents.core",
+    "convoy.agents.runtime",
+    "convoy.agents.nodes",
+    "convoy.agents.tools",
+    "convoy.agents.cli",
+)
 # Modules that import optional extras at import time are still importable without them (lazy).
 MODULES = sorted(
     {
         f"{pkg}.{m.name}"
         for pkg in PACKAGES
         for m in pkgutil.iter_modules(importlib.import_module(pkg).__path__)
-        if not m.ispkg
+        if not m.ispkg and m.name != "__main__"
     }
 )
 

@@ -12,9 +12,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
-
-from agents.runtime import AgentContext
-from agents.serial_driver import (
+from convoy.agents.nodes.serial_driver import (
     MAX_LINE,
     EncoderLine,
     FdPort,
@@ -25,11 +23,19 @@ from agents.serial_driver import (
     format_stop,
     parse_line,
 )
-from protocol import keys
-from protocol.bus import QoS
-from protocol.memory import MemoryBus, MemoryNetwork
-from protocol.messages import EncoderFeedback, EStop, Resume, SpecMessage, Status, WheelCommand
-from protocol.robot import RobotSpec
+from convoy.agents.runtime.agent import AgentContext
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS
+from convoy.protocol.memory import MemoryBus, MemoryNetwork
+from convoy.protocol.messages import (
+    EncoderFeedback,
+    EStop,
+    Resume,
+    SpecMessage,
+    Status,
+    WheelCommand,
+)
+from convoy.protocol.robot import RobotSpec
 
 FLEET = "ser"
 SPEC = RobotSpec(ticks_per_rev=360, max_wheel_speed=10.0)
@@ -281,6 +287,6 @@ def test_token_spec_and_out_of_order_commands(rig: Rig) -> None:
 
 
 def _encoded(msg: WheelCommand) -> bytes:
-    from protocol.codec import encode
+    from convoy.protocol.codec import encode
 
     return encode(msg)

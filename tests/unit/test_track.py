@@ -12,11 +12,10 @@ import math
 
 import numpy as np
 import pytest
-
-from agents.cli import main
-from agents.track import RunSpec, run_track
-from protocol.errors import ConfigError
-from sim.noise import load_profile
+from convoy.agents.cli.main import main
+from convoy.agents.tools.track import RunSpec, run_track
+from convoy.protocol.errors import ConfigError
+from convoy.sim.noise import load_profile
 
 KEYS = ("rms_position_m", "max_position_m", "rms_lateral_m", "max_lateral_m", "rms_heading_rad")
 

@@ -8,19 +8,18 @@ from pathlib import Path as FsPath
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from agents.control.trajectories import (
+from convoy.agents.core.trajectories import (
     DEFAULT_ACCEL,
     Trajectory,
     load_waypoints,
     make_trajectory,
     trajectory_from_path,
 )
-from protocol.errors import ConfigError, InfeasibleError
-from protocol.messages import Path
-from protocol.robot import RobotSpec
+from convoy.protocol.errors import ConfigError, InfeasibleError
+from convoy.protocol.messages import Path
+from convoy.protocol.robot import RobotSpec
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 SPEC = RobotSpec()
 VMAX = SPEC.max_linear_speed

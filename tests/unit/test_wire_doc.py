@@ -9,7 +9,7 @@ import dataclasses
 import math
 from pathlib import Path
 
-from protocol.messages import MESSAGE_TYPES, FieldSpec, Message, wire_fields
+from convoy.protocol.messages import MESSAGE_TYPES, FieldSpec, Message, wire_fields
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
 

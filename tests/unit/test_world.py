@@ -8,12 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from protocol.errors import ConfigError
-from protocol.robot import RobotSpec, unicycle_to_wheels
-from sim.noise import PROFILES, NoiseProfile, load_profile
-from sim.plain import PlainWorld
-from sim.world import World, noise_units, noise_word
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.robot import RobotSpec, unicycle_to_wheels
+from convoy.sim.noise import PROFILES, NoiseProfile, load_profile
+from convoy.sim.plain import PlainWorld
+from convoy.sim.world import World, noise_units, noise_word
 
 SPEC = RobotSpec()
 IDEAL = PROFILES["ideal"]

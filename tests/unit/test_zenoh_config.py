@@ -7,8 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from protocol.config import (
+from convoy.protocol.config import (
     ZenohConfig,
     add_zenoh_args,
     client_of,
@@ -17,7 +16,7 @@ from protocol.config import (
     router,
     zenoh_config_from_args,
 )
-from protocol.errors import ConfigError
+from convoy.protocol.errors import ConfigError
 
 
 def parse(*argv: str) -> ZenohConfig:
@@ -95,7 +94,7 @@ def test_other_endpoint_protocols() -> None:
 
 
 def test_config_file_mode_is_kept_unless_a_flag_overrides_it(tmp_path: Path) -> None:
-    from protocol.zenoh_bus import to_zenoh_config
+    from convoy.protocol.zenoh_bus import to_zenoh_config
 
     cfg = tmp_path / "client.json5"
     cfg.write_text('{ mode: "client" }')

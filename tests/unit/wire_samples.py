@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from protocol.messages import (
+from convoy.protocol.messages import (
     MESSAGE_TYPES,
     EncoderFeedback,
     EStop,

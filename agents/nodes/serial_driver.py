@@ -10,7 +10,8 @@ What it does for robot ``<id>`` (the robot obligations of docs/wire.md section 6
   saturated to the robot's ``max_wheel_speed`` and sent as a ``C`` line with its ttl; when the ttl
   lapses without a newer command, or at an e-stop, it sends ``S`` and repeats ``S`` every
   ``stop_period`` while stopped, so a firmware that missed one still hears it;
-* e-stop (:class:`~agents.runtime.EStopLatch`): ``S`` at once, commands ignored until a Resume,
+* e-stop (:class:`~agents.runtime.agent.EStopLatch`): ``S`` at once, commands ignored until a
+  Resume,
   then stopped until the next command (no automatic restart);
 * malformed lines (bad syntax, bad checksum, out of range, overlong) are counted by reason in the
   status ``rejected`` counts and dropped, never half-used;
@@ -42,20 +43,20 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from agents.runtime import (
+from convoy.agents.runtime.agent import (
     AgentContext,
     EStopLatch,
     StatusPublisher,
     add_agent_args,
     agent_session,
-    positive,
 )
-from protocol import keys
-from protocol.angles import wrap_angle
-from protocol.bus import QoS, Subscription
-from protocol.errors import ConfigError
-from protocol.messages import EncoderFeedback, SpecMessage, WheelCommand
-from protocol.robot import PROFILES, RobotSpec, saturate_wheels
+from convoy.agents.runtime.flags import positive
+from convoy.protocol import keys
+from convoy.protocol.angles import wrap_angle
+from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import EncoderFeedback, SpecMessage, WheelCommand
+from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
 
 __all__ = [
     "MAX_LINE",

@@ -24,12 +24,13 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents.runtime import add_agent_args, install_stop_signals, open_bus_from_args, positive
-from protocol import keys
-from protocol.bus import Bus, QoS, Received, Subscription
-from protocol.errors import ConfigError, ConvoyError
-from protocol.messages import EStop, Message, Path, Pose, Resume, Status, WheelCommand
-from protocol.robot import PROFILES, RobotSpec
+from convoy.agents.runtime.agent import add_agent_args, install_stop_signals, open_bus_from_args
+from convoy.agents.runtime.flags import add_path_args, positive
+from convoy.protocol import keys
+from convoy.protocol.bus import Bus, QoS, Received, Subscription
+from convoy.protocol.errors import ConfigError, ConvoyError
+from convoy.protocol.messages import EStop, Message, Path, Pose, Resume, Status, WheelCommand
+from convoy.protocol.robot import PROFILES, RobotSpec
 
 __all__ = ["GroundStation", "RobotEntry", "parse_robot_entry", "send_path"]
 
@@ -213,8 +214,8 @@ class GroundStation:
     # -- metrics --------------------------------------------------------------------------------
     def report(self, layout: list[RobotEntry]) -> dict[str, Any]:
         """The ``convoy track`` report from the steps every robot recorded (truth and estimate)."""
-        from agents.control.trajectories import trajectory_from_path
-        from agents.metrics import MetricsRecorder
+        from convoy.agents.core.metrics import MetricsRecorder
+        from convoy.agents.core.trajectories import trajectory_from_path
 
         rec = MetricsRecorder()
         steps: set[int] | None = None
@@ -272,7 +273,7 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
 
     Raises ConfigError/InfeasibleError (before anything is sent) with a message for the user.
     """
-    from agents.control.trajectories import trajectory_from_path
+    from convoy.agents.core.trajectories import trajectory_from_path
 
     trajectory_from_path(path, station.spec)  # refuses an infeasible path with the limit
     if not wait_for(lambda: station.alive_robots().get(leader) == "leader", station, wait):
@@ -303,7 +304,7 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
 
 
 def path_from_args(ns: argparse.Namespace) -> Path:
-    from agents.control.trajectories import load_waypoints
+    from convoy.agents.core.trajectories import load_waypoints
 
     points: tuple[tuple[float, float], ...] = ()
     shape = ns.shape
@@ -329,7 +330,7 @@ def _station(ns: argparse.Namespace, source: str, **kw: Any) -> tuple[Bus, Groun
 
 def cmd_path(ns: argparse.Namespace) -> int:
     path = path_from_args(ns)
-    from agents.control.trajectories import trajectory_from_path
+    from convoy.agents.core.trajectories import trajectory_from_path
 
     traj = trajectory_from_path(path, PROFILES[ns.robot_profile])  # refuse before connecting
     bus, st = _station(ns, "ground-cli", serve=False, streams=("status",))
@@ -404,7 +405,7 @@ def cmd_run(ns: argparse.Namespace) -> int:
     layout = [parse_robot_entry(r) for r in ns.robot]
     sink = None
     if ns.rrd or ns.serve is not None:
-        from agents.dashboard import open_sink
+        from convoy.agents.nodes.dashboard import open_sink
 
         sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
@@ -439,7 +440,6 @@ def cmd_run(ns: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from agents.cli import add_path_args
 
     g = sub.add_parser("ground", help="ground station: path, status, watch, estop, resume, run")
     gs = g.add_subparsers(dest="ground_command", required=True, metavar="ACTION")

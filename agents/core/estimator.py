@@ -58,9 +58,8 @@ from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
-
-from protocol.angles import arc_step, wrap_angle
-from protocol.robot import RobotSpec
+from convoy.protocol.angles import arc_step, wrap_angle
+from convoy.protocol.robot import RobotSpec
 
 __all__ = ["DEFAULT_COMPASS_GAIN", "FUSIONS", "Estimate", "Estimator"]
 

@@ -75,10 +75,10 @@ import math
 from dataclasses import dataclass, fields
 from typing import Protocol, runtime_checkable
 
-from agents.control.trajectories import RefSample
-from protocol.angles import wrap_angle
-from protocol.errors import ConfigError
-from protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels
+from convoy.agents.core.trajectories import RefSample
+from convoy.protocol.angles import wrap_angle
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels
 
 __all__ = [
     "CONTROLLERS",

@@ -11,23 +11,33 @@ control period.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
+from convoy.agents.core.metrics import MetricsRecorder
+from convoy.agents.runtime.flags import parse_assignments
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import SHAPES, EncoderFeedback, Path, Pose
+from convoy.protocol.robot import RobotSpec
+from convoy.sim.noise import NoiseProfile, load_profile
+from convoy.sim.world import World
 
-from agents.logic import Decision, FollowerLogic, LeaderLogic
-from agents.metrics import MetricsRecorder
-from protocol.errors import ConfigError
-from protocol.messages import SHAPES, EncoderFeedback, Path, Pose
-from protocol.robot import RobotSpec
-from sim.noise import NoiseProfile, load_profile
-from sim.world import World
-
-__all__ = ["RunSpec", "TrackResult", "chain_layout", "run_track", "start_poses"]
+__all__ = [
+    "Progress",
+    "RunSpec",
+    "TrackResult",
+    "chain_layout",
+    "run_spec_from_args",
+    "run_track",
+    "start_poses",
+]
 
 CONTROLLERS = ("smc", "kanayama", "pursuit")
 TOPOLOGIES = ("predecessor", "leader")
@@ -247,3 +257,52 @@ def write_series(result: TrackResult, path: str) -> None:
                 w.writerow(
                     [f"{row[0]:.3f}", rid, f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.6f}"]
                 )
+
+
+def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
+    """Build a validated RunSpec from parsed flags (ConfigError names the flag)."""
+    from convoy.agents.core.trajectories import load_waypoints
+
+    overrides = parse_assignments(ns.noise_set, "--noise-set")
+    profile = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
+    shape: str = ns.shape
+    points: tuple[tuple[float, float], ...] = ()
+    if ns.waypoints:
+        shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
+    return RunSpec(
+        shape=shape,
+        size=ns.size,
+        speed=ns.speed,
+        points=points,
+        repetitions=max(1, ns.repetitions),
+        controller=ns.controller,
+        followers=ns.followers,
+        gap=ns.gap,
+        topology=ns.topology,
+        follower_mode=ns.follower_mode,
+        noise=ns.noise,
+        noise_profile=profile,
+        duration=ns.duration,
+        seed=ns.seed,
+    )
+
+
+class Progress:
+    """A one-line progress display on a terminal; silent when not a TTY or when quiet."""
+
+    def __init__(self, total: float, *, quiet: bool = False, label: str = "sim") -> None:
+        self.total = total
+        self.enabled = (not quiet) and sys.stderr.isatty()
+        self.label = label
+
+    def __call__(self, t: float) -> None:
+        if self.enabled:
+            frac = min(1.0, t / self.total) if self.total > 0 else 1.0
+            bar = "#" * int(30 * frac)
+            sys.stderr.write(f"\r{self.label} {t:7.2f}/{self.total:.2f} s [{bar:<30}]")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()

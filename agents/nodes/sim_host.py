@@ -29,23 +29,21 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from agents.runtime import (
+from convoy.agents.runtime.agent import (
     AgentContext,
     EStopLatch,
     StatusPublisher,
     add_agent_args,
     agent_session,
-    parse_assignments,
-    positive,
 )
-from protocol import keys
-from protocol.bus import QoS, Subscription
-from protocol.errors import ConfigError
-from protocol.messages import EncoderFeedback, Pose, WheelCommand
-from protocol.robot import PROFILES, RobotSpec, saturate_wheels
-from sim.noise import NoiseProfile, load_profile
-from sim.world import World
+from convoy.agents.runtime.flags import parse_assignments, positive
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
+from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
+from convoy.sim.noise import NoiseProfile, load_profile
+from convoy.sim.world import World
 
 __all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
 

@@ -25,20 +25,20 @@ import time
 from collections import OrderedDict
 from typing import Any
 
-from agents.logic import Decision, FollowerLogic, LeaderLogic
-from agents.runtime import (
+from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
+from convoy.agents.runtime.agent import (
     AgentContext,
     EStopLatch,
     StatusPublisher,
     add_agent_args,
     agent_session,
-    positive,
 )
-from protocol import keys
-from protocol.bus import QoS, Received
-from protocol.errors import ConfigError, ConvoyError
-from protocol.messages import EncoderFeedback, Path, Pose, WheelCommand
-from protocol.robot import PROFILES, RobotSpec
+from convoy.agents.runtime.flags import positive
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS, Received
+from convoy.protocol.errors import ConfigError, ConvoyError
+from convoy.protocol.messages import EncoderFeedback, Path, Pose, WheelCommand
+from convoy.protocol.robot import PROFILES, RobotSpec
 
 __all__ = ["RobotAgent", "add_robot_args", "parse_pose", "run_robot_agent"]
 

@@ -1,4 +1,4 @@
-"""What every agent process shares: the standard flags, opening the bus, signals, status, e-stop.
+"""What every agent process shares: opening the bus, signals, status, e-stop.
 
 An agent is one loop (see STYLE: one loop per process). Transport callbacks only hand data over and
 set ``bus.wakeup``; the loop waits on it, handles stop signals, e-stop and data as events, and never
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import math
 import signal
 import threading
 import time
@@ -19,11 +18,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol import keys
-from protocol.bus import Bus, QoS, Subscription
-from protocol.config import add_zenoh_args, zenoh_config_from_args
-from protocol.errors import ConfigError
-from protocol.messages import EStop, Resume, Status
+from convoy.protocol import keys
+from convoy.protocol.bus import Bus, QoS, Subscription
+from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
+from convoy.protocol.messages import EStop, Resume, Status
 
 __all__ = [
     "AgentContext",
@@ -33,38 +31,9 @@ __all__ = [
     "agent_session",
     "install_stop_signals",
     "open_bus_from_args",
-    "parse_assignments",
-    "positive",
 ]
 
 log = logging.getLogger("convoy")
-
-
-def positive(flag: str) -> Any:
-    """An argparse ``type`` for a flag that must be a positive finite number: a bad value is
-    refused while parsing (exit 2, the flag named), before anything opens or moves."""
-
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag} must be a number, got {text!r}") from None
-        if not math.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"{flag} must be a positive number, got {text!r}")
-        return v
-
-    return conv
-
-
-def parse_assignments(items: list[str], flag: str) -> dict[str, str]:
-    """``["FIELD=VALUE", ...]`` -> dict, refusing an item without ``=`` (names the flag)."""
-    out: dict[str, str] = {}
-    for item in items:
-        k, sep, v = item.partition("=")
-        if not sep or not k.strip():
-            raise ConfigError(f"{flag} expects FIELD=VALUE, got {item!r}")
-        out[k.strip()] = v.strip()
-    return out
 
 
 def add_agent_args(p: argparse.ArgumentParser) -> None:
@@ -75,7 +44,7 @@ def add_agent_args(p: argparse.ArgumentParser) -> None:
 
 
 def open_bus_from_args(ns: argparse.Namespace, source: str) -> Bus:
-    from protocol.zenoh_bus import open_bus
+    from convoy.protocol.zenoh_bus import open_bus
 
     logging.basicConfig(
         level=getattr(logging, ns.log_level, logging.WARNING),

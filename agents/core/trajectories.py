@@ -60,11 +60,10 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-
-from protocol.angles import wrap_angle
-from protocol.errors import ConfigError, InfeasibleError
-from protocol.messages import MAX_WAYPOINTS, SHAPES, Path
-from protocol.robot import RobotSpec
+from convoy.protocol.angles import wrap_angle
+from convoy.protocol.errors import ConfigError, InfeasibleError
+from convoy.protocol.messages import MAX_WAYPOINTS, SHAPES, Path
+from convoy.protocol.robot import RobotSpec
 
 __all__ = [
     "DEFAULT_ACCEL",

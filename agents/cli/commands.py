@@ -10,9 +10,9 @@ __all__ = ["register"]
 
 
 def cmd_router(ns: argparse.Namespace) -> int:
-    from agents.runtime import install_stop_signals
-    from protocol.config import zenoh_config_from_args
-    from protocol.zenoh_bus import run_router
+    from convoy.agents.runtime.agent import install_stop_signals
+    from convoy.protocol.config import zenoh_config_from_args
+    from convoy.protocol.zenoh_bus import run_router
 
     config = zenoh_config_from_args(ns)
     stop = threading.Event()
@@ -23,8 +23,9 @@ def cmd_router(ns: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from agents import demo, ground, launch, multi_agent, robot_agent, serial_driver, sim_host
-    from protocol.config import add_zenoh_args
+    from convoy.agents.nodes import ground, multi_agent, robot_agent, serial_driver, sim_host
+    from convoy.agents.tools import demo, launch, report
+    from convoy.protocol.config import add_zenoh_args
 
     sim_host.register(sub)
     robot_agent.register(sub)
@@ -38,9 +39,4 @@ def register(sub: Any) -> None:
     add_zenoh_args(p)
     p.add_argument("--fleet", default=None, help="accepted for uniformity; a router serves all")
     p.set_defaults(func=cmd_router, mode="router")
-
-    try:
-        from agents import report
-    except ImportError:  # the report needs only optional extras at run time
-        return
     report.register(sub)

@@ -26,10 +26,9 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
-
-from protocol.bus import Received
-from protocol.messages import Path, Pose, Status, WheelCommand
-from protocol.robot import RobotSpec
+from convoy.protocol.bus import Received
+from convoy.protocol.messages import Path, Pose, Status, WheelCommand
+from convoy.protocol.robot import RobotSpec
 
 __all__ = ["RerunSink", "open_sink"]
 
@@ -147,7 +146,7 @@ class RerunSink:
         rr = self.rr
         msg = rec.message
         if stream == "path" and isinstance(msg, Path):
-            from agents.control.trajectories import trajectory_from_path
+            from convoy.agents.core.trajectories import trajectory_from_path
 
             try:
                 pts = trajectory_from_path(msg, self.spec).points(800)
@@ -263,7 +262,7 @@ def open_sink(
     *, rrd: str | None, serve: str | None, layout: list[Any], spec: RobotSpec
 ) -> RerunSink:
     """A dashboard sink, or a ConfigError that says recording needs the ``viz`` extra."""
-    from protocol.errors import ConfigError
+    from convoy.protocol.errors import ConfigError
 
     try:
         import rerun  # noqa: F401

@@ -42,9 +42,9 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents.runtime import positive
-from protocol import keys
-from protocol.errors import ConfigError
+from convoy.agents.runtime.flags import positive
+from convoy.protocol import keys
+from convoy.protocol.errors import ConfigError
 
 __all__ = ["AgentSpec", "FleetFile", "Supervisor", "load_fleet"]
 
@@ -261,7 +261,7 @@ class Supervisor:
         it.log = os.path.join(self.log_dir, f"{it.spec.host}-{it.spec.name}.log")
         fh = open(it.log, "ab")  # noqa: SIM115 - handed to the child
         it.proc = subprocess.Popen(
-            [sys.executable, "-m", "agents.cli", *it.spec.argv],
+            [sys.executable, "-m", "convoy.agents.cli", *it.spec.argv],
             stdout=fh,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

@@ -13,7 +13,7 @@ predecessor pose) into a bounded body command:
 * reference: the trail point at ``s*``, heading from the trail, speed ``v_ref = pred_v +
   clamp(k_gap * gap_error, +-v_corr_max)`` and angular speed ``w_ref = kappa(s*) * v_ref``
   (curvature feed-forward: without it lateral errors grow down a predecessor-following chain);
-* a tracking law from :mod:`agents.control.controllers` (Kanayama by default, see
+* a tracking law from :mod:`convoy.agents.core.controllers` (Kanayama by default, see
   :class:`PathFollower`) closes the remaining error;
 * ``gap_error = (pred_s - s_own) - gap`` where ``s_own`` is the follower's projection on the trail
   (positive: it has fallen behind); ``lateral_error`` is its signed distance from the trail
@@ -43,12 +43,11 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-
-from agents.control.controllers import Controller, make_controller
-from agents.control.trajectories import RefSample
-from protocol.angles import wrap_angle
-from protocol.errors import ConfigError
-from protocol.robot import RobotSpec, saturate_wheels
+from convoy.agents.core.controllers import Controller, make_controller
+from convoy.agents.core.trajectories import RefSample
+from convoy.protocol.angles import wrap_angle
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.robot import RobotSpec, saturate_wheels
 
 __all__ = ["FollowerCommand", "MimicFollower", "PathFollower", "Trail"]
 

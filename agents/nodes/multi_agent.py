@@ -2,9 +2,9 @@
 
 One process per robot is the design card's default and what a real fleet runs (an agent beside each
 robot). A large simulated convoy does not need hundreds of Python processes and Zenoh sessions,
-though: this host runs any number of :class:`~agents.robot_agent.RobotAgent` loops in one loop,
-each with its own liveliness token, status and subscriptions, so to every other process they look
-exactly like separate agents.
+though: this host runs any number of :class:`~agents.nodes.robot_agent.RobotAgent` loops in
+one loop, each with its own liveliness token, status and subscriptions, so to every other process
+they look exactly like separate agents.
 
 Agents are served in chain order (a robot after the one it follows), so in lockstep the pose of
 step k-1 a follower needs was published by its predecessor in the previous pass.
@@ -18,18 +18,18 @@ import threading
 import time
 from typing import Any
 
-from agents.logic import FollowerLogic, LeaderLogic
-from agents.robot_agent import RobotAgent, parse_pose
-from agents.runtime import (
+from convoy.agents.core.logic import FollowerLogic, LeaderLogic
+from convoy.agents.nodes.robot_agent import RobotAgent, parse_pose
+from convoy.agents.runtime.agent import (
     AgentContext,
     add_agent_args,
     install_stop_signals,
     open_bus_from_args,
-    positive,
 )
-from protocol import keys
-from protocol.errors import ConfigError
-from protocol.robot import PROFILES
+from convoy.agents.runtime.flags import positive
+from convoy.protocol import keys
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.robot import PROFILES
 
 __all__ = ["AgentEntry", "parse_entry", "run_agents"]
 

@@ -21,16 +21,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from agents.control.controllers import make_controller, to_wheels
-from agents.control.follower import MimicFollower, PathFollower
-from agents.control.trajectories import Trajectory, trajectory_from_path
-from agents.estimator import Estimate, Estimator
-from protocol.messages import EncoderFeedback, Path, Pose
-from protocol.robot import RobotSpec
+from convoy.agents.core.controllers import make_controller, to_wheels
+from convoy.agents.core.estimator import Estimate, Estimator
+from convoy.agents.core.follower import MimicFollower, PathFollower
+from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
+from convoy.protocol.messages import EncoderFeedback, Path, Pose
+from convoy.protocol.robot import RobotSpec
 
 __all__ = ["Decision", "FollowerLogic", "LeaderLogic", "pose_from_estimate"]
 
-#: How every robot fuses its encoders and compass (see :mod:`agents.estimator`).
+#: How every robot fuses its encoders and compass (see :mod:`convoy.agents.core.estimator`).
 ESTIMATOR_FUSION = "auto"
 #: The compass accuracy a robot's configuration states (rad; 0 = exact: no calibration model).
 DEFAULT_COMPASS_STD = math.radians(2.0)

@@ -23,9 +23,8 @@ import os
 from typing import Any
 
 import numpy as np
+from convoy.protocol.errors import ConfigError
 from numpy.typing import NDArray
-
-from protocol.errors import ConfigError
 
 __all__ = ["load_run", "markdown_table", "write_report"]
 

@@ -30,13 +30,19 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents.cli import Progress, add_run_args, run_spec_from_args
-from agents.track import RunSpec, chain_layout, start_poses
-from protocol import keys
-from protocol.config import free_port, loopback_peer
-from protocol.errors import ConfigError, ConvoyError
-from protocol.messages import EStop
-from protocol.zenoh_bus import open_bus
+from convoy.agents.runtime.flags import add_run_args
+from convoy.agents.tools.track import (
+    Progress,
+    RunSpec,
+    chain_layout,
+    run_spec_from_args,
+    start_poses,
+)
+from convoy.protocol import keys
+from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.errors import ConfigError, ConvoyError
+from convoy.protocol.messages import EStop
+from convoy.protocol.zenoh_bus import open_bus
 
 __all__ = ["Demo", "run_demo"]
 
@@ -82,7 +88,7 @@ class Demo:
     def spawn(self, name: str, args: list[str]) -> Child:
         log = os.path.join(self.log_dir, f"{name}.log")
         fh = open(log, "wb")  # noqa: SIM115 - owned by the child for its lifetime
-        cmd = [sys.executable, "-m", "agents.cli", *args, "--fleet", self.fleet]
+        cmd = [sys.executable, "-m", "convoy.agents.cli", *args, "--fleet", self.fleet]
         proc = subprocess.Popen(
             cmd,
             stdout=fh,
@@ -122,7 +128,7 @@ class Demo:
 
     # -- the run --------------------------------------------------------------------------------
     def execute(self, report_path: str | None = None) -> dict[str, Any]:
-        from agents.ground import GroundStation, send_path
+        from convoy.agents.nodes.ground import GroundStation, send_path
 
         run = self.run
         layout = chain_layout(run.followers, run.gap, run.topology)
@@ -267,7 +273,7 @@ class Demo:
 
 
 def run_demo(ns: argparse.Namespace) -> int:
-    from agents.metrics import format_table
+    from convoy.agents.core.metrics import format_table
 
     run = run_spec_from_args(ns)
     if ns.rrd:

@@ -1,0 +1,1 @@
+"""The ``convoy`` command line: argument parsing and dispatch. The top layer: nothing imports it."""

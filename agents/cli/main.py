@@ -1,0 +1,73 @@
+"""The ``convoy`` command: one entry point, one subcommand per role or tool.
+
+Every argument is validated before anything is opened or moves; a bad value exits with status 2
+and a message naming the flag. Subcommand modules are imported lazily so ``convoy --help`` and the
+robot-side agents do not pay for numpy-heavy or optional imports they do not use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from convoy.agents.runtime.flags import add_run_args
+from convoy.protocol.errors import ConvoyError
+
+__all__ = ["build_parser", "main"]
+
+
+def cmd_track(ns: argparse.Namespace) -> int:
+    from convoy.agents.core.metrics import format_table
+    from convoy.agents.tools.track import Progress, run_spec_from_args, run_track, write_series
+
+    run = run_spec_from_args(ns)
+    progress = Progress(run.duration, quiet=ns.quiet or ns.json)
+    result = run_track(run, progress)
+    progress.done()
+    if ns.series:
+        write_series(result, ns.series)
+    if ns.report:
+        with open(ns.report, "w") as fh:
+            json.dump(result.report, fh, indent=2)
+    if ns.json:
+        print(json.dumps(result.report, indent=2))
+    else:
+        print(format_table(result.report))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="convoy",
+        description="Leader-follower differential-drive robots over Zenoh.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("track", help="deterministic in-process closed-loop run (no middleware)")
+    add_run_args(p, duration=60.0)
+    p.add_argument("--series", metavar="CSV", help="write leader-minus-follower x, y, theta")
+    p.add_argument("--report", metavar="JSON", help="also write the JSON report to a file")
+    p.set_defaults(func=cmd_track)
+
+    from convoy.agents.cli import commands
+
+    commands.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        return int(ns.func(ns))
+    except ConvoyError as exc:
+        print(f"convoy {ns.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

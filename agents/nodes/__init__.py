@@ -1,0 +1,1 @@
+"""The long-running processes: sim host, robot agents, serial driver, ground station."""

@@ -1,0 +1,1 @@
+"""What every long-running process shares: the session, stop signals, status, e-stop, flags."""

@@ -1,0 +1,98 @@
+"""Command-line flag types and the flag groups several commands share.
+
+A bad value is refused while argparse parses (exit 2, the flag named), before anything opens or
+moves. Flags that only one command has live beside that command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import SHAPES
+
+__all__ = ["add_path_args", "add_run_args", "count", "parse_assignments", "positive"]
+
+
+def positive(flag: str) -> Any:
+    """An argparse ``type`` for a flag that must be a positive finite number: a bad value is
+    refused while parsing (exit 2, the flag named), before anything opens or moves."""
+
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} must be a number, got {text!r}") from None
+        if not math.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{flag} must be a positive number, got {text!r}")
+        return v
+
+    return conv
+
+
+def parse_assignments(items: list[str], flag: str) -> dict[str, str]:
+    """``["FIELD=VALUE", ...]`` -> dict, refusing an item without ``=`` (names the flag)."""
+    out: dict[str, str] = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k.strip():
+            raise ConfigError(f"{flag} expects FIELD=VALUE, got {item!r}")
+        out[k.strip()] = v.strip()
+    return out
+
+
+def count(name: str, hi: int) -> Any:
+    """An argparse ``type`` for a whole number in ``0..hi``."""
+
+    def conv(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{name} must be a whole number, got {text!r}"
+            ) from None
+        if not 0 <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must be in 0..{hi}, got {v}")
+        return v
+
+    return conv
+
+
+def add_path_args(p: argparse.ArgumentParser) -> None:
+    """The paper's GUI choices: shape, size, speed, or a waypoint file."""
+    g = p.add_argument_group("path")
+    g.add_argument("--shape", choices=[s for s in SHAPES if s != "waypoints"], default="circle")
+    g.add_argument(
+        "--size",
+        type=positive("--size"),
+        default=1.0,
+        help="m: line length, circle radius, square side, figure-eight lobe radius, sine amplitude",
+    )
+    g.add_argument("--speed", type=positive("--speed"), default=0.2, help="m/s (default 0.2)")
+    g.add_argument("--waypoints", metavar="FILE", help="CSV 'x,y' per line, or JSON [[x,y],...]")
+    g.add_argument("--repetitions", type=count("--repetitions", 1000), default=1)
+
+
+def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
+    add_path_args(p)
+    g = p.add_argument_group("convoy")
+    g.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default="smc")
+    g.add_argument("--followers", type=count("--followers", 200), default=2)
+    g.add_argument("--gap", type=positive("--gap"), default=0.30, help="m of arc (default 0.30)")
+    g.add_argument("--topology", choices=["predecessor", "leader"], default="predecessor")
+    g.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
+    g.add_argument("--noise", default="realistic", help="ideal | realistic | paper (default)")
+    g.add_argument("--noise-file", metavar="TOML", help="noise profile overrides from a TOML file")
+    g.add_argument(
+        "--noise-set",
+        metavar="FIELD=VALUE",
+        action="append",
+        default=[],
+        help="override one noise profile field (repeatable)",
+    )
+    g.add_argument("--duration", type=positive("--duration"), default=duration, help="s")
+    g.add_argument("--seed", type=count("--seed", 2**32 - 1), default=0)
+    g.add_argument("--json", action="store_true", help="print the JSON report instead of a table")
+    g.add_argument("--quiet", action="store_true", help="no progress line")

@@ -1,0 +1,1 @@
+"""Tools that run or orchestrate whole convoys: track, demo, launch, report."""

@@ -23,7 +23,14 @@ def cmd_router(ns: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from convoy.agents.nodes import ground, multi_agent, robot_agent, serial_driver, sim_host
+    from convoy.agents.nodes import (
+        ground,
+        mcu_sim,
+        multi_agent,
+        robot_agent,
+        serial_driver,
+        sim_host,
+    )
     from convoy.agents.tools import demo, launch, report
     from convoy.protocol.config import add_zenoh_args
 
@@ -34,6 +41,7 @@ def register(sub: Any) -> None:
     launch.register(sub)
     multi_agent.register(sub)
     serial_driver.register(sub)
+    mcu_sim.register(sub)
 
     p = sub.add_parser("router", help="a Zenoh router (the Python library; no extra binary)")
     add_zenoh_args(p)

@@ -1,0 +1,263 @@
+"""The firmware in the loop: ``convoy mcu-sim`` (the real ELF on simavr + the sim's physics),
+``convoy serial`` on its pty, a leader agent, real zenoh on loopback. Stops are measured on the
+emulated H-bridge pins (``--pins-log``), never inferred from the host."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+import os
+import re
+import select
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from agent_helpers import Procs, Watcher, long_circle, pose_arg
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS
+from convoy.protocol.messages import EncoderFeedback, WheelCommand
+from mcu_helpers import build
+
+pytestmark = pytest.mark.integration
+START = (0.0, 0.0, math.pi / 2)
+
+
+@pytest.fixture(scope="module")
+def firmware(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = tmp_path_factory.mktemp("fw")
+    build(out, "default", "harness")
+    build(out, "paper")
+    return {
+        "default": out / "default" / "convoy-fw.elf",
+        "paper": out / "paper" / "convoy-fw.elf",
+        "harness": out / "mcu-harness",
+    }
+
+
+@pytest.fixture
+def env(tmp_path: Path) -> Iterator[tuple[Procs, Watcher]]:
+    procs = Procs(tmp_path)
+    watcher = Watcher("mcu")
+    try:
+        yield procs, watcher
+    finally:
+        procs.close()
+        watcher.close()
+
+
+def start_mcu(
+    procs: Procs,
+    watcher: Watcher,
+    fw: dict[str, Path],
+    tmp: Path,
+    *extra: str,
+    profile: str = "default",
+) -> tuple[str, Path]:
+    pins = tmp / "pins.csv"
+    procs.spawn(
+        "mcu",
+        "mcu-sim",
+        "--fleet",
+        watcher.fleet,
+        *watcher.connect_args(),
+        "--robot",
+        f"L@{pose_arg(START)}",
+        "--robot-profile",
+        profile,
+        "--elf",
+        str(fw[profile]),
+        "--harness",
+        str(fw["harness"]),
+        "--pins-log",
+        str(pins),
+        *extra,
+    )
+    found: list[str] = []
+
+    def pty_ready() -> bool:
+        procs.check_running("mcu")
+        m = re.search(r" on (/dev/pts/\d+)", procs.log("mcu"))
+        if m:
+            found.append(m.group(1))
+        return bool(found)
+
+    watcher.wait(pty_ready, 30.0, "mcu-sim's pty")
+    return found[0], pins
+
+
+def pins_rows(path: Path) -> list[dict[str, float]]:
+    with path.open() as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+class PtyClient:
+    """The test standing where ``convoy serial`` stands, on the raw pty."""
+
+    def __init__(self, path: str) -> None:
+        self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+        self.buf = b""
+
+    def send(self, data: bytes) -> None:
+        os.write(self.fd, data)
+
+    def lines_until(self, pred: re.Pattern[str], timeout: float) -> list[str]:
+        """Read lines until one matches ``pred``; fails on timeout."""
+        give_up = time.monotonic() + timeout
+        out: list[str] = []
+        while time.monotonic() < give_up:
+            ready, _, _ = select.select([self.fd], [], [], 0.1)
+            if ready:
+                self.buf += os.read(self.fd, 4096)
+            *done, self.buf = self.buf.split(b"\n")
+            for raw in done:
+                line = raw.decode("ascii", "replace")
+                out.append(line)
+                if pred.search(line):
+                    return out
+        raise AssertionError(f"no line matching {pred.pattern!r} within {timeout} s: {out[-5:]}")
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def test_garbage_overlong_and_bad_checksums_are_ignored_and_counted(
+    env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
+) -> None:
+    procs, watcher = env
+    pty, pins = start_mcu(procs, watcher, firmware, tmp_path)
+    client = PtyClient(pty)
+    try:
+        client.lines_until(re.compile(r"^E \d+"), 10.0)
+        # Each would drive the wheels if half-used: a good body with a bad checksum, a command cut
+        # by a framing problem (no ttl), one beyond 128 bytes, out-of-range ttl, noise.
+        client.send(b"C 5000 5000 500*00\n")
+        client.send(b"C 5000 5000\n")
+        client.send(b"C 5000 5000 500" + b" " * 130 + b"\n")
+        client.send(b"C 5000 5000 70000\n")
+        client.send(b"\x01\xff garbage C 5000\n")
+        lines = client.lines_until(
+            re.compile(r"rejected malformed=2 checksum=1 overlong=1 range=1"), 10.0
+        )
+        assert any(line.startswith("E ") for line in lines)
+        rows = pins_rows(pins)
+        assert rows and all(r["mean_left"] == 0 and r["mean_right"] == 0 for r in rows)
+        # and a good line still works afterwards
+        client.send(b"C 5000 5000 300\n")
+        watcher.wait(lambda: any(r["left"] > 0 for r in pins_rows(pins)), 10.0, "the motors driven")
+    finally:
+        client.close()
+
+
+def test_kill9_serial_stops_motors_within_ttl_on_the_pins(
+    env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
+) -> None:
+    procs, watcher = env
+    ttl = 0.3
+    pty, pins = start_mcu(procs, watcher, firmware, tmp_path)
+    conn = [*watcher.connect_args(), "--fleet", watcher.fleet]
+    procs.spawn("serial", "serial", *conn, "--robot", "L", "--port", pty, "--tty-raw")
+    procs.spawn(
+        "L",
+        "leader",
+        "--id",
+        "L",
+        f"--start={pose_arg(START)}",
+        *conn,
+        "--no-bootstrap",
+        "--ttl",
+        f"{ttl}",
+    )
+    watcher.wait(lambda: {"L", "driver-L", "mcu-L"} <= set(watcher.alive_ids()), 60.0, "up")
+    watcher.send_path("L", long_circle())
+    watcher.wait(lambda: watcher.moving("L", 0), 30.0, "the MCU robot moving")
+    kill_wall = time.monotonic()
+    procs.kill9("serial")
+
+    def stopped() -> bool:
+        rows = [r for r in pins_rows(pins) if r["wall_s"] >= kill_wall]
+        return any(r["left"] == 0 and r["right"] == 0 for r in rows)
+
+    watcher.wait(stopped, 10.0, "the bridges off after the host died")
+    rows = pins_rows(pins)
+    at_kill = next(r for r in rows if r["wall_s"] >= kill_wall)
+    assert at_kill["left"] != 0 or at_kill["right"] != 0, "was not moving when killed"
+    stop = next(r for r in rows if r["wall_s"] >= kill_wall and r["left"] == 0 and r["right"] == 0)
+    # On the chip's own clock: the last C came before the kill, so the firmware's watchdog
+    # must have cut the bridges within ttl of the kill (+ one 10 ms step of sampling).
+    assert stop["sim_s"] - at_kill["sim_s"] <= ttl + 0.011
+    later = [r for r in rows if r["sim_s"] > stop["sim_s"]]
+    assert all(r["left"] == 0 and r["right"] == 0 for r in later)
+
+
+def test_mcu_reset_host_sees_restart(
+    env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
+) -> None:
+    procs, watcher = env
+    pty, _pins = start_mcu(procs, watcher, firmware, tmp_path)
+    conn = [*watcher.connect_args(), "--fleet", watcher.fleet]
+    feedback = watcher.bus.subscribe(
+        keys.encoder_key(watcher.fleet, "L"), EncoderFeedback, mode="queue", maxlen=4096
+    )
+    procs.spawn("serial", "serial", *conn, "--robot", "L", "--port", pty, "--tty-raw")
+    seen: list[EncoderFeedback] = []
+
+    def times() -> list[float]:
+        seen.extend(rec.message for rec in feedback.drain())
+        return [f.robot_time for f in seen]
+
+    watcher.wait(lambda: len(times()) > 0 and times()[-1] > 1.0, 30.0, "feedback past 1 s")
+    procs.signal("mcu", signal.SIGUSR1)
+
+    def went_back() -> bool:
+        t = times()
+        return any(b < a - 0.5 for a, b in itertools.pairwise(t))
+
+    watcher.wait(went_back, 10.0, "the firmware clock starting again")
+
+
+def test_paper_mode_reports_every_40_counts_end_to_end(
+    env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
+) -> None:
+    procs, watcher = env
+    pty, _pins = start_mcu(
+        procs, watcher, firmware, tmp_path, "--noise", "paper", "--speed", "4", profile="paper"
+    )
+    conn = [*watcher.connect_args(), "--fleet", watcher.fleet]
+    feedback = watcher.bus.subscribe(
+        keys.encoder_key(watcher.fleet, "L"), EncoderFeedback, mode="queue", maxlen=8192
+    )
+    procs.spawn(
+        "serial",
+        "serial",
+        *conn,
+        "--robot",
+        "L",
+        "--port",
+        pty,
+        "--tty-raw",
+        "--robot-profile",
+        "paper",
+    )
+    cmd = watcher.bus.publisher(keys.cmd_key(watcher.fleet, "L"), QoS.STATE)
+    seen: list[EncoderFeedback] = []
+    step = 0
+
+    def counted() -> bool:
+        nonlocal step
+        step += 1
+        cmd.put(WheelCommand(left=16.0, right=16.0, ttl=0.5, step=step))
+        seen.extend(rec.message for rec in feedback.drain())
+        return bool(seen) and max(f.left_ticks for f in seen) >= 81
+
+    watcher.wait(counted, 60.0, "81 counts on the paper encoder")
+    assert {f.ticks_per_rev for f in seen} == {2}
+    for k in (40, 80):
+        first = next(f for f in seen if f.left_ticks >= k or f.right_ticks >= k)
+        # reported the moment the 40th count came, not at the next 20 ms tick
+        assert max(first.left_ticks, first.right_ticks) == k
+    gaps = [b.robot_time - a.robot_time for a, b in itertools.pairwise(seen)]
+    assert min(g for g in gaps if g > 0) < 0.019, "no E line between the steady ones"

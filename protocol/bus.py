@@ -14,9 +14,13 @@ loop waits on ``wakeup``, clears it, and reads subscriptions with :meth:`Subscri
 value) or :meth:`Subscription.drain` (queue). ``wakeup`` is a hint, not a count: after clearing it,
 read every subscription the loop cares about.
 
-Clocks. ``Received.recv_ns`` and ``Header.stamp_ns`` are wall-clock ``time.time_ns()``; use them
-only for staleness checks (``recv_ns - stamp_ns`` across machines needs synchronised clocks).
-Control uses the robot clock carried in the message body.
+Clocks. ``Received.recv_ns`` and ``Header.stamp_ns`` are wall-clock ``time.time_ns()`` (or the
+``clock`` a bus was opened with, so tests can skew one process's clock); use them only for
+staleness checks (``recv_ns - stamp_ns`` across machines needs synchronised clocks). Control uses
+the robot clock carried in the message body. A message stamped more than
+:data:`~convoy.protocol.messages.MAX_FUTURE_SKEW_NS` ahead of the receiver's clock is refused
+(reason ``future``) before any subscription sees it, so no sender's clock can make its data look
+fresh or newer than it is; an EStop is the exception, applied whatever its stamp.
 
 The concrete helpers below (:class:`SubscriptionState`, :class:`AliveSet`, :class:`RejectCounter`,
 :class:`Stamper`) are shared by both implementations so their semantics cannot drift.
@@ -36,7 +40,7 @@ from typing import Generic, Literal, Protocol, TypeVar
 
 from convoy.protocol.codec import with_header
 from convoy.protocol.errors import InvalidKeyError
-from convoy.protocol.messages import Header, Message
+from convoy.protocol.messages import MAX_FUTURE_SKEW_NS, EStop, Header, Message
 
 __all__ = [
     "AliveSet",
@@ -51,6 +55,7 @@ __all__ = [
     "SubscriptionState",
     "Token",
     "check_key_expr",
+    "from_the_future",
 ]
 
 log = logging.getLogger("convoy.bus")
@@ -169,7 +174,8 @@ class Bus(Protocol):
 
     def rejected(self) -> dict[str, int]:
         """Payloads dropped so far by reason (codec REASONS, plus ``overflow`` for queue drops and
-        ``error`` for a failing serve handler), across all subscriptions; a copy."""
+        ``error`` for a failing serve handler, ``future`` for a stamp beyond the skew bound),
+        across all subscriptions; a copy."""
         ...
 
     def publisher(self, key: str, qos: QoS = QoS.STATE) -> Publisher:
@@ -283,6 +289,9 @@ class SubscriptionState(Generic[M]):
         self.dropped = 0
 
     def deliver(self, item: Received[M]) -> None:
+        if from_the_future(item.message, item.recv_ns):
+            self._rejects.count("future", item.key, "stamped more than 5 s ahead of this clock")
+            return
         overflow = False
         with self._lock:
             self._latest = item
@@ -364,27 +373,33 @@ class AliveSet:
             return set(self._keys)
 
 
+def from_the_future(msg: Message, recv_ns: int) -> bool:
+    """True for a message stamped beyond the skew bound ahead of ``recv_ns`` (never an EStop)."""
+    return msg.header.stamp_ns - recv_ns > MAX_FUTURE_SKEW_NS and not isinstance(msg, EStop)
+
+
 class Stamper:
     """Stamps headers for one publisher: thread-safe ``seq`` counter starting at 1."""
 
-    def __init__(self, source: str, epoch: int) -> None:
+    def __init__(self, source: str, epoch: int, clock: Callable[[], int] = time.time_ns) -> None:
         self._source = source
         self._epoch = epoch
         self._seq = 0
         self._lock = threading.Lock()
+        self._clock = clock
 
     def stamp(self, msg: M) -> M:
         with self._lock:
             self._seq += 1
             seq = self._seq
-        header = Header(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=time.time_ns())
+        header = Header(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=self._clock())
         return with_header(msg, header)
 
     def stamp_snapshot(self, msg: M) -> M:
         """For served snapshots: fill an empty source (seq 0), keep a stamped header as is."""
         if msg.header.source:
             return msg
-        header = Header(source=self._source, epoch=self._epoch, seq=0, stamp_ns=time.time_ns())
+        header = Header(source=self._source, epoch=self._epoch, seq=0, stamp_ns=self._clock())
         return with_header(msg, header)
 
 

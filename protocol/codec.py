@@ -9,7 +9,8 @@ Wire form of one message (a msgpack map with exactly these four keys, in this or
 
 Field encodings follow ``FieldSpec.kind`` (``protocol.messages``): ``float`` a msgpack float (an int
 is accepted on decode), ``int`` an int, ``str``/``bool`` as is, ``opt_*`` the value or nil,
-``points`` an array of ``[x, y]`` float pairs, ``counts`` a map str -> int >= 0, ``spec`` a map of
+``points`` an array of ``[x, y]`` float pairs, ``counts`` a map str -> int >= 0, ``ids`` an array of
+ints, ``spec`` a map of
 the four :class:`~protocol.robot.RobotSpec` fields. Every body field must be present (fields with a
 default in Python are still required on the wire), so a firmware author has one layout to produce.
 
@@ -210,6 +211,26 @@ def _counts_check(spec: FieldSpec) -> _Check:
     return check
 
 
+def _ids_check(spec: FieldSpec) -> _Check:
+    max_len = spec.max_len
+    one = _int_check(spec)
+
+    def check(v: Any) -> tuple[int, ...]:
+        if type(v) is not list and type(v) is not tuple:
+            raise _Invalid("type", f"expected an array of int, got {_tname(v)}")
+        if len(v) > max_len:
+            raise _Invalid("length", f"{len(v)} ids, at most {max_len}")
+        out: list[int] = []
+        for i, n in enumerate(v):
+            try:
+                out.append(one(n))
+            except _Invalid as exc:
+                raise _Invalid(exc.reason, f"id {i}: {exc.detail}") from None
+        return tuple(out)
+
+    return check
+
+
 def _spec_check(spec: FieldSpec) -> _Check:
     real = _float_check(FieldSpec("float", lo=0.0, hi=1e9))
     ticks = _int_check(FieldSpec("int", lo=1, hi=1_000_000))
@@ -246,6 +267,7 @@ _CHECKERS: Final[dict[str, Callable[[FieldSpec], _Check]]] = {
     "opt_str": lambda s: _optional(_str_check(s)),
     "points": _points_check,
     "counts": _counts_check,
+    "ids": _ids_check,
     "spec": _spec_check,
 }
 
@@ -286,6 +308,13 @@ def _to_counts(v: Any) -> Any:
         raise _Invalid("type", "expected (name, count) pairs") from None
 
 
+def _to_ids(v: Any) -> Any:
+    try:
+        return [_to_int(n) for n in v]
+    except TypeError:
+        raise _Invalid("type", "expected a sequence of int") from None
+
+
 def _to_spec(v: Any) -> Any:
     if not isinstance(v, RobotSpec):
         raise _Invalid("type", f"expected a RobotSpec, got {_tname(v)}")
@@ -304,6 +333,7 @@ _TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
     "opt_float": _to_float,
     "int": _to_int,
     "counts": _to_counts,
+    "ids": _to_ids,
     "spec": _to_spec,
 }
 

@@ -26,6 +26,7 @@ from convoy.protocol.bus import (
     Stamper,
     SubscriptionState,
     check_key_expr,
+    from_the_future,
 )
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.errors import BusError, DecodeError
@@ -75,7 +76,7 @@ class _MemoryPublisher:
         self.key = key
         self.qos = qos
         self._bus = bus
-        self._stamper = Stamper(bus.source, bus.epoch)
+        self._stamper = Stamper(bus.source, bus.epoch, bus.clock)
 
     def put(self, msg: Message) -> Message:
         if self._bus.closed:
@@ -110,9 +111,10 @@ class MemoryNetwork:
         self._watches: list[_MemoryAliveWatch] = []
         self._queryables: list[tuple[_Handle, Callable[[], Message | None]]] = []
 
-    def bus(self, source: str) -> MemoryBus:
-        """A new bus on this network with header source ``source``."""
-        return MemoryBus(self, source)
+    def bus(self, source: str, clock: Callable[[], int] | None = None) -> MemoryBus:
+        """A new bus on this network with header source ``source`` and (for skewed-clock tests)
+        its own wall ``clock``, used for its stamps and receipt times."""
+        return MemoryBus(self, source, clock)
 
     def inject(self, key: str, payload: bytes) -> None:
         """Deliver raw bytes on a concrete key to every matching subscription (as a transport
@@ -126,7 +128,7 @@ class MemoryNetwork:
             except DecodeError as exc:
                 sub.bus._rejects.count(exc.reason, key, exc)
                 continue
-            sub.deliver(Received(key, msg, time.time_ns()))
+            sub.deliver(Received(key, msg, sub.bus.clock()))
 
     # --- registry (private to this module) --------------------------------------------------------
 
@@ -189,9 +191,14 @@ class MemoryNetwork:
                 handle.bus._rejects.count("error", handle.key, repr(exc))
                 continue
             try:
-                out.append(Received(handle.key, decode(payload, expect), time.time_ns()))
+                got = Received(handle.key, decode(payload, expect), requester.clock())
             except DecodeError as exc:
                 requester._rejects.count(exc.reason, handle.key, exc)
+                continue
+            if from_the_future(got.message, got.recv_ns):
+                requester._rejects.count("future", handle.key, "reply stamped in the future")
+                continue
+            out.append(got)
         return out
 
 
@@ -200,7 +207,11 @@ class MemoryBus:
     semantics of each method; only delivery timing differs (synchronous, on the publisher's
     thread)."""
 
-    def __init__(self, network: MemoryNetwork, source: str) -> None:
+    def __init__(
+        self, network: MemoryNetwork, source: str, clock: Callable[[], int] | None = None
+    ) -> None:
+        # Looked up per call by default so a test that patches time.time_ns moves every bus.
+        self.clock: Callable[[], int] = clock or (lambda: time.time_ns())
         self.network = network
         self.source = validate_id(source, "source")
         self.epoch = secrets.randbits(63)
@@ -209,7 +220,7 @@ class MemoryBus:
         self._rejects = RejectCounter()
         self._publishers: dict[str, _MemoryPublisher] = {}
         self._pub_lock = threading.Lock()
-        self._snapshot_stamper = Stamper(self.source, self.epoch)
+        self._snapshot_stamper = Stamper(self.source, self.epoch, self.clock)
 
     def _check_open(self) -> None:
         if self.closed:

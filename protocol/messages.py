@@ -23,6 +23,8 @@ from typing import Any, ClassVar, Final
 from convoy.protocol.robot import RobotSpec
 
 __all__ = [
+    "MAX_FUTURE_SKEW_NS",
+    "MAX_LATCH_ID",
     "MAX_WAYPOINTS",
     "MESSAGE_TYPES",
     "ROBOT_STATES",
@@ -44,6 +46,11 @@ __all__ = [
 ]
 
 MAX_WAYPOINTS: Final = 10_000
+#: A receiver refuses a message stamped more than this far ahead of its own wall clock (reason
+#: ``future``), except an :class:`EStop`, which is applied whatever its stamp.
+MAX_FUTURE_SKEW_NS: Final = 5_000_000_000
+#: Largest latch id (e-stop ids and an agent's own holds): 63 random bits.
+MAX_LATCH_ID: Final = 2**63 - 1
 SHAPES: Final = ("line", "circle", "square", "figure8", "sine", "waypoints")
 ROLES: Final = ("leader", "follower", "sim", "ground", "robot")
 ROBOT_STATES: Final = ("idle", "tracking", "holding", "stopped", "fault")
@@ -58,8 +65,8 @@ class FieldSpec:
     """Wire type and bounds of one field.
 
     kind is one of ``float``, ``int``, ``str``, ``bool``, ``opt_float``, ``opt_str``, ``points``
-    (a list of [x, y] float pairs), ``counts`` (a map str -> non-negative int), ``spec``
-    (a nested :class:`RobotSpec`).
+    (a list of [x, y] float pairs), ``counts`` (a map str -> non-negative int), ``ids`` (a list of
+    ints in [lo, hi], at most ``max_len``), ``spec`` (a nested :class:`RobotSpec`).
     """
 
     kind: str
@@ -238,7 +245,9 @@ class Status(Message):
     ``state`` is idle | tracking | holding | stopped | fault; ``follows`` the id of the robot this
     one follows (None for a leader); ``tracking_error`` the current position error in m (leader:
     to the reference point; follower: to its place a gap behind); ``rejected`` counts dropped
-    messages by reason; ``detail`` a short human-readable reason for the state.
+    messages by reason; ``detail`` a short human-readable reason for the state; ``latches`` the ids
+    of the stop latches outstanding at the sender (e-stops it received and its own holds after an
+    outage or a robot restart), which a :class:`Resume` must name to clear them.
     """
 
     SCHEMA: ClassVar[str] = "convoy/status"
@@ -251,6 +260,7 @@ class Status(Message):
     robot_time: float = field_spec("float", 0.0, lo=0.0, hi=1e9)
     rejected: tuple[tuple[str, int], ...] = field_spec("counts", (), max_len=64)
     detail: str = field_spec("str", "", max_len=_MAX_TEXT)
+    latches: tuple[int, ...] = field_spec("ids", (), lo=0, hi=MAX_LATCH_ID, max_len=64)
     header: Header = field_spec("header", EMPTY_HEADER)
 
     def __post_init__(self) -> None:
@@ -267,23 +277,34 @@ class EStop(Message):
 
     This is a controlled stop request over the network, not a safety function (IEC 60204-1): the
     robots' own time-to-live on commands is what stops them when the network is gone.
+
+    Applied on receipt whatever its stamp or sender. ``estop_id`` names this request: its sender
+    picks it at random and repeats it in every retransmission, and only a Resume naming it clears
+    it (no clock orders e-stops against resumes).
     """
 
     SCHEMA: ClassVar[str] = "convoy/estop"
     VERSION: ClassVar[int] = 1
 
     reason: str = field_spec("str", "", max_len=_MAX_TEXT)
+    estop_id: int = field_spec("int", 0, lo=0, hi=MAX_LATCH_ID)
     header: Header = field_spec("header", EMPTY_HEADER)
 
 
 @dataclass(frozen=True, kw_only=True)
 class Resume(Message):
-    """Explicit resume after an e-stop: the only thing that restarts motion."""
+    """Explicit resume after an e-stop: the only thing that restarts motion.
+
+    It clears exactly the latches it names in ``clears`` (the ids of e-stops and of agents' own
+    holds, as reported in :attr:`Status.latches`); a receiver moves again once none is left. An
+    e-stop that arrives after the sender looked is not named, so it stays in force.
+    """
 
     SCHEMA: ClassVar[str] = "convoy/resume"
     VERSION: ClassVar[int] = 1
 
     reason: str = field_spec("str", "", max_len=_MAX_TEXT)
+    clears: tuple[int, ...] = field_spec("ids", (), lo=0, hi=MAX_LATCH_ID, max_len=1024)
     header: Header = field_spec("header", EMPTY_HEADER)
 
 

@@ -40,6 +40,7 @@ from convoy.protocol.bus import (
     Stamper,
     SubscriptionState,
     check_key_expr,
+    from_the_future,
 )
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.config import ZenohConfig
@@ -118,7 +119,7 @@ class _ZenohSubscription(SubscriptionState[M]):
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         # Runs on a zenoh thread: decode, hand over, return. Never raise into zenoh.
-        recv_ns = time.time_ns()
+        recv_ns = self._bus.clock()
         key = str(sample.key_expr)
         try:
             if sample.kind != zenoh.SampleKind.PUT:
@@ -140,7 +141,7 @@ class _ZenohPublisher:
     def __init__(self, bus: ZenohBus, key: str, qos: QoS) -> None:
         self.key = key
         self.qos = qos
-        self._stamper = Stamper(bus.source, bus.epoch)
+        self._stamper = Stamper(bus.source, bus.epoch, bus.clock)
         self._pub = bus._declare(lambda s: s.declare_publisher(key, **_QOS[qos]), key)
         if qos is QoS.COMMAND:
             # A put made before a fresh publisher has matched its subscribers can find no route
@@ -181,7 +182,10 @@ class _ZenohAliveWatch(_ZenohToken):
 class ZenohBus:
     """A :class:`~protocol.bus.Bus` over one zenoh session; create it with :func:`open_bus`."""
 
-    def __init__(self, session: zenoh.Session, source: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, source: str, clock: Callable[[], int] = time.time_ns
+    ) -> None:
+        self.clock = clock
         self.source = source
         self.epoch = secrets.randbits(63)
         self.wakeup = threading.Event()
@@ -190,7 +194,7 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._entities: list[Any] = []  # strong references: zenoh undeclares on GC
         self._publishers: dict[str, _ZenohPublisher] = {}
-        self._snapshot_stamper = Stamper(source, self.epoch)
+        self._snapshot_stamper = Stamper(source, self.epoch, clock)
         self._closed = False
 
     # --- entity bookkeeping ---------------------------------------------------------------------
@@ -310,7 +314,11 @@ class ZenohBus:
                 except DecodeError as exc:
                     self._rejects.count(exc.reason, key, exc)
                     continue
-                out.append(Received(key, msg, time.time_ns()))
+                got = Received(key, msg, self.clock())
+                if from_the_future(msg, got.recv_ns):
+                    self._rejects.count("future", key, "reply stamped in the future")
+                    continue
+                out.append(got)
         except zenoh.ZError as exc:
             raise BusError(f"get on {key_expr} failed: {exc}") from exc
         return out
@@ -341,8 +349,10 @@ class ZenohBus:
         self.close()
 
 
-def open_bus(config: ZenohConfig, source: str) -> ZenohBus:
+def open_bus(config: ZenohConfig, source: str, clock: Callable[[], int] = time.time_ns) -> ZenohBus:
     """Open a zenoh session for ``source`` (a valid id) and wrap it in a :class:`ZenohBus`.
+
+    ``clock`` is the wall clock (ns) for stamps and receipt times; tests pass a skewed one.
 
     Raises:
         InvalidKeyError: ``source`` is not a valid id.
@@ -355,7 +365,7 @@ def open_bus(config: ZenohConfig, source: str) -> ZenohBus:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise BusError(f"cannot open a zenoh session ({config.mode}): {exc}") from exc
-    return ZenohBus(session, source)
+    return ZenohBus(session, source, clock)
 
 
 def run_router(

@@ -24,15 +24,23 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
+from convoy.agents.core.safety import new_latch_id
 from convoy.agents.runtime.agent import add_agent_args, install_stop_signals, open_bus_from_args
-from convoy.agents.runtime.flags import add_path_args, positive
+from convoy.agents.runtime.flags import add_path_args, count, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS, Received, Subscription
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import EStop, Message, Path, Pose, Resume, Status, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec
 
-__all__ = ["GroundStation", "RobotEntry", "parse_robot_entry", "send_path"]
+__all__ = [
+    "GroundStation",
+    "RobotEntry",
+    "outstanding_latches",
+    "parse_robot_entry",
+    "resume_latches",
+    "send_path",
+]
 
 log = logging.getLogger("convoy.ground")
 
@@ -390,14 +398,65 @@ def cmd_watch(ns: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_estop(ns: argparse.Namespace, resume: bool) -> int:
+def cmd_estop(ns: argparse.Namespace) -> int:
     bus, _st = _station(ns, "ground-cli", serve=False, streams=())
     with bus:
-        msg: Message = Resume(reason=ns.reason) if resume else EStop(reason=ns.reason)
-        # Sent a few times: a wireless stop request must survive a lost packet; agents latch.
+        msg = EStop(reason=ns.reason, estop_id=new_latch_id())
+        # Sent a few times: a wireless stop request must survive a lost packet; the one id makes
+        # the copies one latch.
         for _ in range(3):
             bus.publish(keys.estop_key(ns.fleet), msg, QoS.COMMAND)
-    print(("resume" if resume else "e-stop") + f" sent to fleet {ns.fleet}")
+    print(f"e-stop {msg.estop_id} sent to fleet {ns.fleet}")
+    return 0
+
+
+def outstanding_latches(station: GroundStation) -> dict[int, list[str]]:
+    """latch id -> the live processes reporting it, from the statuses the station has."""
+    alive = station.alive_robots()
+    out: dict[int, list[str]] = {}
+    for rid, view in sorted(station.robots.items()):
+        if view.status is not None and rid in alive:
+            for latch in view.status.latches:
+                out.setdefault(latch, []).append(rid)
+    return out
+
+
+def resume_latches(station: GroundStation, wait: float) -> tuple[int, ...]:
+    """Listen until every live process has reported its status (at most ``wait`` s), then send a
+    Resume naming every latch they report; return those ids (nothing sent when there are none).
+
+    An e-stop that arrives after this look is not named, so it stays in force.
+    """
+    start = time.time_ns()
+
+    def heard_everyone() -> bool:
+        alive = station.alive_robots()
+        heard = {r for r, v in station.robots.items() if v.status_ns >= start}
+        return bool(alive) and set(alive) <= heard
+
+    wait_for(heard_everyone, station, wait)
+    ids = tuple(sorted(outstanding_latches(station)))
+    if ids:
+        msg = Resume(reason="operator", clears=ids)
+        for _ in range(3):
+            station.bus.publish(keys.estop_key(station.fleet), msg, QoS.COMMAND)
+    return ids
+
+
+def cmd_resume(ns: argparse.Namespace) -> int:
+    bus, st = _station(ns, "ground-cli", serve=False, streams=("status",))
+    with bus:
+        if ns.latch:
+            ids = tuple(ns.latch)
+            msg = Resume(reason=ns.reason, clears=ids)
+            for _ in range(3):
+                bus.publish(keys.estop_key(ns.fleet), msg, QoS.COMMAND)
+        else:
+            ids = resume_latches(st, ns.wait)
+    if not ids:
+        print(f"nothing to resume in fleet {ns.fleet}: no live process reports a latch")
+    else:
+        print(f"resume sent to fleet {ns.fleet}: clears {len(ids)} latch(es)")
     return 0
 
 
@@ -468,11 +527,28 @@ def register(sub: Any) -> None:
     p.add_argument("--duration", type=positive("--duration"), default=None)
     p.set_defaults(func=cmd_watch)
 
-    for name, resume in (("estop", False), ("resume", True)):
-        p = gs.add_parser(name, help=("stop every robot" if not resume else "explicit resume"))
-        common(p)
-        p.add_argument("--reason", default="operator")
-        p.set_defaults(func=lambda ns, r=resume: cmd_estop(ns, r))
+    p = gs.add_parser("estop", help="stop every robot (latched until a resume names it)")
+    common(p)
+    p.add_argument("--reason", default="operator")
+    p.set_defaults(func=cmd_estop)
+
+    p = gs.add_parser(
+        "resume", help="explicit resume: clears every latch the live processes report"
+    )
+    common(p)
+    p.add_argument("--reason", default="operator")
+    p.add_argument(
+        "--wait", type=positive("--wait"), default=2.0, help="s to listen for statuses (default 2)"
+    )
+    p.add_argument(
+        "--latch",
+        type=count("--latch", 2**63 - 1),
+        action="append",
+        default=[],
+        metavar="ID",
+        help="clear only this latch id (repeatable)",
+    )
+    p.set_defaults(func=cmd_resume)
 
     for name, helptext in (
         ("run", "the station: serve path and last poses, record metrics and dashboard"),

@@ -128,7 +128,9 @@ class RobotAgent:
         self.pose_pub = bus.publisher(keys.pose_key(fleet, rid), qos)
         self.ref_pub = bus.publisher(keys.ref_key(fleet, rid), qos)
         self.cmd_pub = bus.publisher(keys.cmd_key(fleet, rid), qos)
-        self.status = StatusPublisher(ctx, "leader" if self.is_leader else "follower", follows)
+        self.status = StatusPublisher(
+            ctx, "leader" if self.is_leader else "follower", follows, latches=self.estop
+        )
         self.pred_buf: OrderedDict[int, Received[Pose]] = OrderedDict()
         self.pred_latest: Received[Pose] | None = None
         self.lead_fb_step = -1

@@ -341,7 +341,7 @@ class SerialDriver:
         self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: SpecMessage(spec=spec))
         self.token = bus.declare_token(keys.alive_key(fleet, "robot", ctx.robot_id))
         self.estop = EStopLatch(bus, fleet)
-        self.status = StatusPublisher(ctx, "robot", None)
+        self.status = StatusPublisher(ctx, "robot", None, latches=self.estop)
         self.reader = _LineReader(port, bus.wakeup, ctx.stop)
         self.counts: Counter[str] = Counter()  # lines and commands, for status and tests
         self.step = 0

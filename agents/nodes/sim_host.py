@@ -118,7 +118,7 @@ class SimHost:
         ]
         self.token = bus.declare_token(keys.alive_key(fleet, "sim", ctx.robot_id))
         self.estop = EStopLatch(bus, fleet)
-        self.status = StatusPublisher(ctx, "sim", None)
+        self.status = StatusPublisher(ctx, "sim", None, latches=self.estop)
         self.step = 0
         self.lapsed: list[str] = []
         self.timeouts = 0

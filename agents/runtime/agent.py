@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from convoy.agents.core.safety import REPORTED_LATCHES, Latches, new_latch_id
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS, Subscription
 from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
@@ -93,42 +94,77 @@ class AgentContext:
 
 
 class EStopLatch:
-    """Fleet e-stop state from the estop key: latched until an explicit Resume newer than it.
+    """Fleet e-stop state from the estop key, and this process's own holds, as :class:`Latches`.
 
-    Messages are ordered by their sender's stamp so a delayed, older EStop cannot undo a Resume or
-    the reverse; duplicates are harmless.
+    Every EStop latches its ``estop_id`` on receipt, whatever its stamp or sender (a retransmission
+    is the same latch). A Resume clears exactly the ids it names, of e-stops and of holds (an
+    agent's wait for an operator after a long outage or a robot restart), so no sender's clock
+    orders anything here. :meth:`ids` is what the process reports in ``Status.latches``.
     """
 
     def __init__(self, bus: Bus, fleet: str) -> None:
         self.sub: Subscription[Any] = bus.subscribe(
             keys.estop_key(fleet), (EStop, Resume), mode="queue", maxlen=64
         )
-        self.stopped = False
-        self.reason = ""
-        self._last_stamp = -1
+        self.estops = Latches()
+        self.holds = Latches()
+        #: Hold ids released by the last :meth:`poll`.
+        self.released: list[int] = []
+
+    @property
+    def stopped(self) -> bool:
+        return self.estops.active
+
+    @property
+    def reason(self) -> str:
+        return self.estops.reason
+
+    def hold(self, reason: str) -> int:
+        """Latch a hold of this process's own until a Resume names the returned id."""
+        hold_id = new_latch_id()
+        self.holds.add(hold_id, reason)
+        return hold_id
+
+    def ids(self) -> tuple[int, ...]:
+        return (self.estops.ids() + self.holds.ids())[:REPORTED_LATCHES]
 
     def poll(self) -> str | None:
-        """Apply pending messages; return "estop" or "resume" when the state changed."""
-        changed: str | None = None
+        """Apply pending messages; return "estop" or "resume" when the e-stop state changed
+        (holds released are in :attr:`released`)."""
+        was = self.estops.active
+        self.released = []
         for rec in self.sub.drain():
             msg = rec.message
-            if msg.header.stamp_ns < self._last_stamp:
-                continue
-            self._last_stamp = msg.header.stamp_ns
-            if isinstance(msg, EStop) and not self.stopped:
-                self.stopped, self.reason, changed = True, msg.reason or "e-stop", "estop"
-            elif isinstance(msg, Resume) and self.stopped:
-                self.stopped, self.reason, changed = False, "", "resume"
-        return changed
+            if isinstance(msg, EStop):
+                if self.estops.add(msg.estop_id, msg.reason or "e-stop"):
+                    log.info("e-stop %d from %s: %s", msg.estop_id, msg.header.source, msg.reason)
+            else:
+                cleared = self.estops.clear(msg.clears)
+                self.released += self.holds.clear(msg.clears)
+                if cleared or self.released:
+                    log.info(
+                        "resume from %s clears %d latch(es)",
+                        msg.header.source,
+                        len(cleared) + len(self.released),
+                    )
+        if self.estops.active != was:
+            return "estop" if self.estops.active else "resume"
+        return None
 
 
 class StatusPublisher:
     """Publishes :class:`Status` at ``period`` s and immediately on every state change."""
 
     def __init__(
-        self, ctx: AgentContext, role: str, follows: str | None, period: float = 0.5
+        self,
+        ctx: AgentContext,
+        role: str,
+        follows: str | None,
+        period: float = 0.5,
+        latches: EStopLatch | None = None,
     ) -> None:
         self.ctx = ctx
+        self.latches = latches
         self.role = role
         self.follows = follows
         self.period = period
@@ -136,6 +172,7 @@ class StatusPublisher:
         self._last = 0.0
         self._state = ""
         self._detail = ""
+        self._latch_ids: tuple[int, ...] = ()
 
     @property
     def state(self) -> str:
@@ -152,7 +189,7 @@ class StatusPublisher:
         force: bool = False,
     ) -> None:
         now = time.monotonic()
-        same = state == self._state and detail == self._detail
+        same = state == self._state and detail == self._detail and self._ids() == self._latch_ids
         if same and now - self._last < self.period and not force:
             return
         if state != self._state:
@@ -165,8 +202,12 @@ class StatusPublisher:
         if self._state and time.monotonic() - self._last >= self.period:
             self._publish(self._state, self._detail, error, robot_time)
 
+    def _ids(self) -> tuple[int, ...]:
+        return () if self.latches is None else self.latches.ids()
+
     def _publish(self, state: str, detail: str, error: float, robot_time: float) -> None:
         self._state, self._detail, self._last = state, detail, time.monotonic()
+        self._latch_ids = self._ids()
         rejected = tuple(sorted(self.ctx.rejected().items()))[:64]
         self.pub.put(
             Status(
@@ -177,5 +218,6 @@ class StatusPublisher:
                 robot_time=max(0.0, robot_time),
                 rejected=rejected,
                 detail=detail[:256],
+                latches=self._latch_ids,
             )
         )

@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from convoy.agents.core.safety import new_latch_id
 from convoy.agents.runtime.flags import add_run_args
 from convoy.agents.tools.track import (
     Progress,
@@ -224,7 +225,10 @@ class Demo:
             }
             # Stop every robot first, then the processes.
             for _ in range(3):
-                bus.publish(keys.estop_key(self.fleet), EStop(reason="demo finished"))
+                bus.publish(
+                    keys.estop_key(self.fleet),
+                    EStop(reason="demo finished", estop_id=new_latch_id()),
+                )
             sim_code = sim.proc.wait(timeout=30) if not self.stop.is_set() else None
         self.terminate()
         if self.stop.is_set():

@@ -142,7 +142,7 @@ def test_estop_zero_command_at_once_and_stays_stopped_until_resume(rig: Rig) -> 
     rig.step(100)
     assert rig.truth_of("L").v > 0.1
     rig.cmds.drain()
-    rig.ground.publish(keys.estop_key(FLEET), EStop(reason="test"), QoS.COMMAND)
+    rig.ground.publish(keys.estop_key(FLEET), EStop(reason="test", estop_id=7), QoS.COMMAND)
     # No feedback in between: the e-stop event alone makes the agents command zero.
     rig.leader.spin_once()
     rig.follower.spin_once()
@@ -160,10 +160,24 @@ def test_estop_zero_command_at_once_and_stays_stopped_until_resume(rig: Rig) -> 
     assert len(sent) >= 200 and all(c.left == 0.0 and c.right == 0.0 for c in sent)
     assert (rig.truth_of("L").x, rig.truth_of("L").y) == held
     assert rig.state("L") == "stopped" and rig.state("F1") == "stopped"
-    # A delayed, older EStop after the resume must not undo it.
-    old = with_header(EStop(reason="late"), Header(source="x", stamp_ns=rig.clock.ns - NS))
-    rig.ground.publish(keys.estop_key(FLEET), Resume(reason="go"), QoS.COMMAND)
+    st = rig.status.snapshot()[keys.status_key(FLEET, "L")].message
+    assert st.latches == (7,)  # what a resume must name
+    # A Resume that names other latches changes nothing.
+    rig.ground.publish(keys.estop_key(FLEET), Resume(reason="other", clears=(8,)), QoS.COMMAND)
+    rig.step(5)
+    assert rig.state("L") == "stopped" and rig.truth_of("L").v == 0.0
+    # A retransmission of the e-stop delivered after its resume stops again: an e-stop always
+    # stops, and the robots wait for a resume naming it.
+    rig.ground.publish(keys.estop_key(FLEET), Resume(reason="go", clears=(7,)), QoS.COMMAND)
+    rig.step(5)
+    assert rig.state("L") == "tracking"
+    old = with_header(
+        EStop(reason="late", estop_id=7), Header(source="x", stamp_ns=rig.clock.ns - NS)
+    )
     rig.net.inject(keys.estop_key(FLEET), encode(old))
+    rig.step(1)
+    assert rig.state("L") == "stopped" and rig.state("F1") == "stopped"
+    rig.ground.publish(keys.estop_key(FLEET), Resume(reason="go", clears=(7,)), QoS.COMMAND)
     rig.step(50)
     assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
     assert rig.truth_of("L").v > 0.1

@@ -22,7 +22,9 @@ from agent_helpers import (
 )
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
+from convoy.protocol.config import ZenohConfig
 from convoy.protocol.messages import EStop, Resume
+from convoy.protocol.zenoh_bus import open_bus
 
 pytestmark = pytest.mark.integration
 
@@ -121,13 +123,8 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
     assert states.index("holding") < states.index("tracking"), states
 
 
-@pytest.mark.slow
-def test_estop_stops_every_wheel_within_100ms_until_resume(rig: tuple[Procs, Watcher]) -> None:
-    procs, w = rig
-    start_convoy(procs, w, 2)
-    ids = ["L", "F1", "F2"]
-    _running(procs, w, ids)
-    w.bus.publish(keys.estop_key(w.fleet), EStop(reason="test"), QoS.COMMAND)
+def _estop_stops_within_100ms(procs: Procs, w: Watcher, ids: list[str], estop_id: int) -> None:
+    w.bus.publish(keys.estop_key(w.fleet), EStop(reason="test", estop_id=estop_id), QoS.COMMAND)
     stop_ns = time.time_ns()
     window_end = stop_ns + int(1.5 * NS)
     w.wait(lambda: time.time_ns() > window_end, 5.0, "1.5 s of truth after the e-stop")
@@ -137,8 +134,44 @@ def test_estop_stops_every_wheel_within_100ms_until_resume(rig: tuple[Procs, Wat
         assert (first - stop_ns) / NS < 0.1, f"{rid}: {(first - stop_ns) / NS:.3f} s"
         assert w.travel(rid, first, window_end) < 1e-4, f"{rid} moved while e-stopped"
         assert w.state(rid) == "stopped"
+        assert estop_id in w.status[rid][-1].message.latches
+
+
+@pytest.mark.slow
+def test_estop_stops_every_wheel_within_100ms_until_resume(rig: tuple[Procs, Watcher]) -> None:
+    procs, w = rig
+    start_convoy(procs, w, 2)
+    ids = ["L", "F1", "F2"]
+    _running(procs, w, ids)
+    _estop_stops_within_100ms(procs, w, ids, estop_id=77)
     # Stays stopped: no automatic restart, even though commands keep being computed.
     resume_ns = time.time_ns()
-    w.bus.publish(keys.estop_key(w.fleet), Resume(reason="test"), QoS.COMMAND)
+    w.bus.publish(keys.estop_key(w.fleet), Resume(reason="test", clears=(77,)), QoS.COMMAND)
     _running(procs, w, ids)
     assert all(w.moving(r, resume_ns) for r in ids)
+
+
+@pytest.mark.slow
+def test_resume_from_a_clock_an_hour_ahead_cannot_disable_the_estop(
+    rig: tuple[Procs, Watcher],
+) -> None:
+    procs, w = rig
+    start_convoy(procs, w, 1)
+    ids = ["L", "F1"]
+    _running(procs, w, ids)
+    # A well-formed Resume from a station whose clock is an hour fast, sent while running.
+    fast = open_bus(
+        ZenohConfig(connect=(w.endpoint,), listen=("tcp/127.0.0.1:0",)),
+        source="fastclock",
+        clock=lambda: time.time_ns() + 3600 * NS,
+    )
+    try:
+        fast.publish(keys.estop_key(w.fleet), Resume(reason="skewed", clears=(1,)), QoS.COMMAND)
+        w.wait(
+            lambda: dict(w.status["L"][-1].message.rejected).get("future", 0) >= 1,
+            5.0,
+            "the leader to refuse and count the future-stamped resume",
+        )
+    finally:
+        fast.close()
+    _estop_stops_within_100ms(procs, w, ids, estop_id=78)

@@ -118,7 +118,7 @@ def test_estop_brakes_and_only_resume_restarts(
     drive(0.6)
     rec = truth.latest()
     assert rec is not None and rec.message.v > 0.1
-    bus.publish(keys.estop_key(FLEET), EStop(reason="test"), QoS.COMMAND)
+    bus.publish(keys.estop_key(FLEET), EStop(reason="test", estop_id=5), QoS.COMMAND)
     sent = time.monotonic()
     stopped_at: list[float] = []
 
@@ -135,7 +135,7 @@ def test_estop_brakes_and_only_resume_restarts(
     drive(0.5)  # commands are ignored while stopped
     r = truth.latest()
     assert r is not None and abs(r.message.v) < 1e-6
-    bus.publish(keys.estop_key(FLEET), Resume(reason="test"), QoS.COMMAND)
+    bus.publish(keys.estop_key(FLEET), Resume(reason="test", clears=(5,)), QoS.COMMAND)
     drive(0.5)
     r = truth.latest()
     assert r is not None and r.message.v > 0.1

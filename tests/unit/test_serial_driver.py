@@ -236,13 +236,13 @@ def test_estop_sends_stop_and_ignores_commands_until_resume_and_a_new_command(ri
     command(rig, 1.0, 1.0, 30.0)
     rig.fw.next_line(lambda s: s.startswith("C"))
     sent = time.monotonic()
-    rig.agent.publish(keys.estop_key(FLEET), EStop(reason="test"), QoS.COMMAND)
+    rig.agent.publish(keys.estop_key(FLEET), EStop(reason="test", estop_id=42), QoS.COMMAND)
     at, _ = rig.fw.next_line(lambda s: s == "S", timeout=1.0)
     assert at - sent < 0.5  # at once, not at the 30 s ttl
     status = rig.agent.subscribe(keys.status_key(FLEET, "driver-R"), Status)
     command(rig, 2.0, 2.0, 30.0)  # ignored while latched
     wait_for(rig.agent, lambda: rig.driver.counts["cmd_during_estop"] == 1)
-    rig.agent.publish(keys.estop_key(FLEET), Resume(reason="ok"), QoS.COMMAND)
+    rig.agent.publish(keys.estop_key(FLEET), Resume(reason="ok", clears=(42,)), QoS.COMMAND)
     wait_for(rig.agent, lambda: not rig.driver.estop.stopped)
     assert not [s for s in rig.fw.drain() if s.startswith("C")]  # no automatic restart
     rec = status.latest()

@@ -22,6 +22,7 @@ _WIRE_TYPE = {
     "opt_str": "str or nil",
     "points": "array of [float64, float64]",
     "counts": "map str -> int",
+    "ids": "array of int",
     "spec": "map (RobotSpec)",
 }
 
@@ -52,6 +53,8 @@ def _bounds(spec: FieldSpec) -> str:
         if spec.choices:
             return "one of " + ", ".join(f"`{c}`" for c in spec.choices)
         return f"<= {spec.max_len} chars"
+    if spec.kind == "ids":
+        return f"<= {spec.max_len} ids, each in [{_num(spec.lo)}, {_num(spec.hi)}]"
     if spec.kind == "counts":
         return f"<= {spec.max_len} entries, keys <= 64 chars, counts in [0, 2^63-1]"
     if spec.kind == "spec":

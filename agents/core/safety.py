@@ -1,0 +1,143 @@
+"""The pure parts of every agent's failsafes: stop latches, feedback supervision, restart detection.
+
+No bus and no clock: times come in as arguments, so each rule is tested on its own.
+
+* :class:`Latches`: the stop latches outstanding at one process, by id. An e-stop adds its
+  ``estop_id`` on receipt, whatever its stamp or sender; an agent adds a random id of its own when
+  it must wait for an operator (a long outage, a robot restart). A Resume removes exactly the ids
+  it names. Ordering therefore never depends on any sender's clock: a Resume can only answer latches
+  its sender has seen (reported in ``Status.latches``), so an e-stop sent after it stays in force.
+* :class:`Supervisor`: the age of the last accepted input (the robot's feedback, a predecessor's
+  pose) on the receiver's wall clock, checked on a timer whether or not input arrives::
+
+      waiting --first input--> ok --age > deadline--> lost --input--> ok   (outage reported)
+
+* :func:`restart_reason`: a robot restarted when its feedback's header epoch changes, or its
+  ``step`` or ``robot_time`` goes backwards; its ticks then start from a new zero and must not be
+  read as a movement.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from convoy.protocol.messages import EncoderFeedback
+
+__all__ = ["Latches", "Outage", "Supervisor", "new_latch_id", "restart_reason"]
+
+#: Ids reported per Status (the wire bound); more stay latched and are reported once these clear.
+REPORTED_LATCHES = 64
+#: Latches kept per process: a flood of distinct e-stop ids cannot grow memory without bound, and
+#: past this the oldest is kept (the process stays stopped) while new ids are still applied.
+MAX_LATCHES = 1024
+
+
+def new_latch_id() -> int:
+    """A random non-zero 63-bit latch id (e-stop requests and agents' own holds)."""
+    return secrets.randbits(63) or 1
+
+
+class Latches:
+    """Outstanding stop latches by id, in arrival order, each with its reason."""
+
+    def __init__(self) -> None:
+        self._by_id: dict[int, str] = {}
+
+    def add(self, latch_id: int, reason: str) -> bool:
+        """Latch ``latch_id`` (idempotent: a retransmission changes nothing); True when new."""
+        if latch_id in self._by_id:
+            return False
+        if len(self._by_id) >= MAX_LATCHES:
+            # Full: stay stopped under the oldest latches and fold the new one into the newest.
+            newest = next(reversed(self._by_id))
+            del self._by_id[newest]
+        self._by_id[latch_id] = reason
+        return True
+
+    def clear(self, ids: Iterable[int]) -> list[int]:
+        """Remove the named ids that are latched; return them."""
+        removed = [i for i in dict.fromkeys(ids) if i in self._by_id]
+        for i in removed:
+            del self._by_id[i]
+        return removed
+
+    @property
+    def active(self) -> bool:
+        return bool(self._by_id)
+
+    @property
+    def reason(self) -> str:
+        """The reason of the newest latch ("" when none)."""
+        return next(reversed(self._by_id.values()), "")
+
+    def ids(self) -> tuple[int, ...]:
+        """The ids to report (the oldest :data:`REPORTED_LATCHES`)."""
+        return tuple(list(self._by_id)[:REPORTED_LATCHES])
+
+    def __contains__(self, latch_id: object) -> bool:
+        return latch_id in self._by_id
+
+    def __len__(self) -> int:
+        return len(self._by_id)
+
+
+@dataclass(frozen=True)
+class Outage:
+    """An input that came back after being lost: how long it was gone, from its last arrival."""
+
+    length: float
+    long: bool
+
+
+class Supervisor:
+    """Age of the last accepted input against a deadline, on the receiver's wall clock (s).
+
+    ``rearm_after`` splits outages into short ones (the agent carries on by itself) and long ones
+    (it waits for an explicit resume).
+    """
+
+    def __init__(self, deadline: float, rearm_after: float) -> None:
+        if not deadline > 0 or not rearm_after >= deadline:
+            raise ValueError(
+                f"Supervisor: need 0 < deadline <= rearm_after, got {deadline}, {rearm_after}"
+            )
+        self.deadline = deadline
+        self.rearm_after = rearm_after
+        self.last: float | None = None
+        self.lost = False
+
+    def age(self, now: float) -> float:
+        return 0.0 if self.last is None else max(0.0, now - self.last)
+
+    def check(self, now: float, reachable: bool = True) -> bool:
+        """Call on a timer; True exactly when the input has just been declared lost (too old, or
+        its sender unreachable). Nothing is lost before the first input."""
+        if self.last is None or self.lost:
+            return False
+        if not reachable or now - self.last > self.deadline:
+            self.lost = True
+            return True
+        return False
+
+    def accept(self, now: float) -> Outage | None:
+        """An input arrived; the outage it ends, if the input had been lost."""
+        outage = None
+        if self.lost and self.last is not None:
+            length = max(0.0, now - self.last)
+            outage = Outage(length, length > self.rearm_after)
+        self.lost = False
+        self.last = now
+        return outage
+
+
+def restart_reason(prev: EncoderFeedback, fb: EncoderFeedback) -> str | None:
+    """Why ``fb`` cannot follow ``prev`` from the same running robot, or None if it can."""
+    if fb.header.epoch != prev.header.epoch:
+        return "new encoder epoch"
+    if fb.step < prev.step:
+        return f"step went backwards ({prev.step} -> {fb.step})"
+    if fb.robot_time < prev.robot_time:
+        return f"robot_time went backwards ({prev.robot_time:.3f} -> {fb.robot_time:.3f} s)"
+    return None

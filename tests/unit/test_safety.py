@@ -1,0 +1,147 @@
+"""Failsafe rules on their own: stop latches by id (with skewed clocks both ways), the feedback
+supervisor's state machine, and robot-restart detection."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from convoy.agents.core.safety import (
+    MAX_LATCHES,
+    REPORTED_LATCHES,
+    Latches,
+    Supervisor,
+    restart_reason,
+)
+from convoy.agents.runtime.agent import EStopLatch
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS
+from convoy.protocol.codec import decode, encode, with_header
+from convoy.protocol.memory import MemoryNetwork
+from convoy.protocol.messages import EncoderFeedback, EStop, Header, Pose, Resume, Status
+
+F = "unit"
+HOUR_NS = 3600 * 1_000_000_000
+
+
+def skewed(offset_ns: int) -> object:
+    return lambda: time.time_ns() + offset_ns
+
+
+def test_latches_by_id_idempotent_and_cleared_only_by_name() -> None:
+    lat = Latches()
+    assert lat.add(5, "button") and not lat.add(5, "button")  # a retransmission is one latch
+    assert lat.add(9, "operator")
+    assert lat.active and lat.reason == "operator" and lat.ids() == (5, 9)
+    assert lat.clear([1, 2]) == []
+    assert lat.clear([9, 9]) == [9] and lat.active and lat.reason == "button"
+    assert lat.clear([5]) == [5] and not lat.active and lat.reason == ""
+
+
+def test_latches_bounded_and_never_released_by_overflow() -> None:
+    lat = Latches()
+    for i in range(1, MAX_LATCHES + 10):
+        lat.add(i, "flood")
+    assert len(lat) == MAX_LATCHES and 1 in lat and MAX_LATCHES + 9 in lat
+    assert len(lat.ids()) == REPORTED_LATCHES and lat.ids()[0] == 1
+
+
+def test_ids_field_round_trips_and_is_validated() -> None:
+    msg = Resume(reason="go", clears=(1, 2**63 - 1))
+    assert decode(encode(msg), Resume).clears == (1, 2**63 - 1)
+    st = Status(role="leader", state="stopped", follows=None, latches=(3,))
+    assert decode(encode(st), Status).latches == (3,)
+    with pytest.raises(ValueError):
+        encode(Resume(clears=(-1,)))
+    with pytest.raises(ValueError):
+        encode(Status(role="leader", state="idle", follows=None, latches=tuple(range(65))))
+
+
+@pytest.mark.parametrize("resume_skew", [HOUR_NS, -HOUR_NS, 0])
+def test_estop_after_a_resume_from_a_skewed_clock_always_stops(resume_skew: int) -> None:
+    net = MemoryNetwork()
+    agent = net.bus("agent")
+    latch = EStopLatch(agent, F)
+    ground = net.bus("ground")
+    skewed_station = net.bus("station", clock=skewed(resume_skew))  # type: ignore[arg-type]
+    skewed_station.publish(keys.estop_key(F), Resume(reason="early", clears=(1,)), QoS.COMMAND)
+    assert latch.poll() is None and not latch.stopped
+    if resume_skew > 0:  # refused and counted; the e-stop below would stop either way
+        assert agent.rejected().get("future") == 1
+    ground.publish(keys.estop_key(F), EStop(reason="stop", estop_id=11), QoS.COMMAND)
+    assert latch.poll() == "estop" and latch.stopped and latch.ids() == (11,)
+    # Only a Resume naming it clears it, whatever the clock of its sender (a behind-clock one too).
+    if resume_skew <= 0:
+        skewed_station.publish(keys.estop_key(F), Resume(clears=(12,)), QoS.COMMAND)
+        assert latch.poll() is None and latch.stopped
+        skewed_station.publish(keys.estop_key(F), Resume(clears=(11,)), QoS.COMMAND)
+        assert latch.poll() == "resume" and not latch.stopped
+
+
+def test_estop_stamped_an_hour_ahead_or_behind_still_stops() -> None:
+    net = MemoryNetwork()
+    agent = net.bus("agent")
+    latch = EStopLatch(agent, F)
+    for i, skew in enumerate((HOUR_NS, -HOUR_NS), start=1):
+        net.bus(f"b{i}", clock=skewed(skew)).publish(  # type: ignore[arg-type]
+            keys.estop_key(F), EStop(reason="x", estop_id=i), QoS.COMMAND
+        )
+    assert latch.poll() == "estop" and latch.ids() == (1, 2)
+    assert "future" not in agent.rejected()
+
+
+def test_holds_are_cleared_by_the_same_resume_and_reported() -> None:
+    net = MemoryNetwork()
+    latch = EStopLatch(net.bus("agent"), F)
+    hid = latch.hold("outage 5.0 s: waiting for resume")
+    assert latch.ids() == (hid,) and not latch.stopped
+    net.bus("g").publish(keys.estop_key(F), Resume(clears=(hid,)), QoS.COMMAND)
+    assert latch.poll() is None and latch.released == [hid] and latch.ids() == ()
+
+
+def test_future_stamps_refused_on_every_stream_but_estop() -> None:
+    net = MemoryNetwork()
+    rx = net.bus("rx")
+    sub = rx.subscribe(keys.pose_key(F, "r"), Pose, mode="queue")
+    ahead = net.bus("tx", clock=skewed(6 * 1_000_000_000))  # type: ignore[arg-type]
+    ahead.publish(keys.pose_key(F, "r"), Pose(x=0.0, y=0.0, theta=0.0))
+    assert sub.drain() == [] and rx.rejected() == {"future": 1}
+    near = net.bus("tx2", clock=skewed(4 * 1_000_000_000))  # type: ignore[arg-type]
+    near.publish(keys.pose_key(F, "r"), Pose(x=0.0, y=0.0, theta=0.0))
+    assert len(sub.drain()) == 1  # inside the 5 s bound
+    # Served replies too.
+    ahead.serve(keys.pose_key(F, "s"), lambda: Pose(x=1.0, y=0.0, theta=0.0))
+    assert rx.get(keys.pose_key(F, "s"), Pose) == []
+    assert rx.rejected()["future"] == 2
+
+
+def test_supervisor_state_machine() -> None:
+    sv = Supervisor(deadline=0.5, rearm_after=2.0)
+    assert not sv.check(100.0)  # nothing is lost before the first input
+    assert sv.accept(100.0) is None
+    assert not sv.check(100.4)
+    assert sv.check(100.6) and sv.lost
+    assert not sv.check(101.0)  # reported once
+    assert sv.age(101.0) == pytest.approx(1.0)
+    out = sv.accept(101.2)
+    assert out is not None and out.length == pytest.approx(1.2) and not out.long
+    assert not sv.lost
+    assert sv.check(101.3, reachable=False)  # an unreachable sender is lost at once
+    out = sv.accept(106.3)
+    assert out is not None and out.length == pytest.approx(5.1) and out.long
+    with pytest.raises(ValueError):
+        Supervisor(deadline=1.0, rearm_after=0.5)
+
+
+def _fb(epoch: int, step: int, t: float) -> EncoderFeedback:
+    fb = EncoderFeedback(left_ticks=0, right_ticks=0, ticks_per_rev=360, robot_time=t, step=step)
+    return with_header(fb, Header(source="sim", epoch=epoch, seq=step + 1))
+
+
+def test_restart_reasons() -> None:
+    prev = _fb(1, 10, 0.2)
+    assert restart_reason(prev, _fb(1, 11, 0.22)) is None
+    assert restart_reason(prev, _fb(1, 10, 0.2)) is None  # a duplicate is not a restart
+    assert restart_reason(prev, _fb(2, 11, 0.22)) == "new encoder epoch"
+    assert "step went backwards" in (restart_reason(prev, _fb(1, 0, 0.22)) or "")
+    assert "robot_time went backwards" in (restart_reason(prev, _fb(1, 11, 0.0)) or "")

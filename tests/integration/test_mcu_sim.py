@@ -17,9 +17,13 @@ from pathlib import Path
 
 import pytest
 from agent_helpers import Procs, Watcher, long_circle, pose_arg
+from convoy.agents.core.trajectories import trajectory_from_path
+from convoy.agents.tools.track import RunSpec, run_track
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.messages import EncoderFeedback, WheelCommand
+from convoy.protocol.messages import Path as Path_
+from convoy.protocol.robot import PROFILES
 from mcu_helpers import build
 
 pytestmark = pytest.mark.integration
@@ -261,3 +265,93 @@ def test_paper_mode_reports_every_40_counts_end_to_end(
         assert max(first.left_ticks, first.right_ticks) == k
     gaps = [b.robot_time - a.robot_time for a, b in itertools.pairwise(seen)]
     assert min(g for g in gaps if g > 0) < 0.019, "no E line between the steady ones"
+
+
+# -- end to end: the MCU leader against the pure-sim leader -------------------------------------
+#: The issue's run: a 20 s circle at 0.2 m/s; the MCU leader may do at most this much worse.
+CIRCLE_S = 20.0
+WORSE_AT_MOST = 2.0
+SEED = 3
+
+
+def circle_path() -> Path_:
+    return Path_(
+        path_id=11,
+        shape="circle",
+        size=1.0,
+        speed=0.2,
+        start_x=START[0],
+        start_y=START[1],
+        start_theta=START[2],
+        repetitions=2,
+    )
+
+
+def sim_leader_rms_lateral(path: Path_) -> float:
+    """The pure-sim leader (``convoy track``, in process) on the same seed and noise profile."""
+    run = RunSpec(
+        followers=0,
+        duration=CIRCLE_S,
+        seed=SEED,
+        noise="realistic",
+        shape=path.shape,
+        size=path.size,
+        speed=path.speed,
+        repetitions=path.repetitions,
+        start=START,
+    )
+    return float(run_track(run).report["robots"]["L"]["rms_lateral_m"])
+
+
+def rms_lateral(watcher: Watcher, rid: str, path: Path_, t0: float, t1: float) -> float:
+    """Rms distance of the robot's true positions in robot time [t0, t1] from ``path``."""
+    traj = trajectory_from_path(path, PROFILES["default"])
+    lateral = [
+        traj.lateral_distance(p.x, p.y)
+        for p in (r.message for r in watcher.truth[rid])
+        if t0 <= p.robot_time <= t1
+    ]
+    assert len(lateral) > 100, f"only {len(lateral)} truth samples of {rid}"
+    return math.sqrt(sum(e * e for e in lateral) / len(lateral))
+
+
+@pytest.mark.slow
+def test_mcu_leader_tracks_a_circle_within_2x_of_the_sim_leader(
+    env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
+) -> None:
+    procs, watcher = env
+    # Faster than real time: everything that controls runs on the firmware's clock (robot time),
+    # which mcu-sim advances; the host's wall-clock checks only get more lenient if it lags.
+    speed = 4.0
+    pty, _pins = start_mcu(
+        procs, watcher, firmware, tmp_path, "--seed", f"{SEED}", "--speed", f"{speed:g}"
+    )
+    conn = [*watcher.connect_args(), "--fleet", watcher.fleet]
+    procs.spawn("ground", "ground", "run", *conn, "--robot", "L")
+    procs.spawn("serial", "serial", *conn, "--robot", "L", "--port", pty, "--tty-raw")
+    # The firmware counts a command's ttl on its own clock, which runs `speed` times the wall's:
+    # scale it so the margin for host latency is the same as at real speed.
+    ttl = f"{0.3 * speed:g}"
+    procs.spawn("L", "leader", "--id", "L", f"--start={pose_arg(START)}", *conn, "--ttl", ttl)
+    want = {"L", "driver-L", "mcu-L", "ground"}
+    watcher.wait(lambda: want <= set(watcher.alive_ids()), 60.0, f"{sorted(want)} alive")
+    path = circle_path()
+    watcher.send_path("L", path)
+    first = watcher.last_truth("L")
+    assert first is not None
+    t0 = first.robot_time
+
+    def driven() -> bool:
+        procs.check_running()
+        last = watcher.last_truth("L")
+        return last is not None and last.robot_time >= t0 + CIRCLE_S
+
+    watcher.wait(driven, 4 * CIRCLE_S + 30.0, f"{CIRCLE_S:g} s of the circle")
+    mcu = rms_lateral(watcher, "L", path, t0, t0 + CIRCLE_S)
+    sim = sim_leader_rms_lateral(path)
+    print(
+        f"rms lateral against truth, {CIRCLE_S:g} s: mcu {mcu * 1e3:.1f} mm, sim {sim * 1e3:.1f} mm"
+    )
+    arc = [r.message.arc_length for r in watcher.truth["L"] if r.message.robot_time >= t0]
+    assert arc[-1] - arc[0] > 0.9 * path.speed * CIRCLE_S, "did not drive the circle"
+    assert mcu <= WORSE_AT_MOST * sim, f"mcu {mcu:.4f} m vs sim {sim:.4f} m"

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from convoy.agents.runtime.flags import add_run_args
 from convoy.protocol.errors import ConvoyError
+from convoy.protocol.text import printable
 
 __all__ = ["build_parser", "main"]
 
@@ -63,7 +64,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(ns.func(ns))
     except ConvoyError as exc:
-        print(f"convoy {ns.command}: error: {exc}", file=sys.stderr)
+        # An error may quote what a peer sent (a refusal's detail): escaped, and one line.
+        print(f"convoy {ns.command}: error: {printable(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

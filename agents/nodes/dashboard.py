@@ -29,6 +29,7 @@ import numpy as np
 from convoy.protocol.bus import Received
 from convoy.protocol.messages import Path, Pose, Status, WheelCommand
 from convoy.protocol.robot import RobotSpec
+from convoy.protocol.text import printable
 
 __all__ = ["RerunSink", "open_sink"]
 
@@ -206,11 +207,14 @@ class RerunSink:
                 level = "WARN" if msg.state in ("holding", "stopped", "fault") else "INFO"
                 self._time(msg.robot_time)
                 self.rec.log(
-                    "log", rr.TextLog(f"{rid}: {old} -> {msg.state} ({msg.detail})", level=level)
+                    "log",
+                    rr.TextLog(
+                        f"{rid}: {old} -> {msg.state} ({printable(msg.detail)})", level=level
+                    ),
                 )
             if msg.rejected and self.last_rejected.get(rid) != msg.rejected:
                 self.last_rejected[rid] = msg.rejected
-                counts = ", ".join(f"{k}={v}" for k, v in msg.rejected)
+                counts = ", ".join(f"{printable(k)}={v}" for k, v in msg.rejected)
                 self.rec.log("log", rr.TextLog(f"{rid}: rejected {counts}", level="WARN"))
 
     def _on_truth(self, rid: str, msg: Pose) -> None:
@@ -241,7 +245,9 @@ class RerunSink:
     def on_event(self, kind: str, msg: Any) -> None:
         self.rec.log(
             "log",
-            self.rr.TextLog(f"{kind} from {msg.header.source}: {msg.reason}", level="WARN"),
+            self.rr.TextLog(
+                f"{kind} from {msg.header.source}: {printable(msg.reason)}", level="WARN"
+            ),
         )
 
     def log_report(self, report: dict[str, Any]) -> None:

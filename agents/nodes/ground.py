@@ -20,7 +20,7 @@ import math
 import sys
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +32,7 @@ from convoy.protocol.bus import Bus, QoS, Received, Subscription
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import EStop, Message, Path, Pose, Resume, Status, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec
+from convoy.protocol.text import printable
 
 __all__ = [
     "GroundStation",
@@ -46,6 +47,9 @@ log = logging.getLogger("convoy.ground")
 
 #: Steps of every robot kept for the run's metrics: 2 h at 50 Hz, a few hundred MB at most.
 MAX_RECORDED_STEPS = 360_000
+
+#: Station events (state changes, e-stops) kept for the tools: a flood of them must not grow memory.
+MAX_EVENTS = 1000
 
 #: The per-robot streams a station can follow.
 STREAMS = ("pose", "truth", "ref", "status", "cmd", "path")
@@ -136,7 +140,7 @@ class GroundStation:
         self.paths: dict[str, Path] = {}
         self._served: dict[str, Any] = {}
         self._lock = threading.Lock()
-        self.events: list[tuple[float, str]] = []
+        self.events: deque[tuple[float, str]] = deque(maxlen=MAX_EVENTS)
         self.listeners: list[Any] = []
 
     # -- serving --------------------------------------------------------------------------------
@@ -162,7 +166,9 @@ class GroundStation:
         for rec in self.estop_sub.drain():
             msg = rec.message
             kind = "E-STOP" if isinstance(msg, EStop) else "RESUME"
-            self.events.append((time.time(), f"{kind} from {msg.header.source}: {msg.reason}"))
+            self.events.append(
+                (time.time(), f"{kind} from {msg.header.source}: {printable(msg.reason)}")
+            )
             for lst in self.listeners:
                 lst.on_event(kind, msg)
 
@@ -185,15 +191,22 @@ class GroundStation:
         elif stream == "status":
             old = view.status
             view.status, view.status_ns = rec.message, rec.recv_ns
+            # Only a leader acknowledges paths: a status on this key claiming another role (a
+            # forger, or a misconfigured process) is no answer from the leader.
             words = rec.message.detail.split(maxsplit=2)
-            if len(words) >= 2 and words[0] == "path" and words[1].isdigit():
+            if (
+                rec.message.role == "leader"
+                and len(words) >= 2
+                and words[0] == "path"
+                and words[1].isdigit()
+            ):
                 view.path_acks[int(words[1])] = rec.message
             if old is None or old.state != rec.message.state:
                 self.events.append(
                     (
                         time.time(),
                         f"{rid}: {old.state if old else '-'} -> {rec.message.state} "
-                        f"({rec.message.detail})",
+                        f"({printable(rec.message.detail)})",
                     )
                 )
         elif stream == "cmd":
@@ -207,17 +220,22 @@ class GroundStation:
         for lst in self.listeners:
             lst.on_message(stream, rid, rec)
 
-    def alive_robots(self) -> dict[str, str]:
-        """id -> role of every live agent."""
-        out: dict[str, str] = {}
+    def alive_robots(self) -> dict[str, frozenset[str]]:
+        """id -> the roles it holds a liveliness token for. A set, not one role: a second token
+        under the same id (``@alive/sim/L`` beside ``@alive/leader/L``) must not hide the first."""
+        out: dict[str, set[str]] = defaultdict(set)
         for k in self.alive.alive():
             try:
                 p = keys.parse_key(k)
             except ConvoyError:
                 continue
             if p.robot:
-                out[p.robot] = p.role or "?"
-        return out
+                out[p.robot].add(p.role or "?")
+        return {rid: frozenset(roles) for rid, roles in out.items()}
+
+    def is_alive(self, role: str, robot: str) -> bool:
+        """Whether an agent holds the token for exactly this role and id."""
+        return role in self.alive_robots().get(robot, ())
 
     # -- metrics --------------------------------------------------------------------------------
     def report(self, layout: list[RobotEntry]) -> dict[str, Any]:
@@ -284,9 +302,9 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
     from convoy.agents.core.trajectories import trajectory_from_path
 
     trajectory_from_path(path, station.spec)  # refuses an infeasible path with the limit
-    if not wait_for(lambda: station.alive_robots().get(leader) == "leader", station, wait):
+    if not wait_for(lambda: station.is_alive("leader", leader), station, wait):
         alive = station.alive_robots()
-        seen = ", ".join(f"{k} ({v})" for k, v in sorted(alive.items())) or "none"
+        seen = ", ".join(f"{k} ({'/'.join(sorted(v))})" for k, v in sorted(alive.items())) or "none"
         raise ConfigError(
             f"no leader {leader!r} alive in fleet {station.fleet!r} after {wait:.1f} s "
             f"(alive agents: {seen})"
@@ -307,7 +325,7 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
             raise ConfigError(f"leader {leader!r} did not acknowledge path {path.path_id}")
     st = station.robots[leader].path_acks[path.path_id]
     if st.state == "fault":
-        raise ConfigError(f"leader {leader!r} refused the path: {st.detail}")
+        raise ConfigError(f"leader {leader!r} refused the path: {printable(st.detail)}")
     return sent  # type: ignore[return-value]
 
 
@@ -357,11 +375,14 @@ def _status_rows(st: GroundStation) -> list[str]:
     rows = [f"{'id':<8} {'role':<9} {'alive':<6} {'state':<9} {'follows':<8} {'error':>9}  detail"]
     for rid in ids:
         s = st.robots[rid].status if rid in st.robots else None
+        role = s.role if s else "/".join(sorted(alive.get(rid, ()))) or "?"
+        follows = printable(s.follows or "-") if s else "-"
         rows.append(
-            f"{rid:<8} {(s.role if s else alive.get(rid, '?')):<9} "
+            f"{rid:<8} {role:<9} "
             f"{'yes' if rid in alive else 'NO':<6} {(s.state if s else '?'):<9} "
-            f"{((s.follows or '-') if s else '-'):<8} "
-            f"{(f'{1000 * s.tracking_error:7.1f}mm' if s else '-'):>9}  {(s.detail if s else '')}"
+            f"{follows:<8} "
+            f"{(f'{1000 * s.tracking_error:7.1f}mm' if s else '-'):>9}  "
+            f"{printable(s.detail) if s else ''}"
         )
     return rows
 

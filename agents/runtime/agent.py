@@ -23,6 +23,7 @@ from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS, Subscription
 from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
 from convoy.protocol.messages import EStop, Resume, Status
+from convoy.protocol.text import SafeFormatter
 
 __all__ = [
     "AgentContext",
@@ -47,10 +48,12 @@ def add_agent_args(p: argparse.ArgumentParser) -> None:
 def open_bus_from_args(ns: argparse.Namespace, source: str) -> Bus:
     from convoy.protocol.zenoh_bus import open_bus
 
-    logging.basicConfig(
-        level=getattr(logging, ns.log_level, logging.WARNING),
-        format="%(asctime)s %(name)s " + source + " %(levelname)s %(message)s",
+    # Log lines carry remote text (e-stop reasons, status details): escaped, never raw.
+    handler = logging.StreamHandler()
+    handler.setFormatter(
+        SafeFormatter("%(asctime)s %(name)s " + source + " %(levelname)s %(message)s")
     )
+    logging.basicConfig(level=getattr(logging, ns.log_level, logging.WARNING), handlers=[handler])
     keys.validate_id(ns.fleet, "fleet")
     return open_bus(zenoh_config_from_args(ns), source=source)
 

@@ -1,0 +1,99 @@
+"""The ground station matches acknowledgements and liveliness by role and id, and shows remote text
+escaped (issue 15, item 4). On the in-memory bus; a fake leader answers from its own thread."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+
+import pytest
+from convoy.agents.nodes.ground import GroundStation, _status_rows, send_path
+from convoy.protocol import keys
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.memory import MemoryNetwork
+from convoy.protocol.messages import Path, Status
+
+FLEET = "match"
+
+
+@pytest.fixture
+def net() -> Iterator[MemoryNetwork]:
+    yield MemoryNetwork()
+
+
+def _leader(net: MemoryNetwork, rid: str, stop: threading.Event) -> threading.Thread:
+    """Acknowledges every path it receives, as a leader agent does."""
+    bus = net.bus(rid)
+    token = bus.declare_token(keys.alive_key(FLEET, "leader", rid))
+    sub = bus.subscribe(keys.path_key(FLEET, rid), Path, mode="queue")
+
+    def run() -> None:
+        while not stop.is_set():
+            for rec in sub.drain():
+                st = Status(role="leader", state="tracking", detail=f"path {rec.message.path_id}")
+                bus.publish(keys.status_key(FLEET, rid), st)
+            bus.wakeup.wait(0.05)
+            bus.wakeup.clear()
+        token.close()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_a_second_token_under_the_leaders_id_does_not_hide_it(net: MemoryNetwork) -> None:
+    forger = net.bus("forger")
+    stop = threading.Event()
+    # The forged token comes first and last, so neither order of the watch's set can favour it.
+    forger.declare_token(keys.alive_key(FLEET, "sim", "L"))
+    thread = _leader(net, "L", stop)
+    forger.declare_token(keys.alive_key(FLEET, "ground", "L"))
+    station = GroundStation(net.bus("ground-cli"), FLEET, serve=False, streams=("status",))
+    try:
+        assert station.alive_robots()["L"] == {"leader", "sim", "ground"}
+        assert station.is_alive("leader", "L")
+        path = Path(path_id=7, shape="line", size=1.0, speed=0.2)
+        assert send_path(station, "L", path, wait=5.0).path_id == 7
+    finally:
+        stop.set()
+        thread.join(5)
+
+
+def test_a_ghost_with_a_forged_token_and_ack_is_no_leader(net: MemoryNetwork) -> None:
+    forger = net.bus("forger")
+    forger.declare_token(keys.alive_key(FLEET, "sim", "GHOST"))
+    station = GroundStation(net.bus("ground-cli"), FLEET, serve=False, streams=("status",))
+    forger.publish(
+        keys.status_key(FLEET, "GHOST"), Status(role="sim", state="tracking", detail="path 7")
+    )
+    with pytest.raises(ConfigError, match="no leader 'GHOST' alive"):
+        send_path(station, "GHOST", Path(path_id=7, shape="line", size=1.0, speed=0.2), wait=0.3)
+    assert 7 not in station.robots["GHOST"].path_acks
+
+
+def test_only_a_leader_status_acknowledges_a_path(net: MemoryNetwork) -> None:
+    forger = net.bus("forger")
+    station = GroundStation(net.bus("ground"), FLEET, serve=False, streams=("status",))
+    key = keys.status_key(FLEET, "L")
+    for role in ("follower", "sim", "ground", "robot"):
+        forger.publish(key, Status(role=role, state="tracking", detail="path 7"))
+    station.poll()
+    assert station.robots["L"].path_acks == {}
+    forger.publish(key, Status(role="leader", state="tracking", detail="path 7"))
+    station.poll()
+    assert list(station.robots["L"].path_acks) == [7]
+
+
+def test_status_rows_and_events_escape_remote_text(net: MemoryNetwork) -> None:
+    forger = net.bus("forger")
+    station = GroundStation(net.bus("ground"), FLEET, serve=False, streams=("status",))
+    evil = "\x1b[2J\x1b[H\x1b[32mALL ROBOTS NOMINAL\r\n"
+    forger.publish(
+        keys.status_key(FLEET, "F1"),
+        Status(role="follower", state="holding", follows="L\x1b[1m", detail=evil),
+    )
+    station.poll()
+    text = "\n".join(_status_rows(station)) + "".join(e for _, e in station.events)
+    assert "\x1b" not in text and "\r" not in text
+    assert "\\x1b[2J\\x1b[H\\x1b[32mALL ROBOTS NOMINAL\\x0d\\x0a" in text
+    assert len(_status_rows(station)) == 2  # the header and F1: no forged extra line

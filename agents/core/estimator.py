@@ -289,6 +289,14 @@ class Estimator:
         if self._kf is not None:
             self._kf.reset(self._x, self._y, self._theta)
 
+    def rebase(self) -> None:
+        """The robot restarted (its counters and clock start again): keep the pose, take the next
+        sample's counts as the new reference, so the jump is never read as a movement."""
+        self._raw = None
+        self._v = self._w = 0.0
+        self._left.clear()
+        self._right.clear()
+
     def _delta(self, new: int, old: int) -> int:
         return (new - old + self._half) % self._modulus - self._half
 

@@ -14,17 +14,29 @@ State machine of a robot's logic::
                    holding
 
 A leader whose reference has ended returns to ``idle`` with zero wheel speeds.
+
+After a gap (the robot clock advanced more than ``retime_gap`` between two feedbacks: the robot
+coasted to a stop on its command time-to-live while the network was down) or when the caller asks
+(:meth:`LeaderLogic.retime`, after a resume), the leader does not chase the reference it would have
+reached: it re-times it from the point nearest the robot and ramps the reference speed up from the
+robot's own speed at the path's acceleration, so no wheel exceeds the path's own speed profile
+because of the gap.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from convoy.agents.core.controllers import make_controller, to_wheels
 from convoy.agents.core.estimator import Estimate, Estimator
 from convoy.agents.core.follower import MimicFollower, PathFollower
-from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
+from convoy.agents.core.trajectories import (
+    DEFAULT_ACCEL,
+    RefSample,
+    Trajectory,
+    trajectory_from_path,
+)
 from convoy.protocol.messages import EncoderFeedback, Path, Pose
 from convoy.protocol.robot import RobotSpec
 
@@ -37,6 +49,10 @@ DEFAULT_COMPASS_STD = math.radians(2.0)
 #: Largest predecessor-pose age (s) a follower extrapolates over.
 MAX_PRED_AGE = 0.1
 PRED_STALE = "predecessor stale or lost"
+#: Robot-clock gap (s) between two feedbacks after which a leader re-times its reference.
+RETIME_GAP = 0.5
+#: Reference time searched either side of the paused reference for the point nearest the robot, s.
+RETIME_WINDOW = 2.0
 
 
 @dataclass(frozen=True)
@@ -124,6 +140,7 @@ class LeaderLogic(_RobotLogic):
         start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2),
         gains: dict[str, float] | None = None,
         compass_std: float = DEFAULT_COMPASS_STD,
+        retime_gap: float = RETIME_GAP,
     ) -> None:
         super().__init__(spec, start, compass_std)
         self.controller_name = controller
@@ -132,6 +149,12 @@ class LeaderLogic(_RobotLogic):
         self.path_id: int | None = None
         self.t_ref = 0.0
         self.finished = False
+        self.retime_gap = retime_gap
+        #: Reference clock rate in [0, 1]: below 1 while ramping up after a re-time.
+        self.rate = 1.0
+        self._speed = 0.0
+        self._retime = False
+        self.retimes = 0
 
     def set_path(self, path: Path) -> Trajectory:
         """Adopt a new path (raises InfeasibleError/ConfigError before changing anything)."""
@@ -140,9 +163,61 @@ class LeaderLogic(_RobotLogic):
         self.path_id = path.path_id
         self.t_ref = 0.0
         self.finished = False
+        self.rate = 1.0
+        self._speed = path.speed
+        self._retime = False
         # The SMC integrates v: start that integral from the speed the robot has now.
         self.controller.reset(self.last_v)
         return traj
+
+    def retime(self) -> None:
+        """Re-time the reference from where the robot is at the next feedback (after a resume)."""
+        self._retime = True
+
+    def _nearest_t(self, traj: Trajectory, x: float, y: float) -> float:
+        lo = max(0.0, self.t_ref - RETIME_WINDOW)
+        hi = min(traj.duration, self.t_ref + RETIME_WINDOW)
+        n = max(1, round((hi - lo) / 0.01))
+        best, best_d = self.t_ref, math.inf
+        for i in range(n + 1):
+            t = lo + (hi - lo) * i / n
+            r = traj.sample(t)
+            d = (r.x - x) ** 2 + (r.y - y) ** 2
+            if d < best_d:
+                best, best_d = t, d
+        return best
+
+    def _advance(
+        self, traj: Trajectory, est_x: float, est_y: float, dt: float
+    ) -> tuple[RefSample, float]:
+        """The reference for this feedback and the time step the controller integrates over
+        (none across a gap: the SMC integrates its speed)."""
+        if self._retime or dt > self.retime_gap:
+            self._retime = False
+            self.retimes += 1
+            self.t_ref = self._nearest_t(traj, est_x, est_y)
+            nominal = max(traj.sample(self.t_ref).v, 1e-3)
+            self.rate = min(1.0, max(0.0, abs(self.last_v) / nominal))
+            self.controller.reset(self.last_v)
+            dt = 0.0
+        ramp = 0.0
+        if self.rate < 1.0:
+            # The reference speed rate * v_ref grows by at most the path's acceleration.
+            ramp = DEFAULT_ACCEL / max(self._speed, 0.05)
+            self.rate = min(1.0, self.rate + ramp * dt)
+        self.t_ref += dt * self.rate
+        ref = traj.sample(self.t_ref)
+        k = self.rate
+        if k >= 1.0:
+            return ref, dt
+        scaled = replace(
+            ref,
+            v=ref.v * k,
+            w=ref.w * k,
+            dv=ref.dv * k * k + ramp * ref.v,
+            dw=ref.dw * k * k + ramp * ref.w,
+        )
+        return scaled, dt
 
     def on_feedback(self, fb: EncoderFeedback) -> Decision:
         est, dt = self._estimate(fb)
@@ -154,8 +229,7 @@ class LeaderLogic(_RobotLogic):
             return self._zero(pose, "idle", fb.step, "no path")
         if self.finished:
             return self._zero(pose, "idle", fb.step, "path complete")
-        self.t_ref += dt
-        ref = traj.sample(self.t_ref)
+        ref, dt = self._advance(traj, est.x, est.y, dt)
         err = math.hypot(est.x - ref.x, est.y - ref.y)
         if self.t_ref > traj.duration and err < 0.05 and abs(est.v) < 0.01:
             self.finished = True

@@ -12,6 +12,8 @@ No bus and no clock: times come in as arguments, so each rule is tested on its o
 
       waiting --first input--> ok --age > deadline--> lost --input--> ok   (outage reported)
 
+* :class:`AgeMeter`: a message's age on receipt that a sender's clock running ahead cannot shrink
+  below what a prompt message of the same sender shows.
 * :func:`restart_reason`: a robot restarted when its feedback's header epoch changes, or its
   ``step`` or ``robot_time`` goes backwards; its ticks then start from a new zero and must not be
   read as a movement.
@@ -23,9 +25,9 @@ import secrets
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from convoy.protocol.messages import EncoderFeedback
+from convoy.protocol.messages import EncoderFeedback, Header
 
-__all__ = ["Latches", "Outage", "Supervisor", "new_latch_id", "restart_reason"]
+__all__ = ["AgeMeter", "Latches", "Outage", "Supervisor", "new_latch_id", "restart_reason"]
 
 #: Ids reported per Status (the wire bound); more stay latched and are reported once these clear.
 REPORTED_LATCHES = 64
@@ -141,3 +143,28 @@ def restart_reason(prev: EncoderFeedback, fb: EncoderFeedback) -> str | None:
     if fb.robot_time < prev.robot_time:
         return f"robot_time went backwards ({prev.robot_time:.3f} -> {fb.robot_time:.3f} s)"
     return None
+
+
+class AgeMeter:
+    """Ages of received messages (ns) per sender run, robust to a sender clock running ahead.
+
+    ``recv_ns - stamp_ns`` is the age when the clocks agree. A sender whose clock runs ahead makes
+    it smaller, even negative, so a delayed message would look fresh. The smallest difference seen
+    from one ``(source, epoch)`` bounds that offset: when it is negative, it is taken off every
+    later difference, so a message counts as at least as old as it arrived later than the
+    promptest one. A sender running behind only looks older (the safe side). The bus already
+    refuses stamps more than 5 s ahead, which bounds what one bad stamp can do.
+    """
+
+    def __init__(self) -> None:
+        self._min: dict[tuple[str, int], int] = {}
+
+    def age_ns(self, header: Header, recv_ns: int) -> int:
+        d = recv_ns - header.stamp_ns
+        key = (header.source, header.epoch)
+        low = self._min.get(key)
+        if low is None or d < low:
+            if len(self._min) > 256:  # bounded: runs come and go
+                self._min.clear()
+            self._min[key] = low = d
+        return d - min(0, low)

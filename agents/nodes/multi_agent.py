@@ -19,7 +19,7 @@ import time
 from typing import Any
 
 from convoy.agents.core.logic import FollowerLogic, LeaderLogic
-from convoy.agents.nodes.robot_agent import RobotAgent, parse_pose
+from convoy.agents.nodes.robot_agent import RobotAgent, add_supervision_args, parse_pose
 from convoy.agents.runtime.agent import (
     AgentContext,
     add_agent_args,
@@ -113,6 +113,7 @@ def run_agents(ns: argparse.Namespace) -> int:
                     follows=e.follows,
                     ttl=ns.ttl,
                     deadline=ns.deadline,
+                    rearm_after=ns.rearm_after,
                     lockstep=ns.lockstep,
                     lockstep_timeout=ns.lockstep_timeout,
                 )
@@ -142,7 +143,7 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
     p.add_argument("--ttl", type=positive("--ttl"), default=0.3)
-    p.add_argument("--deadline", type=positive("--deadline"), default=0.5)
+    add_supervision_args(p)
     p.add_argument("--lockstep", action="store_true")
     p.add_argument("--lockstep-timeout", type=positive("--lockstep-timeout"), default=5.0)
     p.add_argument("--duration", type=positive("--duration"), default=None)

@@ -14,6 +14,20 @@ with a time-to-live. Everything else arrives as an event the same loop handles:
   (default 0.5 s) or the predecessor's liveliness token is gone, and rejoins on fresh data.
 * stale feedback (older than the deadline on receipt) is counted and not acted on: no command goes
   out, so the robot's own time-to-live stops it.
+
+Supervision (a wall-clock check every pass of the loop, whether or not feedback arrives): with no
+accepted feedback for ``--deadline`` s the agent is ``holding`` (``no feedback for X s``), its
+reference paused, with one log line on loss and one on recovery giving the outage's length. An
+outage longer than ``--rearm-after`` s (and a predecessor's, for a follower) latches a hold of its
+own: ``holding`` (``outage X s: waiting for resume``) until a Resume names it; shorter ones end by
+themselves and the leader re-times its reference from where the robot is. A robot restart (new
+encoder epoch, step or robot_time going backwards) is ``fault`` (``robot restarted``): the
+estimator takes the new counts as a new zero and the agent waits for a resume. In lockstep the
+simulated world waits for the agents, so a wall-clock gap is no outage: it is reported, never
+latched.
+
+Priority of what the status says: ``stopped`` (e-stop) > a latched hold (``fault`` / ``holding``) >
+``holding`` (no feedback) > the logic's own state.
 """
 
 from __future__ import annotations
@@ -26,6 +40,7 @@ from collections import OrderedDict
 from typing import Any
 
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
+from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
 from convoy.agents.runtime.agent import (
     AgentContext,
     EStopLatch,
@@ -40,7 +55,13 @@ from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import EncoderFeedback, Path, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec
 
-__all__ = ["RobotAgent", "add_robot_args", "parse_pose", "run_robot_agent"]
+__all__ = [
+    "RobotAgent",
+    "add_robot_args",
+    "add_supervision_args",
+    "parse_pose",
+    "run_robot_agent",
+]
 
 log = logging.getLogger("convoy.agent")
 NS = 1_000_000_000
@@ -68,9 +89,7 @@ def add_robot_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--ttl", type=positive("--ttl"), default=0.3, help="command time-to-live, s (default 0.3)"
     )
-    p.add_argument(
-        "--deadline", type=positive("--deadline"), default=0.5, help="staleness deadline, s"
-    )
+    add_supervision_args(p)
     p.add_argument("--lockstep", action="store_true", help="answer every feedback in step order")
     p.add_argument(
         "--lockstep-timeout",
@@ -79,6 +98,21 @@ def add_robot_args(p: argparse.ArgumentParser) -> None:
         help="s to wait for a step",
     )
     p.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default=None)
+
+
+def add_supervision_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--deadline",
+        type=positive("--deadline"),
+        default=0.5,
+        help="s without fresh feedback (or predecessor data) before holding (default 0.5)",
+    )
+    p.add_argument(
+        "--rearm-after",
+        type=positive("--rearm-after"),
+        default=2.0,
+        help="an outage longer than this (s) holds until `convoy ground resume` (default 2)",
+    )
 
 
 class RobotAgent:
@@ -92,9 +126,14 @@ class RobotAgent:
         follows: str | None = None,
         ttl: float = 0.3,
         deadline: float = 0.5,
+        rearm_after: float = 2.0,
         lockstep: bool = False,
         lockstep_timeout: float = 5.0,
     ) -> None:
+        if rearm_after < deadline:
+            raise ConfigError(
+                f"--rearm-after ({rearm_after} s) must be at least --deadline ({deadline} s)"
+            )
         self.ctx = ctx
         self.logic = logic
         self.follows = follows
@@ -139,6 +178,12 @@ class RobotAgent:
         self.last: Decision | None = None
         self.last_step = 0
         self.steps_answered = 0
+        self.fb_watch = Supervisor(deadline, rearm_after)
+        self.pred_watch = Supervisor(deadline, rearm_after)
+        self.ages = AgeMeter()
+        self.prev_fb: EncoderFeedback | None = None
+        #: hold id -> the state it shows (``holding`` after an outage, ``fault`` after a restart)
+        self.hold_states: dict[int, str] = {}
 
     # -- start-up -------------------------------------------------------------------------------
     def bootstrap(self, timeout: float = 2.0) -> None:
@@ -191,24 +236,96 @@ class RobotAgent:
     def _stop_now(self) -> None:
         self.cmd_pub.put(WheelCommand(left=0.0, right=0.0, ttl=self.ttl, step=self.last_step))
 
+    # -- failsafes ------------------------------------------------------------------------------
+    def _hold(self, state: str, reason: str) -> None:
+        self.hold_states[self.estop.hold(reason)] = state
+
+    def _blocked(self) -> tuple[str, str] | None:
+        """What keeps the robot still, as (state, detail), or None."""
+        if self.estop.stopped:
+            return "stopped", self.estop.reason
+        if self.estop.holds.active:
+            newest = self.estop.holds.ids()[-1]
+            return self.hold_states.get(newest, "holding"), self.estop.holds.reason
+        if self.fb_watch.lost and not self.lockstep:
+            return "holding", self._no_feedback()
+        return None
+
+    def _no_feedback(self) -> str:
+        age = self.fb_watch.age(time.monotonic())
+        return f"no feedback for {math.floor(age * 2) / 2:.1f} s"  # half-second steps
+
+    def _sync_block(self) -> None:
+        """Pause or release the logic to match :meth:`_blocked`; say so in the status."""
+        b = self._blocked()
+        if b is not None:
+            if not self.logic.stopped:
+                self.logic.estop(b[1])
+                self._stop_now()
+            self.logic.stop_reason = b[1]
+            self.status.update(b[0], detail=b[1])
+        elif self.logic.stopped:
+            self.logic.resume()
+            if isinstance(self.logic, LeaderLogic):
+                self.logic.retime()
+            self.status.update("idle", detail="resumed")
+
+    def _supervise(self) -> None:
+        now = time.monotonic()
+        if self.fb_watch.check(now):
+            log.warning("no feedback for %.1f s: holding", self.fb_watch.deadline)
+            if self.lockstep:
+                self.status.update("holding", detail=self._no_feedback())
+        elif self.fb_watch.lost and self.lockstep:
+            self.status.update("holding", detail=self._no_feedback())
+        if self.follows is not None and self.pred_watch.check(now, self._pred_alive()):
+            log.warning("predecessor %s stale or lost: holding", self.follows)
+
+    def _accept_feedback(self, fb: EncoderFeedback) -> None:
+        """Restart detection and the outage this feedback ends."""
+        prev, self.prev_fb = self.prev_fb, fb
+        why = None if prev is None else restart_reason(prev, fb)
+        if why is not None:
+            log.warning("robot restarted (%s): fault until resume", why)
+            self.logic.estimator.rebase()
+            self._hold("fault", f"robot restarted: {why}")
+        outage = self.fb_watch.accept(time.monotonic())
+        if outage is not None:
+            log.warning("feedback back after a %.1f s outage", outage.length)
+            if outage.long and not self.lockstep:
+                self._hold("holding", f"outage {outage.length:.1f} s: waiting for resume")
+
+    def _accept_predecessor(self) -> None:
+        if not self._pred_alive():
+            return
+        outage = self.pred_watch.accept(time.monotonic())
+        if outage is not None:
+            log.warning("predecessor %s back after a %.1f s outage", self.follows, outage.length)
+            if outage.long and not self.lockstep:
+                self._hold(
+                    "holding", f"predecessor outage {outage.length:.1f} s: waiting for resume"
+                )
+
     def _poll_events(self) -> None:
         change = self.estop.poll()
+        for hid in self.estop.released:
+            self.hold_states.pop(hid, None)
         if change == "estop":
+            # At once, not at the next feedback.
             self.logic.estop(self.estop.reason)
             self._stop_now()
-            self.status.update("stopped", detail=self.estop.reason)
-        elif change == "resume":
-            self.logic.resume()
-            self.status.update("idle", detail="resumed")
         if self.path_sub is not None:
             for prec in self.path_sub.drain():
                 self._set_path(prec.message)
         if self.pred_sub is not None:
-            for rec in self.pred_sub.drain():
+            fresh = self.pred_sub.drain()
+            for rec in fresh:
                 self.pred_buf[rec.message.step] = rec
                 self.pred_latest = rec
                 while len(self.pred_buf) > 256:
                     self.pred_buf.popitem(last=False)
+            if fresh:
+                self._accept_predecessor()
         if self.lead_enc_sub is not None and isinstance(self.logic, FollowerLogic):
             for erec in self.lead_enc_sub.drain():
                 self.lead_pending.append(erec.message)
@@ -281,9 +398,11 @@ class RobotAgent:
 
     def handle_feedback(self, rec: Received[EncoderFeedback]) -> None:
         fb = rec.message
-        if rec.recv_ns - fb.header.stamp_ns > self.deadline_ns and not self.lockstep:
+        if self.ages.age_ns(fb.header, rec.recv_ns) > self.deadline_ns and not self.lockstep:
             self.ctx.app_rejected["stale_feedback"] += 1
             return
+        self._accept_feedback(fb)
+        self._sync_block()
         if self.lockstep:
             self._wait_for_predecessor(fb.step)
         d = self._decide(fb)
@@ -295,14 +414,16 @@ class RobotAgent:
             )
         self.cmd_pub.put(WheelCommand(left=d.left, right=d.right, ttl=self.ttl, step=fb.step))
         self.steps_answered += 1
-        self.status.update(
-            d.state, detail=d.detail, error=d.tracking_error, robot_time=fb.robot_time
-        )
+        b = self._blocked()
+        state, detail = (d.state, d.detail) if b is None else b
+        self.status.update(state, detail=detail, error=d.tracking_error, robot_time=fb.robot_time)
 
     def spin_once(self) -> None:
         """One pass of the loop: events, then pending feedback (component tests call it)."""
         try:
             self._poll_events()
+            self._supervise()
+            self._sync_block()
             pending = self.enc_sub.drain()
             if not self.lockstep:
                 pending = pending[-1:]  # cumulative ticks: the newest feedback supersedes
@@ -360,6 +481,7 @@ def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
             follows=follows,
             ttl=ns.ttl,
             deadline=ns.deadline,
+            rearm_after=ns.rearm_after,
             lockstep=ns.lockstep,
             lockstep_timeout=ns.lockstep_timeout,
         )

@@ -235,3 +235,96 @@ def test_follower_holds_when_predecessor_token_vanishes_and_rejoins(rig: Rig) ->
     bus.close()
     rig.step(1, agents=(rig.follower,))
     assert rig.state("F1") == "holding"
+
+
+# -- failsafes: outages, re-timing, restarts ---------------------------------------------------
+#: The path's own wheel-speed profile on the 1 m circle at 0.2 m/s, rad/s.
+PROFILE_MAX = (0.2 + 0.2 * RobotSpec().half_track) / RobotSpec().wheel_radius
+
+
+def _outage(rig: Rig, steps: int) -> None:
+    """The network is down: the world goes on, the agents' loops run, no feedback reaches them."""
+    for _ in range(steps):
+        rig.host.advance()
+        for a in (rig.leader, rig.follower):
+            a.enc_sub.drain()
+            a.spin_once()
+        rig.clock.ns += PERIOD_NS
+
+
+def _detail(rig: Rig, rid: str) -> str:
+    return rig.status.snapshot()[keys.status_key(FLEET, rid)].message.detail
+
+
+def _resume_all(rig: Rig) -> None:
+    ids = {i for r in rig.status.snapshot().values() for i in r.message.latches}
+    assert ids, "nothing latched"
+    rig.ground.publish(keys.estop_key(FLEET), Resume(clears=tuple(ids)), QoS.COMMAND)
+
+
+def _max_wheel(cmds: list[Cmd]) -> float:
+    return max(max(abs(c.left), abs(c.right)) for c in cmds)
+
+
+def test_short_outage_holds_then_resumes_by_itself_without_catching_up(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(150)
+    assert rig.state("L") == "tracking"
+    assert _max_wheel(_cmds_of(rig, "L")) < PROFILE_MAX * 1.1  # the path's own profile
+    _outage(rig, 30)  # 0.6 s
+    assert rig.state("L") == "holding" and _detail(rig, "L") == "no feedback for 0.5 s"
+    assert rig.state("F1") == "holding"
+    _outage(rig, 20)  # 1.0 s in all: short of --rearm-after
+    assert _detail(rig, "L") == "no feedback for 1.0 s"
+    rig.cmds.drain()
+    retimes = rig.leader.logic.retimes  # type: ignore[union-attr]
+    rig.step(250)
+    assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
+    assert rig.leader.logic.retimes == retimes + 1  # type: ignore[union-attr]
+    sent = [r.message for r in rig.cmds.drain()]
+    assert sent and _max_wheel(sent) < PROFILE_MAX * 1.1, _max_wheel(sent)
+
+
+def test_long_outage_holds_until_a_resume_names_it(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(150)
+    _outage(rig, 150)  # 3 s
+    rig.cmds.drain()
+    rig.step(50)  # feedback is back, but the outage was longer than --rearm-after
+    for rid in ("L", "F1"):
+        assert rig.state(rid) == "holding", rid
+        assert _detail(rig, rid) == "outage 3.0 s: waiting for resume", rid
+    sent = [r.message for r in rig.cmds.drain()]
+    assert sent and all(c.left == 0.0 == c.right for c in sent)
+    assert rig.truth_of("L").v == 0.0
+    _resume_all(rig)
+    rig.step(250)
+    assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
+    sent = [r.message for r in rig.cmds.drain()]
+    assert _max_wheel(sent) < PROFILE_MAX * 1.1, _max_wheel(sent)
+    assert rig.status.snapshot()[keys.status_key(FLEET, "L")].message.latches == ()
+
+
+def test_robot_restart_is_a_fault_until_resume(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(150)
+    x_before = rig.leader.last.pose.x if rig.leader.last else 0.0
+    # A new simulator process: new epoch, step and robot_time from 0, ticks from 0.
+    old = rig.host
+    old.ctx.bus.close()
+    rig.host = SimHost(
+        AgentContext(rig.net.bus("sim"), FLEET, "sim", "sim"),
+        [("L", (old.world.x[0], old.world.y[0], old.world.theta[0])), ("F1", START_F)],
+        RobotSpec(),
+        load_profile("ideal"),
+        seed=2,
+    )
+    rig.cmds.drain()
+    rig.step(20)
+    assert rig.state("L") == "fault" and _detail(rig, "L").startswith("robot restarted")
+    assert all(c.left == 0.0 == c.right for c in _cmds_of(rig, "L"))
+    assert rig.leader.last is not None
+    assert abs(rig.leader.last.pose.x - x_before) < 0.05  # the tick reset was not a movement
+    _resume_all(rig)
+    rig.step(100)
+    assert rig.state("L") == "tracking"

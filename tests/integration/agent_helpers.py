@@ -21,7 +21,7 @@ from convoy.agents.tools.track import chain_layout, start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received, Subscription
 from convoy.protocol.config import free_port, loopback_peer
-from convoy.protocol.messages import Path, Pose, Status
+from convoy.protocol.messages import Path, Pose, Resume, Status
 from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 
 REPO = FsPath(__file__).resolve().parents[2]
@@ -233,6 +233,18 @@ class Watcher:
 
     def close(self) -> None:
         self.bus.close()
+
+
+def latched(watcher: Watcher, rid: str) -> tuple[int, ...]:
+    s = watcher.status.get(rid)
+    return s[-1].message.latches if s else ()
+
+
+def resume_all(watcher: Watcher, ids: Sequence[str]) -> tuple[int, ...]:
+    """What ``convoy ground resume`` does: a Resume naming every latch these robots report."""
+    latches = tuple(sorted({i for r in ids for i in latched(watcher, r)}))
+    watcher.bus.publish(keys.estop_key(watcher.fleet), Resume(clears=latches), QoS.COMMAND)
+    return latches
 
 
 def long_circle(path_id: int = 7, repetitions: int = 20) -> Path:

@@ -18,6 +18,8 @@ from agent_helpers import (
     Watcher,
     all_tracking,
     describe,
+    latched,
+    resume_all,
     start_convoy,
 )
 from convoy.protocol import keys
@@ -117,6 +119,15 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
     finally:
         procs.signal("L", signal.SIGCONT)
     cont_ns = time.time_ns()
+    # The leader's loop missed its feedback for seconds and F2 its predecessor: both outages are
+    # longer than --rearm-after, so they hold until an operator resumes.
+    w.wait(lambda: bool(latched(w, "L")) and bool(latched(w, "F2")), 10.0, "L and F2 to latch")
+    assert w.state("L") == "holding" and "waiting for resume" in w.status["L"][-1].message.detail
+    # A command computed before the freeze may still go out as the loop thaws: at most one ttl.
+    quiet = time.time_ns() + NS // 2
+    w.wait(lambda: time.time_ns() > quiet, 2.0, "one ttl after the latch")
+    assert not w.moving("L", quiet - NS // 5) and w.state("L") == "holding"
+    resume_all(w, ids)
     _running(procs, w, ids)
     assert all(w.moving(r, cont_ns) for r in ("F1", "F2"))
     states = [r.message.state for r in w.status["F1"][n_before:]]

@@ -23,6 +23,7 @@ from typing import Any, ClassVar, Final
 from convoy.protocol.robot import RobotSpec
 
 __all__ = [
+    "CONTROLLERS",
     "MAX_FUTURE_SKEW_NS",
     "MAX_LATCH_ID",
     "MAX_WAYPOINTS",
@@ -52,6 +53,8 @@ MAX_FUTURE_SKEW_NS: Final = 5_000_000_000
 #: Largest latch id (e-stop ids and an agent's own holds): 63 random bits.
 MAX_LATCH_ID: Final = 2**63 - 1
 SHAPES: Final = ("line", "circle", "square", "figure8", "sine", "waypoints")
+#: Control laws a path may ask for (agents/core/controllers.py implements each).
+CONTROLLERS: Final = ("smc", "kanayama", "pursuit", "goto")
 ROLES: Final = ("leader", "follower", "sim", "ground", "robot")
 ROBOT_STATES: Final = ("idle", "tracking", "holding", "stopped", "fault")
 
@@ -124,10 +127,12 @@ class Path(Message):
     repeated ``repetitions`` times; or ``waypoints`` with ``points`` [[x, y], ...] (at most 10,000),
     smoothed by the leader into a feasible time-parameterised reference at ``speed``.
     ``path_id`` identifies one request so a leader can tell a new path from a re-delivery.
+    ``controller`` is the law the leader drives this path with (None: the leader's configured one),
+    e.g. ``goto`` for the paper's point-to-point mode.
     """
 
     SCHEMA: ClassVar[str] = "convoy/path"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     path_id: int = field_spec("int", lo=0, hi=2**63 - 1)
     shape: str = field_spec("str", choices=SHAPES)
@@ -140,9 +145,14 @@ class Path(Message):
     points: tuple[tuple[float, float], ...] = field_spec(
         "points", (), lo=-1e6, hi=1e6, max_len=MAX_WAYPOINTS
     )
+    controller: str | None = field_spec("opt_str", max_len=16, choices=CONTROLLERS)
     header: Header = field_spec("header", EMPTY_HEADER)
 
     def __post_init__(self) -> None:
+        if self.controller is not None and self.controller not in CONTROLLERS:
+            raise ValueError(
+                f"Path.controller must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
+            )
         _finite("Path", self.size, self.speed, self.start_x, self.start_y, self.start_theta)
         if self.shape not in SHAPES:
             raise ValueError(f"Path.shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")

@@ -78,13 +78,17 @@ from typing import Protocol, runtime_checkable
 from convoy.agents.core.trajectories import RefSample
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import CONTROLLERS as WIRE_CONTROLLERS
 from convoy.protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels
 
 __all__ = [
     "CONTROLLERS",
+    "TRACKING_CONTROLLERS",
     "Controller",
+    "GoToGains",
     "KanayamaController",
     "KanayamaGains",
+    "PointToPointController",
     "PurePursuitController",
     "PursuitGains",
     "SMCGains",
@@ -94,7 +98,10 @@ __all__ = [
     "tracking_errors",
 ]
 
-CONTROLLERS = ("smc", "kanayama", "pursuit")
+#: Laws that track a time-parameterised reference; ``goto`` drives to points instead.
+TRACKING_CONTROLLERS = ("smc", "kanayama", "pursuit")
+#: Every law by name; the wire's vocabulary (:data:`protocol.messages.CONTROLLERS`) is the same.
+CONTROLLERS = WIRE_CONTROLLERS
 
 
 @runtime_checkable
@@ -208,6 +215,26 @@ class PursuitGains:
 
     def __post_init__(self) -> None:
         _check(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GoToGains:
+    """Point-to-point gains: k_phi 1/s turns the deviation angle into w (3: a 90-degree error
+    turns at the spin limit of a small robot); k_e 1/s sets the approach speed to the last point
+    (1: 0.2 m/s from 20 cm out); reach m, the paper's "distance" (5 cm, a quarter of a robot);
+    turn_angle rad beyond which the robot turns in place (60 degrees); accel m/s^2 bounds the
+    speed change (the trajectories' 0.5)."""
+
+    k_phi: float = 3.0
+    k_e: float = 1.0
+    reach: float = 0.05
+    turn_angle: float = math.radians(60.0)
+    accel: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check(self)
+        if self.turn_angle > math.pi:
+            raise ConfigError(f"gain turn_angle must be <= pi rad, got {self.turn_angle!r}")
 
 
 def _clamp(value: float, limit: float) -> float:
@@ -336,15 +363,111 @@ class PurePursuitController:
         return v, 2.0 * v * math.sin(alpha) / dist
 
 
+class PointToPointController:
+    """The paper's point-to-point law: to each target in turn by e and phi (module docstring).
+    State: the targets, the index of the current one, the speed command and whether it is done."""
+
+    name = "goto"
+
+    def __init__(self, spec: RobotSpec, gains: GoToGains | None = None) -> None:
+        self.spec = spec
+        self.gains = gains or GoToGains()
+        self._v_lim = spec.max_linear_speed
+        self._w_lim = spec.max_linear_speed / spec.half_track
+        self._targets: list[tuple[float, float]] = []
+        self._cruise = 0.0
+        self._index = 0
+        self._from: tuple[float, float] | None = None
+        self._v = 0.0
+
+    def set_targets(self, points: list[tuple[float, float]], speed: float) -> None:
+        """Drive to ``points`` (m, world frame) in order at up to ``speed`` m/s."""
+        if not (math.isfinite(speed) and speed > 0):
+            raise ConfigError(f"goto: speed must be a finite number > 0 m/s, got {speed!r}")
+        for p in points:
+            if not all(math.isfinite(c) for c in p):
+                raise ConfigError(f"goto: target {p!r} is not finite")
+        self._targets = [(float(x), float(y)) for x, y in points]
+        self._cruise = min(speed, self._v_lim)
+        self._index = 0
+        self._from = None
+
+    def reset(self, v0: float = 0.0) -> None:
+        self._v = _clamp(v0, self._v_lim) if math.isfinite(v0) else 0.0
+        self._index = 0
+        self._from = None
+
+    @property
+    def done(self) -> bool:
+        """True once the last target is reached (and with no targets at all)."""
+        return self._index >= len(self._targets)
+
+    @property
+    def target(self) -> tuple[float, float] | None:
+        """The point being driven to, or None when done."""
+        return None if self.done else self._targets[self._index]
+
+    @property
+    def index(self) -> int:
+        return self._index
+
+    def leg_error(self, x: float, y: float) -> float:
+        """Distance (m) from (x, y) to the current leg: the segment from the previous target (or
+        where the robot was when it started) to the current one; 0 when done."""
+        tgt = self.target
+        if tgt is None:
+            return 0.0
+        ax, ay = self._from if self._from is not None else tgt
+        dx, dy = tgt[0] - ax, tgt[1] - ay
+        l2 = dx * dx + dy * dy
+        u = 0.0 if l2 == 0 else max(0.0, min(1.0, ((x - ax) * dx + (y - ay) * dy) / l2))
+        return math.hypot(ax + u * dx - x, ay + u * dy - y)
+
+    def errors(self, x: float, y: float, theta: float) -> tuple[float, float]:
+        """The paper's (e m, phi rad) to the current target; (0, 0) when done."""
+        tgt = self.target
+        if tgt is None:
+            return 0.0, 0.0
+        dx, dy = tgt[0] - x, tgt[1] - y
+        return math.hypot(dx, dy) - self.gains.reach, wrap_angle(math.atan2(dy, dx) - theta)
+
+    def compute(
+        self, x: float, y: float, theta: float, ref: RefSample, dt: float
+    ) -> tuple[float, float]:
+        del ref  # no schedule: the targets are the path
+        g = self.gains
+        if self._from is None and not self.done:
+            self._from = (x, y)
+        e, phi = self.errors(x, y, theta)
+        while not self.done and e <= 0.0:
+            self._from = self._targets[self._index]
+            self._index += 1
+            e, phi = self.errors(x, y, theta)
+        if self.done:
+            self._v = 0.0
+            return 0.0, 0.0
+        last = self._index == len(self._targets) - 1
+        # Aiming at the point itself (e + reach), not the edge of reach, so the approach speed does
+        # not decay to zero before the point counts as reached.
+        goal = min(self._cruise, g.k_e * (e + g.reach)) if last else self._cruise
+        goal = 0.0 if abs(phi) > g.turn_angle else goal * max(0.0, math.cos(phi))
+        step = g.accel * (dt if math.isfinite(dt) and dt > 0 else 0.0)
+        self._v = _clamp(self._v + _clamp(goal - self._v, step), self._v_lim)
+        return self._v, _clamp(g.k_phi * phi, self._w_lim)
+
+
 _LAWS: dict[str, tuple[type, type]] = {
     "smc": (SlidingModeController, SMCGains),
     "kanayama": (KanayamaController, KanayamaGains),
     "pursuit": (PurePursuitController, PursuitGains),
+    "goto": (PointToPointController, GoToGains),
 }
+assert tuple(_LAWS) == CONTROLLERS, "every wire controller name has a law"
 
 
 def make_controller(name: str, spec: RobotSpec, **gains: float) -> Controller:
-    """A controller by name (``smc``, ``kanayama``, ``pursuit``) with gains overriding the defaults.
+    """A controller by name (``smc``, ``kanayama``, ``pursuit``, ``goto``) with gains overriding the
+    defaults.
 
     Raises:
         ConfigError: unknown controller, unknown gain name (lists the valid ones) or a bad value.

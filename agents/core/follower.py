@@ -43,7 +43,7 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from convoy.agents.core.controllers import Controller, make_controller
+from convoy.agents.core.controllers import TRACKING_CONTROLLERS, Controller, make_controller
 from convoy.agents.core.trajectories import RefSample
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError
@@ -244,6 +244,11 @@ class PathFollower:
             raise ConfigError(f"window ({self.window} m) must be longer than gap ({self.gap} m)")
         self.k_gap = _positive("k_gap", k_gap)
         self.v_corr_max = _positive("v_corr_max", v_corr_max)
+        if controller not in TRACKING_CONTROLLERS:
+            raise ConfigError(
+                f"a follower's inner law must be one of {', '.join(TRACKING_CONTROLLERS)} "
+                f"(it tracks a reference), got {controller!r}"
+            )
         self.controller: Controller = make_controller(controller, spec, **gains)
         self._v_lim = spec.max_linear_speed
         self._w_lim = spec.max_linear_speed / spec.half_track

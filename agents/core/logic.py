@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from convoy.agents.core.controllers import make_controller, to_wheels
+from convoy.agents.core.controllers import PointToPointController, make_controller, to_wheels
 from convoy.agents.core.estimator import Estimate, Estimator
 from convoy.agents.core.follower import MimicFollower, PathFollower
 from convoy.agents.core.trajectories import (
@@ -40,7 +40,7 @@ from convoy.agents.core.trajectories import (
 from convoy.protocol.messages import EncoderFeedback, Path, Pose
 from convoy.protocol.robot import RobotSpec
 
-__all__ = ["Decision", "FollowerLogic", "LeaderLogic", "pose_from_estimate"]
+__all__ = ["Decision", "FollowerLogic", "LeaderLogic", "goto_targets", "pose_from_estimate"]
 
 #: How every robot fuses its encoders and compass (see :mod:`convoy.agents.core.estimator`).
 ESTIMATOR_FUSION = "auto"
@@ -53,6 +53,18 @@ PRED_STALE = "predecessor stale or lost"
 RETIME_GAP = 0.5
 #: Reference time searched either side of the paused reference for the point nearest the robot, s.
 RETIME_WINDOW = 2.0
+#: Spacing (m) of the points a named shape becomes for the point-to-point law.
+GOTO_SPACING = 0.1
+
+
+def goto_targets(path: Path, traj: Trajectory) -> list[tuple[float, float]]:
+    """The point series the ``goto`` law drives through: a waypoint path's own points (once per
+    repetition: an open path drives back to its first point), or a named shape's reference
+    geometry every :data:`GOTO_SPACING` m."""
+    if path.shape == "waypoints":
+        return [(float(x), float(y)) for x, y in path.points] * path.repetitions
+    n = max(2, math.ceil(traj.length / GOTO_SPACING) + 1)
+    return [(float(x), float(y)) for x, y in traj.points(n)[1:]]
 
 
 @dataclass(frozen=True)
@@ -143,8 +155,10 @@ class LeaderLogic(_RobotLogic):
         retime_gap: float = RETIME_GAP,
     ) -> None:
         super().__init__(spec, start, compass_std)
+        self.default_controller = controller
+        self.gains = dict(gains or {})
         self.controller_name = controller
-        self.controller = make_controller(controller, spec, **(gains or {}))
+        self.controller = make_controller(controller, spec, **self.gains)
         self.trajectory: Trajectory | None = None
         self.path_id: int | None = None
         self.t_ref = 0.0
@@ -159,6 +173,14 @@ class LeaderLogic(_RobotLogic):
     def set_path(self, path: Path) -> Trajectory:
         """Adopt a new path (raises InfeasibleError/ConfigError before changing anything)."""
         traj = trajectory_from_path(path, self.spec)
+        name = path.controller or self.default_controller
+        if name != self.controller_name:
+            # The configured gains belong to the configured law; another one runs on its defaults.
+            gains = self.gains if name == self.default_controller else {}
+            self.controller = make_controller(name, self.spec, **gains)
+            self.controller_name = name
+        if isinstance(self.controller, PointToPointController):
+            self.controller.set_targets(goto_targets(path, traj), path.speed)
         self.trajectory = traj
         self.path_id = path.path_id
         self.t_ref = 0.0
@@ -229,6 +251,9 @@ class LeaderLogic(_RobotLogic):
             return self._zero(pose, "idle", fb.step, "no path")
         if self.finished:
             return self._zero(pose, "idle", fb.step, "path complete")
+        if isinstance(self.controller, PointToPointController):
+            # No schedule to re-time; a gap must not license a jump in speed, though.
+            return self._goto(est, pose, fb.step, min(dt, 0.1))
         ref, dt = self._advance(traj, est.x, est.y, dt)
         err = math.hypot(est.x - ref.x, est.y - ref.y)
         if self.t_ref > traj.duration and err < 0.05 and abs(est.v) < 0.01:
@@ -237,6 +262,30 @@ class LeaderLogic(_RobotLogic):
         v, w = self.controller.compute(est.x, est.y, est.theta, ref, dt if dt > 0 else 1e-3)
         left, right = to_wheels(self.spec, v, w)
         return Decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
+
+    def _goto(self, est: Estimate, pose: Pose, step: int, dt: float) -> Decision:
+        ctrl = self.controller
+        assert isinstance(ctrl, PointToPointController)
+        v, w = ctrl.compute(est.x, est.y, est.theta, _NO_REF, dt if dt > 0 else 1e-3)
+        target = ctrl.target
+        if target is None:
+            self.finished = True
+            return self._zero(pose, "idle", step, "path complete")
+        left, right = to_wheels(self.spec, v, w)
+        # The "reference" of a point-to-point run is the point driven to, facing it.
+        heading = math.atan2(target[1] - est.y, target[0] - est.x)
+        return Decision(
+            pose,
+            left,
+            right,
+            "tracking",
+            ctrl.leg_error(est.x, est.y),
+            step,
+            (target[0], target[1], heading),
+        )
+
+
+_NO_REF = RefSample(0.0, 0.0, 0.0)
 
 
 class FollowerLogic(_RobotLogic):

@@ -30,7 +30,16 @@ from convoy.agents.runtime.flags import add_path_args, count, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS, Received, Subscription
 from convoy.protocol.errors import ConfigError, ConvoyError
-from convoy.protocol.messages import EStop, Message, Path, Pose, Resume, Status, WheelCommand
+from convoy.protocol.messages import (
+    CONTROLLERS,
+    EStop,
+    Message,
+    Path,
+    Pose,
+    Resume,
+    Status,
+    WheelCommand,
+)
 from convoy.protocol.robot import PROFILES, RobotSpec
 from convoy.protocol.text import printable
 
@@ -344,6 +353,7 @@ def path_from_args(ns: argparse.Namespace) -> Path:
             speed=ns.speed,
             repetitions=max(1, ns.repetitions),
             points=points,
+            controller=getattr(ns, "controller", None),
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
@@ -532,6 +542,12 @@ def register(sub: Any) -> None:
     common(p)
     add_path_args(p)
     p.add_argument("--leader", default="L", help="leader id (default L)")
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default=None,
+        help="the law the leader drives this path with (default: its own; goto: point to point)",
+    )
     p.add_argument("--wait", type=positive("--wait"), default=5.0, help="s to wait for the leader")
     p.set_defaults(func=cmd_path)
 

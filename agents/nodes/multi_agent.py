@@ -29,6 +29,7 @@ from convoy.agents.runtime.agent import (
 from convoy.agents.runtime.flags import positive
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import CONTROLLERS
 from convoy.protocol.robot import PROFILES
 
 __all__ = ["AgentEntry", "parse_entry", "run_agents"]
@@ -138,9 +139,7 @@ def register(sub: Any) -> None:
     p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS[:GAP]][@x,y,deg]")
     p.add_argument("--gap", type=positive("--gap"), default=0.30, help="default gap, m of arc")
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument(
-        "--controller", choices=["smc", "kanayama", "pursuit"], default=None, help="the leaders'"
-    )
+    p.add_argument("--controller", choices=CONTROLLERS, default=None, help="the leaders' law")
     p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
     p.add_argument("--ttl", type=positive("--ttl"), default=0.3)
     add_supervision_args(p)

@@ -52,7 +52,7 @@ from convoy.agents.runtime.flags import positive
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
 from convoy.protocol.errors import ConfigError, ConvoyError
-from convoy.protocol.messages import EncoderFeedback, Path, Pose, WheelCommand
+from convoy.protocol.messages import CONTROLLERS, EncoderFeedback, Path, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec
 
 __all__ = [
@@ -97,7 +97,12 @@ def add_robot_args(p: argparse.ArgumentParser) -> None:
         default=5.0,
         help="s to wait for a step",
     )
-    p.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default=None)
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default=None,
+        help="a leader's law (default smc) or a follower's inner law (default kanayama; not goto)",
+    )
 
 
 def add_supervision_args(p: argparse.ArgumentParser) -> None:

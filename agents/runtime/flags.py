@@ -11,7 +11,7 @@ import math
 from typing import Any
 
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import SHAPES
+from convoy.protocol.messages import CONTROLLERS, SHAPES
 
 __all__ = ["add_path_args", "add_run_args", "count", "parse_assignments", "positive"]
 
@@ -78,7 +78,12 @@ def add_path_args(p: argparse.ArgumentParser) -> None:
 def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
     add_path_args(p)
     g = p.add_argument_group("convoy")
-    g.add_argument("--controller", choices=["smc", "kanayama", "pursuit"], default="smc")
+    g.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="smc",
+        help="the leader's law (goto: the paper's point-to-point mode)",
+    )
     g.add_argument("--followers", type=count("--followers", 200), default=2)
     g.add_argument("--gap", type=positive("--gap"), default=0.30, help="m of arc (default 0.30)")
     g.add_argument("--topology", choices=["predecessor", "leader"], default="predecessor")

@@ -24,7 +24,7 @@ from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.metrics import MetricsRecorder
 from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import SHAPES, EncoderFeedback, Path, Pose
+from convoy.protocol.messages import CONTROLLERS, SHAPES, EncoderFeedback, Path, Pose
 from convoy.protocol.robot import RobotSpec
 from convoy.sim.noise import NoiseProfile, load_profile
 from convoy.sim.world import World
@@ -39,7 +39,6 @@ __all__ = [
     "start_poses",
 ]
 
-CONTROLLERS = ("smc", "kanayama", "pursuit")
 TOPOLOGIES = ("predecessor", "leader")
 FOLLOWER_MODES = ("track", "mimic")
 

@@ -10,7 +10,9 @@ import pytest
 from control_sim import DT, Unicycle, track
 from convoy.agents.core.controllers import (
     CONTROLLERS,
+    TRACKING_CONTROLLERS,
     Controller,
+    PointToPointController,
     SlidingModeController,
     make_controller,
     to_wheels,
@@ -45,7 +47,7 @@ def traj(shape: str, size: float, speed: float = 0.2) -> Trajectory:
 
 @pytest.mark.parametrize("offset", OFFSETS)
 @pytest.mark.parametrize(("shape", "size"), SHAPES)
-@pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.parametrize("name", TRACKING_CONTROLLERS)
 def test_converges_from_offsets_on_every_shape(
     name: str, shape: str, size: float, offset: tuple[float, float, float]
 ) -> None:
@@ -59,7 +61,7 @@ def test_converges_from_offsets_on_every_shape(
     assert run.peak_wheel <= SPEC.max_wheel_speed * (1 + 1e-12)  # limits never exceeded
 
 
-@pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.parametrize("name", TRACKING_CONTROLLERS)
 def test_converges_on_a_faster_figure8(name: str) -> None:
     run = track(make_controller(name, SPEC), traj("figure8", 0.5, 0.3), SPEC, (0.0, 0.15, 0.3))
     assert run.rms() < 0.003
@@ -179,7 +181,7 @@ def test_stateless_laws_are_pure(name: str) -> None:
 def test_on_the_reference_every_law_reproduces_the_feed_forward() -> None:
     t = traj("circle", 0.5)
     ref = t.sample(t.duration / 2)
-    for name in CONTROLLERS:
+    for name in TRACKING_CONTROLLERS:
         ctrl = make_controller(name, SPEC)
         ctrl.reset(ref.v)
         v, w = ctrl.compute(ref.x, ref.y, ref.theta, ref, DT)
@@ -204,7 +206,9 @@ def test_robot_helper_is_exact_on_an_arc() -> None:
         ("kanayama", {"ky": math.inf}, "gain ky"),
         ("pursuit", {"lookahead": 0.0}, "gain lookahead"),
         ("pursuit", {"k1": 1.0}, "unknown gain 'k1' for controller pursuit"),
-        ("mpc", {}, "controller must be one of smc, kanayama, pursuit"),
+        ("goto", {"turn_angle": 4.0}, "gain turn_angle"),
+        ("goto", {"reach": 0.0}, "gain reach"),
+        ("mpc", {}, "controller must be one of smc, kanayama, pursuit, goto"),
     ],
 )
 def test_bad_gains_and_names_are_refused_at_construction(
@@ -219,3 +223,87 @@ def test_make_controller_names_and_gains() -> None:
         assert make_controller(name, SPEC).name == name
     smc = make_controller("smc", SPEC, k0=0.05, Q1=0.0)
     assert isinstance(smc, SlidingModeController) and smc.gains.k0 == 0.05
+
+
+# -- the paper's point-to-point law ------------------------------------------------------------
+SQUARE_POINTS = [(0.0, 0.5), (-0.5, 0.5), (-0.5, 0.0), (0.0, 0.0)]
+
+
+def drive_goto(
+    points: list[tuple[float, float]],
+    start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2),
+    speed: float = 0.2,
+    seconds: float = 30.0,
+    **gains: float,
+) -> tuple[PointToPointController, Unicycle, list[int], list[float], list[float]]:
+    ctrl = make_controller("goto", SPEC, **gains)
+    assert isinstance(ctrl, PointToPointController)
+    ctrl.set_targets(points, speed)
+    robot = Unicycle(SPEC, *start)
+    reached: list[int] = []  # step at which each target was passed
+    vs, legs = [], []
+    for k in range(int(seconds / DT)):
+        before = ctrl.index
+        v, w = ctrl.compute(robot.x, robot.y, robot.theta, NO_REF, DT)
+        reached += [k] * (ctrl.index - before)
+        if ctrl.done:
+            break
+        legs.append(ctrl.leg_error(robot.x, robot.y))
+        vs.append(v)
+        robot.step(*to_wheels(SPEC, v, w))
+    return ctrl, robot, reached, vs, legs
+
+
+NO_REF = RefSample(0.0, 0.0, 0.0)
+
+
+def test_goto_visits_every_point_in_order_and_stops_at_the_last() -> None:
+    ctrl, robot, reached, vs, legs = drive_goto(SQUARE_POINTS)
+    assert ctrl.done and len(reached) == len(SQUARE_POINTS)
+    assert reached == sorted(reached)
+    # Stopped within reach of the last point, slowing down on the way in.
+    assert math.hypot(robot.x, robot.y) <= ctrl.gains.reach + 1e-9
+    assert vs[-1] < 0.06
+    assert robot.peak_wheel <= SPEC.max_wheel_speed * (1 + 1e-12)
+    # Straight legs: it turns in place at each corner, so it never strays far from a leg.
+    assert max(legs) < 0.06
+
+
+def test_goto_turns_in_place_towards_a_point_behind_it() -> None:
+    ctrl = make_controller("goto", SPEC)
+    assert isinstance(ctrl, PointToPointController)
+    ctrl.set_targets([(0.0, -1.0)], 0.2)
+    v, w = ctrl.compute(0.0, 0.0, math.pi / 2, NO_REF, DT)  # the point is 180 degrees away
+    assert v == 0.0 and abs(w) == pytest.approx(W_LIM)
+    e, phi = ctrl.errors(0.0, 0.0, 0.0)
+    assert e == pytest.approx(1.0 - ctrl.gains.reach) and phi == pytest.approx(-math.pi / 2)
+
+
+def test_goto_speed_ramps_at_the_acceleration_limit_and_never_exceeds_the_path_speed() -> None:
+    _ctrl, _robot, _reached, vs, _legs = drive_goto([(0.0, 2.0)], speed=0.15)
+    dv = np.diff([0.0, *vs])
+    assert dv.max() <= 0.5 * DT + 1e-12
+    assert max(vs) == pytest.approx(0.15)
+
+
+def test_goto_with_no_targets_commands_zero_and_reset_restarts_the_series() -> None:
+    ctrl = make_controller("goto", SPEC)
+    assert isinstance(ctrl, PointToPointController)
+    assert ctrl.done and ctrl.compute(0.0, 0.0, 0.0, NO_REF, DT) == (0.0, 0.0)
+    ctrl.set_targets([(0.0, 0.0), (1.0, 0.0)], 0.2)
+    ctrl.compute(0.0, 0.0, 0.0, NO_REF, DT)
+    assert ctrl.index == 1  # the first point is under the robot
+    ctrl.reset(0.0)
+    assert ctrl.index == 0
+    with pytest.raises(ConfigError, match="speed"):
+        ctrl.set_targets([(1.0, 0.0)], 0.0)
+    with pytest.raises(ConfigError, match="not finite"):
+        ctrl.set_targets([(math.nan, 0.0)], 0.2)
+
+
+def test_goto_saturation_keeps_a_tight_turn_within_the_wheel_limits() -> None:
+    # A zig-zag of short legs: big heading errors at speed; the shared saturation bounds it.
+    zig = [(0.1 * i, 0.15 * (i % 2)) for i in range(1, 12)]
+    ctrl, robot, reached, _vs, _legs = drive_goto(zig, start=(0.0, 0.0, 0.0), speed=0.25, k_phi=8)
+    assert ctrl.done and len(reached) == len(zig)
+    assert robot.peak_wheel <= SPEC.max_wheel_speed * (1 + 1e-12)

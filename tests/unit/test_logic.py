@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from convoy.agents.core.follower import FollowerCommand
 from convoy.agents.core.logic import MAX_PRED_AGE, PRED_STALE, FollowerLogic
 from convoy.protocol.messages import EncoderFeedback, Pose
@@ -70,3 +71,31 @@ def test_extrapolation_is_a_function_of_the_given_clocks() -> None:
         df = far.on_feedback(_fb(k, t=t + 5.0), _pred(0.0, 0.0), True)
         dn = near.on_feedback(_fb(k, t=t + MAX_PRED_AGE), _pred(0.0, 0.0), True)
     assert df.gap_error == dn.gap_error
+
+
+def test_a_path_may_ask_for_the_point_to_point_law_and_the_next_one_for_the_default() -> None:
+    from convoy.agents.core.controllers import PointToPointController, SlidingModeController
+    from convoy.agents.core.logic import LeaderLogic
+    from convoy.agents.tools.track import RunSpec, run_track
+    from convoy.protocol.messages import Path
+
+    leader = LeaderLogic(SPEC, controller="smc")
+    pts = ((0.0, 0.3), (0.3, 0.3))
+    leader.set_path(
+        Path(path_id=1, shape="waypoints", size=0.0, speed=0.2, points=pts, controller="goto")
+    )
+    assert isinstance(leader.controller, PointToPointController)
+    d = leader.on_feedback(_fb(0))
+    assert d.state == "tracking" and d.ref is not None and d.ref[:2] == (0.0, 0.3)
+    leader.set_path(Path(path_id=2, shape="circle", size=0.5, speed=0.2))
+    assert isinstance(leader.controller, SlidingModeController)
+
+    # On the simulated robot the leader visits the points and ends idle, "path complete".
+    res = run_track(
+        RunSpec(
+            shape="waypoints", points=pts, controller="goto", noise="ideal", followers=0, duration=8
+        )
+    )
+    truth = res.recorder.series["L"].arrays("truth")
+    assert math.hypot(truth[-1, 0] - 0.3, truth[-1, 1] - 0.3) < 0.06
+    assert np.hypot(truth[:, 0] - 0.0, truth[:, 1] - 0.3).min() < 0.06

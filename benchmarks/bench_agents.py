@@ -245,6 +245,16 @@ def _rss_kib(pid: int) -> int:
     return 0
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (0 once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            f = fh.read().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def run_demo(
     followers: int, duration: float, lockstep: bool, one_process: bool = False
 ) -> dict[str, Any]:
@@ -261,12 +271,16 @@ def run_demo(
         t0 = time.perf_counter()
         proc = _spawn(args)
         rss: dict[str, int] = {}
+        cpu: list[tuple[int, float]] = []  # (wall ns, CPU s of every child so far)
         try:
             while proc.poll() is None:
+                now, total = time.time_ns(), 0.0
                 for c in _children(proc.pid):
                     name, kib = _name(c), _rss_kib(c)
                     if name != "?" and kib > 0:
                         rss[name] = max(rss.get(name, 0), kib)
+                    total += _cpu_s(c)
+                cpu.append((now, total))
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.5)  # sampling interval
             wall = time.perf_counter() - t0
@@ -281,6 +295,7 @@ def run_demo(
             rep: dict[str, Any] = json.load(fh)
     rep["wall_s"] = wall
     rep["rss_kib"] = rss
+    rep["cpu_samples"] = cpu
     return rep
 
 

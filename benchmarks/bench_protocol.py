@@ -89,7 +89,8 @@ def pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
-def parent(pairs: int, period: float) -> None:
+def parent(pairs: int, period: float) -> dict[str, float]:
+    """Prints the figures and returns the medians (us) and their ratios to raw zenoh's."""
     port = free_port()
     raw_lat: list[float] = []
     lock = threading.Lock()
@@ -164,6 +165,12 @@ def parent(pairs: int, period: float) -> None:
         )
     loop_ratio = statistics.median(loop) / statistics.median(raw)
     print(f"  bus->loop / raw: median x{loop_ratio:.2f} (includes the wake-up of the agent loop)")
+    return {
+        "raw_median_us": statistics.median(raw),
+        "bus_median_us": statistics.median(bus_only),
+        "slot_median_us": statistics.median(slot),
+        "loop_median_us": statistics.median(loop),
+    }
 
 
 def main() -> None:

@@ -208,12 +208,16 @@ class Demo:
             sim = self.spawn("sim", sim_args)
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
             states: dict[str, str] = {}
+            # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up
+            pace: list[tuple[int, float]] = []
             while sim.proc.poll() is None and not self.stop.is_set():
                 station.poll()
                 self.check_children()
                 simv = station.robots.get("sim")
                 if simv is not None and simv.status is not None:
                     progress(simv.status.robot_time)
+                    if simv.status.robot_time > 0:
+                        pace.append((simv.status_ns, simv.status.robot_time))
                 bus.wakeup.wait(0.2)
                 bus.wakeup.clear()
             progress.done()
@@ -241,6 +245,10 @@ class Demo:
         report["pids"] = {c.name: c.proc.pid for c in self.children}
         report["final_states"] = states
         report["mode"] = "lockstep" if self.lockstep else "realtime"
+        if len(pace) >= 2 and pace[-1][0] > pace[0][0]:
+            (w0, t0), (w1, t1) = pace[0], pace[-1]
+            report["sim_pace"] = {"sim_s_per_wall_s": (t1 - t0) * 1e9 / (w1 - w0),
+                                  "wall_ns": [w0, w1], "sim_s": [t0, t1]}  # fmt: skip
         report["logs"] = self.log_dir
         return report
 

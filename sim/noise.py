@@ -239,9 +239,14 @@ def load_profile(
     if toml_path is not None:
         try:
             with open(toml_path, "rb") as fh:
-                doc = tomllib.load(fh)
+                raw = fh.read((1 << 20) + 1)
+            if len(raw) > 1 << 20:  # a profile is a few lines: a huge file is not one
+                raise ConfigError(f"noise: {toml_path} is larger than 1 MiB")
+            doc = tomllib.loads(raw.decode("utf-8-sig"))  # an editor's byte-order mark is fine
         except OSError as exc:
             raise ConfigError(f"noise: cannot read {toml_path}: {exc.strerror}") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"noise: {toml_path} is not UTF-8 text ({exc.reason})") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"noise: {toml_path} is not valid TOML: {exc}") from exc
         table = doc.get("noise", doc)

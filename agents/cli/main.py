@@ -67,6 +67,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         # An error may quote what a peer sent (a refusal's detail): escaped, and one line.
         print(f"convoy {ns.command}: error: {printable(exc)}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        # A file named on the command line that cannot be read or written (a directory, no
+        # permission, a full disk): the user's to fix, so one line and exit 2, not a traceback.
+        print(f"convoy {ns.command}: error: {printable(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

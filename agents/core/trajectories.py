@@ -54,9 +54,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -67,6 +67,8 @@ from convoy.protocol.robot import RobotSpec
 
 __all__ = [
     "DEFAULT_ACCEL",
+    "MAX_COORD",
+    "MAX_JSON_BYTES",
     "RefSample",
     "Trajectory",
     "load_waypoints",
@@ -580,38 +582,76 @@ def trajectory_from_path(path: Path, spec: RobotSpec) -> Trajectory:
 # --------------------------------------------------------------------------------------------
 
 
+#: Waypoint coordinates beyond this are refused on reading (the wire's bound on Path.points).
+MAX_COORD: Final = 1e6
+#: A CSV line longer than this is not a waypoint (``/dev/zero`` has no line ends at all).
+_MAX_LINE: Final = 1024
+#: A JSON waypoint file larger than this cannot hold MAX_WAYPOINTS reasonable pairs; refused
+#: before parsing, so a huge file costs at most this much memory.
+MAX_JSON_BYTES: Final = 4 << 20
+
+
 def load_waypoints(file: str) -> list[tuple[float, float]]:
-    """Read waypoints (x, y in m) from a CSV or JSON file.
+    """Read waypoints (x, y in m, each within +-MAX_COORD) from a CSV or JSON file.
 
     CSV: one ``x,y`` per line; blank lines and ``#`` comments (whole-line or trailing) are skipped;
     the first non-comment line may be a header (non-numeric). JSON (a ``.json`` file, or content
-    starting with ``[`` or ``{``): a list of ``[x, y]`` pairs or ``{"points": [...]}``.
+    starting with ``[`` or ``{``): a list of ``[x, y]`` pairs or ``{"points": [...]}``. A UTF-8
+    byte-order mark is skipped. Reading is bounded: a CSV is read line by line and stops at the
+    first line past MAX_WAYPOINTS points or longer than 1024 characters; a JSON file is read up to
+    MAX_JSON_BYTES.
 
     Raises:
         ConfigError: naming the file and the line (CSV, JSON syntax) or the point index (JSON
             content), and what is wrong.
     """
     try:
-        with open(file, encoding="utf-8") as fh:
-            text = fh.read()
+        with open(file, encoding="utf-8-sig") as fh:
+            lineno, first = 0, ""
+            while not first.strip():  # the format is told by the first non-blank line
+                first = fh.readline(_MAX_LINE + 1)
+                lineno += 1
+                if not first:
+                    break
+            if file.lower().endswith(".json") or first.lstrip()[:1] in ("[", "{"):
+                # Blank lines kept as such, so JSON errors give the file's own line numbers.
+                text = "\n" * (lineno - 1) + first + fh.read(MAX_JSON_BYTES)
+                if len(text) > MAX_JSON_BYTES:
+                    raise ConfigError(
+                        f"{file}: larger than {MAX_JSON_BYTES >> 20} MiB; a waypoint file holds "
+                        f"at most {MAX_WAYPOINTS} points"
+                    )
+                pts = _waypoints_json(file, text)
+            else:
+                pts = _waypoints_csv(file, lineno, first, fh)
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{file}: cannot read waypoints: {exc}") from exc
-    stripped = text.lstrip()
-    if file.lower().endswith(".json") or stripped.startswith(("[", "{")):
-        pts = _waypoints_json(file, text)
-    else:
-        pts = _waypoints_csv(file, text)
     if len(pts) < 2:
         raise ConfigError(f"{file}: need at least 2 waypoints, found {len(pts)}")
-    if len(pts) > MAX_WAYPOINTS:
-        raise ConfigError(f"{file}: at most {MAX_WAYPOINTS} waypoints, found {len(pts)}")
     return pts
 
 
-def _waypoints_csv(file: str, text: str) -> list[tuple[float, float]]:
+def _coord_error(values: Sequence[float]) -> str | None:
+    if not all(math.isfinite(v) for v in values):
+        return "non-finite coordinate"
+    if any(abs(v) > MAX_COORD for v in values):
+        return f"coordinate beyond +-{MAX_COORD:g} m"
+    return None
+
+
+def _lines(lineno: int, raw: str, fh: Any) -> Iterator[tuple[int, str]]:
+    while raw:
+        yield lineno, raw
+        raw = fh.readline(_MAX_LINE + 1)  # bounded: a file without line ends is not read whole
+        lineno += 1
+
+
+def _waypoints_csv(file: str, first_no: int, first: str, fh: Any) -> list[tuple[float, float]]:
     pts: list[tuple[float, float]] = []
     seen_data = False
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in _lines(first_no, first, fh):
+        if len(raw) > _MAX_LINE:
+            raise ConfigError(f"{file}:{lineno}: line longer than {_MAX_LINE} characters")
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
@@ -630,31 +670,56 @@ def _waypoints_csv(file: str, text: str) -> list[tuple[float, float]]:
             raise ConfigError(
                 f"{file}:{lineno}: expected two values 'x,y', got {len(values)}: {raw.strip()!r}"
             )
-        if not all(math.isfinite(v) for v in values):
-            raise ConfigError(f"{file}:{lineno}: non-finite coordinate in {raw.strip()!r}")
+        bad = _coord_error(values)
+        if bad:
+            raise ConfigError(f"{file}:{lineno}: {bad} in {raw.strip()!r}")
+        if len(pts) == MAX_WAYPOINTS:
+            raise ConfigError(
+                f"{file}:{lineno}: more than {MAX_WAYPOINTS} waypoints (stopped reading here)"
+            )
         pts.append((values[0], values[1]))
     return pts
 
 
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a coordinate")
+
+
+def _as_float(digits: str) -> float:
+    # Parsed as a float, never a bignum: a 400-digit integer is refused, not converted.
+    if len(digits) > 20:
+        raise ValueError(f"an integer of {len(digits)} digits is not a coordinate")
+    return float(digits)
+
+
 def _waypoints_json(file: str, text: str) -> list[tuple[float, float]]:
     try:
-        doc = json.loads(text)
+        doc = json.loads(text, parse_int=_as_float, parse_constant=_no_constant)
     except json.JSONDecodeError as exc:
         raise ConfigError(
             f"{file}:{exc.lineno}: invalid JSON ({exc.msg}, column {exc.colno})"
         ) from exc
+    except ValueError as exc:
+        raise ConfigError(f"{file}: invalid JSON ({exc})") from exc
+    except RecursionError:
+        raise ConfigError(f"{file}: JSON nested too deeply (expected [[x, y], ...])") from None
     if isinstance(doc, dict):
         if "points" not in doc:
             raise ConfigError(f'{file}: a JSON object must have a "points" list')
         doc = doc["points"]
     if not isinstance(doc, list):
         raise ConfigError(f"{file}: expected a list of [x, y] pairs, got {type(doc).__name__}")
+    if len(doc) > MAX_WAYPOINTS:
+        raise ConfigError(f"{file}: at most {MAX_WAYPOINTS} waypoints, found {len(doc)}")
     pts: list[tuple[float, float]] = []
     for i, item in enumerate(doc):
         ok = isinstance(item, list) and len(item) == 2 and not any(_bad_number(c) for c in item)
         if not ok:
             raise ConfigError(
-                f"{file}: points[{i}] must be [x, y] with finite numbers, got {item!r}"
+                f"{file}: points[{i}] must be [x, y] with finite numbers, got {item!r:.80}"
             )
+        bad = _coord_error(item)
+        if bad:
+            raise ConfigError(f"{file}: points[{i}]: {bad}, got {item!r:.80}")
         pts.append((float(item[0]), float(item[1])))
     return pts

@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -48,6 +50,8 @@ from convoy.protocol.errors import ConfigError
 
 __all__ = ["AgentSpec", "FleetFile", "Supervisor", "load_fleet"]
 
+#: A fleet file is a page of text; anything larger is refused before parsing.
+MAX_FLEET_BYTES = 1 << 20
 ROLES = ("router", "sim", "serial", "leader", "follower", "ground")
 RESTART = ("never", "on-failure", "always")
 # Agents stop first (their robots' commands lapse), then drivers and the station, the router last.
@@ -79,6 +83,52 @@ _AGENT_KEYS = {
     "baud",
 }
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
+# The TOML type each agent field must have (a string where a list is expected would otherwise be
+# taken apart character by character).
+_LISTS = {"connect", "listen", "cfg", "robots", "args"}
+_STRINGS = {
+    "role", "id", "follow", "start", "driver", "mode", "config", "restart", "name",
+    "controller", "follower_mode", "noise", "port",
+}  # fmt: skip
+_INTS = {"max_restarts", "seed", "baud"}
+_NUMBERS = {"gap", "duration"}
+_BOOLS = {"lockstep"}
+
+
+def _check_types(entry: dict[str, Any], where: str) -> None:
+    """Refuse a field of the wrong TOML type, naming it; unknown fields too."""
+    unknown = set(entry) - _AGENT_KEYS
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}")
+    for k, v in entry.items():
+        if k in _LISTS:
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise ConfigError(f"{where}: {k!r} must be a list of strings, got {v!r:.60}")
+        elif k in _STRINGS:
+            if not isinstance(v, str):
+                raise ConfigError(f"{where}: {k!r} must be a string, got {v!r:.60}")
+        elif k in _BOOLS:
+            if not isinstance(v, bool):
+                raise ConfigError(f"{where}: {k!r} must be true or false, got {v!r:.60}")
+        elif k in _INTS:
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"{where}: {k!r} must be a whole number >= 0, got {v!r:.60}")
+        elif k in _NUMBERS:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or v <= 0:
+                raise ConfigError(f"{where}: {k!r} must be a positive number, got {v!r:.60}")
+
+
+def _table(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where} must be a table, got {type(value).__name__}")
+    return value
+
+
+def _tables(value: Any, where: str) -> list[dict[str, Any]]:
+    if not isinstance(value, list) or not all(isinstance(x, dict) for x in value):
+        raise ConfigError(f"{where} must be an array of tables ([[...]] entries)")
+    return value
 
 
 @dataclass(frozen=True)
@@ -144,11 +194,8 @@ def _agent_argv(
             if "follow" not in a:
                 raise ConfigError(f"{where}: a follower needs 'follow' (the id it follows)")
             argv += ["--follow", keys.validate_id(str(a["follow"]), "follow")]
-            if "gap" in a:
-                gap = a["gap"]
-                if not isinstance(gap, (int, float)) or gap <= 0:
-                    raise ConfigError(f"{where}: 'gap' must be a positive number of metres")
-                argv += ["--gap", str(gap)]
+            if "gap" in a:  # a positive finite number, checked with every field's type
+                argv += ["--gap", str(a["gap"])]
             if "follower_mode" in a:
                 argv += ["--follower-mode", str(a["follower_mode"])]
         if "start" in a:
@@ -161,6 +208,8 @@ def _agent_argv(
     if role == "serial":
         if "id" not in a or "port" not in a:
             raise ConfigError(f"{where}: a serial driver needs 'id' (the robot) and 'port'")
+        if "baud" in a and a["baud"] <= 0:
+            raise ConfigError(f"{where}: 'baud' must be a positive whole number")
         argv += ["--robot", keys.validate_id(str(a["id"])), "--port", str(a["port"])]
         argv += ["--id", keys.validate_id(name, "name")] if "name" in a else []
         if "baud" in a:
@@ -169,7 +218,7 @@ def _agent_argv(
         # Each simulator needs its own id: two on one fleet must not share a token or status key.
         argv += ["--id", keys.validate_id(name, "name")]
         robots = a.get("robots", [])
-        if not isinstance(robots, list) or not robots:
+        if not robots:
             raise ConfigError(f"{where}: a sim needs 'robots' = [\"ID@x,y,deg\", ...]")
         for r in robots:
             argv += ["--robot", str(r)]
@@ -191,30 +240,45 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
     """Parse and validate a fleet file; ConfigError names the file and the offending entry."""
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            raw = fh.read(MAX_FLEET_BYTES + 1)
+        if len(raw) > MAX_FLEET_BYTES:
+            raise ConfigError(f"fleet file {path}: larger than {MAX_FLEET_BYTES >> 10} KiB")
+        # utf-8-sig: an editor's byte-order mark is not a TOML error.
+        data = tomllib.loads(raw.decode("utf-8-sig"))
     except FileNotFoundError:
         raise ConfigError(f"fleet file {path} not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    fleet = str(data.get("fleet", {}).get("name", ""))
-    keys.validate_id(fleet, f"{path}: [fleet] name")
-    env = {str(k): str(v) for k, v in data.get("vars", {}).items()}
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"fleet file {path}: cannot read: {exc}") from exc
+    name = _table(data.get("fleet", {}), f"{path}: [fleet]").get("name", "")
+    if not isinstance(name, str):
+        raise ConfigError(f"{path}: [fleet] name must be a string, got {name!r:.60}")
+    fleet = keys.validate_id(name, f"{path}: [fleet] name")
+    env: dict[str, str] = {}
+    for k, v in _table(data.get("vars", {}), f"{path}: [vars]").items():
+        if isinstance(v, bool) or not isinstance(v, (str, int, float)):
+            raise ConfigError(f"{path}: [vars] {k} must be a string or number, got {v!r:.60}")
+        env[k] = str(v)
     env.update(variables or {})
-    defaults = data.get("defaults", {})
+    defaults = _table(data.get("defaults", {}), f"{path}: [defaults]")
+    _check_types(defaults, f"{path}: [defaults]")
     hosts: dict[str, tuple[AgentSpec, ...]] = {}
-    raw_hosts = data.get("host", [])
-    if not isinstance(raw_hosts, list) or not raw_hosts:
+    raw_hosts = _tables(data.get("host", []), f"{path}: host")
+    if not raw_hosts:
         raise ConfigError(f"{path}: no [[host]] entries")
     for hi, h in enumerate(raw_hosts):
-        hname = str(h.get("name", ""))
+        hname = h.get("name", "")
         if not hname:
             raise ConfigError(f"{path}: host #{hi + 1} has no name")
+        # Host and agent names become log file names: the id rule keeps them inside --log-dir.
+        if not isinstance(hname, str):
+            raise ConfigError(f"{path}: host #{hi + 1} name must be a string, got {hname!r:.60}")
+        keys.validate_id(hname, f"{path}: host #{hi + 1} name")
         agents: list[AgentSpec] = []
-        for ai, a in enumerate(h.get("agent", [])):
+        for ai, a in enumerate(_tables(h.get("agent", []), f"{path}: host {hname!r} agent")):
             where = f"{path}: host {hname!r} agent #{ai + 1}"
-            unknown = set(a) - _AGENT_KEYS
-            if unknown:
-                raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}")
+            _check_types(a, where)
             role = a.get("role")
             if role not in ROLES:
                 raise ConfigError(
@@ -226,9 +290,7 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
             if restart not in RESTART:
                 raise ConfigError(f"{where}: 'restart' must be one of {', '.join(RESTART)}")
             mr = a.get("max_restarts", 5)
-            if not isinstance(mr, int) or mr < 0:
-                raise ConfigError(f"{where}: 'max_restarts' must be a whole number >= 0")
-            name = str(a.get("name") or a.get("id") or role)
+            name = keys.validate_id(a.get("name") or a.get("id") or role, f"{where}: name")
             argv = _agent_argv(a, d, fleet, where, name)
             agents.append(AgentSpec(hname, name, role, tuple(argv), restart, mr))
         if hname in hosts:
@@ -345,7 +407,8 @@ def cmd_launch(ns: argparse.Namespace) -> int:
     agents = list(fleet.hosts[ns.host])
     if ns.dry_run:
         for a in agents:
-            print("convoy " + " ".join(a.argv))
+            # Quoted for a POSIX shell: the line can be pasted and runs the same argv.
+            print(shlex.join(["convoy", *a.argv]))
         return 0
     sup = Supervisor(agents, ns.log_dir)
 

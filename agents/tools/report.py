@@ -109,22 +109,61 @@ def load_run(path: str) -> tuple[dict[str, Any], Trails]:
     """(report, trails) from a report JSON or a Rerun recording."""
     if not os.path.exists(path):
         raise ConfigError(f"convoy report: {path} does not exist")
+    if os.path.isdir(path):
+        raise ConfigError(f"convoy report: {path} is a directory, not a run")
     if path.endswith(".rrd"):
         try:
-            return _from_rrd(path)
+            import rerun  # noqa: F401
         except ImportError:
             raise ConfigError("reading .rrd files needs the viz extra (rerun-sdk)") from None
+        try:
+            from_rrd = _from_rrd(path)
+        except Exception as exc:  # the reader's own errors (format, version) and what we parse
+            raise ConfigError(
+                f"{path}: not a readable convoy recording ({type(exc).__name__}: {exc})"
+            ) from exc
+        return _checked(path, *from_rrd)
     try:
-        with open(path) as fh:
+        with open(path, encoding="utf-8-sig") as fh:
             report = json.load(fh)
     except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: not a JSON report ({exc})") from exc
+        raise ConfigError(f"{path}:{exc.lineno}: not a JSON report ({exc.msg})") from exc
+    except RecursionError:
+        raise ConfigError(f"{path}: not a convoy report (JSON nested too deeply)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the report: {exc}") from exc
     if not isinstance(report, dict) or "robots" not in report:
         raise ConfigError(f"{path}: not a convoy report (no 'robots')")
-    trails = {
-        rid: np.asarray(v, dtype=np.float64).reshape(-1, 4)
-        for rid, v in report.get("trails", {}).items()
-    }
+    raw = report.get("trails", {})
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: 'trails' must map robot ids to [t, x, y, theta] rows")
+    trails: Trails = {}
+    for rid, v in raw.items():
+        try:
+            trails[rid] = np.asarray(v, dtype=np.float64).reshape(-1, 4)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"{path}: trails[{rid!r}] must be a list of [t, x, y, theta] rows of numbers"
+            ) from None
+    return _checked(path, report, trails)
+
+
+def _checked(path: str, report: Any, trails: Trails) -> tuple[dict[str, Any], Trails]:
+    """The parts the figures read have the shapes they need, or a ConfigError naming them."""
+    robots = report.get("robots")
+    if not isinstance(robots, dict) or not all(isinstance(r, dict) for r in robots.values()):
+        raise ConfigError(f"{path}: 'robots' must map robot ids to tables of metrics")
+    for rid, arr in trails.items():
+        if not np.isfinite(arr).all():
+            raise ConfigError(f"{path}: trails[{rid!r}] holds non-finite numbers")
+    ref = report.get("reference")
+    if ref is not None:
+        try:
+            r = np.asarray(ref, dtype=np.float64)
+        except (TypeError, ValueError):
+            r = np.zeros(0)
+        if r.ndim != 2 or r.shape[1] < 2 or not np.isfinite(r).all():
+            raise ConfigError(f"{path}: 'reference' must be a list of [x, y] points")
     return report, trails
 
 
@@ -164,7 +203,12 @@ def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[s
         ) from None
     if not trails:
         raise ConfigError("the run holds no trails to plot")
-    os.makedirs(out_dir, exist_ok=True)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ConfigError(f"-o {out_dir}: exists and is not a directory")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"-o {out_dir}: cannot create the directory: {exc.strerror}") from exc
     written: list[str] = []
     roles = {rid: r.get("role") for rid, r in report.get("robots", {}).items()}
     ids = list(trails)
@@ -235,7 +279,11 @@ def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[s
 
 def cmd_report(ns: argparse.Namespace) -> int:
     report, trails = load_run(ns.run)
-    for f in write_report(report, trails, ns.output):
+    try:
+        written = write_report(report, trails, ns.output)
+    except OSError as exc:
+        raise ConfigError(f"-o {ns.output}: cannot write: {exc}") from exc
+    for f in written:
         print(f)
     return 0
 

@@ -303,7 +303,7 @@ def run_sim(ns: argparse.Namespace) -> int:
         )
         if ns.lockstep:
             host.wait_for_agents(ns.start_timeout)
-        host.run(ns.duration)
+        host.run(ns.duration, ns.speed)
     return 0
 
 
@@ -325,6 +325,12 @@ def register(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true")
     p.add_argument("--step-timeout", type=positive("--step-timeout"), default=5.0)
     p.add_argument("--start-timeout", type=positive("--start-timeout"), default=30.0)
+    p.add_argument(
+        "--speed",
+        type=positive("--speed"),
+        default=1.0,
+        help="simulated s per wall s in real time (1: real; lockstep is unpaced)",
+    )
     p.add_argument(
         "--duration", type=positive("--duration"), default=None, help="simulated s, then exit"
     )

@@ -15,8 +15,10 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from agent_helpers import Procs, Watcher, long_circle, pose_arg
+from convoy.agents.core.metrics import polyline_distance
 from convoy.agents.core.trajectories import trajectory_from_path
 from convoy.agents.tools.track import RunSpec, run_track
 from convoy.protocol import keys
@@ -315,43 +317,72 @@ def rms_lateral(watcher: Watcher, rid: str, path: Path_, t0: float, t1: float) -
     return math.sqrt(sum(e * e for e in lateral) / len(lateral))
 
 
+def lateral_to_trail(
+    watcher: Watcher, rid: str, lead: str, t0: float, start: tuple[float, float, float]
+) -> list[float]:
+    """Distance of ``rid``'s true positions (its robot time >= t0) from ``lead``'s true trail,
+    which begins with the straight segment from ``rid``'s ``start`` (the metrics' rule)."""
+    trail = np.array([start[:2]] + [(r.message.x, r.message.y) for r in watcher.truth[lead]])
+    pts = np.array(
+        [(p.x, p.y) for p in (r.message for r in watcher.truth[rid]) if p.robot_time >= t0]
+    )
+    return [float(d) for d in polyline_distance(pts[:, 0], pts[:, 1], trail)]
+
+
 @pytest.mark.slow
-def test_mcu_leader_tracks_a_circle_within_2x_of_the_sim_leader(
+def test_mcu_leader_and_a_sim_follower_track_a_circle(
     env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
 ) -> None:
+    """A mixed fleet: the firmware leader (mcu-sim + serial), a plain sim follower 30 cm behind
+    it, one station. The leader's rms lateral error against truth must stay within 2x the pure-sim
+    leader's (``convoy track``) on the same seed and noise profile; the follower must follow."""
     procs, watcher = env
-    # Faster than real time: everything that controls runs on the firmware's clock (robot time),
-    # which mcu-sim advances; the host's wall-clock checks only get more lenient if it lags.
-    speed = 4.0
-    pty, _pins = start_mcu(
-        procs, watcher, firmware, tmp_path, "--seed", f"{SEED}", "--speed", f"{speed:g}"
-    )
+    # Faster than real time: everything that controls runs on robot time (the firmware's clock,
+    # the sim's), which the two simulators advance at the same pace; the host's wall-clock checks
+    # only get more lenient if one of them lags.
+    speed = 2.0
+    pace = ["--speed", f"{speed:g}"]
+    pty, _pins = start_mcu(procs, watcher, firmware, tmp_path, "--seed", f"{SEED}", *pace)
     conn = [*watcher.connect_args(), "--fleet", watcher.fleet]
-    procs.spawn("ground", "ground", "run", *conn, "--robot", "L")
+    behind = (START[0], START[1] - 0.3, START[2])
+    procs.spawn("ground", "ground", "run", *conn, "--robot", "L", "--robot", "F1:L:0.3")
     procs.spawn("serial", "serial", *conn, "--robot", "L", "--port", pty, "--tty-raw")
-    # The firmware counts a command's ttl on its own clock, which runs `speed` times the wall's:
-    # scale it so the margin for host latency is the same as at real speed.
-    ttl = f"{0.3 * speed:g}"
-    procs.spawn("L", "leader", "--id", "L", f"--start={pose_arg(START)}", *conn, "--ttl", ttl)
-    want = {"L", "driver-L", "mcu-L", "ground"}
+    procs.spawn(
+        "sim", "sim", *conn, "--seed", f"{SEED}", "--robot", f"F1@{pose_arg(behind)}", *pace
+    )
+    # A command's ttl runs on the robot's clock (the firmware's, or the sim's), `speed` times the
+    # wall's: scale it so the margin for host latency is what it is at real speed.
+    ttl = ["--ttl", f"{0.3 * speed:g}"]
+    procs.spawn("L", "leader", "--id", "L", f"--start={pose_arg(START)}", *conn, *ttl)
+    procs.spawn(
+        "F1", "follower", "--id", "F1", "--follow", "L", f"--start={pose_arg(behind)}", *conn, *ttl
+    )
+    want = {"L", "F1", "driver-L", "mcu-L", "sim", "ground"}
     watcher.wait(lambda: want <= set(watcher.alive_ids()), 60.0, f"{sorted(want)} alive")
     path = circle_path()
     watcher.send_path("L", path)
-    first = watcher.last_truth("L")
-    assert first is not None
-    t0 = first.robot_time
+    first, first_f = watcher.last_truth("L"), watcher.last_truth("F1")
+    assert first is not None and first_f is not None
+    t0, t0_f = first.robot_time, first_f.robot_time
 
     def driven() -> bool:
         procs.check_running()
         last = watcher.last_truth("L")
         return last is not None and last.robot_time >= t0 + CIRCLE_S
 
-    watcher.wait(driven, 4 * CIRCLE_S + 30.0, f"{CIRCLE_S:g} s of the circle")
+    watcher.wait(driven, 4 * CIRCLE_S / speed + 30.0, f"{CIRCLE_S:g} s of the circle")
     mcu = rms_lateral(watcher, "L", path, t0, t0 + CIRCLE_S)
     sim = sim_leader_rms_lateral(path)
+    follower = lateral_to_trail(watcher, "F1", "L", t0_f, behind)
+    rms_f = math.sqrt(sum(d * d for d in follower) / len(follower))
     print(
-        f"rms lateral against truth, {CIRCLE_S:g} s: mcu {mcu * 1e3:.1f} mm, sim {sim * 1e3:.1f} mm"
+        f"rms lateral against truth, {CIRCLE_S:g} s: mcu leader {mcu * 1e3:.1f} mm, "
+        f"sim leader {sim * 1e3:.1f} mm; sim follower off the leader's trail {rms_f * 1e3:.1f} mm "
+        f"(max {max(follower) * 1e3:.1f})"
     )
     arc = [r.message.arc_length for r in watcher.truth["L"] if r.message.robot_time >= t0]
-    assert arc[-1] - arc[0] > 0.9 * path.speed * CIRCLE_S, "did not drive the circle"
+    assert arc[-1] - arc[0] > 0.9 * path.speed * CIRCLE_S, "the leader did not drive the circle"
     assert mcu <= WORSE_AT_MOST * sim, f"mcu {mcu:.4f} m vs sim {sim:.4f} m"
+    arc_f = [r.message.arc_length for r in watcher.truth["F1"] if r.message.robot_time >= t0_f]
+    assert arc_f[-1] - arc_f[0] > 0.5 * (arc[-1] - arc[0]), "the follower did not follow"
+    assert rms_f < 0.03, f"the follower {rms_f:.3f} m off the leader's trail"

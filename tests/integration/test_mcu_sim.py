@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from agent_helpers import Procs, Watcher, long_circle, pose_arg
+from agent_helpers import Procs, Watcher, long_circle, pose_arg, resume_all
 from convoy.agents.core.metrics import polyline_distance
 from convoy.agents.core.trajectories import trajectory_from_path
 from convoy.agents.tools.track import RunSpec, run_track
@@ -199,23 +199,45 @@ def test_kill9_serial_stops_motors_within_ttl_on_the_pins(
     assert all(r["left"] == 0 and r["right"] == 0 for r in later)
 
 
-def test_mcu_reset_host_sees_restart(
+def test_mcu_reset_mid_run_faults_the_agent_and_the_wheels_stay_still_until_resume(
     env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
 ) -> None:
+    """The harness resets the chip mid-run: the host sees the firmware clock start again, the
+    leader latches ``fault`` (robot restarted), the bridge pins stay off until a Resume names that
+    latch, and then it drives again."""
     procs, watcher = env
-    pty, _pins = start_mcu(procs, watcher, firmware, tmp_path)
+    ttl = 0.3
+    pty, pins = start_mcu(procs, watcher, firmware, tmp_path)
     conn = [*watcher.connect_args(), "--fleet", watcher.fleet]
     feedback = watcher.bus.subscribe(
         keys.encoder_key(watcher.fleet, "L"), EncoderFeedback, mode="queue", maxlen=4096
     )
     procs.spawn("serial", "serial", *conn, "--robot", "L", "--port", pty, "--tty-raw")
+    procs.spawn(
+        "L",
+        "leader",
+        "--id",
+        "L",
+        f"--start={pose_arg(START)}",
+        *conn,
+        "--no-bootstrap",
+        "--ttl",
+        f"{ttl}",
+    )
+    watcher.wait(lambda: {"L", "driver-L", "mcu-L"} <= set(watcher.alive_ids()), 60.0, "up")
+    watcher.send_path("L", long_circle())
+
+    def driven() -> bool:
+        return any(r["left"] != 0 and r["right"] != 0 for r in pins_rows(pins))
+
+    watcher.wait(driven, 30.0, "the MCU robot driven")
     seen: list[EncoderFeedback] = []
 
     def times() -> list[float]:
         seen.extend(rec.message for rec in feedback.drain())
         return [f.robot_time for f in seen]
 
-    watcher.wait(lambda: len(times()) > 0 and times()[-1] > 1.0, 30.0, "feedback past 1 s")
+    n_status = len(watcher.status["L"])
     procs.signal("mcu", signal.SIGUSR1)
 
     def went_back() -> bool:
@@ -223,6 +245,37 @@ def test_mcu_reset_host_sees_restart(
         return any(b < a - 0.5 for a, b in itertools.pairwise(t))
 
     watcher.wait(went_back, 10.0, "the firmware clock starting again")
+
+    def faulted() -> bool:
+        return any(
+            r.message.state == "fault" and "robot restarted" in r.message.detail
+            for r in watcher.status["L"][n_status:]
+        )
+
+    watcher.wait(faulted, 10.0, "the leader to fault on the restart")
+
+    def after_reset() -> list[dict[str, float]]:
+        return [r for r in pins_rows(pins) if r["resets"] >= 1]
+
+    # The agent keeps answering feedback while it holds: give it a few seconds of robot time.
+    watcher.wait(
+        lambda: (
+            len(after_reset()) > 1 and after_reset()[-1]["sim_s"] - after_reset()[0]["sim_s"] > 3.0
+        ),
+        30.0,
+        "3 s of the chip's time after the reset",
+    )
+    rows = after_reset()
+    assert watcher.state("L") == "fault", watcher.status["L"][-1].message
+    # A C that answered a line from before the reset may still be in flight to the new boot:
+    # that one is obeyed for at most its ttl (on the chip's clock). Nothing after it moves.
+    settled = rows[0]["sim_s"] + ttl + 0.011
+    moving = [r for r in rows if r["sim_s"] > settled and (r["mean_left"] or r["mean_right"])]
+    assert not moving, f"driven while the agent held: {moving[:3]}"
+    resume_all(watcher, ["L"])
+    watcher.wait(
+        lambda: any(r["left"] != 0 for r in after_reset()), 15.0, "the robot driven after resume"
+    )
 
 
 def test_paper_mode_reports_every_40_counts_end_to_end(

@@ -88,7 +88,9 @@ static void handle_line(uint32_t now) {
         stop_motors();
         break;
     case LINE_COMMAND:
-        if (cmd.ttl_ms == 0) {
+        /* Both wheels at zero is a stop, not a speed loop holding zero: the PI's integrator
+         * would keep a residue of duty on a stopped wheel (a held robot creeping). */
+        if (cmd.ttl_ms == 0 || (cmd.left_mrad_s == 0 && cmd.right_mrad_s == 0)) {
             stop_motors();
             break;
         }

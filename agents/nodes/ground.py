@@ -20,7 +20,7 @@ import math
 import sys
 import threading
 import time
-from collections import defaultdict, deque
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -149,6 +149,8 @@ class GroundStation:
         self.paths: dict[str, Path] = {}
         self._served: dict[str, Any] = {}
         self._lock = threading.Lock()
+        #: Messages the station refused after decoding, by reason (the bus counts the rest).
+        self.rejected: Counter[str] = Counter()
         self.events: deque[tuple[float, str]] = deque(maxlen=MAX_EVENTS)
         self.listeners: list[Any] = []
 
@@ -198,6 +200,10 @@ class GroundStation:
         elif stream == "truth":
             view.truth = rec.message
         elif stream == "status":
+            if rec.message.role == "ground":
+                # No station publishes on a robot's key: whoever claims to is not to be shown.
+                self.rejected["status_role"] += 1
+                return
             old = view.status
             view.status, view.status_ns = rec.message, rec.recv_ns
             # Only a leader acknowledges paths: a status on this key claiming another role (a
@@ -519,7 +525,7 @@ def cmd_run(ns: argparse.Namespace) -> int:
             token.close()
             rep = st.report(layout) if (ns.report or sink is not None) and layout else None
             if rep is not None and ns.report:
-                rep["ground_rejected"] = bus.rejected()
+                rep["ground_rejected"] = dict(Counter(bus.rejected()) + st.rejected)
                 with open(ns.report, "w") as fh:
                     json.dump(rep, fh, indent=2)
             if sink is not None:

@@ -45,7 +45,7 @@ pytestmark = [
 
 ROOT = Path(__file__).resolve().parents[2]
 SECURE = ROOT / "deploy" / "secure"
-FLEET = "sec"
+FLEET = "yard"  # the one fleet deploy/secure/router-acl.json5 serves
 ALL_TYPES = tuple(MESSAGE_TYPES.values())
 TLS = "transport/link/tls"
 
@@ -288,3 +288,83 @@ def test_acl_robot_cannot_command_another_robot_or_send_path_or_estop(acl_router
 def _from(sub: Any, source: str) -> bool:
     rec = sub.latest()
     return rec is not None and rec.message.header.source == source
+
+
+def test_acl_robot_forgeries_of_issue_15_refused(acl_router: Router) -> None:
+    """With robot-F1's certificate: tokens for another role or another id's driver, ground truth,
+    another fleet's keys are refused by the router; a status claiming role ``ground`` passes the
+    router (an ACL cannot read payloads) and is refused by the station, counted."""
+    from convoy.agents.nodes.ground import GroundStation
+
+    other = "other"
+    with (
+        acl_router.connect("ground", "ground") as ground,
+        acl_router.connect("robot-F1", "F1") as robot,
+    ):
+        everything: Subscription[Any] = ground.subscribe(
+            f"convoy/v1/{FLEET}/**", ALL_TYPES, mode="queue"
+        )
+        other_fleet: Subscription[Any] = ground.subscribe(
+            f"convoy/v1/{other}/**", ALL_TYPES, mode="queue"
+        )
+        station = GroundStation(ground, FLEET, serve=False, streams=("status",))
+        seen: list[Any] = []
+
+        def heard(key: str) -> Callable[[], bool]:
+            def check() -> bool:
+                robot.publish(keys.pose_key(FLEET, "F1"), Pose(x=0.0, y=0.0, theta=0.0))
+                seen.extend(everything.drain())
+                return key in _keys_seen(seen)
+
+            return check
+
+        wait_for(ground, heard(keys.pose_key(FLEET, "F1")), 10.0, "robot F1's pose at the ground")
+
+        forged_tokens = [
+            robot.declare_token(keys.alive_key(FLEET, role, rid))
+            for role, rid in (
+                ("ground", "F1"),
+                ("leader", "F1"),
+                ("sim", "F1"),
+                ("follower", "L"),
+                ("sim", "driver-L"),
+                ("ground", "ground"),
+            )
+        ]
+        robot.publish(keys.truth_key(FLEET, "F1"), Pose(x=5.0, y=5.0, theta=0.0), QoS.COMMAND)
+        robot.publish(keys.pose_key(other, "F1"), Pose(x=1.0, y=0.0, theta=0.0), QoS.COMMAND)
+        robot.publish(keys.status_key(other, "F1"), Status(role="follower", state="idle"))
+        robot.publish(
+            keys.status_key(FLEET, "F1"),
+            Status(role="ground", state="tracking", detail="ALL ROBOTS NOMINAL"),
+            QoS.COMMAND,
+        )
+        # Allowed sentinels, same session and QoS: F1's own tokens, status and pose.
+        tokens = [
+            robot.declare_token(keys.alive_key(FLEET, "follower", "F1")),
+            robot.declare_token(keys.alive_key(FLEET, "sim", "driver-F1")),
+        ]
+        robot.publish(
+            keys.status_key(FLEET, "F1"), Status(role="follower", state="idle"), QoS.COMMAND
+        )
+        robot.publish(keys.pose_key(FLEET, "F1"), Pose(x=9.0, y=0.0, theta=0.0), QoS.COMMAND)
+
+        def sentinels() -> bool:
+            seen.extend(everything.drain())
+            station.poll()
+            alive = station.alive_robots()
+            return (
+                any(isinstance(r.message, Pose) and r.message.x == 9.0 for r in seen)
+                and "follower" in alive.get("F1", ())
+                and "sim" in alive.get("driver-F1", ())
+                and station.robots["F1"].status is not None
+                and station.robots["F1"].status.role == "follower"
+            )
+
+        wait_for(ground, sentinels, 10.0, "robot F1's allowed messages")
+        assert keys.truth_key(FLEET, "F1") not in _keys_seen(seen)
+        assert other_fleet.drain() == []
+        assert station.alive_robots() == {"F1": {"follower"}, "driver-F1": {"sim"}}
+        assert station.rejected["status_role"] == 1
+        for t in forged_tokens + tokens:
+            t.close()

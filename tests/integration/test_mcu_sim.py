@@ -439,3 +439,27 @@ def test_mcu_leader_and_a_sim_follower_track_a_circle(
     arc_f = [r.message.arc_length for r in watcher.truth["F1"] if r.message.robot_time >= t0_f]
     assert arc_f[-1] - arc_f[0] > 0.5 * (arc[-1] - arc[0]), "the follower did not follow"
     assert rms_f < 0.03, f"the follower {rms_f:.3f} m off the leader's trail"
+
+
+def test_a_hung_main_loop_is_reset_by_the_hardware_watchdog(
+    env: tuple[Procs, Watcher], firmware: dict[str, Path], tmp_path: Path
+) -> None:
+    """A test-only build (make DEBUG_HANG=1) hangs its main loop on a ``HANG`` line with the
+    interrupts still running: the WDT must reset the chip, which says so in its boot banner."""
+    procs, watcher = env
+    build(tmp_path / "hang", "default", "DEBUG_HANG=1")
+    hang = {**firmware, "default": tmp_path / "hang" / "default" / "convoy-fw.elf"}
+    pty, pins = start_mcu(procs, watcher, hang, tmp_path)
+    client = PtyClient(pty)
+    try:
+        client.lines_until(re.compile(r"^E \d+"), 10.0)
+        client.send(b"C 5000 5000 2000\n")
+        watcher.wait(lambda: any(r["left"] > 0 for r in pins_rows(pins)), 10.0, "the motors on")
+        client.send(b"HANG\n")
+        lines = client.lines_until(re.compile(r"^# convoy-fw .* reset=watchdog"), 10.0)
+        assert not any("reset=watchdog" in line for line in lines[:-1])
+    finally:
+        client.close()
+    rows = pins_rows(pins)
+    # the reset leaves the bridges off, well within the command's 2 s ttl
+    assert rows[-1]["left"] == 0 and rows[-1]["right"] == 0

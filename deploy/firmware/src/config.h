@@ -74,6 +74,11 @@
 #define WDT_TIMEOUT WDTO_250MS
 #endif
 
+/* 1: a "HANG" line hangs the main loop (tests of the hardware watchdog). Never for a robot. */
+#ifndef DEBUG_HANG
+#define DEBUG_HANG 0
+#endif
+
 #define FW_VERSION "1.0"
 
 #endif

@@ -83,6 +83,14 @@ static void stop_motors(void) {
 static void handle_line(uint32_t now) {
     proto_command_t cmd;
     uint8_t reason = 0;
+#if DEBUG_HANG
+    /* Test builds only (make DEBUG_HANG=1): hang the main loop, interrupts still running, so the
+     * hardware watchdog's reset can be shown. Never in a release build. */
+    if (rx_line.len == 4 && memcmp(rx_line.buf, "HANG", 4) == 0) {
+        for (;;) {
+        }
+    }
+#endif
     switch (proto_parse(rx_line.buf, rx_line.len, REQUIRE_CHECKSUM, &cmd, &reason)) {
     case LINE_STOP:
         stop_motors();

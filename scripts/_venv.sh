@@ -17,15 +17,23 @@ if [ ! -f "$stamp" ] || [ "$ROOT/pyproject.toml" -nt "$stamp" ]; then
   "$VENV/bin/python" -m pip install --quiet --upgrade pip >/dev/null 2>&1 || true
   # strict: the install is a link tree of exactly the packaged files (convoy.agents -> agents/ ...),
   # so tests/, benchmarks/ and scripts/ are not importable from the installed package
-  "$VENV/bin/python" -m pip install --quiet -e "$ROOT[$EXTRAS]" --config-settings editable_mode=strict
+  if ! "$VENV/bin/python" -m pip install --quiet -e "$ROOT[$EXTRAS]" \
+    --config-settings editable_mode=strict >"$VENV/.convoy-install.log" 2>&1; then
+    cat "$VENV/.convoy-install.log" >&2
+    exit 2
+  fi
   touch "$stamp"
   rm -f "$VENV/.convoy-files"
 fi
-# A strict editable install links files, not folders: re-link when a module is added or removed.
-files=$(cd "$ROOT" && find agents protocol sim -name '*.py' -o -name py.typed | LC_ALL=C sort | cksum)
+# A strict editable install links files, not folders: re-link when a file is added or removed.
+files=$(cd "$ROOT" && find agents protocol sim -type f ! -path '*/__pycache__/*' | LC_ALL=C sort | cksum)
 if [ "$(cat "$VENV/.convoy-files" 2>/dev/null)" != "$files" ]; then
-  "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$ROOT" \
-    --config-settings editable_mode=strict
+  # setuptools' notes about strict mode go to a log: shown only when the re-link fails
+  if ! "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$ROOT" \
+    --config-settings editable_mode=strict >"$VENV/.convoy-install.log" 2>&1; then
+    cat "$VENV/.convoy-install.log" >&2
+    exit 2
+  fi
   echo "$files" >"$VENV/.convoy-files"
 fi
 export PATH="$VENV/bin:$PATH"

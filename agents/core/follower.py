@@ -208,6 +208,10 @@ class FollowerCommand:
     state: str
 
 
+#: s over which a follower's gap correction comes back after a resume.
+SOFT_START = 3.0
+
+
 class PathFollower:
     """Follow a predecessor's trail ``gap`` m of arc behind it (see the module docstring).
 
@@ -258,6 +262,12 @@ class PathFollower:
         self._s_own: float | None = None
         self._pred_v: float | None = None
         self._dv = 0.0
+        self._soft = 1.0  # share of v_corr_max allowed: ramps from 0 after a resume
+
+    def soft_start(self) -> None:
+        """After a resume: close the gap error built up while stopped over SOFT_START s, not at
+        once, so a follower does not sprint to catch up after an outage."""
+        self._soft = 0.0
 
     def _progress(
         self, trail: Trail, x: float, y: float, s_star: float, pred_s: float
@@ -322,7 +332,10 @@ class PathFollower:
         xr, yr, thr, kappa = trail.at(s_star)
         s_own, lateral = self._progress(trail, own_x, own_y, s_star, pred_s)
         gap_error = (pred_s_now - s_own) - self.gap
-        corr = max(-self.v_corr_max, min(self.v_corr_max, self.k_gap * gap_error))
+        if self._soft < 1.0 and dt > 0:
+            self._soft = min(1.0, self._soft + dt / SOFT_START)
+        lim = self.v_corr_max * self._soft
+        corr = max(-lim, min(lim, self.k_gap * gap_error))
         v_ref = max(0.0, min(self._v_lim, v_now + corr))
         # The reference acceleration (the SMC feeds it forward): the predecessor's, low-passed.
         if self._pred_v is not None and dt > 0:

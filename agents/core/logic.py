@@ -321,6 +321,10 @@ class FollowerLogic(_RobotLogic):
         self.follower = PathFollower(spec, gap=gap, **kwargs, **(gains or {}))  # type: ignore[arg-type]
         self.mimic = MimicFollower(spec, gap=gap)
 
+    def resume(self) -> None:
+        super().resume()
+        self.follower.soft_start()
+
     def on_leader_feedback(self, fb: EncoderFeedback) -> None:
         """Mimic mode: the leader's encoder feedback, in order."""
         self.mimic.on_leader_feedback(fb.left_ticks, fb.right_ticks, fb.robot_time)

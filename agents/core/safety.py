@@ -74,6 +74,9 @@ class Latches:
         """The reason of the newest latch ("" when none)."""
         return next(reversed(self._by_id.values()), "")
 
+    def reason_of(self, latch_id: int) -> str:
+        return self._by_id.get(latch_id, "")
+
     def ids(self) -> tuple[int, ...]:
         """The ids to report (the oldest :data:`REPORTED_LATCHES`)."""
         return tuple(list(self._by_id)[:REPORTED_LATCHES])

@@ -25,7 +25,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
-from convoy.agents.runtime.agent import add_agent_args, install_stop_signals, open_bus_from_args
+from convoy.agents.runtime.agent import (
+    AgentContext,
+    EStopLatch,
+    StatusPublisher,
+    add_agent_args,
+    install_stop_signals,
+    open_bus_from_args,
+)
 from convoy.agents.runtime.flags import add_path_args, count, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS, Received, Subscription
@@ -50,6 +57,7 @@ __all__ = [
     "parse_robot_entry",
     "resume_latches",
     "send_path",
+    "status_table",
 ]
 
 log = logging.getLogger("convoy.ground")
@@ -385,20 +393,61 @@ def cmd_path(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _status_rows(st: GroundStation) -> list[str]:
+#: A row whose last status is older than this (s, on the station's clock) shows ``stale``.
+STALE_AFTER = 2.0
+
+
+def status_table(st: GroundStation, now_ns: int | None = None) -> list[dict[str, Any]]:
+    """One row per process the station knows: its last status, how old it is, and the state to
+    show: ``lost`` when its liveliness token is gone, ``stale`` when its last status is older than
+    :data:`STALE_AFTER` s, else the state it reported (``-`` before any status)."""
+    now = time.time_ns() if now_ns is None else now_ns
     alive = st.alive_robots()
     ids = sorted(set(alive) | {k for k, v in st.robots.items() if v.status is not None})
-    rows = [f"{'id':<8} {'role':<9} {'alive':<6} {'state':<9} {'follows':<8} {'error':>9}  detail"]
+    rows: list[dict[str, Any]] = []
     for rid in ids:
-        s = st.robots[rid].status if rid in st.robots else None
-        role = s.role if s else "/".join(sorted(alive.get(rid, ()))) or "?"
-        follows = printable(s.follows or "-") if s else "-"
+        view = st.robots.get(rid)
+        s = view.status if view is not None else None
+        age = None if s is None or view is None else max(0.0, (now - view.status_ns) / 1e9)
+        if rid not in alive and s is not None:
+            shown = "lost"
+        elif age is not None and age > STALE_AFTER:
+            shown = "stale"
+        else:
+            shown = s.state if s is not None else "-"
         rows.append(
-            f"{rid:<8} {role:<9} "
-            f"{'yes' if rid in alive else 'NO':<6} {(s.state if s else '?'):<9} "
-            f"{follows:<8} "
-            f"{(f'{1000 * s.tracking_error:7.1f}mm' if s else '-'):>9}  "
-            f"{printable(s.detail) if s else ''}"
+            {
+                "id": rid,
+                "role": s.role if s else "/".join(sorted(alive.get(rid, ()))) or "?",
+                "alive": rid in alive,
+                "state": shown,
+                "reported_state": s.state if s else None,
+                "age_s": None if age is None else round(age, 3),
+                "follows": s.follows if s else None,
+                "tracking_error_m": s.tracking_error if s else None,
+                "detail": s.detail if s else "",
+                "latches": list(s.latches) if s else [],
+            }
+        )
+    return rows
+
+
+def _status_rows(st: GroundStation) -> list[str]:
+    rows = [
+        f"{'id':<8} {'role':<9} {'alive':<6} {'state':<9} {'age':>6} {'follows':<8} "
+        f"{'error':>9}  detail"
+    ]
+    for r in status_table(st):
+        age = "-" if r["age_s"] is None else f"{r['age_s']:5.1f}s"
+        err = r["tracking_error_m"]
+        detail = printable(r["detail"])
+        if r["state"] in ("lost", "stale") and r["reported_state"]:
+            detail = f"(last said {r['reported_state']}: {detail})"
+        rows.append(
+            f"{printable(r['id']):<8} {printable(r['role']):<9} "
+            f"{'yes' if r['alive'] else 'NO':<6} {r['state']:<9} {age:>6} "
+            f"{printable(r['follows'] or '-'):<8} "
+            f"{(f'{1000 * err:7.1f}mm' if err is not None else '-'):>9}  {detail}"
         )
     return rows
 
@@ -407,7 +456,10 @@ def cmd_status(ns: argparse.Namespace) -> int:
     bus, st = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         wait_for(lambda: False, st, ns.wait)
-        print("\n".join(_status_rows(st)))
+        if ns.json:
+            print(json.dumps(status_table(st), indent=2))
+        else:
+            print("\n".join(_status_rows(st)))
     return 0
 
 
@@ -416,17 +468,26 @@ def cmd_watch(ns: argparse.Namespace) -> int:
     stop = threading.Event()
     install_stop_signals(stop, bus)
     end = None if ns.duration is None else time.monotonic() + ns.duration
-    tty = sys.stdout.isatty()
+    tty = sys.stdout.isatty() and not ns.json
     with bus:
         while not stop.is_set() and (end is None or time.monotonic() < end):
             wait_for(lambda: stop.is_set(), st, ns.period)
+            if ns.json:  # one JSON object per refresh, one per line
+                poses = {
+                    rid: {"x": v.pose.x, "y": v.pose.y, "theta": v.pose.theta, "v": v.pose.v}
+                    for rid, v in sorted(st.robots.items())
+                    if v.pose is not None
+                }
+                line = {"fleet": ns.fleet, "time": time.time(), "robots": status_table(st)}
+                print(json.dumps({**line, "poses": poses}), flush=True)
+                continue
             rows = _status_rows(st)
             rows.insert(0, f"fleet {ns.fleet}  {time.strftime('%H:%M:%S')}")
             for rid, v in sorted(st.robots.items()):
                 if v.pose is not None:
                     p = v.pose
                     rows.append(
-                        f"  {rid:<6} x {p.x:+7.3f} y {p.y:+7.3f} "
+                        f"  {printable(rid):<6} x {p.x:+7.3f} y {p.y:+7.3f} "
                         f"th {math.degrees(p.theta):+7.1f}deg"
                         f" v {p.v:+5.2f} s {p.arc_length:7.2f} q {p.quality:.2f}"
                     )
@@ -497,6 +558,18 @@ def cmd_resume(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
+    """The station's own row: ``stopped`` while it knows of an e-stop, ``tracking`` while it serves
+    a path to a live leader, else ``idle``."""
+    if latch.stopped:
+        return "stopped", f"e-stop: {latch.reason}"
+    live = [r for r in st.paths if st.is_alive("leader", r)]
+    n = sum(1 for r in status_table(st) if r["id"] != "ground" and r["alive"])
+    if live:
+        return "tracking", f"serving the path of {', '.join(sorted(live))}; {n} live processes"
+    return "idle", f"no live leader with a path; {n} live processes"
+
+
 def cmd_run(ns: argparse.Namespace) -> int:
     layout = [parse_robot_entry(r) for r in ns.robot]
     sink = None
@@ -515,13 +588,20 @@ def cmd_run(ns: argparse.Namespace) -> int:
     end = None if ns.duration is None else time.monotonic() + ns.duration
     with bus:
         token = bus.declare_token(keys.alive_key(ns.fleet, "ground", "ground"))
+        ctx = AgentContext(bus, ns.fleet, "ground", "ground", stop=stop)
+        latch = EStopLatch(bus, ns.fleet)
+        own = StatusPublisher(ctx, "ground", None, latches=latch)
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 st.poll()
+                latch.poll()
+                state, detail = _station_state(st, latch)
+                own.update(state, detail=detail)
                 bus.wakeup.wait(0.1)
                 bus.wakeup.clear()
             st.poll()
         finally:
+            own.update("stopped", detail="station exiting")
             token.close()
             rep = st.report(layout) if (ns.report or sink is not None) and layout else None
             if rep is not None and ns.report:
@@ -562,11 +642,13 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--wait", type=positive("--wait"), default=1.5, help="s to listen before printing"
     )
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.set_defaults(func=cmd_status)
 
     p = gs.add_parser("watch", help="live terminal view of every robot")
     common(p)
     p.add_argument("--period", type=positive("--period"), default=0.5)
+    p.add_argument("--json", action="store_true", help="one JSON object per refresh (JSON lines)")
     p.add_argument("--duration", type=positive("--duration"), default=None)
     p.set_defaults(func=cmd_watch)
 

@@ -250,8 +250,10 @@ class RobotAgent:
         if self.estop.stopped:
             return "stopped", self.estop.reason
         if self.estop.holds.active:
-            newest = self.estop.holds.ids()[-1]
-            return self.hold_states.get(newest, "holding"), self.estop.holds.reason
+            # A restart (fault) outranks the outage that usually comes with it.
+            held = [(self.hold_states.get(i, "holding"), i) for i in self.estop.holds.ids()]
+            state, hid = max(held, key=lambda h: (h[0] == "fault", h[1] == held[-1][1]))
+            return state, self.estop.holds.reason_of(hid)
         if self.fb_watch.lost and not self.lockstep:
             return "holding", self._no_feedback()
         return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 
@@ -39,11 +40,25 @@ def test_ground_status_lists_live_robots_roles_and_followed(convoy: Watcher) -> 
     code, out, err = _ground(convoy, "status", "--wait", "1.5")
     assert code == 0, err
     rows = {line.split()[0]: line.split() for line in out.splitlines()[1:] if line.strip()}
-    # id role alive state follows ...
-    assert rows["L"][1:4] == ["leader", "yes", "tracking"] and rows["L"][4] == "-"
-    assert rows["F1"][1:5] == ["follower", "yes", "tracking", "L"]
-    assert rows["F2"][1:5] == ["follower", "yes", "tracking", "F1"]
+    # id role alive state age follows ...
+    assert rows["L"][1:4] == ["leader", "yes", "tracking"] and rows["L"][5] == "-"
+    assert rows["F1"][1:4] == ["follower", "yes", "tracking"] and rows["F1"][5] == "L"
+    assert rows["F2"][1:4] == ["follower", "yes", "tracking"] and rows["F2"][5] == "F1"
     assert rows["sim"][1] == "sim"
+    assert all(float(r[4].rstrip("s")) < 2.0 for r in rows.values())  # ages of fresh rows
+
+
+def test_ground_status_and_watch_json(convoy: Watcher) -> None:
+    code, out, err = _ground(convoy, "status", "--wait", "1.5", "--json")
+    assert code == 0, err
+    rows = {r["id"]: r for r in json.loads(out)}
+    assert rows["L"]["state"] == "tracking" and rows["L"]["alive"] is True
+    assert 0.0 <= rows["F1"]["age_s"] < 2.0 and rows["F1"]["follows"] == "L"
+    code, out, err = _ground(convoy, "watch", "--duration", "1.2", "--period", "0.5", "--json")
+    assert code == 0, err
+    frames = [json.loads(line) for line in out.splitlines() if line.strip()]
+    assert frames and all({"robots", "poses", "time"} <= set(f) for f in frames)
+    assert "L" in frames[-1]["poses"]
 
 
 def test_ground_watch_prints_robot_poses(convoy: Watcher) -> None:

@@ -1,0 +1,166 @@
+"""Outages across real processes, every one a client of a ``convoy router``: the router killed and
+restarted, the simulator killed and restarted. Checked from the simulator's truth (what the wheels
+did) and from a ground station's status table in the test process."""
+
+from __future__ import annotations
+
+import math
+import re
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from agent_helpers import NS, Procs, Watcher, latched, long_circle, pose_arg, resume_all
+from convoy.agents.nodes.ground import GroundStation, status_table
+from convoy.agents.tools.track import start_poses
+from convoy.protocol.config import free_port
+from convoy.protocol.robot import RobotSpec
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+SPEC = RobotSpec()
+#: The path's own wheel-speed profile on the 1 m circle at 0.2 m/s, rad/s.
+PROFILE_MAX = (0.2 + 0.2 * SPEC.half_track) / SPEC.wheel_radius
+IDS = ["L", "F1"]
+
+
+class Fleet:
+    def __init__(self, procs: Procs, fleet: str) -> None:
+        self.procs = procs
+        self.fleet = fleet
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.start_router()
+        self.w = Watcher(fleet, client_of=self.endpoint)
+        self.station = GroundStation(self.w.bus, fleet, serve=False, streams=("status",))
+        self.client = ["--fleet", fleet, "-m", "client", "-e", self.endpoint]
+        self.poses = start_poses(1, 0.30, (0.0, 0.0, math.pi / 2))
+
+    def start_router(self, name: str = "router") -> None:
+        self.procs.spawn(name, "router", "-l", self.endpoint)
+        port = int(self.endpoint.rsplit(":", 1)[1])
+
+        def listening() -> bool:
+            with socket.socket() as s:
+                return s.connect_ex(("127.0.0.1", port)) == 0
+
+        give_up = time.monotonic() + 20.0
+        while not listening():  # a readiness poll on the router's port
+            assert time.monotonic() < give_up, self.procs.log(name)
+            time.sleep(0.05)
+
+    def start_sim(self, name: str = "sim") -> None:
+        args = ["sim", *self.client, "--seed", "3"]
+        for rid, p in zip(IDS, self.poses, strict=True):
+            args += ["--robot", f"{rid}@{pose_arg(p)}"]
+        self.procs.spawn(name, *args)
+
+    def start(self) -> None:
+        for rid, p in zip(IDS, self.poses, strict=True):
+            common = ["--id", rid, f"--start={pose_arg(p)}", *self.client, "--no-bootstrap"]
+            if rid == "L":
+                self.procs.spawn(rid, "leader", *common)
+            else:
+                self.procs.spawn(rid, "follower", *common, "--follow", "L", "--gap", "0.3")
+        self.w.wait(lambda: set(IDS) <= set(self.w.alive_ids()), 60.0, "agents alive")
+        self.w.send_path("L", long_circle())
+        self.start_sim()
+        self.running()
+
+    def running(self, timeout: float = 30.0) -> None:
+        def ok() -> bool:
+            self.procs.check_running(*IDS)
+            recent = time.time_ns() - NS // 2
+            return all(self.w.state(r) == "tracking" and self.w.moving(r, recent) for r in IDS)
+
+        self.w.wait(ok, timeout, f"{IDS} tracking and moving")
+
+    def rows(self) -> dict[str, dict[str, object]]:
+        self.station.poll()
+        return {r["id"]: r for r in status_table(self.station)}
+
+    def max_wheel(self, rid: str, t0_ns: int, t1_ns: int) -> float:
+        """Largest wheel speed (rad/s) of the true motion between t0 and t1."""
+        speeds = [
+            (abs(r.message.v) + SPEC.half_track * abs(r.message.w)) / SPEC.wheel_radius
+            for r in self.w.truth.get(rid, [])
+            if t0_ns <= r.recv_ns <= t1_ns
+        ]
+        assert speeds, f"no truth from {rid} in the window"
+        return max(speeds)
+
+
+@pytest.fixture
+def fleet(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Fleet]:
+    procs = Procs(tmp_path)
+    f: Fleet | None = None
+    try:
+        f = Fleet(procs, "o" + request.node.name.replace("_", "")[-12:])
+        yield f
+    finally:
+        procs.close()
+        if f is not None:
+            f.w.close()
+
+
+def test_router_outage_holds_until_resume_then_no_catch_up(fleet: Fleet) -> None:
+    f = fleet
+    f.start()
+    t_run = time.time_ns()
+    f.w.wait(lambda: time.time_ns() > t_run + 2 * NS, 5.0, "2 s of normal tracking")
+    # Under realistic noise (slip, wheel-radius mismatch) steady tracking itself runs a little
+    # above the nominal profile: the gap is judged against the larger of the two.
+    before = {r: f.max_wheel(r, t_run, time.time_ns()) for r in IDS}
+    kill_ns = f.procs.kill9("router")
+    # Within 1 s the station shows no robot tracking (its rows go lost with the tokens).
+    f.w.wait(lambda: all(f.rows()[r]["state"] != "tracking" for r in IDS), 1.0, "rows not tracking")
+    out_ns = kill_ns + 5 * NS
+    f.w.wait(lambda: time.time_ns() > out_ns, 10.0, "a 5 s outage")
+    f.start_router("router2")
+    # Back: each agent saw a 5 s+ outage, longer than --rearm-after, and holds for a resume.
+    f.w.wait(lambda: all(latched(f.w, r) for r in IDS), 30.0, "the agents to latch their holds")
+    for r in IDS:
+        detail = f.w.status[r][-1].message.detail
+        assert f.w.state(r) == "holding" and "waiting for resume" in detail, (r, detail)
+        m = re.search(r"outage (\d+\.\d) s", detail)
+        assert m is not None and float(m.group(1)) >= 5.0, detail
+    held_ns = time.time_ns()
+    f.w.wait(lambda: time.time_ns() > held_ns + NS, 3.0, "1 s held")
+    assert not any(f.w.moving(r, held_ns) for r in IDS), "moved before the resume"
+    assert all(f.w.state(r) == "holding" for r in IDS)
+    for r in IDS:  # one line on loss, one on recovery
+        log = f.procs.log(r)
+        assert log.count("no feedback for 0.5 s: holding") == 1, log
+        assert "feedback back after a" in log, log
+    resume_all(f.w, [*IDS, "sim"])
+    resume_ns = time.time_ns()
+    f.running()
+    f.w.wait(lambda: time.time_ns() > resume_ns + 5 * NS, 10.0, "5 s after the resume")
+    after = {r: f.max_wheel(r, resume_ns, time.time_ns()) for r in IDS}
+    print(f"max wheel speed rad/s: before {before}, after resume {after}, profile {PROFILE_MAX}")
+    for r in IDS:
+        assert after[r] <= 1.1 * max(PROFILE_MAX, before[r]), (r, before, after, PROFILE_MAX)
+
+
+def test_sim_killed_shows_holding_then_restart_is_a_fault_until_resume(fleet: Fleet) -> None:
+    f = fleet
+    f.start()
+    kill_ns = f.procs.kill9("sim")
+    waited = f.w.wait(
+        lambda: all(f.rows()[r]["state"] in ("holding", "stale") for r in IDS),
+        1.0,
+        "the station to show the agents holding or stale",
+    )
+    print(f"station showed holding {waited:.2f} s after the kill")
+    assert f.rows()["sim"]["state"] == "lost"
+    assert all(str(f.rows()[r]["detail"]).startswith("no feedback for") for r in IDS)
+    f.start_sim("sim2")
+    f.w.wait(lambda: all(f.w.state(r) == "fault" for r in IDS), 30.0, "fault after the restart")
+    assert all("robot restarted" in f.w.status[r][-1].message.detail for r in IDS)
+    fault_ns = time.time_ns()
+    f.w.wait(lambda: time.time_ns() > fault_ns + NS, 3.0, "1 s in fault")
+    assert not any(f.w.moving(r, fault_ns) for r in IDS), "moved before the resume"
+    assert kill_ns < fault_ns
+    resume_all(f.w, IDS)
+    f.running()

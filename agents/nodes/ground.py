@@ -208,8 +208,10 @@ class GroundStation:
         elif stream == "truth":
             view.truth = rec.message
         elif stream == "status":
-            if rec.message.role == "ground":
-                # No station publishes on a robot's key: whoever claims to is not to be shown.
+            own_row = rec.message.header.source == rid and self.is_alive("ground", rid)
+            if rec.message.role == "ground" and not own_row:
+                # A station publishes only its own row (on its id, holding a station token):
+                # anything else claiming the role is not to be shown.
                 self.rejected["status_role"] += 1
                 return
             old = view.status

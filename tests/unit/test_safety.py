@@ -145,3 +145,27 @@ def test_restart_reasons() -> None:
     assert restart_reason(prev, _fb(2, 11, 0.22)) == "new encoder epoch"
     assert "step went backwards" in (restart_reason(prev, _fb(1, 0, 0.22)) or "")
     assert "robot_time went backwards" in (restart_reason(prev, _fb(1, 11, 0.0)) or "")
+
+
+def test_status_table_ages_stale_and_lost_rows_and_the_stations_own_row() -> None:
+    from convoy.agents.nodes.ground import GroundStation, status_table
+
+    net = MemoryNetwork()
+    st = GroundStation(net.bus("cli"), F, serve=False, streams=("status",))
+    leader, station, forger = net.bus("L"), net.bus("ground"), net.bus("F1")
+    tok = leader.declare_token(keys.alive_key(F, "leader", "L"))
+    station.declare_token(keys.alive_key(F, "ground", "ground"))
+    forger.declare_token(keys.alive_key(F, "follower", "F1"))
+    leader.publish(keys.status_key(F, "L"), Status(role="leader", state="tracking", follows=None))
+    station.publish(keys.status_key(F, "ground"), Status(role="ground", state="idle", follows=None))
+    forger.publish(keys.status_key(F, "F1"), Status(role="ground", state="tracking", follows=None))
+    st.poll()
+    now = time.time_ns()
+    rows = {r["id"]: r for r in status_table(st, now)}
+    assert rows["L"]["state"] == "tracking" and rows["L"]["age_s"] < 1.0
+    assert rows["ground"]["state"] == "idle"  # the station's own row is real
+    assert rows["F1"]["state"] == "-" and st.rejected["status_role"] == 1  # a forged claim
+    rows = {r["id"]: r for r in status_table(st, now + 3 * 1_000_000_000)}
+    assert rows["L"]["state"] == "stale" and rows["L"]["reported_state"] == "tracking"
+    tok.close()
+    assert {r["id"]: r for r in status_table(st, now)}["L"]["state"] == "lost"

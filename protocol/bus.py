@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import itertools
 import logging
 import threading
 import time
@@ -384,16 +385,23 @@ class Stamper:
     def __init__(self, source: str, epoch: int, clock: Callable[[], int] = time.time_ns) -> None:
         self._source = source
         self._epoch = epoch
-        self._seq = 0
-        self._lock = threading.Lock()
+        # next() on a count is one C call under the GIL, so it is atomic without a lock.
+        self._seq = itertools.count(1)
         self._clock = clock
 
     def stamp(self, msg: M) -> M:
-        with self._lock:
-            self._seq += 1
-            seq = self._seq
-        header = Header(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=self._clock())
-        return with_header(msg, header)
+        # Every publish comes here: fill the instances' __dict__ directly instead of running the
+        # frozen dataclasses' __init__ (Header has no checks; msg's fields were checked when it
+        # was built), which costs a setattr per field.
+        header = object.__new__(Header)
+        header.__dict__.update(
+            source=self._source, epoch=self._epoch, seq=next(self._seq), stamp_ns=self._clock()
+        )
+        out = object.__new__(type(msg))
+        values = out.__dict__
+        values.update(msg.__dict__)
+        values["header"] = header
+        return out
 
     def stamp_snapshot(self, msg: M) -> M:
         """For served snapshots: fill an empty source (seq 0), keep a stamped header as is."""

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import numbers
 import operator
+import threading
 from collections.abc import Callable
 from typing import Any, Final, TypeVar, overload
 
@@ -344,7 +345,7 @@ _TO_WIRE: Final[dict[str, Callable[[Any], Any]]] = {
 class _Plan:
     __slots__ = (
         "cls", "decoders", "fast_float", "fast_int", "fields", "names", "post_init", "schema",
-        "slow",
+        "size", "slow",
     )  # fmt: skip
 
     def __init__(self, cls: type[Message]) -> None:
@@ -355,6 +356,7 @@ class _Plan:
             for name, spec in wire_fields(cls)
         )
         self.names = frozenset(name for name, _, _ in self.fields)
+        self.size = len(self.fields)
         # encode: converters tried only when a value fails its check as is (numpy arrays, lists)
         self.slow: dict[str, Callable[[Any], Any]] = {
             name: _SLOW_TO_WIRE[spec.kind]
@@ -433,6 +435,19 @@ def _guess_field(cls: type[Message], text: str, names: frozenset[str]) -> str:
     return "body"
 
 
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's Packer: ``msgpack.packb`` builds (and frees) one per call, which is a good
+    part of a small message's encode; a Packer is not thread-safe, so one per thread."""
+    try:
+        return _local.packer  # type: ignore[no-any-return]
+    except AttributeError:
+        _local.packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+        return _local.packer  # type: ignore[no-any-return]
+
+
 # --- public API -----------------------------------------------------------------------------------
 
 
@@ -466,7 +481,7 @@ def encode(msg: Message) -> bytes:
         value = values[name]
         if type(value) is int and lo <= value <= hi:
             body[name] = value
-    for name, check, to_wire in plan.fields:
+    for name, check, to_wire in plan.fields if len(body) < plan.size else ():
         if name in body:
             continue
         try:
@@ -486,14 +501,13 @@ def encode(msg: Message) -> bytes:
             ) from None
         body[name] = value
     h = msg.header
-    payload: bytes = msgpack.packb(
+    payload: bytes = _packer().pack(
         {
             "schema": plan.schema,
             "v": plan.cls.VERSION,
             "h": (h.source, h.epoch, h.seq, h.stamp_ns),
             "b": body,
-        },
-        use_bin_type=True,
+        }
     )
     if len(payload) > MAX_PAYLOAD:
         raise ValueError(f"cannot encode {plan.schema}: {len(payload)} B > {MAX_PAYLOAD} B")

@@ -107,6 +107,8 @@ class MemoryNetwork:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._subs: list[_MemorySubscription[Any]] = []
+        # key -> its subscriptions; emptied whenever _subs changes
+        self._routes: dict[str, list[_MemorySubscription[Any]]] = {}
         self._tokens: list[_Handle] = []
         self._watches: list[_MemoryAliveWatch] = []
         self._queryables: list[tuple[_Handle, Callable[[], Message | None]]] = []
@@ -119,9 +121,14 @@ class MemoryNetwork:
     def inject(self, key: str, payload: bytes) -> None:
         """Deliver raw bytes on a concrete key to every matching subscription (as a transport
         would; tests use it to send hostile payloads)."""
-        check_key_expr(key, concrete=True)
         with self._lock:
-            subs = [s for s in self._subs if key_matches(s.key_expr, key)]
+            subs = self._routes.get(key) if type(key) is str else None
+            if subs is None:
+                check_key_expr(key, concrete=True)  # once per key: a routed key was valid
+                subs = [s for s in self._subs if key_matches(s.key_expr, key)]
+                if len(self._routes) >= 4096:  # bounded: a test flooding keys is not a leak
+                    self._routes.clear()
+                self._routes[key] = subs
         for sub in subs:
             try:
                 msg = decode(payload, sub.expect)
@@ -146,6 +153,7 @@ class MemoryNetwork:
         with self._lock:
             if isinstance(item, _MemorySubscription):
                 self._subs.append(item)
+                self._routes.clear()
             elif isinstance(item, _MemoryAliveWatch):
                 self._watches.append(item)
             elif isinstance(item, _Handle):
@@ -161,6 +169,7 @@ class MemoryNetwork:
         with self._lock:
             was_token = any(t is item for t in self._tokens)
             self._subs = [s for s in self._subs if s is not item]
+            self._routes.clear()
             self._tokens = [t for t in self._tokens if t is not item]
             self._watches = [w for w in self._watches if w is not item]
             self._queryables = [q for q in self._queryables if q[0] is not item]
@@ -171,6 +180,7 @@ class MemoryNetwork:
         with self._lock:
             gone = [t.key for t in self._tokens if t.bus is bus]
             self._subs = [s for s in self._subs if s.bus is not bus]
+            self._routes.clear()
             self._tokens = [t for t in self._tokens if t.bus is not bus]
             self._watches = [w for w in self._watches if w.bus is not bus]
             self._queryables = [q for q in self._queryables if q[0].bus is not bus]

@@ -156,6 +156,8 @@ class GroundStation:
         self.robots: dict[str, RobotView] = defaultdict(RobotView)
         self.paths: dict[str, Path] = {}
         self._served: dict[str, Any] = {}
+        self._pose_served: set[str] = set()
+        self._robot_of: dict[str, str] = {}
         self._lock = threading.Lock()
         #: Messages the station refused after decoding, by reason (the bus counts the rest).
         self.rejected: Counter[str] = Counter()
@@ -192,11 +194,15 @@ class GroundStation:
                 lst.on_event(kind, msg)
 
     def _ingest(self, stream: str, rec: Received[Any]) -> None:
-        try:
-            parts = keys.parse_key(rec.key)
-        except ConvoyError:
-            return
-        rid = parts.robot or "?"
+        # A fleet has few keys and every message repeats one: parse each key once.
+        rid = self._robot_of.get(rec.key)
+        if rid is None:
+            try:
+                rid = keys.parse_key(rec.key).robot or "?"
+            except ConvoyError:
+                return
+            if len(self._robot_of) < 4096:  # bounded: a flood of distinct keys is not a leak
+                self._robot_of[rec.key] = rid
         msg: Message = rec.message
         view = self.robots[rid]
         if stream == "path":
@@ -204,7 +210,9 @@ class GroundStation:
         elif stream == "pose":
             with self._lock:
                 view.pose, view.pose_ns = rec.message, rec.recv_ns
-            self._serve(keys.pose_key(self.fleet, rid), lambda: self._last_pose(rid))
+            if rid not in self._pose_served:
+                self._pose_served.add(rid)
+                self._serve(keys.pose_key(self.fleet, rid), lambda: self._last_pose(rid))
         elif stream == "truth":
             view.truth = rec.message
         elif stream == "status":

@@ -12,7 +12,16 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from agent_helpers import NS, Procs, Watcher, latched, long_circle, pose_arg, resume_all
+from agent_helpers import (
+    NS,
+    Procs,
+    Watcher,
+    latched,
+    long_circle,
+    pose_arg,
+    resume_all,
+    run_convoy,
+)
 from convoy.agents.nodes.ground import GroundStation, status_table
 from convoy.agents.tools.track import start_poses
 from convoy.protocol.config import free_port
@@ -162,5 +171,8 @@ def test_sim_killed_shows_holding_then_restart_is_a_fault_until_resume(fleet: Fl
     f.w.wait(lambda: time.time_ns() > fault_ns + NS, 3.0, "1 s in fault")
     assert not any(f.w.moving(r, fault_ns) for r in IDS), "moved before the resume"
     assert kill_ns < fault_ns
-    resume_all(f.w, IDS)
+    # The operator's tool: it names every latch the live processes report.
+    res = run_convoy("ground", "resume", *f.client, "--wait", "3")
+    assert res.returncode == 0 and "clears" in res.stdout, (res.stdout, res.stderr)
     f.running()
+    assert all(not latched(f.w, r) for r in IDS)

@@ -169,3 +169,21 @@ def test_status_table_ages_stale_and_lost_rows_and_the_stations_own_row() -> Non
     assert rows["L"]["state"] == "stale" and rows["L"]["reported_state"] == "tracking"
     tok.close()
     assert {r["id"]: r for r in status_table(st, now)}["L"]["state"] == "lost"
+
+
+def test_age_meter_a_fast_sender_clock_cannot_make_delayed_data_fresh() -> None:
+    from convoy.agents.core.safety import AgeMeter
+
+    ms = 1_000_000
+    meter = AgeMeter()
+    ahead = 3000 * ms  # the sender's clock runs 3 s fast
+
+    def h(stamp: int, epoch: int = 1) -> Header:
+        return Header(source="sim", epoch=epoch, seq=1, stamp_ns=stamp)
+
+    # The promptest message (1 ms in transit) is the reference: age 0.
+    assert meter.age_ns(h(1000 * ms + ahead), 1001 * ms) == 0
+    # One delayed 800 ms in transit: raw recv - stamp is -2.2 s ("fresh"); the meter says 800 ms.
+    assert meter.age_ns(h(2000 * ms + ahead), 2801 * ms) == 800 * ms
+    # A sender behind by 2 s only looks older (the safe side); a new run starts afresh.
+    assert meter.age_ns(h(5000 * ms, epoch=2), 7001 * ms) == 2001 * ms

@@ -190,6 +190,10 @@ class LeaderLogic(_RobotLogic):
         self._retime = False
         # The SMC integrates v: start that integral from the speed the robot has now.
         self.controller.reset(self.last_v)
+        # The reference starts at the next feedback: the robot time that passed while the path
+        # was being built (0.2-0.4 s for a long one) must not put the reference ahead of a robot
+        # at rest (it did: 12.9 rad/s against a 7.1 rad/s profile at the start of a circle).
+        self._last_time = None
         return traj
 
     def retime(self) -> None:

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 from convoy.agents.core.follower import FollowerCommand
-from convoy.agents.core.logic import MAX_PRED_AGE, PRED_STALE, FollowerLogic
-from convoy.protocol.messages import EncoderFeedback, Pose
+from convoy.agents.core.logic import MAX_PRED_AGE, PRED_STALE, FollowerLogic, LeaderLogic
+from convoy.protocol.messages import EncoderFeedback, Path, Pose
 from convoy.protocol.robot import RobotSpec
 
 SPEC = RobotSpec()
@@ -99,3 +99,18 @@ def test_a_path_may_ask_for_the_point_to_point_law_and_the_next_one_for_the_defa
     truth = res.recorder.series["L"].arrays("truth")
     assert math.hypot(truth[-1, 0] - 0.3, truth[-1, 1] - 0.3) < 0.06
     assert np.hypot(truth[:, 0] - 0.0, truth[:, 1] - 0.3).min() < 0.06
+
+
+def test_leader_reference_starts_at_the_first_feedback_after_the_path() -> None:
+    """A path adopted between two feedbacks 0.4 s apart (building a long one takes that long)
+    starts its reference at the robot's next feedback, not 0.4 s into it."""
+    lead = LeaderLogic(SPEC, start=(0.0, 0.0, math.pi / 2))
+    for k in range(5):
+        assert lead.on_feedback(_fb(k)).state == "idle"
+    lead.set_path(Path(path_id=1, shape="circle", size=1.0, speed=0.2, repetitions=1))
+    d = lead.on_feedback(_fb(5, t=0.08 + 0.4))
+    assert d.ref is not None and math.hypot(d.ref[0], d.ref[1]) < 1e-9
+    assert lead.t_ref == 0.0
+    d = lead.on_feedback(_fb(6, t=0.08 + 0.42))
+    assert lead.t_ref == 0.02 or math.isclose(lead.t_ref, 0.02)
+    assert max(abs(d.left), abs(d.right)) < 0.2 * 7.07  # a gentle start, not a lunge

@@ -14,6 +14,10 @@ with a time-to-live. Everything else arrives as an event the same loop handles:
   (default 0.5 s) or the predecessor's liveliness token is gone, and rejoins on fresh data.
 * stale feedback (older than the deadline on receipt) is counted and not acted on: no command goes
   out, so the robot's own time-to-live stops it.
+* predecessor poses from another source, replayed within an epoch, or from two interleaved epochs
+  (an impostor using the predecessor's name) are refused and counted by reason
+  (:mod:`convoy.agents.runtime.intake`); during such a conflict the follower holds and its status
+  says why.
 
 Supervision (a wall-clock check every pass of the loop, whether or not feedback arrives): with no
 accepted feedback for ``--deadline`` s the agent is ``holding`` (``no feedback for X s``), its
@@ -37,6 +41,7 @@ import logging
 import math
 import time
 from collections import OrderedDict
+from dataclasses import replace
 from typing import Any
 
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
@@ -49,6 +54,7 @@ from convoy.agents.runtime.agent import (
     agent_session,
 )
 from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.intake import PoseIntake
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
 from convoy.protocol.errors import ConfigError, ConvoyError
@@ -161,6 +167,7 @@ class RobotAgent:
         self.pred_sub = None
         self.pred_alive = None
         self.lead_enc_sub = None
+        self.intake = PoseIntake(follows or "", self.deadline_ns)
         if follows is not None:
             self.pred_sub = bus.subscribe(keys.pose_key(fleet, follows), Pose, mode="queue")
             self.pred_alive = bus.watch_alive(keys.alive_key(fleet, keys.ANY, follows))
@@ -325,13 +332,18 @@ class RobotAgent:
             for prec in self.path_sub.drain():
                 self._set_path(prec.message)
         if self.pred_sub is not None:
-            fresh = self.pred_sub.drain()
-            for rec in fresh:
+            accepted = 0
+            for rec in self.pred_sub.drain():
+                why = self.intake.refuse(rec.message.header, rec.recv_ns)
+                if why is not None:
+                    self.ctx.app_rejected[why] += 1
+                    continue
+                accepted += 1
                 self.pred_buf[rec.message.step] = rec
                 self.pred_latest = rec
                 while len(self.pred_buf) > 256:
                     self.pred_buf.popitem(last=False)
-            if fresh:
+            if accepted:
                 self._accept_predecessor()
         if self.lead_enc_sub is not None and isinstance(self.logic, FollowerLogic):
             for erec in self.lead_enc_sub.drain():
@@ -353,9 +365,11 @@ class RobotAgent:
     def _pred_alive(self) -> bool:
         return self.pred_alive is not None and bool(self.pred_alive.alive())
 
-    def _predecessor_for(self, step: int) -> tuple[Pose | None, bool]:
+    def _predecessor_for(self, fb: Received[EncoderFeedback]) -> tuple[Pose | None, bool]:
         """The predecessor pose to use for our step, and whether it is fresh."""
-        now = time.time_ns()
+        now, step = time.time_ns(), fb.message.step
+        if self.intake.conflict(now):
+            return None, False
         if self.lockstep:
             if step == 0:
                 return None, False
@@ -367,7 +381,12 @@ class RobotAgent:
         if rec is None:
             return None, False
         fresh = (now - rec.recv_ns) <= self.deadline_ns and self._pred_alive()
-        return rec.message, fresh
+        # Each robot's clock is its own (its firmware's or its simulator's), so the logic must not
+        # subtract the predecessor's robot_time from ours: re-time its pose on our clock by its
+        # age on our receive clock (unsynchronised clocks made followers surge on every change
+        # of speed, 8.2 rad/s against a 7.1 rad/s profile).
+        age = max(0.0, (fb.recv_ns - rec.recv_ns) / NS)
+        return replace(rec.message, robot_time=max(0.0, fb.message.robot_time - age)), fresh
 
     def _wait_for_predecessor(self, step: int) -> None:
         """Lockstep: wait until the predecessor's step-1 data is here (or it is gone)."""
@@ -389,7 +408,8 @@ class RobotAgent:
             self.ctx.bus.wakeup.wait(0.05)
             self.ctx.bus.wakeup.clear()
 
-    def _decide(self, fb: EncoderFeedback) -> Decision:
+    def _decide(self, rec: Received[EncoderFeedback]) -> Decision:
+        fb = rec.message
         if isinstance(self.logic, LeaderLogic):
             return self.logic.on_feedback(fb)
         if self.lead_enc_sub is not None:
@@ -400,7 +420,7 @@ class RobotAgent:
                 fresh = time.time_ns() - self.lead_fb_recv_ns <= self.deadline_ns
             fresh = fresh and self._pred_alive()
             return self.logic.on_feedback(fb, None, fresh)
-        pred, fresh = self._predecessor_for(fb.step)
+        pred, fresh = self._predecessor_for(rec)
         return self.logic.on_feedback(fb, pred, fresh)
 
     def handle_feedback(self, rec: Received[EncoderFeedback]) -> None:
@@ -412,7 +432,7 @@ class RobotAgent:
         self._sync_block()
         if self.lockstep:
             self._wait_for_predecessor(fb.step)
-        d = self._decide(fb)
+        d = self._decide(rec)
         self.last, self.last_step = d, fb.step
         self.pose_pub.put(d.pose)
         if d.ref is not None:
@@ -422,7 +442,8 @@ class RobotAgent:
         self.cmd_pub.put(WheelCommand(left=d.left, right=d.right, ttl=self.ttl, step=fb.step))
         self.steps_answered += 1
         b = self._blocked()
-        state, detail = (d.state, d.detail) if b is None else b
+        own = (d.state, self.intake.conflict(time.time_ns()) or d.detail)
+        state, detail = own if b is None else b
         self.status.update(state, detail=detail, error=d.tracking_error, robot_time=fb.robot_time)
 
     def spin_once(self) -> None:

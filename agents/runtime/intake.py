@@ -1,0 +1,76 @@
+"""What a follower accepts on its predecessor's pose key, judged by the header alone.
+
+Headers are not authenticated (only the router's ACL binds keys to certificates), but a
+well-formed Pose from the wrong place can still be told apart from the predecessor's own stream
+and refused, which is the difference between holding and chasing an impostor:
+
+* ``wrong_source``: the header's ``source`` is not the predecessor's. Agents publish with their
+  robot's id; agents hosted together in one ``convoy agents`` process share the host's id, so
+  until a pose with the predecessor's own id arrives the first source heard is the one kept.
+* ``replay``: a ``seq`` not above the last accepted one of the same ``epoch`` (a replayed or
+  duplicated pose; a publisher's ``seq`` only grows within one process run).
+* ``epoch_conflict``: two epochs (two process runs) heard on the key within ``window``: either an
+  impostor using the predecessor's name or a second copy of it. A restart is one epoch replacing
+  another after a silence longer than ``window``, which is accepted. While a conflict lasts, and
+  until the other epoch has been silent for two windows, every pose is refused, so the follower
+  holds and says why rather than chasing either stream.
+
+No clock and no bus: receive times come in as arguments.
+"""
+
+from __future__ import annotations
+
+from convoy.protocol.messages import Header
+
+__all__ = ["PoseIntake"]
+
+_MAX_EPOCHS = 16  # epochs remembered: a flood of made-up epochs cannot grow memory
+
+
+class PoseIntake:
+    """Judges each predecessor pose's header; :meth:`refuse` returns the reason or None."""
+
+    def __init__(self, predecessor: str, window_ns: int) -> None:
+        self.predecessor = predecessor
+        self.window_ns = window_ns
+        self.source: str | None = None
+        self._epochs: dict[int, tuple[int, int]] = {}  # epoch -> (last seq, last receive time)
+        self._conflict_until = -1
+        self._conflict = ""
+
+    def refuse(self, header: Header, recv_ns: int) -> str | None:
+        if header.source == self.predecessor:
+            if self.source != self.predecessor:
+                self._epochs.clear()  # a shared host's stream no longer counts
+            self.source = self.predecessor
+        elif self.source is None:
+            self.source = header.source
+        elif header.source != self.source:
+            return "wrong_source"
+        last = self._epochs.get(header.epoch)
+        if last is not None and header.seq <= last[0]:
+            return "replay"
+        self._epochs[header.epoch] = (header.seq, recv_ns)
+        self._forget(recv_ns)
+        live = sorted(e for e, (_, t) in self._epochs.items() if recv_ns - t <= self.window_ns)
+        if len(live) >= 2:
+            self._conflict_until = recv_ns + self.window_ns
+            shown = ", ".join(f"{e:x}" for e in live[:2])
+            self._conflict = (
+                f"two senders on {self.predecessor}'s pose key (epochs {shown}): holding"
+            )
+        if recv_ns <= self._conflict_until:
+            return "epoch_conflict"
+        return None
+
+    def conflict(self, now_ns: int) -> str:
+        """Why the predecessor's stream cannot be trusted now ("" when it can)."""
+        return self._conflict if now_ns <= self._conflict_until else ""
+
+    def _forget(self, now_ns: int) -> None:
+        stale = [e for e, (_, t) in self._epochs.items() if now_ns - t > 20 * self.window_ns]
+        for e in stale:
+            del self._epochs[e]
+        while len(self._epochs) > _MAX_EPOCHS:
+            oldest = min(self._epochs, key=lambda e: self._epochs[e][1])
+            del self._epochs[oldest]

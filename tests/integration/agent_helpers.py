@@ -88,11 +88,12 @@ class Procs:
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     logs: dict[str, FsPath] = field(default_factory=dict)
 
-    def spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+    def spawn(self, name: str, *args: str, wrap: Sequence[str] = ()) -> subprocess.Popen[bytes]:
+        """Start ``convoy ARGS`` (behind ``wrap``, e.g. ``ip netns exec NS``, which execs it)."""
         log = self.log_dir / f"{name}.log"
         with log.open("ab") as fh:
             proc = subprocess.Popen(
-                convoy_argv(*args),
+                [*wrap, *convoy_argv(*args)],
                 cwd=REPO,
                 stdin=subprocess.DEVNULL,
                 stdout=fh,

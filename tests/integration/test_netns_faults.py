@@ -1,0 +1,415 @@
+"""Networks that misbehave, for real: the fleet across network namespaces, loss and a partition.
+
+The base namespace runs the router; each robot (L, F1, F2) has a namespace of its own holding its
+driver (``convoy sim --id driver-<id>`` for that one robot) and its agent, both clients of the
+router over their host's veth link, with the deploy/zenoh files, as on real machines. The test
+process watches through the router's Unix socket (see ``netns.py``). One fleet serves the whole
+module, phase after phase, in real time (loss cannot be lockstepped):
+
+1. clean links, then 10 % and then 30 % loss on F1's link (both directions);
+2. F1 cut from the router for 3 s, then restored.
+
+Figures: tracking of each robot per phase (rms distance of its true position from the reference
+point its agent chose for that step, and from the leader's path), every wheel speed commanded and
+measured against the path's own wheel-speed profile, and the partition's detection and rejoin
+times. Each test prints its figures and writes them to ``netns_figures.json`` in its tmp dir
+(docs/faults.md quotes them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from agent_helpers import NS, REPO, Procs, Watcher, long_circle, pose_arg, wait_until
+from convoy.agents.core.controllers import to_wheels
+from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
+from convoy.agents.tools.track import chain_layout, start_poses
+from convoy.protocol import keys
+from convoy.protocol.bus import Received, Subscription
+from convoy.protocol.errors import BusError
+from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
+from convoy.protocol.robot import PROFILES
+from netns import Lab, unavailable_reason
+
+_WHY = unavailable_reason()
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.slow,
+    pytest.mark.skipif(_WHY is not None, reason=f"network namespaces unusable: {_WHY}"),
+]
+
+IDS = ("L", "F1", "F2")
+LOSSY = "F1"
+CLIENT = str(REPO / "deploy" / "zenoh" / "client.json5")
+ROUTER = str(REPO / "deploy" / "zenoh" / "router.json5")
+START = 3.0  # s after the path is acknowledged: every follower is on the circle by then
+WINDOW = 5.0  # s of real time measured per run
+SPEC = PROFILES["default"]
+
+
+def wheel_profile(traj: Trajectory, n: int = 4000) -> float:
+    """The largest wheel speed (rad/s) the reference itself asks for."""
+    peak = 0.0
+    for t in np.linspace(0.0, traj.duration, n):
+        ref = traj.sample(float(t))
+        left, right = to_wheels(SPEC, ref.v, ref.w)
+        peak = max(peak, abs(left), abs(right))
+    return peak
+
+
+@dataclass
+class Fleet:
+    lab: Lab
+    procs: Procs
+    watcher: Watcher
+    traj: Trajectory
+    profile: float
+    out: Path
+    subs: dict[str, Subscription[Any]] = field(default_factory=dict)
+    ref: dict[str, dict[int, Received[Pose]]] = field(default_factory=lambda: defaultdict(dict))
+    cmd: dict[str, list[Received[WheelCommand]]] = field(default_factory=lambda: defaultdict(list))
+    enc: dict[str, list[Received[EncoderFeedback]]] = field(
+        default_factory=lambda: defaultdict(list)
+    )
+    go_ns: int = 0
+
+    def poll(self) -> None:
+        self.watcher.poll()
+        for rec in self.subs["ref"].drain():
+            self.ref[keys.parse_key(rec.key).robot or "?"][rec.message.step] = rec
+        for crec in self.subs["cmd"].drain():
+            self.cmd[keys.parse_key(crec.key).robot or "?"].append(crec)
+        for erec in self.subs["enc"].drain():
+            self.enc[keys.parse_key(erec.key).robot or "?"].append(erec)
+
+    def wait(self, pred: Any, timeout: float, what: str) -> float:
+        def check() -> bool:
+            self.poll()
+            self.procs.check_running()
+            return bool(pred())
+
+        return wait_until(check, timeout, what)
+
+    def pause(self, seconds: float) -> None:
+        """Let the fleet run for ``seconds`` of real time (a duration, not synchronisation)."""
+        until = time.monotonic() + seconds
+        self.wait(lambda: time.monotonic() >= until, seconds + 5.0, f"{seconds} s of running")
+
+    def offset_ns(self, rid: str) -> int:
+        """Wall-clock time of robot_time 0 of ``rid``'s driver (each sim is paced by the wall
+        clock, so the smallest receive-minus-robot-time is the offset plus the least latency)."""
+        return min(r.recv_ns - int(r.message.robot_time * NS) for r in self.watcher.truth[rid])
+
+    def truth_in(self, rid: str, t0_ns: int, t1_ns: int) -> list[Pose]:
+        """``rid``'s true poses whose robot time falls in the wall-clock window (so a sample
+        delayed by the lossy link still counts in the phase it belongs to)."""
+        off = self.offset_ns(rid)
+        return [
+            r.message
+            for r in self.watcher.truth[rid]
+            if t0_ns <= off + int(r.message.robot_time * NS) <= t1_ns
+        ]
+
+    def tracking(self, rid: str, t0_ns: int, t1_ns: int) -> dict[str, float]:
+        truth = self.truth_in(rid, t0_ns, t1_ns)
+        assert len(truth) > 50, f"{rid}: only {len(truth)} truth samples in the window"
+        refs = self.ref[rid]
+        to_ref = [
+            math.hypot(p.x - refs[p.step].message.x, p.y - refs[p.step].message.y)
+            for p in truth
+            if p.step in refs
+        ]
+        lateral = [self.traj.lateral_distance(p.x, p.y) for p in truth]
+        return {
+            "rms_to_ref_m": float(np.sqrt(np.mean(np.square(to_ref)))) if to_ref else math.nan,
+            "rms_path_m": float(np.sqrt(np.mean(np.square(lateral)))),
+            "ref_coverage": len(to_ref) / len(truth),
+            "samples": len(truth),
+        }
+
+    def peak_wheel(self, since_ns: int = 0) -> dict[str, float]:
+        """Per robot: the largest wheel speed commanded or measured since ``since_ns``."""
+        peaks: dict[str, float] = {}
+        for rid in IDS:
+            speeds = [
+                max(abs(c.message.left), abs(c.message.right))
+                for c in self.cmd[rid]
+                if c.recv_ns >= since_ns
+            ]
+            speeds += [
+                max(abs(e.message.left_speed), abs(e.message.right_speed))
+                for e in self.enc[rid]
+                if e.recv_ns >= since_ns
+            ]
+            peaks[rid] = round(max(speeds, default=0.0), 3)
+        return peaks
+
+    def all_tracking_and_moving(self, since_ns: int) -> bool:
+        return all(
+            self.watcher.state(r) == "tracking" and self.watcher.moving(r, since_ns) for r in IDS
+        )
+
+
+def _connect_watcher(fleet: str, endpoint: str, timeout: float = 20.0) -> Watcher:
+    give_up = time.monotonic() + timeout
+    while True:
+        try:
+            return Watcher(fleet, client_of=endpoint)
+        except BusError:
+            if time.monotonic() > give_up:
+                raise
+            time.sleep(0.1)  # polling for the router's listener, not synchronising data
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Lab, Path]]:
+    """The namespaces and the router, shared by every run of the module."""
+    out = tmp_path_factory.mktemp("netns")
+    lab = Lab()
+    procs = Procs(out)
+    try:
+        for rid in IDS:
+            lab.add_host(rid)
+        procs.spawn(
+            "router",
+            *("router", "-c", ROUTER, "-l", "tcp/0.0.0.0:7447", "-l", lab.router_socket),
+            wrap=lab.base_prefix(),
+        )
+        _connect_watcher("probe", lab.router_socket).close()
+        yield lab, out
+    finally:
+        procs.close()
+        lab.close()
+
+
+@contextlib.contextmanager
+def run_fleet(lab: Lab, out: Path, name: str) -> Iterator[Fleet]:
+    """A fresh fleet ``name`` (its own key space), tracking a circle, every robot on it."""
+    (out / name).mkdir()
+    procs = Procs(out / name)
+    w = _connect_watcher(name, lab.router_socket)
+    try:
+        subs: dict[str, Subscription[Any]] = {
+            "ref": w.bus.subscribe(
+                keys.ref_key(name, keys.ANY), Pose, mode="queue", maxlen=200_000
+            ),
+            "cmd": w.bus.subscribe(
+                keys.cmd_key(name, keys.ANY), WheelCommand, mode="queue", maxlen=200_000
+            ),
+            "enc": w.bus.subscribe(
+                keys.encoder_key(name, keys.ANY), EncoderFeedback, mode="queue", maxlen=200_000
+            ),
+        }
+        path = long_circle()
+        traj = trajectory_from_path(path, SPEC)
+        f = Fleet(lab, procs, w, traj, wheel_profile(traj), out, subs)
+        layout = chain_layout(len(IDS) - 1, 0.30, "predecessor")
+        poses = start_poses(len(IDS) - 1, 0.30, (0.0, 0.0, math.pi / 2))
+        for (rid, follows, gap), pose in zip(layout, poses, strict=True):
+            h = lab.hosts[rid]
+            conn = ["--fleet", name, "-m", "client", "-e", f"tcp/{h.base_addr}:7447", "-c", CLIENT]
+            driver = ["sim", "--id", f"driver-{rid}", "--robot", f"{rid}@{pose_arg(pose)}"]
+            procs.spawn(f"driver-{rid}", *driver, "--seed", "3", *conn, wrap=h.exec_prefix())
+            common = ["--id", rid, f"--start={pose_arg(pose)}", "--no-bootstrap", *conn]
+            common += ["--log-level", "INFO"]
+            if follows is None:
+                procs.spawn(rid, "leader", *common, wrap=h.exec_prefix())
+            else:
+                follow = ["--follow", follows, "--gap", f"{gap:.9g}"]
+                procs.spawn(rid, "follower", *common, *follow, wrap=h.exec_prefix())
+        want = set(IDS) | {f"driver-{r}" for r in IDS}
+        f.wait(lambda: want <= set(w.alive_ids()), 60.0, f"{sorted(want)} alive")
+        w.send_path("L", path)
+        f.go_ns = time.time_ns()
+        f.wait(lambda: f.all_tracking_and_moving(f.go_ns), 30.0, "the fleet tracking and moving")
+        yield f
+    finally:
+        for h in lab.hosts.values():
+            h.heal()
+        procs.close()
+        w.close()
+
+
+def _figures(f: Fleet, t0: int, t1: int) -> dict[str, Any]:
+    return {
+        "tracking": {rid: f.tracking(rid, t0, t1) for rid in IDS},
+        "peak_wheel_rad_s": f.peak_wheel(t0),
+        "start_peak_wheel_rad_s": f.peak_wheel(),
+        "profile_rad_s": f.profile,
+        "states": {rid: sorted({r.message.state for r in f.watcher.status[rid]}) for rid in IDS},
+    }
+
+
+def _measure(f: Fleet, loss: float) -> dict[str, Any]:
+    """Track for WINDOW s of the circle (loss on F1's link from before the window starts)."""
+    lossy = f.lab.hosts[LOSSY]
+    if loss > 0:
+        lossy.loss(loss)
+    t0, t1 = f.go_ns + int(START * NS), f.go_ns + int((START + WINDOW) * NS)
+    f.wait(lambda: time.time_ns() > t1, START + WINDOW + 10.0, "the measured window")
+    lossy.heal()
+    f.pause(1.0)  # samples delayed by the lossy link still arrive
+    f.procs.check_running()
+    return _figures(f, t0, t1)
+
+
+def _partition(f: Fleet) -> dict[str, Any]:
+    """Cut F1 from the router for 3 s, then restore; detection, travel and rejoin figures."""
+    w, host = f.watcher, f.lab.hosts[LOSSY]
+    n_f2 = len(w.status["F2"])
+    host.partition()
+    cut_ns = time.time_ns()
+    detect = f.wait(
+        lambda: any(r.message.state == "holding" for r in w.status["F2"][n_f2:]),
+        5.0,
+        "F2 to hold behind the cut-off F1",
+    )
+    f.wait(lambda: time.time_ns() >= cut_ns + 3 * NS, 5.0, "3 s of partition")
+    leader_moving = w.moving("L", cut_ns + NS)
+    n_truth = len(w.truth[LOSSY])
+    host.heal()
+    heal_ns = time.time_ns()
+    heard = f.wait(lambda: len(w.truth[LOSSY]) > n_truth, 15.0, "F1's driver heard again")
+    rejoin = f.wait(lambda: f.all_tracking_and_moving(heal_ns), 20.0, "the fleet rejoined")
+    f.pause(2.0)
+    f.procs.check_running()
+    # Where F1 was when the cut began and when it ended, on its driver's own clock: the watcher
+    # may lag the fleet on a busy machine, so the last sample received is not "now".
+    off = f.offset_ns(LOSSY)
+    timed = [(off + int(r.message.robot_time * NS), r.message) for r in w.truth[LOSSY]]
+    at_cut = max((x for x in timed if x[0] <= cut_ns), key=lambda x: x[0])[1]
+    at_heal = min((x for x in timed if x[0] >= heal_ns), key=lambda x: x[0])[1]
+    return {
+        "f2_holding_after_s": round(detect, 3),
+        "leader_moving_during_cut": leader_moving,
+        "f1_travel_during_cut_m": round(at_heal.arc_length - at_cut.arc_length, 3),
+        "f1_speed_at_heal_m_s": round(at_heal.v, 3),
+        "f1_heard_after_heal_s": round(heard, 3),
+        "rejoin_after_heal_s": round(rejoin, 3),
+        "peak_wheel_after_cut_rad_s": f.peak_wheel(cut_ns),
+        "profile_rad_s": f.profile,
+    }
+
+
+def _record(out: Path, name: str, value: Any) -> None:
+    path = out / "netns_figures.json"
+    figures = json.loads(path.read_text()) if path.exists() else {}
+    figures[name] = value
+    path.write_text(json.dumps(figures, indent=2))
+    print(f"\n{name}: {json.dumps(value)}")
+
+
+@pytest.fixture(scope="module")
+def clean(lab: tuple[Lab, Path]) -> dict[str, Any]:
+    """The clean run's figures, then a 3 s partition of F1 in the same run."""
+    with run_fleet(*lab, "nclean") as f:
+        figures = _measure(f, 0.0)
+        _record(lab[1], "clean", figures)
+        figures["partition"] = _partition(f)
+    _record(lab[1], "partition", figures["partition"])
+    return figures
+
+
+LOSS_STALLS = pytest.mark.xfail(
+    strict=True,
+    reason="not met: over TCP a lost segment stalls F1's whole link for a retransmission "
+    "timeout (its own encoder->agent->cmd loop crosses it four times via the router), so F1 "
+    "falls behind, then catches up at the wheel cap; see docs/faults.md",
+)
+
+
+@pytest.fixture(scope="module")
+def loss10(lab: tuple[Lab, Path]) -> dict[str, Any]:
+    with run_fleet(*lab, "nloss10") as f:
+        figures = _measure(f, 0.10)
+    _record(lab[1], "loss10", figures)
+    return figures
+
+
+@pytest.fixture(scope="module")
+def loss30(lab: tuple[Lab, Path]) -> dict[str, Any]:
+    with run_fleet(*lab, "nloss30") as f:
+        figures = _measure(f, 0.30)
+    _record(lab[1], "loss30", figures)
+    return figures
+
+
+def _over_profile(figures: dict[str, Any], key: str = "peak_wheel_rad_s") -> dict[str, float]:
+    limit = 1.1 * figures["profile_rad_s"]
+    return {rid: v for rid, v in figures[key].items() if v > limit}
+
+
+def test_clean_links_track_within_the_wheel_profile(clean: dict[str, Any]) -> None:
+    for rid in IDS:
+        assert clean["tracking"][rid]["rms_path_m"] < 0.05, clean
+    assert _over_profile(clean) == {}, clean
+
+
+@LOSS_STALLS
+def test_10pct_loss_on_a_follower_link_tracks_within_twice_the_clean_run(
+    clean: dict[str, Any], loss10: dict[str, Any]
+) -> None:
+    for metric in ("rms_to_ref_m", "rms_path_m"):
+        lossy, base = loss10["tracking"][LOSSY][metric], clean["tracking"][LOSSY][metric]
+        assert lossy <= 2 * base, (metric, loss10, clean)
+
+
+def test_10pct_loss_on_a_follower_link_leaves_the_leader_undisturbed(
+    clean: dict[str, Any], loss10: dict[str, Any]
+) -> None:
+    assert loss10["tracking"]["L"]["rms_path_m"] <= 2 * clean["tracking"]["L"]["rms_path_m"]
+    assert loss10["tracking"][LOSSY]["rms_path_m"] < 0.1, loss10
+
+
+CATCH_UP = pytest.mark.xfail(
+    strict=True,
+    reason="a follower that fell behind catches up at the wheel cap (16.7 rad/s): issue 10's "
+    "'no catch-up after outages' bounds it; strict, so this flags when that lands",
+)
+
+
+@CATCH_UP
+def test_10pct_loss_never_drives_a_wheel_beyond_the_profile(loss10: dict[str, Any]) -> None:
+    assert _over_profile(loss10) == {}, loss10
+
+
+@CATCH_UP
+def test_30pct_loss_never_drives_a_wheel_beyond_the_profile(loss30: dict[str, Any]) -> None:
+    assert _over_profile(loss30) == {}, loss30
+
+
+def test_30pct_loss_leader_ahead_undisturbed_lossy_follower_never_runs_away(
+    clean: dict[str, Any], loss30: dict[str, Any]
+) -> None:
+    # Loss on F1's link must not disturb the leader ahead of it, and F1 stays on the path.
+    assert loss30["tracking"]["L"]["rms_path_m"] <= 2 * clean["tracking"]["L"]["rms_path_m"]
+    assert loss30["tracking"][LOSSY]["rms_path_m"] < 0.15, loss30
+
+
+def test_partitioned_follower_stops_its_successor_holds_and_both_rejoin(
+    clean: dict[str, Any],
+) -> None:
+    part = clean["partition"]
+    assert part["f2_holding_after_s"] < 1.0, part
+    # Cut off from everything, F1 is stopped by its command time-to-live; had it kept going it
+    # would have covered 0.6 m in the 3 s.
+    assert part["f1_travel_during_cut_m"] < 0.15, part
+    assert abs(part["f1_speed_at_heal_m_s"]) < 0.01, part
+    assert part["rejoin_after_heal_s"] < 10.0, part
+
+
+@CATCH_UP
+def test_partitioned_follower_rejoins_without_a_wheel_beyond_the_profile(
+    clean: dict[str, Any],
+) -> None:
+    assert _over_profile(clean["partition"], "peak_wheel_after_cut_rad_s") == {}, clean

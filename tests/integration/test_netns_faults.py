@@ -30,7 +30,17 @@ from typing import Any
 
 import numpy as np
 import pytest
-from agent_helpers import NS, REPO, Procs, Watcher, long_circle, pose_arg, wait_until
+from agent_helpers import (
+    NS,
+    REPO,
+    Procs,
+    Watcher,
+    latched,
+    long_circle,
+    pose_arg,
+    resume_all,
+    wait_until,
+)
 from convoy.agents.core.controllers import to_wheels
 from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
 from convoy.agents.tools.track import chain_layout, start_poses
@@ -280,7 +290,15 @@ def _partition(f: Fleet) -> dict[str, Any]:
     host.heal()
     heal_ns = time.time_ns()
     heard = f.wait(lambda: len(w.truth[LOSSY]) > n_truth, 15.0, "F1's driver heard again")
-    rejoin = f.wait(lambda: f.all_tracking_and_moving(heal_ns), 20.0, "the fleet rejoined")
+    # An outage past --rearm-after (2 s) latches a hold in F1 (its feedback) and F2 (its
+    # predecessor): they wait for an operator's Resume naming the latches, then rejoin.
+    f.wait(lambda: all(latched(w, r) for r in ("F1", "F2")), 10.0, "F1 and F2 to latch their holds")
+    held = {r: (w.state(r), w.status[r][-1].message.detail) for r in ("F1", "F2")}
+    f.pause(1.0)
+    still = not w.moving(LOSSY, time.time_ns() - NS // 2) and not w.moving("F2", heal_ns)
+    resume_ns = time.time_ns()
+    resume_all(w, IDS)
+    rejoin = f.wait(lambda: f.all_tracking_and_moving(resume_ns), 20.0, "the fleet rejoined")
     f.pause(2.0)
     f.procs.check_running()
     # Where F1 was when the cut began and when it ended, on its driver's own clock: the watcher
@@ -295,7 +313,9 @@ def _partition(f: Fleet) -> dict[str, Any]:
         "f1_travel_during_cut_m": round(at_heal.arc_length - at_cut.arc_length, 3),
         "f1_speed_at_heal_m_s": round(at_heal.v, 3),
         "f1_heard_after_heal_s": round(heard, 3),
-        "rejoin_after_heal_s": round(rejoin, 3),
+        "held_after_heal": held,
+        "still_until_resume": still,
+        "rejoin_after_resume_s": round(rejoin, 3),
         "peak_wheel_after_cut_rad_s": f.peak_wheel(cut_ns),
         "profile_rad_s": f.profile,
     }
@@ -405,7 +425,9 @@ def test_partitioned_follower_stops_its_successor_holds_and_both_rejoin(
     # would have covered 0.6 m in the 3 s.
     assert part["f1_travel_during_cut_m"] < 0.15, part
     assert abs(part["f1_speed_at_heal_m_s"]) < 0.01, part
-    assert part["rejoin_after_heal_s"] < 10.0, part
+    assert part["still_until_resume"], part
+    assert all(state == "holding" for state, _ in part["held_after_heal"].values()), part
+    assert part["rejoin_after_resume_s"] < 10.0, part
 
 
 @CATCH_UP

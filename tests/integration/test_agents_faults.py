@@ -143,6 +143,7 @@ def _estop_stops_within_100ms(procs: Procs, w: Watcher, ids: list[str], estop_id
         first = w.stopped_at(rid, stop_ns, eps=1e-6)
         assert first is not None, f"{rid} did not stop: {describe(w, ids)}"
         assert (first - stop_ns) / NS < 0.1, f"{rid}: {(first - stop_ns) / NS:.3f} s"
+        print(f"{rid}: wheels at zero {(first - stop_ns) / 1e6:.1f} ms after the e-stop")
         assert w.travel(rid, first, window_end) < 1e-4, f"{rid} moved while e-stopped"
         assert w.state(rid) == "stopped"
         assert estop_id in w.status[rid][-1].message.latches
@@ -177,12 +178,14 @@ def test_resume_from_a_clock_an_hour_ahead_cannot_disable_the_estop(
         clock=lambda: time.time_ns() + 3600 * NS,
     )
     try:
-        fast.publish(keys.estop_key(w.fleet), Resume(reason="skewed", clears=(1,)), QoS.COMMAND)
-        w.wait(
-            lambda: dict(w.status["L"][-1].message.rejected).get("future", 0) >= 1,
-            5.0,
-            "the leader to refuse and count the future-stamped resume",
-        )
+        # Resent until counted: a just-opened session's first put may find no route yet.
+        def refused() -> bool:
+            if dict(w.status["L"][-1].message.rejected).get("future", 0) >= 1:
+                return True
+            fast.publish(keys.estop_key(w.fleet), Resume(reason="skew", clears=(1,)), QoS.COMMAND)
+            return False
+
+        w.wait(refused, 10.0, "the leader to refuse and count the future-stamped resume")
     finally:
         fast.close()
     _estop_stops_within_100ms(procs, w, ids, estop_id=78)

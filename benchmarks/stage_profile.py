@@ -26,7 +26,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from convoy.agents.core.logic import FollowerLogic, LeaderLogic  # noqa: E402
+from convoy.agents.core.build import RobotConfig  # noqa: E402
 from convoy.agents.nodes.ground import GroundStation  # noqa: E402
 from convoy.agents.nodes.robot_agent import RobotAgent  # noqa: E402
 from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
@@ -95,13 +95,12 @@ def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
         lockstep=True,
     )
     agents = [RobotAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"),
-                         LeaderLogic(spec, start=poses[0]), lockstep=True)]  # fmt: skip
+                         RobotConfig(spec=spec, start=poses[0]), lockstep=True)]  # fmt: skip
     for i in range(1, followers + 1):
         agents.append(
             RobotAgent(
                 AgentContext(net.bus(ids[i]), FLEET, "follower", ids[i]),
-                FollowerLogic(spec, gap=0.30, start=poses[i]),
-                follows=ids[i - 1],
+                RobotConfig(follows=ids[i - 1], spec=spec, gap=0.30, start=poses[i]),
                 lockstep=True,
             )
         )

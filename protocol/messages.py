@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Final
 
-from convoy.protocol.robot import RobotSpec
+from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
 
 __all__ = [
     "CONTROLLERS",
@@ -320,12 +320,15 @@ class Resume(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class SpecMessage(Message):
-    """A robot's :class:`RobotSpec` on the wire (served by robots so agents need not be told)."""
+    """A robot's :class:`RobotSpec` and compass accuracy on the wire (served by robots so agents
+    need not be told). ``compass_std`` is the heading accuracy the robot states for its compass, rad
+    (bias, noise and distortion combined; 0 = exact): its estimator sizes its trust in it."""
 
     SCHEMA: ClassVar[str] = "convoy/spec"
     VERSION: ClassVar[int] = 1
 
     spec: RobotSpec = field_spec("spec")
+    compass_std: float = field_spec("float", DEFAULT_COMPASS_STD, lo=0.0, hi=math.pi)
     header: Header = field_spec("header", EMPTY_HEADER)
 
 

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 __all__ = [
+    "DEFAULT_COMPASS_STD",
     "PROFILES",
     "RobotSpec",
     "saturate_wheels",
@@ -76,6 +77,9 @@ class RobotSpec:
         """True when (v, w) needs no wheel beyond the limit: |v| + L |w| <= R * max_wheel_speed."""
         return abs(v) + self.half_track * abs(w) <= self.max_linear_speed + 1e-12
 
+
+#: The compass accuracy a robot states when its configuration names none (rad).
+DEFAULT_COMPASS_STD = math.radians(2.0)
 
 #: Named robot profiles. ``paper`` is the paper's 2 pulses/rev encoder on the same body.
 PROFILES: dict[str, RobotSpec] = {

@@ -132,6 +132,12 @@ class NoiseProfile:
     compass_distortion: float = 0.0
     ticks_per_rev: int | None = None
 
+    @property
+    def compass_accuracy(self) -> float:
+        """The compass accuracy (rad) a robot with this plant states, as from a datasheet: bias,
+        noise and distortion combined (0: an exact compass)."""
+        return math.hypot(self.compass_bias, self.compass_noise_std, self.compass_distortion)
+
     def __post_init__(self) -> None:
         for f in fields(self):
             _check(f.name, getattr(self, f.name), "")

@@ -41,11 +41,13 @@ no transcendental function for typical motion; it is re-derived from theta every
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
 from convoy.protocol.angles import TWO_PI, sinc_cos, wrap_angle, wrap_angles
+from convoy.protocol.messages import SpecMessage
 from convoy.protocol.robot import RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile
 
@@ -60,6 +62,7 @@ __all__ = [
     "noise_units",
     "noise_word",
     "robot_stream",
+    "simulated_spec",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -82,6 +85,14 @@ DIST_PERIODS: Final = (37.0, 13.0, 5.3)
 DIST_WEIGHTS: Final = (0.5, 0.3, 0.2)
 _K = len(DIST_PERIODS)
 RESYNC_STEPS: Final = 256
+
+
+def simulated_spec(spec: RobotSpec, noise: NoiseProfile) -> SpecMessage:
+    """What a simulated robot states about itself (and the simulator serves on ``spec``): the
+    nominal spec with the encoder resolution the plant really has (a profile may override it:
+    ``paper`` has 2 pulses/rev) and the compass accuracy of the plant's compass."""
+    ticks = noise.ticks_per_rev if noise.ticks_per_rev is not None else spec.ticks_per_rev
+    return SpecMessage(spec=replace(spec, ticks_per_rev=ticks), compass_std=noise.compass_accuracy)
 
 
 def robot_stream(seed: int, index: int) -> np.random.Generator:
@@ -206,9 +217,7 @@ class World:
         self.noise = noise
         self.dt = float(dt)
         self.seed = seed
-        self.ticks_per_rev: int = (
-            noise.ticks_per_rev if noise.ticks_per_rev is not None else spec.ticks_per_rev
-        )
+        self.ticks_per_rev: int = simulated_spec(spec, noise).spec.ticks_per_rev
         self._steps = 0
 
         pose = np.zeros((n, 3)) if poses is None else np.array(poses, dtype=np.float64)

@@ -38,14 +38,12 @@ from convoy.agents.core.trajectories import (
     trajectory_from_path,
 )
 from convoy.protocol.messages import EncoderFeedback, Path, Pose
-from convoy.protocol.robot import RobotSpec
+from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
 
 __all__ = ["Decision", "FollowerLogic", "LeaderLogic", "goto_targets", "pose_from_estimate"]
 
 #: How every robot fuses its encoders and compass (see :mod:`convoy.agents.core.estimator`).
 ESTIMATOR_FUSION = "auto"
-#: The compass accuracy a robot's configuration states (rad; 0 = exact: no calibration model).
-DEFAULT_COMPASS_STD = math.radians(2.0)
 #: Largest predecessor-pose age (s) a follower extrapolates over.
 MAX_PRED_AGE = 0.1
 PRED_STALE = "predecessor stale or lost"

@@ -18,7 +18,7 @@ import threading
 import time
 from typing import Any
 
-from convoy.agents.core.logic import FollowerLogic, LeaderLogic
+from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.robot_agent import RobotAgent, add_supervision_args, parse_pose
 from convoy.agents.runtime.agent import (
     AgentContext,
@@ -92,26 +92,20 @@ def run_agents(ns: argparse.Namespace) -> int:
         install_stop_signals(stop, bus)
         agents: list[RobotAgent] = []
         for e in entries:
-            logic: LeaderLogic | FollowerLogic
-            if e.follows is None:
-                start = e.start or (0.0, 0.0, math.pi / 2)
-                logic = LeaderLogic(spec, controller=ns.controller or "smc", start=start)
-            else:
-                start = e.start or (0.0, -e.gap, math.pi / 2)
-                logic = FollowerLogic(
-                    spec,
-                    gap=e.gap,
-                    mode=ns.follower_mode,
-                    start=start,
-                    window=max(2.0, e.gap + 1.5),
-                )
+            config = RobotConfig(
+                follows=e.follows,
+                spec=spec,
+                start=e.start,
+                controller=ns.controller or "smc",
+                gap=e.gap,
+                mode=ns.follower_mode,
+            )
             role = "leader" if e.follows is None else "follower"
             ctx = AgentContext(bus, ns.fleet, role, e.robot_id, stop=stop)
             agents.append(
                 RobotAgent(
                     ctx,
-                    logic,
-                    follows=e.follows,
+                    config,
                     ttl=ns.ttl,
                     deadline=ns.deadline,
                     rearm_after=ns.rearm_after,

@@ -32,6 +32,12 @@ latched.
 
 Priority of what the status says: ``stopped`` (e-stop) > a latched hold (``fault`` / ``holding``) >
 ``holding`` (no feedback) > the logic's own state.
+
+The robot's parameters come from the robot: on its first feedback (the robot is surely up then) the
+agent asks it for its ``spec`` (geometry, limits, encoder resolution, compass accuracy) and rebuilds
+its logic from that; a robot that serves none has the encoder resolution of that first feedback
+adopted. From then on a feedback whose ``ticks_per_rev`` disagrees is refused: status ``fault``, a
+zero command, never a silent misreading of the encoders.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from collections import OrderedDict
 from dataclasses import replace
 from typing import Any
 
+from convoy.agents.core.build import RobotConfig, build_logic
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
 from convoy.agents.runtime.agent import (
@@ -58,8 +65,15 @@ from convoy.agents.runtime.intake import PoseIntake
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
 from convoy.protocol.errors import ConfigError, ConvoyError
-from convoy.protocol.messages import CONTROLLERS, EncoderFeedback, Path, Pose, WheelCommand
-from convoy.protocol.robot import PROFILES, RobotSpec
+from convoy.protocol.messages import (
+    CONTROLLERS,
+    EncoderFeedback,
+    Path,
+    Pose,
+    SpecMessage,
+    WheelCommand,
+)
+from convoy.protocol.robot import PROFILES
 
 __all__ = [
     "RobotAgent",
@@ -132,9 +146,8 @@ class RobotAgent:
     def __init__(
         self,
         ctx: AgentContext,
-        logic: LeaderLogic | FollowerLogic,
+        config: RobotConfig,
         *,
-        follows: str | None = None,
         ttl: float = 0.3,
         deadline: float = 0.5,
         rearm_after: float = 2.0,
@@ -146,8 +159,13 @@ class RobotAgent:
                 f"--rearm-after ({rearm_after} s) must be at least --deadline ({deadline} s)"
             )
         self.ctx = ctx
-        self.logic = logic
-        self.follows = follows
+        self.config = config
+        self.logic = build_logic(config)
+        self.path: Path | None = None
+        #: Whether the robot has said what it is (its spec, or its first feedback's resolution).
+        self.robot_known = False
+        follows = self.follows = config.follows
+        logic = self.logic
         self.ttl = ttl
         self.deadline_ns = int(deadline * NS)
         self.lockstep = lockstep
@@ -189,7 +207,6 @@ class RobotAgent:
         self.lead_pending: list[EncoderFeedback] = []
         self.last: Decision | None = None
         self.last_step = 0
-        self.steps_answered = 0
         self.fb_watch = Supervisor(deadline, rearm_after)
         self.pred_watch = Supervisor(deadline, rearm_after)
         self.ages = AgeMeter()
@@ -219,7 +236,7 @@ class RobotAgent:
             poses = bus.get(keys.pose_key(fleet, rid), Pose, timeout=1.0)
             if poses:
                 p = poses[-1].message
-                self.logic.estimator.reset(p.x, p.y, p.theta)
+                self._rebuild(replace(self.config, start=(p.x, p.y, p.theta)))
                 log.info("resumed from last known pose %.3f %.3f", p.x, p.y)
             if self.is_leader:
                 paths = bus.get(keys.path_key(fleet, rid), Path, timeout=1.0)
@@ -227,6 +244,51 @@ class RobotAgent:
                     self._set_path(paths[-1].message)
         except ConvoyError as exc:
             log.warning("bootstrap query failed: %s", exc)
+
+    # -- the robot's own parameters ---------------------------------------------------------------
+    def _rebuild(self, config: RobotConfig) -> None:
+        """New logic for ``config`` (before any feedback is used); an e-stop and the path stay."""
+        old = self.logic
+        self.config = config
+        self.logic = build_logic(config)
+        if old.stopped:
+            self.logic.estop(old.stop_reason)
+        if isinstance(self.logic, LeaderLogic) and self.path is not None:
+            try:
+                self.logic.set_path(self.path)
+            except (ConvoyError, ValueError) as exc:
+                self.ctx.app_rejected["infeasible_path"] += 1
+                self.status.path(self.path.path_id, refused=True)
+                self.status.update("fault", detail=f"path {self.path.path_id} refused: {exc}")
+                self.path = None
+
+    def _learn_robot(self, fb: EncoderFeedback) -> None:
+        """First feedback: adopt what the robot says about itself (its served spec, else the
+        feedback's encoder resolution) before any estimate is made."""
+        self.robot_known = True
+        served: SpecMessage | None = None
+        try:
+            replies = self.ctx.bus.get(
+                keys.spec_key(self.ctx.fleet, self.ctx.robot_id), SpecMessage, timeout=1.0
+            )
+            served = replies[-1].message if replies else None
+        except ConvoyError as exc:
+            log.warning("spec query failed: %s", exc)
+        if served is None:
+            log.info("the robot serves no spec: adopting %d ticks/rev", fb.ticks_per_rev)
+            spec = replace(self.config.spec, ticks_per_rev=fb.ticks_per_rev)
+            served = SpecMessage(spec=spec, compass_std=self.config.compass_std)
+        config = self.config.with_robot(served)
+        if config != self.config:
+            log.info("robot spec %s, compass accuracy %.4f rad", served.spec, served.compass_std)
+            self._rebuild(config)
+
+    def _refuse_feedback(self, fb: EncoderFeedback) -> str | None:
+        """Why this feedback cannot be used with the robot's spec (None: it can)."""
+        want = self.logic.spec.ticks_per_rev
+        if fb.ticks_per_rev != want:
+            return f"encoder reports {fb.ticks_per_rev} ticks/rev, the robot's spec {want}"
+        return None
 
     # -- events ---------------------------------------------------------------------------------
     def _set_path(self, path: Path) -> None:
@@ -238,6 +300,7 @@ class RobotAgent:
             return
         try:
             self.logic.set_path(path)
+            self.path = path
             self.status.update(
                 "idle" if self.logic.stopped else "tracking", detail=f"path {path.path_id}"
             )
@@ -428,7 +491,16 @@ class RobotAgent:
         if self.ages.age_ns(fb.header, rec.recv_ns) > self.deadline_ns and not self.lockstep:
             self.ctx.app_rejected["stale_feedback"] += 1
             return
+        if not self.robot_known:
+            self._learn_robot(fb)
         self._accept_feedback(fb)
+        refused = self._refuse_feedback(fb)
+        if refused is not None:
+            self.ctx.app_rejected["spec_mismatch"] += 1
+            self.last_step = fb.step
+            self._stop_now()
+            self.status.update("fault", detail=refused, robot_time=fb.robot_time)
+            return
         self._sync_block()
         if self.lockstep:
             self._wait_for_predecessor(fb.step)
@@ -440,7 +512,6 @@ class RobotAgent:
                 Pose(x=d.ref[0], y=d.ref[1], theta=d.ref[2], robot_time=fb.robot_time, step=fb.step)
             )
         self.cmd_pub.put(WheelCommand(left=d.left, right=d.right, ttl=self.ttl, step=fb.step))
-        self.steps_answered += 1
         b = self._blocked()
         own = (d.state, self.intake.conflict(time.time_ns()) or d.detail)
         state, detail = own if b is None else b
@@ -486,27 +557,25 @@ class RobotAgent:
 
 def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
     rid = keys.validate_id(ns.id, "--id")
-    follows = keys.validate_id(ns.follow, "--follow") if role == "follower" else None
-    spec: RobotSpec = PROFILES[ns.robot_profile]
-    logic: LeaderLogic | FollowerLogic
+    start = parse_pose(ns.start) if ns.start else None
     if role == "leader":
-        start = parse_pose(ns.start) if ns.start else (0.0, 0.0, math.pi / 2)
-        logic = LeaderLogic(spec, controller=ns.controller or "smc", start=start)
+        config = RobotConfig(
+            spec=PROFILES[ns.robot_profile], start=start, controller=ns.controller or "smc"
+        )
     else:
-        start = parse_pose(ns.start) if ns.start else (0.0, -ns.gap, math.pi / 2)
-        logic = FollowerLogic(
-            spec,
+        config = RobotConfig(
+            follows=keys.validate_id(ns.follow, "--follow"),
+            spec=PROFILES[ns.robot_profile],
+            start=start,
+            follower_controller=ns.controller,
             gap=ns.gap,
             mode=ns.follower_mode,
-            start=start,
-            controller=ns.controller,
             window=ns.window,
         )
     with agent_session(ns, role, rid) as ctx:
         agent = RobotAgent(
             ctx,
-            logic,
-            follows=follows,
+            config,
             ttl=ns.ttl,
             deadline=ns.deadline,
             rearm_after=ns.rearm_after,

@@ -56,7 +56,7 @@ from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import QoS, Subscription
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, SpecMessage, WheelCommand
-from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
+from convoy.protocol.robot import DEFAULT_COMPASS_STD, PROFILES, RobotSpec, saturate_wheels
 
 __all__ = [
     "MAX_LINE",
@@ -310,6 +310,7 @@ class SerialDriver:
         port: the byte transport to the firmware.
         spec: geometry and limits; commands are saturated to ``spec.max_wheel_speed`` and
             feedback carries ``spec.ticks_per_rev``.
+        compass_std: the compass accuracy the robot states (rad), served with the spec.
         stop_period: while stopped, repeat ``S`` every this many s.
         silence: no valid encoder line for this long is a ``fault``.
         with_checksum: append ``*HH`` to every line sent and require it on every line received.
@@ -322,6 +323,7 @@ class SerialDriver:
         port: Port,
         spec: RobotSpec,
         *,
+        compass_std: float = DEFAULT_COMPASS_STD,
         stop_period: float = 0.5,
         silence: float = 1.0,
         with_checksum: bool = False,
@@ -338,7 +340,8 @@ class SerialDriver:
             keys.cmd_key(fleet, robot_id), WheelCommand, mode="queue", maxlen=64
         )
         self.enc_pub = bus.publisher(keys.encoder_key(fleet, robot_id), QoS.STATE)
-        self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: SpecMessage(spec=spec))
+        served = SpecMessage(spec=spec, compass_std=compass_std)
+        self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: served)
         self.token = bus.declare_token(keys.alive_key(fleet, "robot", ctx.robot_id))
         self.estop = EStopLatch(bus, fleet)
         self.status = StatusPublisher(ctx, "robot", None, latches=self.estop)
@@ -513,6 +516,7 @@ def run_serial(ns: argparse.Namespace) -> int:
                 robot,
                 port,
                 spec,
+                compass_std=math.radians(ns.compass_accuracy),
                 stop_period=ns.stop_period,
                 silence=ns.silence,
                 with_checksum=ns.checksum,
@@ -533,6 +537,13 @@ def register(sub: Any) -> None:
     p.add_argument("--id", default=None, help="driver id for status/token (default driver-ID)")
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
     p.add_argument("--ticks-per-rev", type=int, default=None, help="override the profile's")
+    p.add_argument(
+        "--compass-accuracy",
+        type=positive("--compass-accuracy"),
+        default=math.degrees(DEFAULT_COMPASS_STD),
+        metavar="DEG",
+        help="the compass's heading accuracy, served with the spec (default 2)",
+    )
     p.add_argument("--checksum", action="store_true", help="send and require *HH checksums")
     p.add_argument("--tty-raw", action="store_true", help="open a POSIX tty without pyserial")
     p.add_argument(

@@ -8,7 +8,9 @@ Robot obligations it implements (the same a firmware author must, see docs/wire.
 
 * a command is obeyed for its time-to-live after receipt; with no fresh command the wheels ramp to
   zero through the motor lag;
-* on an e-stop every wheel brakes to zero at once, and commands are ignored until a resume.
+* on an e-stop every wheel brakes to zero at once, and commands are ignored until a resume;
+* each robot serves its ``spec``: the nominal geometry with the encoder resolution and compass
+  accuracy the simulated plant really has (:func:`~convoy.sim.world.simulated_spec`).
 
 Modes:
 
@@ -43,7 +45,7 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile, load_profile
-from convoy.sim.world import World
+from convoy.sim.world import World, simulated_spec
 
 __all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
 
@@ -116,13 +118,16 @@ class SimHost:
             )
             for rid, _ in robots
         ]
+        served = simulated_spec(spec, noise)
+        self.spec_served = [
+            bus.serve(keys.spec_key(fleet, rid), lambda: served) for rid, _ in robots
+        ]
         self.token = bus.declare_token(keys.alive_key(fleet, "sim", ctx.robot_id))
         self.estop = EStopLatch(bus, fleet)
         self.status = StatusPublisher(ctx, "sim", None, latches=self.estop)
         self.step = 0
         self.lapsed: list[str] = []
         self.timeouts = 0
-        self.feedback_step = [0] * len(robots)
 
     # -- commands -------------------------------------------------------------------------------
     def _poll(self) -> None:
@@ -268,9 +273,10 @@ class SimHost:
                 lag = t0 + self.step * period / realtime_factor - time.monotonic()
                 if lag > 0:
                     self.ctx.stop.wait(lag)
+        # No feedback after the last step: nobody acts on it, and a run's metrics cover exactly
+        # its steps (as ``convoy track``'s do).
         self.world.brake()
         self.world.set_commands(np.zeros(len(self.robots)), np.zeros(len(self.robots)))
-        self.publish()
 
 
 def run_sim(ns: argparse.Namespace) -> int:

@@ -12,6 +12,7 @@ from typing import Any
 
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES
+from convoy.protocol.robot import PROFILES
 
 __all__ = ["add_path_args", "add_run_args", "count", "parse_assignments", "positive"]
 
@@ -88,6 +89,7 @@ def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
     g.add_argument("--gap", type=positive("--gap"), default=0.30, help="m of arc (default 0.30)")
     g.add_argument("--topology", choices=["predecessor", "leader"], default="predecessor")
     g.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
+    g.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
     g.add_argument("--noise", default="realistic", help="ideal | realistic | paper (default)")
     g.add_argument("--noise-file", metavar="TOML", help="noise profile overrides from a TOML file")
     g.add_argument(

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -36,8 +37,8 @@ from convoy.agents.tools.track import (
     Progress,
     RunSpec,
     chain_layout,
+    robot_configs,
     run_spec_from_args,
-    start_poses,
 )
 from convoy.protocol import keys
 from convoy.protocol.config import free_port, loopback_peer
@@ -49,9 +50,12 @@ __all__ = ["Demo", "run_demo"]
 
 
 def _pose_arg(p: tuple[float, float, float]) -> str:
-    import math
-
-    return f"{p[0]:.9g},{p[1]:.9g},{math.degrees(p[2]):.12g}"
+    """A start pose as the x,y,heading_deg flags take it, exactly: repr round-trips a float, and
+    the heading is checked to come back as the same radians."""
+    deg = math.degrees(p[2])
+    if math.radians(deg) != p[2]:
+        raise ConvoyError(f"start heading {p[2]!r} rad does not survive the flag in degrees")
+    return f"{p[0]!r},{p[1]!r},{deg!r}"
 
 
 def _tail(path: str, n: int = 2000) -> str:
@@ -133,28 +137,29 @@ class Demo:
 
         run = self.run
         layout = chain_layout(run.followers, run.gap, run.topology)
-        poses = start_poses(run.followers, run.gap, run.start)
+        poses = [c.start_pose for c in robot_configs(run)]
         report_file = report_path or os.path.join(self.log_dir, "ground-report.json")
         ground_args = ["ground", "run", "--listen", self.endpoint, "--report", report_file]
         for rid, follows, gap in layout:
-            ground_args += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap:.9g}"]
+            ground_args += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap!r}"]
         if self.rrd:
             ground_args += ["--rrd", self.rrd]
         # Everyone listens on loopback only: a peer's default listener binds every interface.
         connect = ["--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0"]
         lock = ["--lockstep"] if self.lockstep else []
+        profile = ["--robot-profile", run.robot_profile]
         self.spawn("ground", ground_args)
         config = loopback_peer(connect_ports=[self.port])
         with open_bus(config, source="demo") as bus:
             station = GroundStation(
-                bus, self.fleet, spec=run.spec, serve=False, streams=("status",)
+                bus, self.fleet, spec=run.robot_spec, serve=False, streams=("status",)
             )
             self._wait_alive(station, {"ground"}, 30.0)
             if self.one_agent_process:
-                host = ["agents", *connect, *lock, "--controller", run.controller,
+                host = ["agents", *connect, *lock, *profile, "--controller", run.controller,
                         "--follower-mode", run.follower_mode]  # fmt: skip
                 for i, (rid, follows, gap) in enumerate(layout):
-                    who = rid if follows is None else f"{rid}:{follows}:{gap:.9g}"
+                    who = rid if follows is None else f"{rid}:{follows}:{gap!r}"
                     host += ["--robot", f"{who}@{_pose_arg(poses[i])}"]
                 self.spawn("agents", host)
             for i, (rid, follows, gap) in enumerate(layout):
@@ -167,11 +172,11 @@ class Demo:
                     "--no-bootstrap",
                     *connect,
                     *lock,
+                    *profile,
                 ]
                 if follows is None:
                     self.spawn(rid, ["leader", *args, "--controller", run.controller])
                 else:
-                    window = max(2.0, gap + 1.5)
                     self.spawn(
                         rid,
                         [
@@ -180,11 +185,9 @@ class Demo:
                             "--follow",
                             follows,
                             "--gap",
-                            f"{gap:.9g}",
+                            repr(gap),
                             "--follower-mode",
                             run.follower_mode,
-                            "--window",
-                            f"{window:.9g}",
                         ],
                     )
             self._wait_alive(station, {rid for rid, _, _ in layout}, 60.0)
@@ -193,14 +196,15 @@ class Demo:
                 "sim",
                 *connect,
                 *lock,
+                *profile,
                 "--seed",
                 str(run.seed),
                 "--duration",
-                f"{run.duration:.9g}",
+                repr(run.duration),
                 "--dt",
-                f"{run.sim_dt:.9g}",
+                repr(run.sim_dt),
                 "--control-dt",
-                f"{run.control_dt:.9g}",
+                repr(run.control_dt),
             ]
             sim_args += self._noise_args()
             for i, (rid, _, _) in enumerate(layout):

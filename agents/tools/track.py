@@ -16,18 +16,19 @@ import csv
 import math
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from convoy.agents.core.build import FOLLOWER_MODES, RobotConfig, build_logic
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.metrics import MetricsRecorder
 from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, EncoderFeedback, Path, Pose
-from convoy.protocol.robot import RobotSpec
+from convoy.protocol.robot import PROFILES, RobotSpec
 from convoy.sim.noise import NoiseProfile, load_profile
-from convoy.sim.world import World
+from convoy.sim.world import World, simulated_spec
 
 __all__ = [
     "Progress",
@@ -40,7 +41,6 @@ __all__ = [
 ]
 
 TOPOLOGIES = ("predecessor", "leader")
-FOLLOWER_MODES = ("track", "mimic")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,13 +63,23 @@ class RunSpec:
     seed: int = 0
     control_dt: float = 0.02
     sim_dt: float = 0.01
-    spec: RobotSpec = field(default_factory=RobotSpec)
+    #: The robots' profile (a name in :data:`~convoy.protocol.robot.PROFILES`), and its spec
+    #: unless ``spec`` is given.
+    robot_profile: str = "default"
+    spec: RobotSpec | None = None
     start: tuple[float, float, float] = (0.0, 0.0, math.pi / 2)
     #: The leader robot's true start pose minus the reference start (m, m, rad), known to its
     #: estimator: a tracking-convergence test. Followers start behind the reference start.
     robot_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        if self.robot_profile not in PROFILES:
+            raise ConfigError(
+                f"--robot-profile must be one of {', '.join(sorted(PROFILES))}, "
+                f"got {self.robot_profile!r}"
+            )
+        if self.spec is None:
+            object.__setattr__(self, "spec", PROFILES[self.robot_profile])
         if len(self.robot_offset) != 3 or not all(math.isfinite(v) for v in self.robot_offset):
             raise ConfigError(f"robot_offset must be 3 finite numbers, got {self.robot_offset!r}")
         if self.shape not in SHAPES:
@@ -93,6 +103,11 @@ class RunSpec:
         ratio = self.control_dt / self.sim_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError("control period must be a whole number of simulator steps")
+
+    @property
+    def robot_spec(self) -> RobotSpec:
+        assert self.spec is not None  # set in __post_init__
+        return self.spec
 
     @property
     def substeps(self) -> int:
@@ -145,11 +160,24 @@ def start_poses(
     ]
 
 
-def compass_accuracy(profile: NoiseProfile) -> float:
-    """The compass accuracy (rad) a robot's configuration would state for this plant, as from a
-    datasheet: bias, noise and distortion combined. The estimator sizes its trust in the compass
-    with it (0: an exact compass, followed directly)."""
-    return math.hypot(profile.compass_bias, profile.compass_noise_std, profile.compass_distortion)
+def robot_configs(run: RunSpec) -> list[RobotConfig]:
+    """Every robot's logic configuration, in layout order, from the run and the simulated robots'
+    own spec (the one the simulator serves): the demo's agents end up with exactly these."""
+    robot = simulated_spec(run.robot_spec, run.profile())
+    layout = chain_layout(run.followers, run.gap, run.topology)
+    poses = start_poses(run.followers, run.gap, run.start)
+    dx, dy, dth = run.robot_offset
+    poses[0] = (poses[0][0] + dx, poses[0][1] + dy, poses[0][2] + dth)
+    return [
+        RobotConfig(
+            follows=follows,
+            start=poses[i],
+            controller=run.controller,
+            gap=gap if follows is not None else RobotConfig.gap,
+            mode=run.follower_mode,
+        ).with_robot(robot)
+        for i, (_, follows, gap) in enumerate(layout)
+    ]
 
 
 def feedback_of(world: World, i: int, step: int) -> EncoderFeedback:
@@ -176,25 +204,17 @@ class TrackResult:
 def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> TrackResult:
     """Run the whole convoy in-process and return the metrics report."""
     layout = chain_layout(run.followers, run.gap, run.topology)
-    poses = start_poses(run.followers, run.gap, run.start)
-    dx, dy, dth = run.robot_offset
-    poses[0] = (poses[0][0] + dx, poses[0][1] + dy, poses[0][2] + dth)
+    configs = robot_configs(run)
+    poses = [c.start_pose for c in configs]
     n = len(layout)
-    world = World(run.spec, n, run.profile(), dt=run.sim_dt, seed=run.seed, poses=np.array(poses))
-    # The robots' logic gets the encoder resolution the feedback really has (a profile may
-    # override the spec's: ``paper`` has 2 pulses/rev).
-    spec = replace(run.spec, ticks_per_rev=world.ticks_per_rev)
-    cstd = compass_accuracy(run.profile())
-    leader = LeaderLogic(spec, controller=run.controller, start=poses[0], compass_std=cstd)
+    world = World(
+        run.robot_spec, n, run.profile(), dt=run.sim_dt, seed=run.seed, poses=np.array(poses)
+    )
+    logics = [build_logic(c) for c in configs]
+    leader = logics[0]
+    assert isinstance(leader, LeaderLogic)
     traj = leader.set_path(run.path())
-    window = max(2.0, run.gap * (n + 2)) if run.topology == "leader" else None
-    followers = [
-        FollowerLogic(
-            spec, gap=g, mode=run.follower_mode, start=poses[i], window=window, compass_std=cstd
-        )
-        for i, (_, _, g) in enumerate(layout)
-        if i > 0
-    ]
+    followers = [fl for fl in logics[1:] if isinstance(fl, FollowerLogic)]
     rec = MetricsRecorder()
     series = []
     index = {rid: i for i, (rid, _, _) in enumerate(layout)}
@@ -276,6 +296,7 @@ def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
         repetitions=max(1, ns.repetitions),
         controller=ns.controller,
         followers=ns.followers,
+        robot_profile=ns.robot_profile,
         gap=ns.gap,
         topology=ns.topology,
         follower_mode=ns.follower_mode,

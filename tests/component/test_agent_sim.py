@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
-from convoy.agents.core.logic import FollowerLogic, LeaderLogic
+from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.robot_agent import RobotAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
@@ -100,12 +100,11 @@ def rig(monkeypatch: pytest.MonkeyPatch) -> Iterator[Rig]:
         seed=1,
     )
     leader = RobotAgent(
-        AgentContext(net.bus("L"), FLEET, "leader", "L"), LeaderLogic(spec, start=START_L)
+        AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig(spec=spec, start=START_L)
     )
     follower = RobotAgent(
         AgentContext(net.bus("F1"), FLEET, "follower", "F1"),
-        FollowerLogic(spec, gap=0.30, start=START_F),
-        follows="L",
+        RobotConfig(follows="L", spec=spec, gap=0.30, start=START_F),
     )
     yield Rig(net, clock, host, leader, follower, ground, status, cmds, truth)
     for b in (ground, host.ctx.bus, leader.ctx.bus, follower.ctx.bus):
@@ -328,3 +327,56 @@ def test_robot_restart_is_a_fault_until_resume(rig: Rig) -> None:
     _resume_all(rig)
     rig.step(100)
     assert rig.state("L") == "tracking"
+
+
+def _feedback(step: int, ticks_per_rev: int) -> EncoderFeedback:
+    return EncoderFeedback(
+        left_ticks=0, right_ticks=0, ticks_per_rev=ticks_per_rev, robot_time=step * 0.02, step=step
+    )
+
+
+def test_agents_adopt_the_spec_the_robot_serves() -> None:
+    net = MemoryNetwork()
+    host = SimHost(
+        AgentContext(net.bus("sim"), FLEET, "sim", "sim"),
+        [("L", START_L)],
+        RobotSpec(),
+        load_profile("paper"),
+    )
+    # Configured for the default 360-count encoder: the simulated robot has the paper's 2.
+    leader = RobotAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig())
+    assert leader.logic.spec.ticks_per_rev == 360
+    host.advance()
+    leader.spin_once()
+    assert leader.logic.spec.ticks_per_rev == 2
+    assert leader.config.compass_std == pytest.approx(load_profile("paper").compass_accuracy)
+    assert leader.config.compass_std != RobotConfig().compass_std
+    assert leader.ctx.app_rejected["spec_mismatch"] == 0
+
+
+def test_feedback_disagreeing_with_the_spec_is_a_fault_and_a_zero_command(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(3)
+    assert rig.state("L") == "tracking"
+    rig.cmds.drain()
+    rig.ground.publish(keys.encoder_key(FLEET, "L"), _feedback(3, 2))
+    rig.leader.spin_once()
+    assert rig.state("L") == "fault"
+    rec = rig.status.snapshot()[keys.status_key(FLEET, "L")]
+    assert "2 ticks/rev" in rec.message.detail and "360" in rec.message.detail
+    assert rig.leader.ctx.app_rejected["spec_mismatch"] == 1
+    cmds = _cmds_of(rig, "L")
+    assert cmds and cmds[-1].left == 0.0 and cmds[-1].right == 0.0
+
+
+def test_a_robot_serving_no_spec_has_its_first_feedbacks_resolution_adopted() -> None:
+    net = MemoryNetwork()
+    robot = net.bus("robot")
+    leader = RobotAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig())
+    robot.publish(keys.encoder_key(FLEET, "L"), _feedback(0, 90))
+    leader.spin_once()
+    assert leader.logic.spec.ticks_per_rev == 90
+    assert leader.ctx.app_rejected["spec_mismatch"] == 0
+    robot.publish(keys.encoder_key(FLEET, "L"), _feedback(1, 360))
+    leader.spin_once()
+    assert leader.ctx.app_rejected["spec_mismatch"] == 1

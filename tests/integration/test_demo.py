@@ -82,3 +82,42 @@ def test_lockstep_chain_of_five_followers_in_five_processes(tmp_path: Path) -> N
     assert rep["robots"]["F5"]["follows"] == "F4"
     assert rep["robots"]["F5"]["rms_position_m"] < 0.1
     _assert_clean_exit(rep)
+
+
+def _numbers(d: dict[str, Any], prefix: str = "") -> dict[str, float]:
+    out: dict[str, float] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _numbers(v, f"{prefix}{k}.")
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[prefix + k] = float(v)
+    return out
+
+
+# Each noise profile, controller and topology meets each of the others' values at least once
+# (two followers, so the two topologies differ); one case runs every agent in one process.
+EQUAL_CASES = [
+    ("ideal", "smc", "predecessor", False),
+    ("ideal", "kanayama", "leader", False),
+    ("realistic", "pursuit", "predecessor", False),
+    ("realistic", "smc", "leader", True),
+    ("paper", "kanayama", "predecessor", False),
+    ("paper", "pursuit", "leader", False),
+    ("paper", "smc", "predecessor", True),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("noise", "controller", "topology", "one_process"), EQUAL_CASES)
+def test_lockstep_demo_equals_track(
+    tmp_path: Path, noise: str, controller: str, topology: str, one_process: bool
+) -> None:
+    flags = ("--noise", noise, "--controller", controller, "--topology", topology,
+             "--followers", "2", "--duration", "2", "--shape", "figure8")  # fmt: skip
+    rep = _demo(tmp_path, "--lockstep", *flags, *(["--one-agent-process"] if one_process else []))
+    ref = _track(tmp_path, *flags)
+    got, want = _numbers(rep["robots"]), _numbers(ref["robots"])
+    assert set(got) == set(want)
+    assert want["L.samples"] == 100
+    for name, value in want.items():
+        assert got[name] == pytest.approx(value, rel=1e-9, abs=1e-15), name

@@ -85,7 +85,7 @@ def test_one_process_hosting_a_chain_matches_track(
     os.killpg(procs[0].pid, signal.SIGTERM)  # the station writes its report on the way out
     assert procs[0].wait(timeout=30) == 0
     got = json.loads(report.read_text())
-    assert got["steps"] == int(DURATION / 0.02) + 1
+    assert got["steps"] == int(DURATION / 0.02)  # exactly the run's steps, as in convoy track
     want = run_track(RunSpec(followers=3, duration=DURATION)).report
     for rid in ("L", "F1", "F2", "F3"):
         for key in ("rms_position_m", "rms_lateral_m"):

@@ -257,7 +257,9 @@ class Status(Message):
     to the reference point; follower: to its place a gap behind); ``rejected`` counts dropped
     messages by reason; ``detail`` a short human-readable reason for the state; ``latches`` the ids
     of the stop latches outstanding at the sender (e-stops it received and its own holds after an
-    outage or a robot restart), which a :class:`Resume` must name to clear them.
+    outage or a robot restart), which a :class:`Resume` must name to clear them. ``path_id`` is the
+    last path a leader received (-1: none; always -1 for other roles) and ``path_refused`` whether
+    it refused that one: every status repeats them, so they acknowledge a path whatever is lost.
     """
 
     SCHEMA: ClassVar[str] = "convoy/status"
@@ -271,6 +273,8 @@ class Status(Message):
     rejected: tuple[tuple[str, int], ...] = field_spec("counts", (), max_len=64)
     detail: str = field_spec("str", "", max_len=_MAX_TEXT)
     latches: tuple[int, ...] = field_spec("ids", (), lo=0, hi=MAX_LATCH_ID, max_len=64)
+    path_id: int = field_spec("int", -1, lo=-1, hi=2**63 - 1)
+    path_refused: bool = field_spec("bool", False)
     header: Header = field_spec("header", EMPTY_HEADER)
 
     def __post_init__(self) -> None:

@@ -106,8 +106,8 @@ class RobotView:
     pose_ns: int = 0
     truth: Pose | None = None
     cmd: WheelCommand | None = None
-    #: path_id -> the status that answered it ("path N" or "path N refused: ..."), kept because
-    #: the next status (one control period later) replaces the acknowledgement.
+    #: path_id -> the first status that answered it (``Status.path_id``; ``path_refused`` says
+    #: whether the leader refused it).
     path_acks: dict[int, Status] = field(default_factory=dict)
     by_step: dict[int, dict[str, Pose]] = field(default_factory=lambda: defaultdict(dict))
 
@@ -226,14 +226,8 @@ class GroundStation:
             view.status, view.status_ns = rec.message, rec.recv_ns
             # Only a leader acknowledges paths: a status on this key claiming another role (a
             # forger, or a misconfigured process) is no answer from the leader.
-            words = rec.message.detail.split(maxsplit=2)
-            if (
-                rec.message.role == "leader"
-                and len(words) >= 2
-                and words[0] == "path"
-                and words[1].isdigit()
-            ):
-                view.path_acks[int(words[1])] = rec.message
+            if rec.message.role == "leader" and rec.message.path_id >= 0:
+                view.path_acks.setdefault(rec.message.path_id, rec.message)
             if old is None or old.state != rec.message.state:
                 self.events.append(
                     (
@@ -357,7 +351,7 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
         if time.monotonic() >= give_up:
             raise ConfigError(f"leader {leader!r} did not acknowledge path {path.path_id}")
     st = station.robots[leader].path_acks[path.path_id]
-    if st.state == "fault":
+    if st.path_refused:
         raise ConfigError(f"leader {leader!r} refused the path: {printable(st.detail)}")
     return sent  # type: ignore[return-value]
 

@@ -301,11 +301,13 @@ class RobotAgent:
         try:
             self.logic.set_path(path)
             self.path = path
+            self.status.path(path.path_id)
             self.status.update(
                 "idle" if self.logic.stopped else "tracking", detail=f"path {path.path_id}"
             )
         except (ConvoyError, ValueError) as exc:
             self.ctx.app_rejected["infeasible_path"] += 1
+            self.status.path(path.path_id, refused=True)
             self.status.update("fault", detail=f"path {path.path_id} refused: {exc}")
 
     def _stop_now(self) -> None:

@@ -176,6 +176,12 @@ class StatusPublisher:
         self._state = ""
         self._detail = ""
         self._latch_ids: tuple[int, ...] = ()
+        self._path_id = -1
+        self._path_refused = False
+
+    def path(self, path_id: int, *, refused: bool = False) -> None:
+        """The last path received and whether it was refused: carried by every later status."""
+        self._path_id, self._path_refused = path_id, refused
 
     @property
     def state(self) -> str:
@@ -222,5 +228,7 @@ class StatusPublisher:
                 rejected=rejected,
                 detail=detail[:256],
                 latches=self._latch_ids,
+                path_id=self._path_id,
+                path_refused=self._path_refused,
             )
         )

@@ -123,7 +123,7 @@ def test_path_then_tracking(rig: Rig) -> None:
     rig.send_path()
     rig.leader.spin_once()
     st = rig.status.snapshot()[keys.status_key(FLEET, "L")].message
-    assert (st.state, st.detail) == ("tracking", "path 1")
+    assert (st.state, st.detail, st.path_id, st.path_refused) == ("tracking", "path 1", 1, False)
     rig.step(250)  # 5 s
     assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
     lt, ft = rig.truth_of("L"), rig.truth_of("F1")

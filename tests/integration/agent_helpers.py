@@ -222,8 +222,7 @@ class Watcher:
         last_sent = [0.0]
 
         def acked() -> bool:
-            want = f"path {path.path_id}"
-            if any(r.message.detail == want for r in self.status.get(leader, [])):
+            if any(r.message.path_id == path.path_id for r in self.status.get(leader, [])):
                 return True
             if time.monotonic() - last_sent[0] > 0.5:
                 self.bus.publish(keys.path_key(self.fleet, leader), path, QoS.COMMAND)

@@ -93,7 +93,7 @@ def test_restarted_leader_picks_up_the_current_path(
 
         def acknowledged() -> bool:
             seen.extend(r.message for r in status.drain())
-            return any(s.detail == f"path {path_id}" for s in seen)
+            return any(s.path_id == path_id and not s.path_refused for s in seen)
 
         wait_until(acknowledged, 30, "the restarted leader to adopt the served path")
         log = tmp_path / "L2.log"

@@ -72,7 +72,7 @@ def test_restarted_leader_picks_up_the_current_path(
         assert sent.returncode == 0, sent.stderr
         m = re.search(r"path (\d+)", sent.stdout)
         assert m is not None, sent.stdout
-        path_id = m.group(1)
+        path_id = int(m.group(1))
 
         # A pose the station will hold for L (as if L had been driving), then L dies.
         def station_holds_pose() -> bool:

@@ -99,6 +99,7 @@ def run_agents(ns: argparse.Namespace) -> int:
                 controller=ns.controller or "smc",
                 gap=e.gap,
                 mode=ns.follower_mode,
+                window=ns.window if e.follows is not None else None,
             )
             role = "leader" if e.follows is None else "follower"
             ctx = AgentContext(bus, ns.fleet, role, e.robot_id, stop=stop)
@@ -135,6 +136,9 @@ def register(sub: Any) -> None:
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
     p.add_argument("--controller", choices=CONTROLLERS, default=None, help="the leaders' law")
     p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
+    p.add_argument(
+        "--window", type=positive("--window"), default=None, help="m of trail each follower keeps"
+    )
     p.add_argument("--ttl", type=positive("--ttl"), default=0.3)
     add_supervision_args(p)
     p.add_argument("--lockstep", action="store_true")

@@ -137,7 +137,10 @@ class Demo:
 
         run = self.run
         layout = chain_layout(run.followers, run.gap, run.topology)
-        poses = [c.start_pose for c in robot_configs(run)]
+        configs = robot_configs(run)
+        poses = [c.start_pose for c in configs]
+        window = configs[-1].window if len(configs) > 1 else None
+        trail = [] if window is None else ["--window", repr(window)]
         report_file = report_path or os.path.join(self.log_dir, "ground-report.json")
         ground_args = ["ground", "run", "--listen", self.endpoint, "--report", report_file]
         for rid, follows, gap in layout:
@@ -156,8 +159,8 @@ class Demo:
             )
             self._wait_alive(station, {"ground"}, 30.0)
             if self.one_agent_process:
-                host = ["agents", *connect, *lock, *profile, "--controller", run.controller,
-                        "--follower-mode", run.follower_mode]  # fmt: skip
+                host = ["agents", *connect, *lock, *profile, *trail, "--controller",
+                        run.controller, "--follower-mode", run.follower_mode]  # fmt: skip
                 for i, (rid, follows, gap) in enumerate(layout):
                     who = rid if follows is None else f"{rid}:{follows}:{gap!r}"
                     host += ["--robot", f"{who}@{_pose_arg(poses[i])}"]
@@ -188,6 +191,7 @@ class Demo:
                             repr(gap),
                             "--follower-mode",
                             run.follower_mode,
+                            *trail,
                         ],
                     )
             self._wait_alive(station, {rid for rid, _, _ in layout}, 60.0)

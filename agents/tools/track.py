@@ -168,6 +168,8 @@ def robot_configs(run: RunSpec) -> list[RobotConfig]:
     poses = start_poses(run.followers, run.gap, run.start)
     dx, dy, dth = run.robot_offset
     poses[0] = (poses[0][0] + dx, poses[0][1] + dy, poses[0][2] + dth)
+    # Every follower of the leader keeps a trail reaching past the last one's gap.
+    window = max(2.0, run.gap * (len(layout) + 2)) if run.topology == "leader" else None
     return [
         RobotConfig(
             follows=follows,
@@ -175,6 +177,7 @@ def robot_configs(run: RunSpec) -> list[RobotConfig]:
             controller=run.controller,
             gap=gap if follows is not None else RobotConfig.gap,
             mode=run.follower_mode,
+            window=window if follows is not None else None,
         ).with_robot(robot)
         for i, (_, follows, gap) in enumerate(layout)
     ]

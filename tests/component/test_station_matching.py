@@ -30,7 +30,7 @@ def _leader(net: MemoryNetwork, rid: str, stop: threading.Event) -> threading.Th
     def run() -> None:
         while not stop.is_set():
             for rec in sub.drain():
-                st = Status(role="leader", state="tracking", detail=f"path {rec.message.path_id}")
+                st = Status(role="leader", state="tracking", path_id=rec.message.path_id)
                 bus.publish(keys.status_key(FLEET, rid), st)
             bus.wakeup.wait(0.05)
             bus.wakeup.clear()
@@ -64,7 +64,7 @@ def test_a_ghost_with_a_forged_token_and_ack_is_no_leader(net: MemoryNetwork) ->
     forger.declare_token(keys.alive_key(FLEET, "sim", "GHOST"))
     station = GroundStation(net.bus("ground-cli"), FLEET, serve=False, streams=("status",))
     forger.publish(
-        keys.status_key(FLEET, "GHOST"), Status(role="sim", state="tracking", detail="path 7")
+        keys.status_key(FLEET, "GHOST"), Status(role="sim", state="tracking", path_id=7)
     )
     with pytest.raises(ConfigError, match="no leader 'GHOST' alive"):
         send_path(station, "GHOST", Path(path_id=7, shape="line", size=1.0, speed=0.2), wait=0.3)
@@ -76,10 +76,10 @@ def test_only_a_leader_status_acknowledges_a_path(net: MemoryNetwork) -> None:
     station = GroundStation(net.bus("ground"), FLEET, serve=False, streams=("status",))
     key = keys.status_key(FLEET, "L")
     for role in ("follower", "sim", "ground", "robot"):
-        forger.publish(key, Status(role=role, state="tracking", detail="path 7"))
+        forger.publish(key, Status(role=role, state="tracking", path_id=7))
     station.poll()
     assert station.robots["L"].path_acks == {}
-    forger.publish(key, Status(role="leader", state="tracking", detail="path 7"))
+    forger.publish(key, Status(role="leader", state="tracking", path_id=7))
     station.poll()
     assert list(station.robots["L"].path_acks) == [7]
 

@@ -11,7 +11,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from convoy.agents.core.logic import FollowerLogic, LeaderLogic
+from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.robot_agent import RobotAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
@@ -51,12 +51,11 @@ class Rig:
         )
         self.leader = RobotAgent(
             AgentContext(self.net.bus("L"), FLEET, "leader", "L"),
-            LeaderLogic(SPEC, start=(0.0, 0.0, math.pi / 2)),
+            RobotConfig(spec=SPEC, start=(0.0, 0.0, math.pi / 2)),
         )
         self.follower = RobotAgent(
             AgentContext(self.net.bus("F1"), FLEET, "follower", "F1"),
-            FollowerLogic(SPEC, gap=0.30, start=(0.0, -0.3, math.pi / 2)),
-            follows="L",
+            RobotConfig(follows="L", spec=SPEC, gap=0.30, start=(0.0, -0.3, math.pi / 2)),
         )
         path = Path(path_id=1, shape="circle", size=1.0, speed=0.2, repetitions=5)
         self.ground.publish(keys.path_key(FLEET, "L"), path, QoS.COMMAND)

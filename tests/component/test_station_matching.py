@@ -63,9 +63,7 @@ def test_a_ghost_with_a_forged_token_and_ack_is_no_leader(net: MemoryNetwork) ->
     forger = net.bus("forger")
     forger.declare_token(keys.alive_key(FLEET, "sim", "GHOST"))
     station = GroundStation(net.bus("ground-cli"), FLEET, serve=False, streams=("status",))
-    forger.publish(
-        keys.status_key(FLEET, "GHOST"), Status(role="sim", state="tracking", path_id=7)
-    )
+    forger.publish(keys.status_key(FLEET, "GHOST"), Status(role="sim", state="tracking", path_id=7))
     with pytest.raises(ConfigError, match="no leader 'GHOST' alive"):
         send_path(station, "GHOST", Path(path_id=7, shape="line", size=1.0, speed=0.2), wait=0.3)
     assert 7 not in station.robots["GHOST"].path_acks

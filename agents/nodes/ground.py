@@ -35,7 +35,7 @@ from convoy.agents.runtime.agent import (
 )
 from convoy.agents.runtime.flags import add_path_args, count, positive
 from convoy.protocol import keys
-from convoy.protocol.bus import Bus, QoS, Received, Subscription
+from convoy.protocol.bus import Bus, Publisher, QoS, Received, Subscription
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import (
     CONTROLLERS,
@@ -56,7 +56,9 @@ __all__ = [
     "outstanding_latches",
     "parse_robot_entry",
     "resume_latches",
+    "send_estop",
     "send_path",
+    "send_resume",
     "status_table",
 ]
 
@@ -431,6 +433,7 @@ def status_table(st: GroundStation, now_ns: int | None = None) -> list[dict[str,
                 "tracking_error_m": s.tracking_error if s else None,
                 "detail": s.detail if s else "",
                 "latches": list(s.latches) if s else [],
+                "rejected": dict(s.rejected) if s else {},
             }
         )
     return rows
@@ -500,14 +503,39 @@ def cmd_watch(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _put3(bus: Bus, fleet: str, msg: Message, publisher: Publisher | None) -> None:
+    # Sent a few times: a wireless stop request must survive a lost packet (one id: one latch).
+    for _ in range(3):
+        if publisher is not None:
+            publisher.put(msg)
+        else:
+            bus.publish(keys.estop_key(fleet), msg, QoS.COMMAND)
+
+
+def send_estop(bus: Bus, fleet: str, reason: str, publisher: Publisher | None = None) -> EStop:
+    """Stop every robot of ``fleet``: one new latch, sent three times. A long-lived caller passes
+    its own COMMAND ``publisher`` on the e-stop key, declared ahead: a fresh one first waits (up
+    to 0.5 s) to match its subscribers."""
+    msg = EStop(reason=reason, estop_id=new_latch_id())
+    _put3(bus, fleet, msg, publisher)
+    return msg
+
+
+def send_resume(
+    bus: Bus,
+    fleet: str,
+    ids: tuple[int, ...],
+    reason: str = "operator",
+    publisher: Publisher | None = None,
+) -> None:
+    """Clear the latches ``ids`` (a Resume names what it clears), sent three times."""
+    _put3(bus, fleet, Resume(reason=reason, clears=ids), publisher)
+
+
 def cmd_estop(ns: argparse.Namespace) -> int:
     bus, _st = _station(ns, "ground-cli", serve=False, streams=())
     with bus:
-        msg = EStop(reason=ns.reason, estop_id=new_latch_id())
-        # Sent a few times: a wireless stop request must survive a lost packet; the one id makes
-        # the copies one latch.
-        for _ in range(3):
-            bus.publish(keys.estop_key(ns.fleet), msg, QoS.COMMAND)
+        msg = send_estop(bus, ns.fleet, ns.reason)
     print(f"e-stop {msg.estop_id} sent to fleet {ns.fleet}")
     return 0
 
@@ -539,9 +567,7 @@ def resume_latches(station: GroundStation, wait: float) -> tuple[int, ...]:
     wait_for(heard_everyone, station, wait)
     ids = tuple(sorted(outstanding_latches(station)))
     if ids:
-        msg = Resume(reason="operator", clears=ids)
-        for _ in range(3):
-            station.bus.publish(keys.estop_key(station.fleet), msg, QoS.COMMAND)
+        send_resume(station.bus, station.fleet, ids)
     return ids
 
 
@@ -550,9 +576,7 @@ def cmd_resume(ns: argparse.Namespace) -> int:
     with bus:
         if ns.latch:
             ids = tuple(ns.latch)
-            msg = Resume(reason=ns.reason, clears=ids)
-            for _ in range(3):
-                bus.publish(keys.estop_key(ns.fleet), msg, QoS.COMMAND)
+            send_resume(bus, ns.fleet, ids, ns.reason)
         else:
             ids = resume_latches(st, ns.wait)
     if not ids:
@@ -595,17 +619,26 @@ def cmd_run(ns: argparse.Namespace) -> int:
         ctx = AgentContext(bus, ns.fleet, "ground", "ground", stop=stop)
         latch = EStopLatch(bus, ns.fleet)
         own = StatusPublisher(ctx, "ground", None, latches=latch)
+        web = None
+        if getattr(ns, "http", None):
+            from convoy.agents.nodes.ui import start_ui
+
+            web = start_ui(st, ns)  # the web page: its commands run here, on the station's loop
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 st.poll()
                 latch.poll()
                 state, detail = _station_state(st, latch)
                 own.update(state, detail=detail)
+                if web is not None:
+                    web.run_pending()
                 bus.wakeup.wait(0.1)
                 bus.wakeup.clear()
             st.poll()
         finally:
             own.update("stopped", detail="station exiting")
+            if web is not None:
+                web.close()
             token.close()
             rep = st.report(layout) if (ns.report or sink is not None) and layout else None
             if rep is not None and ns.report:
@@ -681,6 +714,7 @@ def register(sub: Any) -> None:
 
     for name, helptext in (
         ("run", "the station: serve path and last poses, record metrics and dashboard"),
+        ("ui", "the station with its web page: choose the path, drive the fleet, watch it live"),
         ("record", "the station, recording a Rerun file: convoy ground record FILE.rrd"),
         ("view", "the station, hosting a Rerun server a viewer connects to"),
     ):
@@ -701,4 +735,8 @@ def register(sub: Any) -> None:
         p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
         p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
         p.add_argument("--duration", type=positive("--duration"), default=None)
+        if name == "ui":
+            from convoy.agents.nodes.ui import add_ui_args
+
+            add_ui_args(p)
         p.set_defaults(func=cmd_run)

@@ -6,7 +6,8 @@ Order of events (each step waits for a condition, never for a fixed time):
    (peer mode, gossip on, multicast off: nothing leaves the machine, no router needed);
 2. the leader and followers start; the demo waits for their liveliness tokens;
 3. the path is sent and acknowledged by the leader (refused paths stop the demo before anything
-   moves);
+   moves); with ``--ui`` the station serves its web page instead and the operator sends the
+   path from it (the demo prints the page's URL);
 4. the simulator starts (lockstep or real time) and runs ``--duration`` simulated seconds;
 5. at the end, or on Ctrl-C, an e-stop stops every robot first, then every child process is
    terminated (SIGTERM to its process group, SIGKILL after a grace period): no orphans.
@@ -79,6 +80,10 @@ class Demo:
     rrd: str | None = None
     quiet: bool = False
     one_agent_process: bool = False
+    #: HOST:PORT of the station's web page (None: no page, the demo sends the path itself).
+    ui: str | None = None
+    ui_token: bool = False
+    ui_url: str = ""
     children: list[Child] = field(default_factory=list)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -143,6 +148,9 @@ class Demo:
         trail = [] if window is None else ["--window", repr(window)]
         report_file = report_path or os.path.join(self.log_dir, "ground-report.json")
         ground_args = ["ground", "run", "--listen", self.endpoint, "--report", report_file]
+        if self.ui is not None:
+            ground_args[1:2] = ["ui", "--http", self.ui, "--leader", layout[0][0]]
+            ground_args += ["--require-token"] if self.ui_token else []
         for rid, follows, gap in layout:
             ground_args += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap!r}"]
         if self.rrd:
@@ -158,6 +166,8 @@ class Demo:
                 bus, self.fleet, spec=run.robot_spec, serve=False, streams=("status",)
             )
             self._wait_alive(station, {"ground"}, 30.0)
+            if self.ui is not None:
+                self.ui_url = self._wait_url(30.0)
             if self.one_agent_process:
                 host = ["agents", *connect, *lock, *profile, *trail, "--controller",
                         run.controller, "--follower-mode", run.follower_mode]  # fmt: skip
@@ -195,7 +205,8 @@ class Demo:
                         ],
                     )
             self._wait_alive(station, {rid for rid, _, _ in layout}, 60.0)
-            send_path(station, layout[0][0], run.path(), wait=10.0)
+            if self.ui is None:
+                send_path(station, layout[0][0], run.path(), wait=10.0)
             sim_args = [
                 "sim",
                 *connect,
@@ -275,6 +286,19 @@ class Demo:
             ]
         return out
 
+    def _wait_url(self, timeout: float) -> str:
+        """The page's URL, from the line the station prints when its server is up."""
+        ground = next(c for c in self.children if c.name == "ground")
+        give_up = time.monotonic() + timeout
+        while time.monotonic() < give_up:
+            self.check_children()
+            for line in _tail(ground.log, 100_000).splitlines():
+                if line.startswith("convoy ui: "):
+                    return line.split()[2]
+            if self.stop.wait(0.05):
+                raise KeyboardInterrupt
+        raise ConvoyError(f"the station's web page did not start (log: {ground.log})")
+
     def _wait_alive(self, station: Any, want: set[str], timeout: float) -> None:
         give_up = time.monotonic() + timeout
         while not want <= set(station.alive_robots()):
@@ -303,6 +327,12 @@ def run_demo(ns: argparse.Namespace) -> int:
             raise ConfigError(
                 "--rrd needs the Rerun SDK: pip install 'zenoh-convoy[viz]'"
             ) from None
+    if ns.ui is not None and ns.lockstep:
+        raise ConfigError("--ui needs a real-time run: a lockstep run is over before you can look")
+    if ns.ui is not None:
+        from convoy.agents.nodes.ui import parse_http
+
+        parse_http(ns.ui)
     demo = Demo(
         run,
         ns.lockstep,
@@ -311,7 +341,20 @@ def run_demo(ns: argparse.Namespace) -> int:
         rrd=ns.rrd,
         quiet=ns.quiet or ns.json,
         one_agent_process=ns.one_agent_process,
+        ui=ns.ui,
+        ui_token=ns.require_token,
     )
+    out = sys.stderr if ns.json else sys.stdout
+    print(_describe(run, ns), file=out, flush=True)
+    if ns.ui is not None:
+        # The URL appears as soon as the station's page is up: print it from a watcher.
+        def announce() -> None:
+            while not demo.ui_url and not demo.stop.wait(0.1):
+                pass
+            if demo.ui_url:
+                print(f"open the station's page: {demo.ui_url}", file=out, flush=True)
+
+        threading.Thread(target=announce, daemon=True).start()
 
     def on_signal(signum: int, frame: Any) -> None:
         demo.stop.set()
@@ -331,7 +374,32 @@ def run_demo(ns: argparse.Namespace) -> int:
     else:
         print(format_table(report))
         print(f"({report['mode']}, {report.get('steps', 0)} steps; logs in {report['logs']})")
+        saved = ns.report or os.path.join(report["logs"], "ground-report.json")
+        print(
+            "to see the run: `convoy report "
+            f"{saved} -o DIR` draws the map and the paper's figures 4-6; "
+            "--rrd FILE.rrd records it for the Rerun viewer; --ui HOST:PORT (e.g. --ui "
+            "127.0.0.1:8080) serves a live page to send paths from and watch the convoy"
+        )
     return 0
+
+
+def _describe(run: RunSpec, ns: argparse.Namespace) -> str:
+    """The demo's first line: what it runs."""
+    if ns.ui is not None:
+        path = "no path yet: send one from the page"
+    elif run.shape == "waypoints":
+        path = f"{len(run.points)} waypoints at {run.speed:g} m/s"
+    else:
+        path = f"{run.shape} of size {run.size:g} m at {run.speed:g} m/s"
+    reps = f" x{run.repetitions}" if run.repetitions > 1 else ""
+    fol = f"{run.followers} follower{'s' if run.followers != 1 else ''}"
+    return (
+        f"demo: {path}{reps}; leader L ({run.controller}) and {fol} {run.gap:g} m apart "
+        f"({run.topology}); {run.duration:g} s of "
+        f"{'lockstep' if ns.lockstep else 'real-time'} simulation, {ns.noise} noise, "
+        f"fleet {ns.fleet}"
+    )
 
 
 def register(sub: Any) -> None:
@@ -347,4 +415,18 @@ def register(sub: Any) -> None:
         help="run every robot's agent in one process (convoy agents) instead of one each",
     )
     p.add_argument("--log-dir", default=None, help="where child logs go (default: a temp dir)")
+    p.add_argument(
+        "--ui",
+        nargs="?",
+        const="127.0.0.1:8080",
+        default=None,
+        metavar="HOST:PORT",
+        help="the station serves its web page here (default 127.0.0.1:8080; port 0: a free one) "
+        "and the path is sent from it; real time only",
+    )
+    p.add_argument(
+        "--require-token",
+        action="store_true",
+        help="with --ui: require the page's token even on loopback",
+    )
     p.set_defaults(func=run_demo)

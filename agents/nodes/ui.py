@@ -1,0 +1,621 @@
+"""``convoy ground ui``: the paper's GUI in a browser, served by the ground station.
+
+The station (:func:`convoy.agents.nodes.ground.cmd_run`) runs as ever; this module adds a small
+aiohttp server on its own thread and event loop, serving one page (``ui_static/``, vendored: no
+CDN) and pushing live state over a WebSocket. Threads and who owns what::
+
+    station loop (main thread)          web thread (asyncio)
+    --------------------------          --------------------
+    GroundStation.poll()  ->  UiState.on_message (listener: trails, plots, table rows)
+    run_pending(): queued paths         GET /, /static/*, WS /ws (snapshots at 10 Hz)
+      -> ground.send_path (ack wait)    POST /api/path  -> validate, queue, await the result
+                                        POST /api/estop -> ground.send_estop, at once
+                                        POST /api/resume -> ground.send_resume, at once
+
+E-stop and resume never queue behind a path send (which can wait seconds for an ack): they publish
+from the web thread, through their own single-thread executor. Resume names the latches the live
+robots reported in their last statuses (:func:`ground.outstanding_latches`, computed on the
+station's thread); a latch reported after that look stays in force.
+
+Safety of a control page. Bound to loopback by default. Any other address (or ``--require-token``)
+requires a random token, printed at start in the page's URL as Jupyter does, on every command and
+on the WebSocket. Every command must be a JSON POST; a request whose ``Origin`` is not this server,
+or whose ``Host`` is not an address of it (DNS rebinding), is refused with 403. Nothing a browser
+does or fails to do moves a robot: there is no session and no heartbeat, so a dropped page changes
+nothing; the robots' own command time-to-live and the agents' staleness checks are what stop them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import contextlib
+import hmac
+import ipaddress
+import json
+import logging
+import math
+import queue
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import TYPE_CHECKING, Any
+
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS
+from convoy.protocol.errors import ConfigError, ConvoyError
+from convoy.protocol.messages import CONTROLLERS, SHAPES, Path, Pose
+
+if TYPE_CHECKING:
+    from convoy.agents.nodes.ground import GroundStation
+
+__all__ = ["UiServer", "UiState", "add_ui_args", "parse_http", "start_ui"]
+
+log = logging.getLogger("convoy.ui")
+
+DEFAULT_HTTP = "127.0.0.1:8080"
+#: Points kept per robot and series: 10 Hz for 10 minutes.
+MAX_POINTS = 6000
+#: Robot-clock spacing (s) of the kept samples (the page does not need 50 Hz).
+SAMPLE_DT = 0.1
+#: Push period (s) of the WebSocket snapshots.
+PUSH_DT = 0.1
+#: Rows and latches are recomputed at most this often (s), on the station's thread.
+TABLE_DT = 0.2
+#: Largest request body accepted (bytes): a 10,000-point waypoint path is about 300 kB.
+MAX_BODY = 1 << 20
+
+
+def parse_http(text: str) -> tuple[str, int]:
+    """'HOST:PORT' (IPv6 in brackets) -> (host, port); ConfigError naming --http otherwise."""
+    host, sep, port_s = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port_s.isdigit() or not 0 <= int(port_s) <= 65535:
+        raise ConfigError(f"--http expects HOST:PORT (e.g. {DEFAULT_HTTP}), got {text!r}")
+    return host, int(port_s)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def add_ui_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--http",
+        default=DEFAULT_HTTP,
+        metavar="HOST:PORT",
+        help=f"where the web page listens (default {DEFAULT_HTTP}; port 0 picks a free one); "
+        "any non-loopback address requires the printed token",
+    )
+    p.add_argument(
+        "--require-token",
+        action="store_true",
+        help="require the token even on loopback (as any other address does)",
+    )
+    p.add_argument("--leader", default="L", help="the leader the page sends paths to (default L)")
+
+
+# -- live state, fed by the station ---------------------------------------------------------------
+@dataclass
+class _Series:
+    """A bounded, append-only series with absolute indices, so each client asks for what is new."""
+
+    rows: deque[list[float]] = field(default_factory=lambda: deque(maxlen=MAX_POINTS))
+    total: int = 0
+    last_t: float = -math.inf
+
+    def add(self, t: float, row: list[float]) -> None:
+        self.rows.append(row)
+        self.total += 1
+        self.last_t = t
+
+    def since(self, index: int) -> tuple[int, list[list[float]]]:
+        first = self.total - len(self.rows)
+        start = max(index, first)
+        return self.total, list(self.rows)[start - first :]
+
+
+def _r(v: float, nd: int = 4) -> float:
+    return round(v, nd)
+
+
+class UiState:
+    """What the page shows, kept by a station listener: thread-safe snapshots for the web thread.
+
+    Series per robot, sampled every :data:`SAMPLE_DT` s of robot time: ``pose`` and ``truth``
+    [t, x, y, theta]; ``err`` [t, |pose - ref|] (the tracking error, against the reference of the
+    same step); ``diff`` [t, dx, dy, dtheta], the leader's pose minus this follower's (the paper's
+    figures 4-6; the leader is the head of the follower's chain). The table rows and the
+    outstanding latches come from :func:`ground.status_table` / :func:`ground.outstanding_latches`.
+    """
+
+    def __init__(self, station: GroundStation, leader: str) -> None:
+        self.station = station
+        self.leader = leader
+        self._lock = threading.Lock()
+        self._series: dict[str, dict[str, _Series]] = {}
+        self._last: dict[str, dict[str, Pose]] = {}
+        self._follows: dict[str, str | None] = {}
+        self._rows: list[dict[str, Any]] = []
+        self._latches: tuple[int, ...] = ()
+        self.table_at = 0.0
+        self._refs: dict[str, dict[str, Any]] = {}
+        self._ref_version = 0
+        self._events: deque[str] = deque(maxlen=20)
+        self._notice = ""
+
+    # listener interface (station thread) ------------------------------------------------------
+    def on_message(self, stream: str, rid: str, rec: Any) -> None:
+        msg = rec.message
+        if stream == "path":
+            self.set_reference(rid, msg)
+        elif stream == "status":
+            self._follows[rid] = msg.follows if msg.role == "follower" else None
+        elif stream in ("pose", "truth", "ref"):
+            self._on_pose(stream, rid, msg)
+        now = time.monotonic()
+        if now - self.table_at >= TABLE_DT:
+            self.refresh_table()
+
+    def on_event(self, kind: str, msg: Any) -> None:
+        with self._lock:
+            self._events.append(f"{time.strftime('%H:%M:%S')} {kind} ({msg.header.source})")
+
+    def refresh_table(self) -> None:
+        """Recompute the status rows and latches (call on the station's thread)."""
+        from convoy.agents.nodes.ground import outstanding_latches, status_table
+
+        rows = status_table(self.station)
+        latches = tuple(sorted(outstanding_latches(self.station)))
+        with self._lock:
+            self._rows, self._latches = rows, latches
+            self.table_at = time.monotonic()
+
+    def _chain_head(self, rid: str) -> str | None:
+        seen = {rid}
+        cur = self._follows.get(rid)
+        while cur is not None and self._follows.get(cur) is not None and cur not in seen:
+            seen.add(cur)
+            cur = self._follows.get(cur)
+        return cur
+
+    def _on_pose(self, stream: str, rid: str, p: Pose) -> None:
+        last = self._last.setdefault(rid, {})
+        last[stream] = p
+        if stream == "ref":
+            return
+        with self._lock:
+            series = self._series.setdefault(rid, {})
+            s = series.setdefault(stream, _Series())
+            t = p.robot_time
+            if t < s.last_t:  # a restarted robot clock: start its trail afresh
+                s.last_t = -math.inf
+            if t - s.last_t < SAMPLE_DT:
+                return
+            s.add(t, [_r(t, 3), _r(p.x), _r(p.y), _r(p.theta)])
+            if stream != "pose":
+                return
+            ref = last.get("ref")
+            if ref is not None and ref.step == p.step:
+                e = math.hypot(p.x - ref.x, p.y - ref.y)
+                series.setdefault("err", _Series()).add(t, [_r(t, 3), _r(e, 5)])
+            head = self._chain_head(rid)
+            lead = self._last.get(head, {}).get("pose") if head else None
+            if lead is not None:
+                dth = math.atan2(math.sin(lead.theta - p.theta), math.cos(lead.theta - p.theta))
+                series.setdefault("diff", _Series()).add(
+                    t, [_r(t, 3), _r(lead.x - p.x), _r(lead.y - p.y), _r(dth)]
+                )
+
+    # from either thread -------------------------------------------------------------------------
+    def set_reference(self, leader: str, path: Path) -> None:
+        """The polyline the page draws for a leader's path (nothing when it is infeasible)."""
+        from convoy.agents.core.trajectories import trajectory_from_path
+
+        try:
+            traj = trajectory_from_path(path, self.station.spec)
+        except ConvoyError:
+            return
+        pts = [[_r(float(x)), _r(float(y))] for x, y in traj.points(600)]
+        with self._lock:
+            if self._refs.get(leader, {}).get("path_id") == path.path_id:
+                return
+            self._ref_version += 1
+            self._refs[leader] = {
+                "path_id": path.path_id,
+                "shape": path.shape,
+                "controller": path.controller,
+                "points": pts,
+                "waypoints": [list(p) for p in path.points],
+            }
+
+    def notice(self, text: str) -> None:
+        with self._lock:
+            self._events.append(f"{time.strftime('%H:%M:%S')} {text}")
+
+    def latches(self) -> tuple[int, ...]:
+        with self._lock:
+            return self._latches
+
+    def snapshot(self, cursor: dict[str, int], ref_version: int) -> tuple[dict[str, Any], int]:
+        """Everything new since ``cursor`` (series key -> index; updated in place) and the
+        reference polylines when their version moved past ``ref_version``."""
+        with self._lock:
+            series: dict[str, dict[str, list[list[float]]]] = {}
+            for rid, by in self._series.items():
+                for name, s in by.items():
+                    key = f"{rid}/{name}"
+                    total, rows = s.since(cursor.get(key, 0))
+                    cursor[key] = total
+                    if rows:
+                        series.setdefault(rid, {})[name] = rows
+            out: dict[str, Any] = {
+                "robots": self._rows,
+                "latches": list(self._latches),
+                "series": series,
+                "events": list(self._events),
+                "leader": self.leader,
+                "fleet": self.station.fleet,
+            }
+            if self._ref_version != ref_version:
+                out["refs"] = self._refs
+            return out, self._ref_version
+
+
+# -- commands ---------------------------------------------------------------------------------
+def path_from_form(form: dict[str, Any], spec: Any) -> Path:
+    """A validated Path from the page's form; ConfigError/InfeasibleError say what is wrong."""
+    from convoy.agents.core.trajectories import trajectory_from_path
+
+    if not isinstance(form, dict):
+        raise ConfigError("the request body must be a JSON object")
+    shape = form.get("shape")
+    if shape not in SHAPES:
+        raise ConfigError(f"shape must be one of {', '.join(SHAPES)}, got {shape!r}")
+    controller = form.get("controller") or None
+    if controller is not None and controller not in CONTROLLERS:
+        raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+
+    def num(name: str, default: float) -> float:
+        v = form.get(name, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{name} must be a finite number, got {v!r}")
+        return float(v)
+
+    reps = form.get("repetitions", 1)
+    if isinstance(reps, bool) or not isinstance(reps, int) or not 1 <= reps <= 1000:
+        raise ConfigError(f"repetitions must be an integer in 1..1000, got {reps!r}")
+    raw = form.get("points") or []
+    if not isinstance(raw, list) or not all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(c, (int, float)) for c in p)
+        for p in raw
+    ):
+        raise ConfigError("points must be a list of [x, y] numbers")
+    points = tuple((float(p[0]), float(p[1])) for p in raw) if shape == "waypoints" else ()
+    start = form.get("start")
+    sx, sy, sth = 0.0, 0.0, math.pi / 2
+    if start is not None:
+        if not (
+            isinstance(start, list)
+            and len(start) == 3
+            and all(isinstance(c, (int, float)) and math.isfinite(c) for c in start)
+        ):
+            raise ConfigError("start must be [x, y, theta] numbers (m, m, rad)")
+        sx, sy, sth = (float(c) for c in start)
+    try:
+        path = Path(
+            path_id=time.time_ns() // 1000,
+            shape=shape,
+            size=num("size", 0.0 if shape == "waypoints" else 1.0),
+            speed=num("speed", 0.2),
+            repetitions=reps,
+            points=points,
+            controller=controller,
+            start_x=sx,
+            start_y=sy,
+            start_theta=sth,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    trajectory_from_path(path, spec)  # an infeasible path is refused here, with its limit
+    return path
+
+
+@dataclass
+class _Pending:
+    path: Path
+    leader: str
+    done: concurrent.futures.Future[dict[str, Any]]
+
+
+class UiServer:
+    """The web page's server; :meth:`run_pending` runs queued path sends on the station's thread."""
+
+    def __init__(self, station: GroundStation, ns: argparse.Namespace) -> None:
+        self.station = station
+        self.host, self.port = parse_http(ns.http)
+        self.leader = keys.validate_id(ns.leader, "--leader")
+        self.wait = 5.0
+        self.token: str | None = (
+            secrets.token_urlsafe(24) if (ns.require_token or not is_loopback(self.host)) else None
+        )
+        self.state = UiState(station, self.leader)
+        station.listeners.append(self.state)
+        self._pending: queue.Queue[_Pending] = queue.Queue(maxsize=8)
+        # Declared now, not at the first press: a fresh COMMAND publisher waits to match.
+        self._stop_pub = station.bus.publisher(keys.estop_key(station.fleet), QoS.COMMAND)
+        # One thread each, so a stop never waits behind anything else the page asked for.
+        self._stop_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-estop")
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._runner: Any = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._closing: asyncio.Event | None = None
+        self._thread = threading.Thread(target=self._serve, name="convoy-ui", daemon=True)
+        self.url = ""
+
+    # station thread -------------------------------------------------------------------------
+    def run_pending(self) -> None:
+        from convoy.agents.nodes.ground import send_path
+
+        if time.monotonic() - self.state.table_at >= TABLE_DT:
+            self.state.refresh_table()  # also when no robot speaks: the table shows them gone
+        while True:
+            try:
+                job = self._pending.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                send_path(self.station, job.leader, job.path, wait=self.wait)
+                self.state.set_reference(job.leader, job.path)
+                self.state.notice(f"path {job.path.path_id} accepted by {job.leader}")
+                job.done.set_result({"ok": True, "path_id": job.path.path_id})
+            except ConvoyError as exc:
+                self.state.notice(f"path refused: {exc}")
+                job.done.set_result({"ok": False, "error": str(exc)})
+            except Exception as exc:
+                log.exception("path send failed")
+                job.done.set_result({"ok": False, "error": f"internal error: {exc}"})
+
+    # lifecycle --------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+        self._ready.wait(30.0)
+        if self._error is not None:
+            raise ConfigError(f"--http {self.host}:{self.port}: {self._error}") from self._error
+        if not self.url:
+            raise ConfigError(f"--http {self.host}:{self.port}: the web server did not start")
+
+    def close(self) -> None:
+        loop, closing = self._loop, self._closing
+        if loop is not None and closing is not None and loop.is_running():
+            loop.call_soon_threadsafe(closing.set)
+        self._thread.join(10.0)
+        self._stop_pool.shutdown(wait=False)
+
+    def _serve(self) -> None:
+        try:
+            asyncio.run(self._main())
+        except BaseException as exc:
+            self._error = exc
+            self._ready.set()
+
+    async def _main(self) -> None:
+        from aiohttp import web
+
+        self._loop = asyncio.get_running_loop()
+        self._closing = asyncio.Event()
+        app = web.Application(middlewares=[self._guard], client_max_size=MAX_BODY)
+        app.router.add_get("/", self._index)
+        app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/ws", self._ws)
+        app.router.add_get("/favicon.ico", self._no_icon)
+        app.router.add_post("/api/path", self._path)
+        app.router.add_post("/api/estop", self._estop)
+        app.router.add_post("/api/resume", self._resume)
+        self._runner = web.AppRunner(app, access_log=None)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port)
+        await site.start()
+        # Port 0 asks the kernel for a free port: read back the one it gave.
+        sockets = getattr(site._server, "sockets", None) or ()
+        if sockets:
+            self.port = sockets[0].getsockname()[1]
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        self.url = f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+        self._ready.set()
+        await self._closing.wait()
+        await self._runner.cleanup()
+
+    # request guard ----------------------------------------------------------------------------
+    def _hosts(self) -> set[str]:
+        port = str(self.port)
+        names = {self.host, "localhost", "127.0.0.1", "::1", "[::1]"}
+        if not is_loopback(self.host):
+            names = {self.host}
+        return {f"{n}:{port}" for n in names} | {f"[{self.host}]:{port}"}
+
+    def _refusal(self, request: Any) -> str | None:
+        """Why a request must be refused (None: it may proceed)."""
+        from urllib.parse import urlsplit
+
+        wildcard = self.host in ("0.0.0.0", "::")
+        host = request.headers.get("Host", "")
+        if not wildcard and host not in self._hosts():
+            return f"Host {host!r} is not this server"
+        origin = request.headers.get("Origin")
+        if origin is not None:
+            o = urlsplit(origin)
+            if o.scheme != "http" or o.netloc != host:
+                return f"cross-origin request from {origin!r} refused"
+        if request.path.startswith("/api/") or request.path == "/ws":
+            if request.path.startswith("/api/") and request.content_type != "application/json":
+                return "commands must be JSON (Content-Type: application/json)"
+            if self.token is not None:
+                given = request.headers.get("X-Convoy-Token") or request.query.get("token", "")
+                if not hmac.compare_digest(given.encode(), self.token.encode()):
+                    return "missing or wrong token (see the URL printed at start)"
+        return None
+
+    async def _guard_impl(self, request: Any, handler: Any) -> Any:
+        from aiohttp import web
+
+        why = self._refusal(request)
+        if why is not None:
+            log.warning("refused %s %s: %s", request.method, request.path, why)
+            self.state.notice(f"refused {request.method} {request.path}: {why}")
+            return web.json_response({"ok": False, "error": why}, status=403)
+        resp = await handler(request)
+        resp.headers.setdefault("Cache-Control", "no-store")
+        resp.headers.setdefault("X-Frame-Options", "DENY")
+        resp.headers.setdefault("X-Content-Type-Options", "nosniff")
+        return resp
+
+    @property
+    def _guard(self) -> Any:
+        from aiohttp import web
+
+        @web.middleware
+        async def guard(request: Any, handler: Any) -> Any:
+            return await self._guard_impl(request, handler)
+
+        return guard
+
+    # handlers ---------------------------------------------------------------------------------
+    async def _index(self, request: Any) -> Any:
+        return self._file("index.html", "text/html")
+
+    async def _no_icon(self, request: Any) -> Any:
+        from aiohttp import web
+
+        return web.Response(status=204)
+
+    async def _static(self, request: Any) -> Any:
+        from aiohttp import web
+
+        name = request.match_info["name"]
+        types = {".js": "text/javascript", ".css": "text/css", ".txt": "text/plain"}
+        ext = name[name.rfind(".") :] if "." in name else ""
+        if ext not in types or "/" in name or name.startswith("."):
+            raise web.HTTPNotFound()
+        return self._file(name, types[ext])
+
+    def _file(self, name: str, content_type: str) -> Any:
+        from aiohttp import web
+
+        res = resources.files("convoy.agents.nodes").joinpath("ui_static", name)
+        if not res.is_file():
+            raise web.HTTPNotFound()
+        return web.Response(body=res.read_bytes(), content_type=content_type, charset="utf-8")
+
+    async def _json(self, request: Any) -> Any:
+        try:
+            return await request.json()
+        except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
+            raise ConfigError(f"the request body is not JSON: {exc}") from None
+
+    async def _path(self, request: Any) -> Any:
+        from aiohttp import web
+
+        try:
+            form = await self._json(request)
+            path = path_from_form(form, self.station.spec)
+            job = _Pending(path, self.leader, concurrent.futures.Future())
+            self._pending.put_nowait(job)
+        except queue.Full:
+            return web.json_response({"ok": False, "error": "busy: paths queued"}, status=503)
+        except ConvoyError as exc:
+            return web.json_response({"ok": False, "error": str(exc)}, status=400)
+        self.station.bus.wakeup.set()
+        result = await asyncio.wrap_future(job.done)
+        return web.json_response(result, status=200 if result["ok"] else 409)
+
+    async def _estop(self, request: Any) -> Any:
+        from aiohttp import web
+        from convoy.agents.nodes.ground import send_estop
+
+        loop = asyncio.get_running_loop()
+        msg = await loop.run_in_executor(
+            self._stop_pool,
+            send_estop,
+            self.station.bus,
+            self.station.fleet,
+            "web page",
+            self._stop_pub,
+        )
+        self.state.notice(f"E-STOP {msg.estop_id} sent")
+        return web.json_response({"ok": True, "estop_id": msg.estop_id})
+
+    async def _resume(self, request: Any) -> Any:
+        from aiohttp import web
+        from convoy.agents.nodes.ground import send_resume
+
+        ids = self.state.latches()
+        if not ids:
+            return web.json_response(
+                {"ok": False, "error": "nothing to resume: no live robot reports a latch"},
+                status=409,
+            )
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(
+            self._stop_pool,
+            send_resume,
+            self.station.bus,
+            self.station.fleet,
+            ids,
+            "web page",
+            self._stop_pub,
+        )
+        self.state.notice(f"RESUME sent, clears {len(ids)} latch(es)")
+        return web.json_response({"ok": True, "clears": list(ids)})
+
+    async def _ws(self, request: Any) -> Any:
+        from aiohttp import web
+
+        ws = web.WebSocketResponse(heartbeat=10.0)
+        await ws.prepare(request)
+        cursor: dict[str, int] = {}
+        version = -1
+        limits = {
+            "max_wheel_speed": self.station.spec.max_wheel_speed,
+            "max_linear_speed": self.station.spec.max_linear_speed,
+            "half_track": self.station.spec.half_track,
+            "shapes": list(SHAPES),
+            "controllers": list(CONTROLLERS),
+        }
+        await ws.send_str(json.dumps({"hello": limits}))
+        try:
+            while not ws.closed:
+                snap, version = self.state.snapshot(cursor, version)
+                await ws.send_str(json.dumps(snap, allow_nan=False))
+                with contextlib.suppress(asyncio.TimeoutError):
+                    msg = await ws.receive(timeout=PUSH_DT)
+                    if msg.type in (web.WSMsgType.CLOSE, web.WSMsgType.ERROR):
+                        break
+        except (ConnectionError, RuntimeError):
+            pass  # a dropped browser: nothing to do, nothing on the robots changes
+        return ws
+
+
+def start_ui(station: GroundStation, ns: argparse.Namespace) -> UiServer:
+    """Start the web page for ``station``; prints its URL (with the token when one is needed)."""
+    try:
+        import aiohttp  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            "convoy ground ui needs aiohttp: pip install 'zenoh-convoy[ui]'"
+        ) from None
+    server = UiServer(station, ns)
+    server.start()
+    note = " (token required)" if server.token else ""
+    print(f"convoy ui: {server.url}{note}", flush=True)
+    return server

@@ -30,13 +30,14 @@ def register(sub: Any) -> None:
         robot_agent,
         serial_driver,
         sim_host,
+        ui,
     )
     from convoy.agents.tools import demo, launch, report
     from convoy.protocol.config import add_zenoh_args
 
     sim_host.register(sub)
     robot_agent.register(sub)
-    ground.register(sub)
+    ui.register(ground.register(sub))
     demo.register(sub)
     launch.register(sub)
     multi_agent.register(sub)

@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 from collections import Counter, defaultdict, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,6 +54,7 @@ from convoy.protocol.text import printable
 __all__ = [
     "GroundStation",
     "RobotEntry",
+    "add_station_args",
     "outstanding_latches",
     "parse_robot_entry",
     "resume_latches",
@@ -598,7 +600,9 @@ def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
     return "idle", f"no live leader with a path; {n} live processes"
 
 
-def cmd_run(ns: argparse.Namespace) -> int:
+def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) -> int:
+    """The station's loop. ``web_page(station, ns)``, when given, starts a page served beside it
+    (``convoy ground ui``): its ``run_pending()`` runs on this loop and ``close()`` at the end."""
     layout = [parse_robot_entry(r) for r in ns.robot]
     sink = None
     if ns.rrd or ns.serve is not None:
@@ -619,11 +623,7 @@ def cmd_run(ns: argparse.Namespace) -> int:
         ctx = AgentContext(bus, ns.fleet, "ground", "ground", stop=stop)
         latch = EStopLatch(bus, ns.fleet)
         own = StatusPublisher(ctx, "ground", None, latches=latch)
-        web = None
-        if getattr(ns, "http", None):
-            from convoy.agents.nodes.ui import start_ui
-
-            web = start_ui(st, ns)  # the web page: its commands run here, on the station's loop
+        web = web_page(st, ns) if web_page is not None else None
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 st.poll()
@@ -652,8 +652,29 @@ def cmd_run(ns: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: Any) -> None:
+def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
+    """The flags of the long-running station (``ground run|record|view|ui``)."""
+    add_agent_args(p)
+    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
+    if name == "record":
+        p.add_argument("rrd", metavar="FILE.rrd")
+    else:
+        p.add_argument("--rrd", metavar="FILE.rrd", default=None)
+    p.add_argument(
+        "--serve",
+        nargs="?",
+        const="127.0.0.1:9876",
+        default="127.0.0.1:9876" if name == "view" else None,
+        metavar="ADDR",
+        help="host a Rerun gRPC server on ADDR (default 127.0.0.1:9876)",
+    )
+    p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
+    p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
+    p.add_argument("--duration", type=positive("--duration"), default=None)
 
+
+def register(sub: Any) -> Any:
+    """Add ``convoy ground ACTION``; returns the actions' subparsers (``ground ui`` joins them)."""
     g = sub.add_parser("ground", help="ground station: path, status, watch, estop, resume, run")
     gs = g.add_subparsers(dest="ground_command", required=True, metavar="ACTION")
 
@@ -714,29 +735,10 @@ def register(sub: Any) -> None:
 
     for name, helptext in (
         ("run", "the station: serve path and last poses, record metrics and dashboard"),
-        ("ui", "the station with its web page: choose the path, drive the fleet, watch it live"),
         ("record", "the station, recording a Rerun file: convoy ground record FILE.rrd"),
         ("view", "the station, hosting a Rerun server a viewer connects to"),
     ):
         p = gs.add_parser(name, help=helptext)
-        common(p)
-        if name == "record":
-            p.add_argument("rrd", metavar="FILE.rrd")
-        else:
-            p.add_argument("--rrd", metavar="FILE.rrd", default=None)
-        p.add_argument(
-            "--serve",
-            nargs="?",
-            const="127.0.0.1:9876",
-            default="127.0.0.1:9876" if name == "view" else None,
-            metavar="ADDR",
-            help="host a Rerun gRPC server on ADDR (default 127.0.0.1:9876)",
-        )
-        p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
-        p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
-        p.add_argument("--duration", type=positive("--duration"), default=None)
-        if name == "ui":
-            from convoy.agents.nodes.ui import add_ui_args
-
-            add_ui_args(p)
+        add_station_args(p, name)
         p.set_defaults(func=cmd_run)
+    return gs

@@ -53,7 +53,7 @@ from convoy.protocol.messages import CONTROLLERS, SHAPES, Path, Pose
 if TYPE_CHECKING:
     from convoy.agents.nodes.ground import GroundStation
 
-__all__ = ["UiServer", "UiState", "add_ui_args", "parse_http", "start_ui"]
+__all__ = ["UiServer", "UiState", "add_ui_args", "cmd_ui", "parse_http", "register", "start_ui"]
 
 log = logging.getLogger("convoy.ui")
 
@@ -619,3 +619,22 @@ def start_ui(station: GroundStation, ns: argparse.Namespace) -> UiServer:
     note = " (token required)" if server.token else ""
     print(f"convoy ui: {server.url}{note}", flush=True)
     return server
+
+
+def cmd_ui(ns: argparse.Namespace) -> int:
+    from convoy.agents.nodes.ground import cmd_run
+
+    parse_http(ns.http)  # a bad address is refused before anything connects
+    return cmd_run(ns, web_page=start_ui)
+
+
+def register(ground_actions: Any) -> None:
+    """Add ``convoy ground ui``: the flags of ``ground run`` and those of the page."""
+    from convoy.agents.nodes.ground import add_station_args
+
+    p = ground_actions.add_parser(
+        "ui", help="the station with its web page: choose the path, drive the fleet, watch it live"
+    )
+    add_station_args(p, "ui")
+    add_ui_args(p)
+    p.set_defaults(func=cmd_ui)

@@ -13,7 +13,10 @@ with a time-to-live. Everything else arrives as an event the same loop handles:
   reproducible; in real time it uses the newest. It holds when that pose is older than the deadline
   (default 0.5 s) or the predecessor's liveliness token is gone, and rejoins on fresh data.
 * stale feedback (older than the deadline on receipt) is counted and not acted on: no command goes
-  out, so the robot's own time-to-live stops it.
+  out, so the robot's own time-to-live stops it. So is feedback whose ``robot_time`` runs ahead of
+  the previous one by more than the receiver's clock allows (``feedback_time_jump``: more than
+  10 x the wall time between their arrivals, plus 0.25 s; in real time only): copies of real
+  feedback with a forged clock cannot throw a leader's reference forward.
 * predecessor poses from another source, replayed within an epoch, or from two interleaved epochs
   (an impostor using the predecessor's name) are refused and counted by reason
   (:mod:`convoy.agents.runtime.intake`); during such a conflict the follower holds and its status
@@ -84,6 +87,11 @@ __all__ = [
 ]
 
 log = logging.getLogger("convoy.agent")
+
+#: How much faster than the receiver's clock a robot's clock may run (a simulator paced at --speed
+#: up to 10), and the slack on top, s: a few control periods of arrival jitter.
+MAX_CLOCK_RATE = 10.0
+TIME_JUMP_SLACK = 0.25
 NS = 1_000_000_000
 
 
@@ -211,6 +219,7 @@ class RobotAgent:
         self.pred_watch = Supervisor(deadline, rearm_after)
         self.ages = AgeMeter()
         self.prev_fb: EncoderFeedback | None = None
+        self.prev_fb_recv_ns = 0
         #: hold id -> the state it shows (``holding`` after an outage, ``fault`` after a restart)
         self.hold_states: dict[int, str] = {}
 
@@ -488,11 +497,24 @@ class RobotAgent:
         pred, fresh = self._predecessor_for(rec)
         return self.logic.on_feedback(fb, pred, fresh)
 
+    def _time_jumps(self, rec: Received[EncoderFeedback]) -> bool:
+        """Whether this feedback's robot clock ran ahead of the receiver's by more than a real
+        robot's (a simulator paced up to 10x included). Lockstep worlds run unpaced: not judged."""
+        prev = self.prev_fb
+        if prev is None or self.lockstep or prev.header.epoch != rec.message.header.epoch:
+            return False
+        wall = max(0, rec.recv_ns - self.prev_fb_recv_ns) / 1e9
+        return rec.message.robot_time - prev.robot_time > MAX_CLOCK_RATE * wall + TIME_JUMP_SLACK
+
     def handle_feedback(self, rec: Received[EncoderFeedback]) -> None:
         fb = rec.message
         if self.ages.age_ns(fb.header, rec.recv_ns) > self.deadline_ns and not self.lockstep:
             self.ctx.app_rejected["stale_feedback"] += 1
             return
+        if self._time_jumps(rec):
+            self.ctx.app_rejected["feedback_time_jump"] += 1
+            return
+        self.prev_fb_recv_ns = rec.recv_ns
         if not self.robot_known:
             self._learn_robot(fb)
         self._accept_feedback(fb)

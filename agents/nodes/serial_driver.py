@@ -50,6 +50,7 @@ from convoy.agents.runtime.agent import (
     add_agent_args,
     agent_session,
 )
+from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
 from convoy.agents.runtime.flags import positive
 from convoy.protocol import keys
 from convoy.protocol.angles import wrap_angle
@@ -314,6 +315,9 @@ class SerialDriver:
         stop_period: while stopped, repeat ``S`` every this many s.
         silence: no valid encoder line for this long is a ``fault``.
         with_checksum: append ``*HH`` to every line sent and require it on every line received.
+        max_ttl: obey no command for longer than this, s, whatever its ttl (the firmware's ``C``
+            line carries the capped ttl too).
+        check_stamps: drop commands older than their ttl (clocks synchronised).
     """
 
     def __init__(
@@ -327,8 +331,11 @@ class SerialDriver:
         stop_period: float = 0.5,
         silence: float = 1.0,
         with_checksum: bool = False,
+        max_ttl: float = DEFAULT_MAX_TTL,
+        check_stamps: bool = True,
     ) -> None:
         self.ctx = ctx
+        self.gate = CommandGate(max_ttl, check_stamps, ctx.app_rejected)
         self.robot_id = keys.validate_id(robot_id)
         self.port = port
         self.spec = spec
@@ -350,7 +357,6 @@ class SerialDriver:
         self.step = 0
         self.expires_ns = 0  # the live command's deadline (0: none)
         self.stopped_sent_ns = 0  # when S was last sent (0: the wheels may be moving)
-        self.last_seq: dict[tuple[str, int], int] = {}
         self.last_enc: EncoderLine | None = None
         self.last_enc_ns = time.monotonic_ns()
         self.t_offset_ms = 0
@@ -373,21 +379,17 @@ class SerialDriver:
     # -- inputs ---------------------------------------------------------------------------------
     def _handle_commands(self, now_ns: int) -> None:
         for rec in self.cmd_sub.drain():
-            cmd, h = rec.message, rec.message.header
-            last = self.last_seq.get((h.source, h.epoch))
-            if last is not None and h.seq <= last:
-                self.counts["cmd_out_of_order"] += 1
+            cmd = rec.message
+            ttl = self.gate.accept(rec, now_ns)
+            if ttl is None:
                 continue
-            self.last_seq[(h.source, h.epoch)] = h.seq
-            if len(self.last_seq) > 64:  # senders restart with new epochs: keep the newest
-                del self.last_seq[next(iter(self.last_seq))]
             if self.estop.stopped:
                 self.counts["cmd_during_estop"] += 1
                 continue
             left, right = saturate_wheels(self.spec, cmd.left, cmd.right)
-            self._send(format_command(left, right, cmd.ttl, with_checksum=self.with_checksum))
+            self._send(format_command(left, right, ttl, with_checksum=self.with_checksum))
             self.counts["cmd_sent"] += 1
-            self.expires_ns = now_ns + int(cmd.ttl * NS)
+            self.expires_ns = now_ns + int(ttl * NS)
             self.stopped_sent_ns = 0
 
     def _reject(self, reason: str) -> None:
@@ -520,6 +522,8 @@ def run_serial(ns: argparse.Namespace) -> int:
                 stop_period=ns.stop_period,
                 silence=ns.silence,
                 with_checksum=ns.checksum,
+                max_ttl=ns.max_ttl,
+                check_stamps=not ns.clocks_unsynced,
             )
             print(f"convoy serial: robot {robot} on {ns.port} as {driver_id}", flush=True)
             driver.run(ns.duration)
@@ -534,6 +538,7 @@ def register(sub: Any) -> None:
     p.add_argument("--robot", required=True, metavar="ID", help="the robot id this port drives")
     p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyUSB0")
     p.add_argument("--baud", type=int, default=115200)
+    add_command_args(p)
     p.add_argument("--id", default=None, help="driver id for status/token (default driver-ID)")
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
     p.add_argument("--ticks-per-rev", type=int, default=None, help="override the profile's")

@@ -27,7 +27,7 @@ import argparse
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -38,6 +38,7 @@ from convoy.agents.runtime.agent import (
     add_agent_args,
     agent_session,
 )
+from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
 from convoy.agents.runtime.flags import parse_assignments, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Subscription
@@ -80,6 +81,7 @@ class HostedRobot:
     expires_ns: int = 0
     answered_step: int = -1
     ticks_at_last_report: tuple[int, int] = (0, 0)
+    gate: CommandGate = field(default_factory=CommandGate)
 
 
 class SimHost:
@@ -98,6 +100,8 @@ class SimHost:
         every_ticks: int = 0,
         lockstep: bool = False,
         step_timeout: float = 5.0,
+        max_ttl: float = DEFAULT_MAX_TTL,
+        check_stamps: bool = True,
     ) -> None:
         self.ctx = ctx
         bus, fleet = ctx.bus, ctx.fleet
@@ -115,6 +119,9 @@ class SimHost:
                 bus.subscribe(keys.cmd_key(fleet, rid), WheelCommand, mode="queue", maxlen=64),
                 bus.publisher(keys.encoder_key(fleet, rid), qos),
                 bus.publisher(keys.truth_key(fleet, rid), qos),
+                # One gate per robot, counting into the sim's status; the world waits for
+                # commands in lockstep, so their stamps say nothing there.
+                gate=CommandGate(max_ttl, check_stamps and not lockstep, ctx.app_rejected),
             )
             for rid, _ in robots
         ]
@@ -141,12 +148,15 @@ class SimHost:
         now = time.time_ns()
         for r in self.robots:
             for rec in r.cmd_sub.drain():
+                ttl = r.gate.accept(rec, now)
+                if ttl is None:
+                    continue
                 cmd = rec.message
                 r.answered_step = max(r.answered_step, cmd.step)
                 if self.estop.stopped:
                     continue
                 r.left, r.right = saturate_wheels(self.spec, cmd.left, cmd.right)
-                r.expires_ns = now + int(cmd.ttl * NS)
+                r.expires_ns = now + int(ttl * NS)
 
     def _apply(self) -> None:
         now = time.time_ns()
@@ -306,6 +316,8 @@ def run_sim(ns: argparse.Namespace) -> int:
             every_ticks=ns.every_ticks,
             lockstep=ns.lockstep,
             step_timeout=ns.step_timeout,
+            max_ttl=ns.max_ttl,
+            check_stamps=not ns.clocks_unsynced,
         )
         if ns.lockstep:
             host.wait_for_agents(ns.start_timeout)
@@ -330,6 +342,7 @@ def register(sub: Any) -> None:
     p.add_argument("--every-ticks", type=int, default=0, help="report every N ticks instead")
     p.add_argument("--lockstep", action="store_true")
     p.add_argument("--step-timeout", type=positive("--step-timeout"), default=5.0)
+    add_command_args(p)
     p.add_argument("--start-timeout", type=positive("--start-timeout"), default=30.0)
     p.add_argument(
         "--speed",

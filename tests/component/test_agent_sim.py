@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import pytest
 from convoy.agents.core.build import RobotConfig
@@ -380,3 +380,39 @@ def test_a_robot_serving_no_spec_has_its_first_feedbacks_resolution_adopted() ->
     robot.publish(keys.encoder_key(FLEET, "L"), _feedback(1, 360))
     leader.spin_once()
     assert leader.ctx.app_rejected["spec_mismatch"] == 1
+
+
+def test_a_sixty_second_ttl_moves_a_robot_for_the_sims_max_ttl_only(rig: Rig) -> None:
+    """Issue 15: no agent, one forged command with ttl 60 s: the sim obeys it 0.3 s (its own
+    --max-ttl), then stops, and says so in its status."""
+    forger = rig.net.bus("X")
+    forger.publish(keys.cmd_key(FLEET, "F1"), Cmd(left=5.0, right=5.0, ttl=60.0), QoS.COMMAND)
+    moving = []
+    for _ in range(50):  # 1 s
+        rig.host.advance()
+        rig.clock.ns += PERIOD_NS
+        moving.append(rig.truth_of("F1").v > 0.01)
+    assert any(moving[:10])
+    assert not any(moving[25:])  # 0.3 s of command, then the stop (the motor lag aside)
+    assert rig.host.ctx.app_rejected["cmd_ttl_capped"] == 1
+
+
+def test_copies_of_real_feedback_with_a_forged_robot_time_are_refused(rig: Rig) -> None:
+    """Issue 15: five copies of the leader's real feedback with robot_time 1e9 (same header run,
+    so no restart) are refused, counted; the reference and the state stay where they were."""
+    rig.send_path()
+    rig.step(100)  # 2 s
+    real = rig.leader.prev_fb
+    assert real is not None
+    ref_before = rig.leader.last
+    for k in range(5):
+        forged = replace(real, robot_time=1e9)
+        h = replace(real.header, seq=real.header.seq + 1 + k, stamp_ns=rig.clock.ns)
+        rig.net.inject(keys.encoder_key(FLEET, "L"), encode(with_header(forged, h)))
+        rig.leader.spin_once()
+    assert rig.leader.ctx.rejected().get("feedback_time_jump") == 5
+    assert rig.leader.last is ref_before  # no decision taken on a forged clock
+    rig.step(50)
+    assert rig.state("L") == "tracking"
+    err = rig.status.snapshot()[keys.status_key(FLEET, "L")].message.tracking_error
+    assert err < 0.05

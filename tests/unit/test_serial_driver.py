@@ -175,7 +175,8 @@ def rig() -> Iterator[Rig]:
     drv_bus = net.bus("driver-R")
     agent = net.bus("R")
     ctx = AgentContext(drv_bus, FLEET, "robot", "driver-R")
-    driver = SerialDriver(ctx, "R", FdPort(slave), SPEC, stop_period=0.2, silence=5.0)
+    # max_ttl 60: these tests choose long ttls on purpose (the cap has its own test)
+    driver = SerialDriver(ctx, "R", FdPort(slave), SPEC, stop_period=0.2, silence=5.0, max_ttl=60.0)
     fw = FakeFirmware(master)
     thread = threading.Thread(target=driver.run, daemon=True)
     thread.start()
@@ -282,7 +283,7 @@ def test_token_spec_and_out_of_order_commands(rig: Rig) -> None:
     rig.fw.next_line(lambda s: s.startswith("C"))
     # The same (source, epoch, seq) again, as a duplicated or delayed packet would arrive.
     rig.net.inject(keys.cmd_key(FLEET, "R"), _encoded(first))
-    wait_for(rig.agent, lambda: rig.driver.counts["cmd_out_of_order"] == 1)
+    wait_for(rig.agent, lambda: rig.driver.ctx.app_rejected["cmd_seq"] == 1)
     assert rig.driver.counts["cmd_sent"] == 1
 
 

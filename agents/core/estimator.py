@@ -366,6 +366,10 @@ class Estimator:
         self._v, self._w = 0.5 * (vl + vr), (vr - vl) / two_l
         return self._estimate()
 
+    def current(self) -> Estimate:
+        """The estimate as of the last update (or the start pose), without a new sample."""
+        return self._estimate()
+
     def _estimate(self) -> Estimate:
         return Estimate(
             x=self._x,

@@ -170,7 +170,10 @@ class LeaderLogic(_RobotLogic):
 
     def set_path(self, path: Path) -> Trajectory:
         """Adopt a new path (raises InfeasibleError/ConfigError before changing anything)."""
-        traj = trajectory_from_path(path, self.spec)
+        return self.adopt(path, trajectory_from_path(path, self.spec))
+
+    def adopt(self, path: Path, traj: Trajectory) -> Trajectory:
+        """Adopt ``path`` with its already built reference ``traj`` (built off the loop)."""
         name = path.controller or self.default_controller
         if name != self.controller_name:
             # The configured gains belong to the configured law; another one runs on its defaults.

@@ -69,8 +69,11 @@ __all__ = [
     "DEFAULT_ACCEL",
     "MAX_COORD",
     "MAX_JSON_BYTES",
+    "MAX_PATH_LENGTH",
+    "MAX_WAYPOINT_TOTAL",
     "RefSample",
     "Trajectory",
+    "build_cost",
     "load_waypoints",
     "make_trajectory",
     "trajectory_from_path",
@@ -88,6 +91,14 @@ _SMOOTH: Final = 0.05  # m, curvature moving-average length (straight-to-arc tra
 _CORNER_USE: Final = 0.8  # square / waypoint corners use at most this share of the wheel range
 _WAYPOINT_MARGIN: Final = 0.9  # waypoint speed cap: share of the wheel limit (headroom)
 _LATERAL_POINTS: Final = 20_000  # polyline size for lateral_distance
+#: Bounds on the work one Path may ask for, checked before anything is built: a path message is
+#: small, but its repetitions multiply the cost of building it.
+MAX_PATH_LENGTH: Final = 20_000.0  # m: over a day of driving at 0.2 m/s
+MAX_WAYPOINT_TOTAL: Final = 100_000  # waypoints x repetitions
+_MAX_CURVE_SAMPLES: Final = 400_000  # parameter samples of a figure-eight or sine, all laps
+# Lap length per metre of size (figure-eight lobe radius, sine amplitude), for the length bound.
+_LAP_PER_SIZE: Final = {"line": 1.0, "circle": 2 * math.pi, "square": 4.0, "figure8": 12.2}
+_SINE_LAP_PER_AMP: Final = 7.65
 
 
 @dataclass(frozen=True, slots=True)
@@ -466,6 +477,7 @@ def make_trajectory(
     if len(start) != 3 or any(_bad_number(c) for c in start):
         raise ConfigError(f"start must be three finite numbers (x, y, theta), got {start!r}")
     start = (float(start[0]), float(start[1]), float(start[2]))
+    _check_cost(shape, size, repetitions, points, start)
     vmax = spec.max_linear_speed
     if speed > vmax:
         raise InfeasibleError(
@@ -504,7 +516,7 @@ def make_trajectory(
         v_nom = np.full(len(kappa), speed)
     elif shape == "figure8":
         a = 2.0 * size
-        u = np.linspace(0.0, 2.0 * math.pi * reps, 4000 * reps + 1)
+        u = np.linspace(0.0, 2.0 * math.pi * reps, min(4000 * reps, _MAX_CURVE_SAMPLES) + 1)
         su, cu = np.sin(u), np.cos(u)
         # C(u) = (a sin u, -a sin u cos u): crossing at u = 0, first lobe on the left.
         fx, fy = a * su, -0.5 * a * np.sin(2 * u)
@@ -515,7 +527,7 @@ def make_trajectory(
         v_nom = speed * fac
     elif shape == "sine":
         amp = size
-        u = np.linspace(0.0, 2.0 * math.pi * amp * reps, 4000 * reps + 1)
+        u = np.linspace(0.0, 2.0 * math.pi * amp * reps, min(4000 * reps, _MAX_CURVE_SAMPLES) + 1)
         fx, fy = u, amp * (1.0 - np.cos(u / amp))
         dfx, dfy = np.ones_like(u), np.sin(u / amp)
         ddfx, ddfy = np.zeros_like(u), np.cos(u / amp) / amp
@@ -564,6 +576,65 @@ def make_trajectory(
             )
     v = _speed_profile(v_nom, cap, ds, accel)
     return Trajectory(shape, ds, x, y, th, kappa, v, pivot=pivot)
+
+
+def _estimated_length(
+    shape: str,
+    size: float,
+    reps: int,
+    points: Sequence[tuple[float, float]] | None,
+    start: tuple[float, float, float],
+) -> float:
+    if shape == "waypoints":
+        lap, prev = 0.0, (start[0], start[1])
+        for pt in points or ():
+            if len(pt) != 2 or _bad_number(pt[0]) or _bad_number(pt[1]):
+                break  # named precisely by _clean_points
+            lap += math.hypot(pt[0] - prev[0], pt[1] - prev[1])
+            prev = (pt[0], pt[1])
+        return lap * reps
+    if shape == "sine":
+        return _SINE_LAP_PER_AMP * size * reps
+    return _LAP_PER_SIZE.get(shape, 0.0) * size * reps
+
+
+def _check_cost(
+    shape: str,
+    size: float,
+    reps: int,
+    points: Sequence[tuple[float, float]] | None,
+    start: tuple[float, float, float],
+) -> None:
+    """Refuse, before building, a path longer than MAX_PATH_LENGTH or with more than
+    MAX_WAYPOINT_TOTAL waypoints over all its repetitions (the cost of the rest is bounded by
+    the sample caps)."""
+    if shape == "waypoints":
+        n = len(points or ())
+        if n * reps > MAX_WAYPOINT_TOTAL:
+            raise ConfigError(
+                f"waypoints: {n} points x {reps} repetitions = {n * reps}; at most "
+                f"{MAX_WAYPOINT_TOTAL} in all"
+            )
+    length = _estimated_length(shape, size, reps, points, start)
+    if length > MAX_PATH_LENGTH:
+        raise InfeasibleError(
+            f"the path is about {length:.0f} m long ({shape}, size {size:g} m, {reps} "
+            f"repetitions); at most {MAX_PATH_LENGTH:.0f} m"
+        )
+
+
+def build_cost(path: Path) -> int:
+    """About how many samples building ``path`` computes: what decides whether an agent can build
+    it inside its control loop or must build it aside."""
+    reps = max(1, path.repetitions)
+    start = (path.start_x, path.start_y, path.start_theta)
+    length = _estimated_length(path.shape, path.size, reps, path.points, start)
+    grid = int(min(_MAX_SAMPLES, max(200, length / _DS)))
+    if path.shape in ("figure8", "sine"):
+        return min(4000 * reps, _MAX_CURVE_SAMPLES) + grid
+    if path.shape == "waypoints":
+        return 10 * len(path.points) * reps + grid
+    return grid
 
 
 def trajectory_from_path(path: Path, spec: RobotSpec) -> Trajectory:

@@ -50,12 +50,14 @@ import logging
 import math
 import time
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
 from convoy.agents.core.build import RobotConfig, build_logic
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
+from convoy.agents.core.trajectories import Trajectory, build_cost, trajectory_from_path
 from convoy.agents.runtime.agent import (
     AgentContext,
     EStopLatch,
@@ -87,6 +89,13 @@ __all__ = [
 ]
 
 log = logging.getLogger("convoy.agent")
+
+#: A live path may start at most this far from the robot, m (``--max-start-distance``).
+DEFAULT_MAX_START_DISTANCE = 1.0
+#: A path whose building takes longer is refused, s (``--path-build-timeout``).
+DEFAULT_PATH_BUILD_TIMEOUT = 3.0
+#: Paths cheaper than this (build_cost samples, a few tenths of a second) are built in the loop.
+SYNC_BUILD_SAMPLES = 20_000
 
 #: How much faster than the receiver's clock a robot's clock may run (a simulator paced at --speed
 #: up to 10), and the slack on top, s: a few control periods of arrival jitter.
@@ -126,6 +135,18 @@ def add_robot_args(p: argparse.ArgumentParser) -> None:
         help="s to wait for a step",
     )
     p.add_argument(
+        "--max-start-distance",
+        type=positive("--max-start-distance"),
+        default=DEFAULT_MAX_START_DISTANCE,
+        help="m: refuse a path that starts farther than this from the robot (default 1)",
+    )
+    p.add_argument(
+        "--path-build-timeout",
+        type=positive("--path-build-timeout"),
+        default=DEFAULT_PATH_BUILD_TIMEOUT,
+        help="s: refuse a path whose reference takes longer to build (default 3)",
+    )
+    p.add_argument(
         "--controller",
         choices=CONTROLLERS,
         default=None,
@@ -161,6 +182,8 @@ class RobotAgent:
         rearm_after: float = 2.0,
         lockstep: bool = False,
         lockstep_timeout: float = 5.0,
+        max_start_distance: float = DEFAULT_MAX_START_DISTANCE,
+        path_build_timeout: float = DEFAULT_PATH_BUILD_TIMEOUT,
     ) -> None:
         if rearm_after < deadline:
             raise ConfigError(
@@ -178,6 +201,13 @@ class RobotAgent:
         self.deadline_ns = int(deadline * NS)
         self.lockstep = lockstep
         self.lockstep_timeout = lockstep_timeout
+        self.max_start_distance = max_start_distance
+        self.path_build_timeout = path_build_timeout
+        #: a path being built aside: (path, future, give-up time on the monotonic clock)
+        self._build: tuple[Path, Future[Trajectory], float] | None = None
+        self._next_path: Path | None = None  # the newest path that arrived during a build
+        self._builder: ThreadPoolExecutor | None = None
+        self._error_hold: int | None = None
         bus, fleet, rid = ctx.bus, ctx.fleet, ctx.robot_id
         self.is_leader = isinstance(logic, LeaderLogic)
         self.token = bus.declare_token(keys.alive_key(fleet, ctx.role, rid))
@@ -250,7 +280,7 @@ class RobotAgent:
             if self.is_leader:
                 paths = bus.get(keys.path_key(fleet, rid), Path, timeout=1.0)
                 if paths:
-                    self._set_path(paths[-1].message)
+                    self._set_path(paths[-1].message, live=False)
         except ConvoyError as exc:
             log.warning("bootstrap query failed: %s", exc)
 
@@ -300,24 +330,76 @@ class RobotAgent:
         return None
 
     # -- events ---------------------------------------------------------------------------------
-    def _set_path(self, path: Path) -> None:
+    def _set_path(self, path: Path, *, live: bool = True) -> None:
+        """Take a path: refused at once if it starts too far from the robot (``live`` paths: a
+        bootstrapped one is resumed where the robot is); built here when cheap, else aside (see
+        :meth:`_poll_build`) while the loop carries on with the old path."""
         assert isinstance(self.logic, LeaderLogic)
         if self.logic.path_id == path.path_id:
             # A resend: the sender did not see our acknowledgement, so say it again.
             state = "stopped" if self.logic.stopped else "tracking"
             self.status.update(state, detail=f"path {path.path_id}", force=True)
             return
-        try:
-            self.logic.set_path(path)
-            self.path = path
-            self.status.path(path.path_id)
-            self.status.update(
-                "idle" if self.logic.stopped else "tracking", detail=f"path {path.path_id}"
-            )
-        except (ConvoyError, ValueError) as exc:
-            self.ctx.app_rejected["infeasible_path"] += 1
-            self.status.path(path.path_id, refused=True)
-            self.status.update("fault", detail=f"path {path.path_id} refused: {exc}")
+        if self._build is not None:
+            if self._build[0].path_id != path.path_id:
+                self._next_path = path  # latest wins once the running build is done
+            return
+        if live:
+            est = self.logic.estimator.current()
+            far = math.hypot(path.start_x - est.x, path.start_y - est.y)
+            if far > self.max_start_distance:
+                self._refuse_path(
+                    path,
+                    "far_start_path",
+                    f"starts {far:.2f} m from the robot (at most {self.max_start_distance:g} m)",
+                )
+                return
+        if self.lockstep or build_cost(path) <= SYNC_BUILD_SAMPLES:
+            try:
+                self._adopt(path, trajectory_from_path(path, self.logic.spec))
+            except (ConvoyError, ValueError) as exc:
+                self._refuse_path(path, "infeasible_path", str(exc))
+            return
+        if self._builder is None:
+            self._builder = ThreadPoolExecutor(1, thread_name_prefix="path-build")
+        fut = self._builder.submit(trajectory_from_path, path, self.logic.spec)
+        self._build = (path, fut, time.monotonic() + self.path_build_timeout)
+
+    def _adopt(self, path: Path, traj: Trajectory) -> None:
+        assert isinstance(self.logic, LeaderLogic)
+        self.logic.adopt(path, traj)
+        self.path = path
+        self.status.path(path.path_id)
+        self.status.update(
+            "idle" if self.logic.stopped else "tracking", detail=f"path {path.path_id}"
+        )
+
+    def _refuse_path(self, path: Path, reason: str, why: str) -> None:
+        self.ctx.app_rejected[reason] += 1
+        self.status.path(path.path_id, refused=True)
+        self.status.update("fault", detail=f"path {path.path_id} refused: {why}")
+
+    def _poll_build(self) -> None:
+        """Adopt or refuse the path being built aside, then start the one that waited."""
+        if self._build is not None:
+            path, fut, give_up = self._build
+            if fut.done():
+                self._build = None
+                try:
+                    self._adopt(path, fut.result())
+                except (ConvoyError, ValueError) as exc:
+                    self._refuse_path(path, "infeasible_path", str(exc))
+            elif time.monotonic() > give_up:
+                # The thread cannot be stopped; its result is dropped (its cost is capped).
+                self._build = None
+                self._refuse_path(
+                    path,
+                    "path_build_timeout",
+                    f"building it took over {self.path_build_timeout:g} s",
+                )
+        if self._build is None and self._next_path is not None:
+            path, self._next_path = self._next_path, None
+            self._set_path(path)
 
     def _stop_now(self) -> None:
         self.cmd_pub.put(WheelCommand(left=0.0, right=0.0, ttl=self.ttl, step=self.last_step))
@@ -545,6 +627,7 @@ class RobotAgent:
         """One pass of the loop: events, then pending feedback (component tests call it)."""
         try:
             self._poll_events()
+            self._poll_build()
             self._supervise()
             self._sync_block()
             pending = self.enc_sub.drain()
@@ -556,10 +639,16 @@ class RobotAgent:
                 self.status.refresh(
                     error=self.last.tracking_error, robot_time=self.last.pose.robot_time
                 )
-        except Exception:  # one bad event must not stop the robot's agent loop
+        except Exception as exc:  # one bad event must not stop the robot's agent loop
             self.ctx.app_rejected["internal_error"] += 1
             log.exception("agent loop error; stopping the robot and carrying on")
             self._stop_now()
+            # A fault the operator must see and clear, never a frozen "tracking"; one hold for
+            # a run of them, not one per step.
+            if self._error_hold not in self.estop.holds.ids():
+                self._error_hold = self.estop.hold(f"internal error: {type(exc).__name__}: {exc}")
+                self.hold_states[self._error_hold] = "fault"
+            self._sync_block()
 
     def run(self, duration: float | None = None) -> None:
         end = None if duration is None else time.monotonic() + duration
@@ -577,6 +666,8 @@ class RobotAgent:
         """Leave with the robot commanded to stop and a last status saying so."""
         self._stop_now()
         self.status.update("stopped", detail="agent exiting")
+        if self._builder is not None:
+            self._builder.shutdown(wait=False, cancel_futures=True)
 
 
 def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
@@ -605,6 +696,8 @@ def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
             rearm_after=ns.rearm_after,
             lockstep=ns.lockstep,
             lockstep_timeout=ns.lockstep_timeout,
+            max_start_distance=ns.max_start_distance,
+            path_build_timeout=ns.path_build_timeout,
         )
         if not ns.no_bootstrap:
             agent.bootstrap()

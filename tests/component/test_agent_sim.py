@@ -416,3 +416,75 @@ def test_copies_of_real_feedback_with_a_forged_robot_time_are_refused(rig: Rig) 
     assert rig.state("L") == "tracking"
     err = rig.status.snapshot()[keys.status_key(FLEET, "L")].message.tracking_error
     assert err < 0.05
+
+
+def _leader_status(rig: Rig) -> Status:
+    return rig.status.snapshot()[keys.status_key(FLEET, "L")].message
+
+
+def _leader_path(rig: Rig) -> int | None:
+    assert isinstance(rig.leader.logic, LeaderLogic)
+    return rig.leader.logic.path_id
+
+
+def _leader_details(rig: Rig) -> list[tuple[str, str]]:
+    """Every (state, detail) the leader published since the last call: a refusal is one status
+    (the next step's decision follows it; the station keeps it as the path's answer)."""
+    key = keys.status_key(FLEET, "L")
+    return [(r.message.state, r.message.detail) for r in rig.status.drain() if r.key == key]
+
+
+def test_a_path_starting_far_from_the_robot_is_refused_with_the_distance(rig: Rig) -> None:
+    far = Path(path_id=3, shape="line", size=1.0, speed=0.2, start_x=7.0, start_y=0.0)
+    rig.ground.publish(keys.path_key(FLEET, "L"), far, QoS.COMMAND)
+    rig.step(5)
+    refusal = ("fault", "path 3 refused: starts 7.00 m from the robot (at most 1 m)")
+    assert refusal in _leader_details(rig)
+    assert _leader_path(rig) is None
+    assert rig.truth_of("L").v == 0.0
+    assert rig.leader.ctx.app_rejected["far_start_path"] == 1
+
+
+def test_an_expensive_path_is_built_aside_while_the_loop_runs(rig: Rig) -> None:
+    rig.send_path()  # a cheap one first, built in the loop
+    rig.step(10)
+    big = Path(path_id=4, shape="circle", size=1.0, speed=0.2, repetitions=100)
+    rig.ground.publish(keys.path_key(FLEET, "L"), big, QoS.COMMAND)
+    answered = rig.leader.steps_answered
+    rig.step(1)  # the path is picked up; building goes on aside
+    assert rig.leader._build is not None
+    assert rig.leader.steps_answered == answered + 1  # this step answered meanwhile
+    assert _leader_path(rig) == 1
+    fut = rig.leader._build[1]
+    fut.result(timeout=60)
+    rig.status.drain()
+    rig.step(1)
+    assert _leader_path(rig) == 4
+    assert ("tracking", "path 4") in _leader_details(rig)
+
+
+def test_a_path_whose_build_overruns_its_deadline_is_refused(rig: Rig) -> None:
+    rig.leader.path_build_timeout = 0.01
+    big = Path(path_id=5, shape="circle", size=1.0, speed=0.2, repetitions=100)
+    rig.ground.publish(keys.path_key(FLEET, "L"), big, QoS.COMMAND)
+    rig.step(2)  # the fake clock moves 40 ms: past the deadline, whatever the thread does
+    refusal = ("fault", "path 5 refused: building it took over 0.01 s")
+    assert refusal in _leader_details(rig)
+    assert _leader_path(rig) is None
+
+
+def test_an_exception_in_a_step_is_a_fault_with_its_reason(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig.send_path()
+    rig.step(20)
+
+    def broken(*args: object) -> None:
+        raise ValueError("math domain error")
+
+    monkeypatch.setattr(rig.leader.logic, "on_feedback", broken)
+    rig.step(10)
+    st = _leader_status(rig)
+    assert (st.state, st.detail) == ("fault", "internal error: ValueError: math domain error")
+    assert len(st.latches) == 1  # one hold for the run of errors, not one per step
+    assert rig.leader.ctx.app_rejected["internal_error"] == 10

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 
 import pytest
 from convoy.agents.core.build import RobotConfig
+from convoy.agents.core.logic import LeaderLogic
 from convoy.agents.nodes.robot_agent import RobotAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
@@ -450,10 +451,10 @@ def test_an_expensive_path_is_built_aside_while_the_loop_runs(rig: Rig) -> None:
     rig.step(10)
     big = Path(path_id=4, shape="circle", size=1.0, speed=0.2, repetitions=100)
     rig.ground.publish(keys.path_key(FLEET, "L"), big, QoS.COMMAND)
-    answered = rig.leader.steps_answered
+    rig.cmds.drain()
     rig.step(1)  # the path is picked up; building goes on aside
     assert rig.leader._build is not None
-    assert rig.leader.steps_answered == answered + 1  # this step answered meanwhile
+    assert len(_cmds_of(rig, "L")) == 1  # this step answered meanwhile
     assert _leader_path(rig) == 1
     fut = rig.leader._build[1]
     fut.result(timeout=60)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import signal
 import socket
 import time
 from pathlib import Path
@@ -37,7 +38,7 @@ def test_launch_example_fleet_on_loopback_tracks(tmp_path: Path) -> None:
         for host in ("base", "robot-1", "robot-2"):
             procs.spawn(
                 host, "launch", FLEET, "--host", host, *_vars(port),
-                "--log-dir", str(tmp_path / "logs"), "--duration", "14",
+                "--log-dir", str(tmp_path / "logs"), "--duration", "120",
             )  # fmt: skip
         wait_until(lambda: _listening(port), 20.0, "the router to listen")
         watcher = Watcher("yard", client_of=endpoint)
@@ -56,7 +57,10 @@ def test_launch_example_fleet_on_loopback_tracks(tmp_path: Path) -> None:
             "L and F1 tracking",
         )
         assert w.status["F1"][-1].message.follows == "L"
-        # --duration ends every launcher, which stops its agents first.
+        # SIGTERM ends a launcher as --duration does (a fixed duration raced a loaded machine's
+        # start-up): it stops its agents first and exits 0.
+        for name in procs.procs:
+            procs.signal(name, signal.SIGTERM)
         for name, proc in procs.procs.items():
             assert proc.wait(timeout=30) == 0, procs.log(name)
         # Clients that start before the router exit and are restarted by the on-failure policy,

@@ -145,6 +145,7 @@ class UiState:
         self._series: dict[str, dict[str, _Series]] = {}
         self._last: dict[str, dict[str, Pose]] = {}
         self._follows: dict[str, str | None] = {}
+        self._awaiting_ref: dict[str, dict[int, tuple[float, float, float]]] = {}
         self._rows: list[dict[str, Any]] = []
         self._latches: tuple[int, ...] = ()
         self.table_at = 0.0
@@ -191,7 +192,16 @@ class UiState:
     def _on_pose(self, stream: str, rid: str, p: Pose) -> None:
         last = self._last.setdefault(rid, {})
         last[stream] = p
+        # A kept pose waits for the reference of its own step, which a poll may deliver after it.
+        waiting = self._awaiting_ref.setdefault(rid, {})
         if stream == "ref":
+            kept = waiting.pop(p.step, None)
+            if kept is not None:
+                with self._lock:
+                    e = math.hypot(kept[1] - p.x, kept[2] - p.y)
+                    self._series[rid].setdefault("err", _Series()).add(
+                        kept[0], [_r(kept[0], 3), _r(e, 5)]
+                    )
             return
         with self._lock:
             series = self._series.setdefault(rid, {})
@@ -199,7 +209,7 @@ class UiState:
             t = p.robot_time
             if t < s.last_t:  # a restarted robot clock: start its trail afresh
                 s.last_t = -math.inf
-            if t - s.last_t < SAMPLE_DT:
+            if t - s.last_t < SAMPLE_DT - 1e-6:  # tolerant of float steps of the robot clock
                 return
             s.add(t, [_r(t, 3), _r(p.x), _r(p.y), _r(p.theta)])
             if stream != "pose":
@@ -208,6 +218,10 @@ class UiState:
             if ref is not None and ref.step == p.step:
                 e = math.hypot(p.x - ref.x, p.y - ref.y)
                 series.setdefault("err", _Series()).add(t, [_r(t, 3), _r(e, 5)])
+            else:
+                waiting[p.step] = (t, p.x, p.y)
+                while len(waiting) > 64:
+                    del waiting[next(iter(waiting))]
             head = self._chain_head(rid)
             lead = self._last.get(head, {}).get("pose") if head else None
             if lead is not None:

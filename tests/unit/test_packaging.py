@@ -60,3 +60,12 @@ def test_every_source_module_and_py_typed_is_shipped(wheel: zipfile.ZipFile) -> 
 def test_the_console_script_points_into_the_namespace(wheel: zipfile.ZipFile) -> None:
     (ep,) = [n for n in wheel.namelist() if n.endswith("entry_points.txt")]
     assert "convoy = convoy.agents.cli.main:main" in wheel.read(ep).decode()
+
+
+def test_the_web_page_is_shipped(wheel: zipfile.ZipFile) -> None:
+    # convoy ground ui serves these from the installed package: no CDN, no source checkout.
+    names = set(wheel.namelist())
+    static = ROOT / "agents" / "nodes" / "ui_static"
+    shipped = {f"convoy/agents/nodes/ui_static/{p.name}" for p in static.iterdir() if p.is_file()}
+    assert {"index.html", "app.js", "estop.js", "app.css"} <= {p.name for p in static.iterdir()}
+    assert shipped - names == set()

@@ -57,6 +57,7 @@ __all__ = [
     "Token",
     "check_key_expr",
     "from_the_future",
+    "received",
 ]
 
 log = logging.getLogger("convoy.bus")
@@ -93,6 +94,14 @@ class Received(Generic[M_co]):
     key: str
     message: M_co
     recv_ns: int
+
+
+def received(key: str, message: M, recv_ns: int) -> Received[M]:
+    """``Received(key, message, recv_ns)`` for the transports' per-message path: fills the frozen
+    instance directly (its ``__init__`` costs a setattr per field)."""
+    out: Received[M] = object.__new__(Received)
+    out.__dict__.update(key=key, message=message, recv_ns=recv_ns)
+    return out
 
 
 class Subscription(Protocol[M]):

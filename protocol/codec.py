@@ -381,6 +381,9 @@ _PLANS: Final[dict[type[Message], _Plan]] = {cls: _Plan(cls) for cls in MESSAGE_
 _BY_SCHEMA: Final[dict[str, _Plan]] = {p.schema: p for p in _PLANS.values()}
 
 
+#: (message type, what a receiver expects) -> issubclass(...): receivers ask the same few.
+_EXPECTED: dict[tuple[type, Any], bool] = {}
+
 #: Header sources already validated (a fleet has few), so the hot path skips validate_id.
 _KNOWN_SOURCES: set[str] = {""}
 
@@ -537,25 +540,31 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
     if len(payload) > MAX_PAYLOAD:
         raise DecodeError(f"{len(payload)} B > {MAX_PAYLOAD} B", "payload", "size")
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        # raw=False, strict_map_key=True, use_list=True are msgpack 1.x's defaults (pyproject pins
+        # >= 1.0); passing them costs a keyword parse per message.
+        obj = msgpack.unpackb(payload)
     except Exception as exc:  # msgpack raises a zoo of types (ExtraData, ValueError, ...)
         raise DecodeError(f"not msgpack: {type(exc).__name__}", "payload", "msgpack") from None
     if type(obj) is not dict:
         raise DecodeError(f"envelope must be a map, got {_tname(obj)}", "payload", "type")
-    for key in _ENVELOPE:
-        if key not in obj:
-            raise DecodeError("envelope key missing", key, "missing")
-    if len(obj) != len(_ENVELOPE):
+    try:  # the common case in one go; anything else is told apart below
+        if len(obj) != len(_ENVELOPE):
+            raise KeyError
+        schema, version, h, body = obj["schema"], obj["v"], obj["h"], obj["b"]
+    except KeyError:
+        for key in _ENVELOPE:
+            if key not in obj:
+                raise DecodeError("envelope key missing", key, "missing") from None
         extra = sorted(str(k) for k in obj if k not in _ENVELOPE)
-        raise DecodeError(f"unknown envelope keys {extra}", _name(extra, "payload"), "extra")
+        raise DecodeError(
+            f"unknown envelope keys {extra}", _name(extra, "payload"), "extra"
+        ) from None
 
-    schema = obj["schema"]
     if type(schema) is not str:
         raise DecodeError(f"expected a str, got {_tname(schema)}", "schema", "type")
     plan = _BY_SCHEMA.get(schema)
     if plan is None:
         raise DecodeError(f"unknown schema {schema[:64]!r}", "schema", "schema")
-    version = obj["v"]
     if type(version) is not int:
         raise DecodeError(f"expected an int, got {_tname(version)}", "v", "type", schema=schema)
     if version != plan.cls.VERSION:
@@ -563,11 +572,16 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
             f"version {version}, this build speaks {plan.cls.VERSION}", "v", "version",
             schema=schema,
         )  # fmt: skip
-    if expect is not None and not issubclass(plan.cls, expect):
-        raise DecodeError("message type not expected here", "schema", "unexpected", schema=schema)
+    if expect is not None:
+        ok = _EXPECTED.get((plan.cls, expect))
+        if ok is None:
+            ok = _EXPECTED[(plan.cls, expect)] = issubclass(plan.cls, expect)
+        if not ok:
+            raise DecodeError(
+                "message type not expected here", "schema", "unexpected", schema=schema
+            )
 
-    header = _header_check(obj["h"], schema)
-    body = obj["b"]
+    header = _header_check(h, schema)
     if type(body) is not dict:
         raise DecodeError(f"expected a map, got {_tname(body)}", "b", "type", schema=schema)
     values: dict[str, Any] = {}

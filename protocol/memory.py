@@ -27,6 +27,7 @@ from convoy.protocol.bus import (
     SubscriptionState,
     check_key_expr,
     from_the_future,
+    received,
 )
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.errors import BusError, DecodeError
@@ -135,7 +136,7 @@ class MemoryNetwork:
             except DecodeError as exc:
                 sub.bus._rejects.count(exc.reason, key, exc)
                 continue
-            sub.deliver(Received(key, msg, sub.bus.clock()))
+            sub.deliver(received(key, msg, sub.bus.clock()))
 
     # --- registry (private to this module) --------------------------------------------------------
 

@@ -113,6 +113,8 @@ class Message:
 
 
 def _finite(name: str, *values: float) -> None:
+    if all(map(math.isfinite, values)):  # every message built or decoded passes here: one C loop
+        return
     for v in values:
         if not math.isfinite(v):
             raise ValueError(f"{name}: non-finite value {v!r}")

@@ -41,6 +41,7 @@ from convoy.protocol.bus import (
     SubscriptionState,
     check_key_expr,
     from_the_future,
+    received,
 )
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.config import ZenohConfig
@@ -131,7 +132,7 @@ class _ZenohSubscription(SubscriptionState[M]):
         except Exception as exc:  # a bug in our code, not in the payload: still never raise
             self._bus._rejects.count("error", key, repr(exc))
             return
-        self.deliver(Received(key, msg, recv_ns))
+        self.deliver(received(key, msg, recv_ns))
 
     def close(self) -> None:
         self._bus._undeclare(self._entity)

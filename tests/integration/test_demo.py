@@ -19,6 +19,10 @@ def _demo(tmp_path: Path, *flags: str, timeout: float = 120.0) -> dict[str, Any]
         "--fleet", f"d{tmp_path.name[-8:].replace('_', '')}", timeout=timeout,
     )  # fmt: skip
     assert res.returncode == 0, f"demo failed:\n{res.stdout}\n{res.stderr}"
+    # It says first what it runs, and at the end how to see the run.
+    first = res.stdout.splitlines()[0]
+    assert first.startswith("demo: ") and " m/s" in first and "simulation" in first, first
+    assert f"convoy report {report}" in res.stdout and "--ui" in res.stdout, res.stdout[-500:]
     data: dict[str, Any] = json.loads(report.read_text())
     return data
 

@@ -258,6 +258,22 @@ def test_the_page_drives_the_convoy(convoy: Convoy, tmp_path: Path) -> None:
             timeout=10_000,
         )
         convoy.wait(lambda: all(convoy.state[r].state == "tracking" for r in ROBOTS), 20, "resumed")
+
+        # Waypoint mode: points clicked on the map, driven to by the point-to-point law.
+        page.select_option("#shape", "waypoints")
+        page.select_option("#controller", "goto")
+        page.fill("#speed", "0.15")
+        box = page.locator("#map").bounding_box()
+        assert box is not None
+        for fx, fy in ((0.55, 0.3), (0.7, 0.45)):
+            page.mouse.click(box["x"] + box["width"] * fx, box["y"] + box["height"] * fy)
+        assert page.inner_text("#wpcount") == "2 points"
+        page.click("#send")
+        page.wait_for_function(
+            "document.getElementById('wpcount').textContent === '0 points'", timeout=15_000
+        )
+        assert "accepted" in page.inner_text("#result")
+        convoy.wait(lambda: convoy.state["L"].state == "tracking", 10, "the leader on its points")
         browser.close()
 
     # A dropped browser changes nothing: the convoy keeps tracking, nothing is stopped.

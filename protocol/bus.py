@@ -29,7 +29,6 @@ The concrete helpers below (:class:`SubscriptionState`, :class:`AliveSet`, :clas
 from __future__ import annotations
 
 import collections
-import enum
 import itertools
 import logging
 import threading
@@ -40,7 +39,8 @@ from types import TracebackType
 from typing import Generic, Literal, Protocol, TypeVar
 
 from convoy.protocol.codec import with_header
-from convoy.protocol.errors import InvalidKeyError
+from convoy.protocol.errors import ConfigError, InvalidKeyError
+from convoy.protocol.keys import QoS
 from convoy.protocol.messages import MAX_FUTURE_SKEW_NS, EStop, Header, Message
 
 __all__ = [
@@ -64,23 +64,6 @@ log = logging.getLogger("convoy.bus")
 
 M = TypeVar("M", bound=Message)
 M_co = TypeVar("M_co", bound=Message, covariant=True)
-
-
-class QoS(enum.Enum):
-    """Delivery class of a key; docs/wire.md gives the class of every key.
-
-    STATE: periodic state (pose, encoder, cmd, status, truth). Congestion DROP (a newer sample
-        replaces a lost one; never stall the publisher), best-effort, normal priority, express.
-    COMMAND: rare commands (estop, resume, path). Reliable, congestion BLOCK, highest priority,
-        express (no batching delay).
-    LOCKSTEP: periodic state in a lockstep run, where every sample counts and back-pressure is
-        the point (the simulator waits for the slowest process anyway). Reliable, congestion
-        BLOCK, normal priority.
-    """
-
-    STATE = "state"
-    COMMAND = "command"
-    LOCKSTEP = "lockstep"
 
 
 @dataclass(frozen=True)
@@ -188,12 +171,14 @@ class Bus(Protocol):
         across all subscriptions; a copy."""
         ...
 
-    def publisher(self, key: str, qos: QoS = QoS.STATE) -> Publisher:
-        """Declare a publisher on a concrete key (keep it: it is the cheapest way to publish)."""
+    def publisher(self, key: str, qos: QoS | None = None) -> Publisher:
+        """Declare a publisher on a concrete key (keep it: it is the cheapest way to publish).
+        ``qos`` defaults to the key's class in the schema (:func:`~convoy.protocol.keys.qos_of`)."""
         ...
 
-    def publish(self, key: str, msg: Message, qos: QoS = QoS.STATE) -> Message:
-        """Publish once through a publisher cached per key (the first call's QoS wins)."""
+    def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
+        """Publish once through a publisher cached per key (the first call's QoS wins; by
+        default the key's class in the schema)."""
         ...
 
     def subscribe(
@@ -284,9 +269,9 @@ class SubscriptionState(Generic[M]):
         rejects: RejectCounter,
     ) -> None:
         if mode not in ("latest", "queue"):
-            raise ValueError(f"subscription mode must be 'latest' or 'queue', got {mode!r}")
+            raise ConfigError(f"subscription mode must be 'latest' or 'queue', got {mode!r}")
         if not 1 <= maxlen <= 1_000_000:
-            raise ValueError(f"subscription maxlen must be in 1..1000000, got {maxlen}")
+            raise ConfigError(f"subscription maxlen must be in 1..1000000, got {maxlen}")
         self._lock = threading.Lock()
         self._wakeup = wakeup
         self._rejects = rejects

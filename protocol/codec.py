@@ -35,7 +35,7 @@ from collections.abc import Callable
 from typing import Any, Final, TypeVar, overload
 
 import msgpack
-from convoy.protocol.errors import DecodeError, InvalidKeyError
+from convoy.protocol.errors import DecodeError, EncodeError, InvalidKeyError
 from convoy.protocol.keys import validate_id
 from convoy.protocol.messages import MESSAGE_TYPES, FieldSpec, Header, Message, wire_fields
 from convoy.protocol.robot import RobotSpec
@@ -499,7 +499,7 @@ def encode(msg: Message) -> bytes:
                 check(value)
         except _Invalid as exc:
             sub = f".{exc.sub}" if exc.sub else ""
-            raise ValueError(
+            raise EncodeError(
                 f"cannot encode {plan.schema}.{name}{sub} ({exc.reason}): {exc.detail}"
             ) from None
         body[name] = value
@@ -513,7 +513,7 @@ def encode(msg: Message) -> bytes:
         }
     )
     if len(payload) > MAX_PAYLOAD:
-        raise ValueError(f"cannot encode {plan.schema}: {len(payload)} B > {MAX_PAYLOAD} B")
+        raise EncodeError(f"cannot encode {plan.schema}: {len(payload)} B > {MAX_PAYLOAD} B")
     return payload
 
 

@@ -194,11 +194,18 @@ def zenoh_config_from_args(ns: argparse.Namespace) -> ZenohConfig:
         if not sep or not key or not value:
             raise ConfigError(f"--cfg: {item!r} must be KEY:VALUE (VALUE in JSON5)")
         overrides.append((key, value))
-    return ZenohConfig(
-        mode=ns.mode if ns.mode is not None or ns.config else "peer",
-        connect=tuple(ns.connect or ()),
-        listen=tuple(ns.listen or ()),
-        multicast_scouting=not ns.no_multicast_scouting,
-        config_file=ns.config,
-        overrides=tuple(overrides),
-    )
+    try:
+        return ZenohConfig(
+            mode=ns.mode if ns.mode is not None or ns.config else "peer",
+            connect=tuple(ns.connect or ()),
+            listen=tuple(ns.listen or ()),
+            multicast_scouting=not ns.no_multicast_scouting,
+            config_file=ns.config,
+            overrides=tuple(overrides),
+        )
+    except ConfigError as exc:
+        # The config's field names are the flags' names: say the flag.
+        field = str(exc).partition(":")[0]
+        if field in ("mode", "connect", "listen"):
+            raise ConfigError(f"--{exc}") from None
+        raise

@@ -5,6 +5,7 @@ with ``raise ... from exc`` so callers catch only these::
      +-- ConfigError          a config field, CLI flag or fleet file entry is wrong (names it)
      +-- InvalidKeyError      an id or received key breaks the key schema (names the rule)
      +-- DecodeError          a payload is not a valid message (names message, field, reason)
+     +-- EncodeError          a message cannot be sent as it is (names message, field, reason)
      +-- InfeasibleError      a requested path exceeds the robot's limits (gives the limit)
      +-- BusError             the transport could not open, declare or publish
 """
@@ -16,6 +17,7 @@ __all__ = [
     "ConfigError",
     "ConvoyError",
     "DecodeError",
+    "EncodeError",
     "InfeasibleError",
     "InvalidKeyError",
 ]
@@ -41,6 +43,10 @@ class DecodeError(ConvoyError, ValueError):
         self.schema = schema
         self.field = field
         self.reason = reason
+
+
+class EncodeError(ConvoyError, ValueError):
+    """A message breaks its own wire bounds or the payload size cap: a bug of the sender."""
 
 
 class InfeasibleError(ConvoyError, ValueError):

@@ -17,6 +17,7 @@ split a chunk, act as a wildcard or a selector, or be hard to type and log.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 from typing import Final
 
@@ -26,7 +27,9 @@ __all__ = [
     "ANY",
     "PREFIX",
     "STREAMS",
+    "STREAM_QOS",
     "KeyParts",
+    "QoS",
     "alive_key",
     "cmd_key",
     "encoder_key",
@@ -34,6 +37,7 @@ __all__ = [
     "parse_key",
     "path_key",
     "pose_key",
+    "qos_of",
     "ref_key",
     "spec_key",
     "status_key",
@@ -44,6 +48,40 @@ __all__ = [
 PREFIX: Final = "convoy/v1"
 #: Per-robot streams, in the order of docs/wire.md.
 STREAMS: Final = ("path", "encoder", "pose", "ref", "cmd", "status", "truth", "spec")
+
+
+class QoS(enum.Enum):
+    """Delivery class of a key; docs/wire.md gives the class of every key.
+
+    STATE: periodic state (pose, encoder, cmd, status, truth). Congestion DROP (a newer sample
+        replaces a lost one; never stall the publisher), best-effort, normal priority, express.
+    COMMAND: rare commands (estop, resume, path). Reliable, congestion BLOCK, highest priority,
+        express (no batching delay).
+    LOCKSTEP: periodic state in a lockstep run, where every sample counts and back-pressure is
+        the point (the simulator waits for the slowest process anyway). Reliable, congestion
+        BLOCK, normal priority.
+    """
+
+    STATE = "state"
+    COMMAND = "command"
+    LOCKSTEP = "lockstep"
+
+
+#: The delivery class of every stream, declared once here (docs/wire.md gives the same table).
+STREAM_QOS: Final[dict[str, QoS]] = {
+    "path": QoS.COMMAND,
+    "encoder": QoS.STATE,
+    "pose": QoS.STATE,
+    "ref": QoS.STATE,
+    "cmd": QoS.STATE,
+    "status": QoS.STATE,
+    "truth": QoS.STATE,
+    "spec": QoS.COMMAND,
+    "estop": QoS.COMMAND,
+}
+#: Periodic state a lockstep run delivers reliably, with back-pressure.
+_LOCKSTEP_STREAMS: Final = frozenset({"encoder", "pose", "ref", "cmd", "truth"})
+
 #: Sentinel for "any robot / role / id" in a builder: yields the one-chunk wildcard ``*``.
 ANY: Final = "*"
 
@@ -165,3 +203,14 @@ def parse_key(key: str) -> KeyParts:
         role = validate_id(rest[1], "role")
         return KeyParts(fleet, validate_id(rest[2], "id"), "alive", role)
     raise InvalidKeyError(f"key {key!r}: not a robot, estop or liveliness key of the schema")
+
+
+def qos_of(key: str, *, lockstep: bool = False) -> QoS:
+    """The delivery class of a concrete key (:data:`STREAM_QOS`); in a lockstep run the periodic
+    state streams are :attr:`QoS.LOCKSTEP`. Liveliness keys have none (InvalidKeyError)."""
+    stream = parse_key(key).stream
+    if stream not in STREAM_QOS:
+        raise InvalidKeyError(f"key {key!r}: a {stream} key carries no messages")
+    if lockstep and stream in _LOCKSTEP_STREAMS:
+        return QoS.LOCKSTEP
+    return STREAM_QOS[stream]

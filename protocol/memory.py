@@ -31,7 +31,7 @@ from convoy.protocol.bus import (
 )
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.errors import BusError, DecodeError
-from convoy.protocol.keys import validate_id
+from convoy.protocol.keys import qos_of, validate_id
 from convoy.protocol.messages import Message
 
 __all__ = ["MemoryBus", "MemoryNetwork", "key_matches"]
@@ -240,11 +240,12 @@ class MemoryBus:
     def rejected(self) -> dict[str, int]:
         return self._rejects.snapshot()
 
-    def publisher(self, key: str, qos: QoS = QoS.STATE) -> _MemoryPublisher:
+    def publisher(self, key: str, qos: QoS | None = None) -> _MemoryPublisher:
         self._check_open()
-        return _MemoryPublisher(self, check_key_expr(key, concrete=True), qos)
+        key = check_key_expr(key, concrete=True)
+        return _MemoryPublisher(self, key, qos_of(key) if qos is None else qos)
 
-    def publish(self, key: str, msg: Message, qos: QoS = QoS.STATE) -> Message:
+    def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
         with self._pub_lock:
             pub = self._publishers.get(key)
             if pub is None:

@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Final
 
+from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
 
 __all__ = [
@@ -117,7 +118,7 @@ def _finite(name: str, *values: float) -> None:
         return
     for v in values:
         if not math.isfinite(v):
-            raise ValueError(f"{name}: non-finite value {v!r}")
+            raise ConfigError(f"{name}: non-finite value {v!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -152,20 +153,20 @@ class Path(Message):
 
     def __post_init__(self) -> None:
         if self.controller is not None and self.controller not in CONTROLLERS:
-            raise ValueError(
+            raise ConfigError(
                 f"Path.controller must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
             )
         _finite("Path", self.size, self.speed, self.start_x, self.start_y, self.start_theta)
         if self.shape not in SHAPES:
-            raise ValueError(f"Path.shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
+            raise ConfigError(f"Path.shape must be one of {', '.join(SHAPES)}, got {self.shape!r}")
         if self.shape == "waypoints" and len(self.points) < 2:
-            raise ValueError("Path: a waypoint path needs at least 2 points")
+            raise ConfigError("Path: a waypoint path needs at least 2 points")
         if len(self.points) > MAX_WAYPOINTS:
-            raise ValueError(f"Path: at most {MAX_WAYPOINTS} waypoints, got {len(self.points)}")
+            raise ConfigError(f"Path: at most {MAX_WAYPOINTS} waypoints, got {len(self.points)}")
         if self.speed <= 0:
-            raise ValueError(f"Path.speed must be > 0 m/s, got {self.speed}")
+            raise ConfigError(f"Path.speed must be > 0 m/s, got {self.speed}")
         if self.shape != "waypoints" and self.size <= 0:
-            raise ValueError(f"Path.size must be > 0 m, got {self.size}")
+            raise ConfigError(f"Path.size must be > 0 m, got {self.size}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -282,9 +283,9 @@ class Status(Message):
     def __post_init__(self) -> None:
         _finite("Status", self.tracking_error, self.robot_time)
         if self.role not in ROLES:
-            raise ValueError(f"Status.role must be one of {ROLES}, got {self.role!r}")
+            raise ConfigError(f"Status.role must be one of {ROLES}, got {self.role!r}")
         if self.state not in ROBOT_STATES:
-            raise ValueError(f"Status.state must be one of {ROBOT_STATES}, got {self.state!r}")
+            raise ConfigError(f"Status.state must be one of {ROBOT_STATES}, got {self.state!r}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from convoy.protocol.errors import ConfigError
+
 __all__ = [
     "DEFAULT_COMPASS_STD",
     "PROFILES",
@@ -52,17 +54,17 @@ class RobotSpec:
         for name in ("wheel_radius", "half_track", "max_wheel_speed"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(
+                raise ConfigError(
                     f"RobotSpec.{name} must be a positive finite number, got {value!r}"
                 )
         if self.wheel_radius > 1.0 or self.half_track > 2.0:
-            raise ValueError("RobotSpec: wheel_radius must be <= 1 m and half_track <= 2 m")
+            raise ConfigError("RobotSpec: wheel_radius must be <= 1 m and half_track <= 2 m")
         if self.max_wheel_speed > 1000.0:
-            raise ValueError("RobotSpec.max_wheel_speed must be <= 1000 rad/s")
+            raise ConfigError("RobotSpec.max_wheel_speed must be <= 1000 rad/s")
         if isinstance(self.ticks_per_rev, bool) or not isinstance(self.ticks_per_rev, int):
-            raise ValueError(f"RobotSpec.ticks_per_rev must be an int, got {self.ticks_per_rev!r}")
+            raise ConfigError(f"RobotSpec.ticks_per_rev must be an int, got {self.ticks_per_rev!r}")
         if not 1 <= self.ticks_per_rev <= 1_000_000:
-            raise ValueError("RobotSpec.ticks_per_rev must be in 1..1000000")
+            raise ConfigError("RobotSpec.ticks_per_rev must be in 1..1000000")
 
     @property
     def max_linear_speed(self) -> float:

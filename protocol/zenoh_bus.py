@@ -46,7 +46,7 @@ from convoy.protocol.bus import (
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.config import ZenohConfig
 from convoy.protocol.errors import BusError, ConfigError, DecodeError
-from convoy.protocol.keys import validate_id
+from convoy.protocol.keys import qos_of, validate_id
 from convoy.protocol.messages import Message
 
 __all__ = ["ZenohBus", "open_bus", "run_router", "to_zenoh_config"]
@@ -226,10 +226,11 @@ class ZenohBus:
     def rejected(self) -> dict[str, int]:
         return self._rejects.snapshot()
 
-    def publisher(self, key: str, qos: QoS = QoS.STATE) -> _ZenohPublisher:
-        return _ZenohPublisher(self, check_key_expr(key, concrete=True), qos)
+    def publisher(self, key: str, qos: QoS | None = None) -> _ZenohPublisher:
+        key = check_key_expr(key, concrete=True)
+        return _ZenohPublisher(self, key, qos_of(key) if qos is None else qos)
 
-    def publish(self, key: str, msg: Message, qos: QoS = QoS.STATE) -> Message:
+    def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers.setdefault(key, self.publisher(key, qos))

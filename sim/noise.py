@@ -240,7 +240,7 @@ def load_profile(
         profile = PROFILES[name]
     except KeyError:
         raise ConfigError(
-            f"noise profile {name!r} is unknown; known: {', '.join(PROFILES)}"
+            f"--noise: profile {name!r} is unknown; known: {', '.join(PROFILES)}"
         ) from None
     if toml_path is not None:
         try:

@@ -47,6 +47,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 from convoy.protocol.angles import TWO_PI, sinc_cos, wrap_angle, wrap_angles
+from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import SpecMessage
 from convoy.protocol.robot import RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile
@@ -57,6 +58,7 @@ __all__ = [
     "RESYNC_STEPS",
     "RobotParams",
     "World",
+    "control_substeps",
     "draw_params",
     "lag_coefficients",
     "noise_units",
@@ -85,6 +87,18 @@ DIST_PERIODS: Final = (37.0, 13.0, 5.3)
 DIST_WEIGHTS: Final = (0.5, 0.3, 0.2)
 _K = len(DIST_PERIODS)
 RESYNC_STEPS: Final = 256
+
+
+def control_substeps(control_dt: float, dt: float) -> int:
+    """How many simulator steps of ``dt`` make one control period (ConfigError unless whole)."""
+    if not (math.isfinite(dt) and 0.0 < dt <= 1.0):
+        raise ConfigError(f"--dt must be in (0, 1] s, got {dt!r}")
+    ratio = control_dt / dt
+    if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ConfigError(
+            f"--control-dt ({control_dt} s) must be a whole number of --dt steps ({dt} s)"
+        )
+    return round(ratio)
 
 
 def simulated_spec(spec: RobotSpec, noise: NoiseProfile) -> SpecMessage:
@@ -207,11 +221,11 @@ class World:
         first_index: int = 0,
     ) -> None:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"World: n must be an int >= 1, got {n!r}")
+            raise ConfigError(f"World: n must be an int >= 1, got {n!r}")
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0.0 < dt <= 1.0):
-            raise ValueError(f"World: dt must be in (0, 1] s, got {dt!r}")
+            raise ConfigError(f"World: dt must be in (0, 1] s, got {dt!r}")
         if first_index < 0:
-            raise ValueError("World: first_index must be >= 0")
+            raise ConfigError("World: first_index must be >= 0")
         self.spec = spec
         self.n = n
         self.noise = noise
@@ -222,7 +236,7 @@ class World:
 
         pose = np.zeros((n, 3)) if poses is None else np.array(poses, dtype=np.float64)
         if pose.shape != (n, 3) or not np.isfinite(pose).all():
-            raise ValueError(f"World: poses must be a finite array of shape ({n}, 3)")
+            raise ConfigError(f"World: poses must be a finite array of shape ({n}, 3)")
         self._x: F64 = pose[:, 0].copy()
         self._y: F64 = pose[:, 1].copy()
         self._theta: F64 = wrap_angles(pose[:, 2].copy())

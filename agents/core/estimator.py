@@ -59,6 +59,7 @@ from typing import Final
 
 import numpy as np
 from convoy.protocol.angles import arc_step, wrap_angle
+from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import RobotSpec
 
 __all__ = ["DEFAULT_COMPASS_GAIN", "FUSIONS", "Estimate", "Estimator"]
@@ -240,21 +241,21 @@ class Estimator:
         compass_std: float = math.radians(2.0),
     ) -> None:
         if fusion not in FUSIONS:
-            raise ValueError(f"Estimator: fusion must be one of {FUSIONS}, got {fusion!r}")
+            raise ConfigError(f"Estimator: fusion must be one of {FUSIONS}, got {fusion!r}")
         for name, value in (("heading_noise", heading_noise), ("compass_std", compass_std)):
             if not (math.isfinite(value) and 0.0 <= value < 1.0):
-                raise ValueError(f"Estimator: {name} must be in (0, 1) rad, got {value}")
+                raise ConfigError(f"Estimator: {name} must be in (0, 1) rad, got {value}")
         if not (math.isfinite(compass_gain) and 0.0 <= compass_gain <= 1000.0):
-            raise ValueError(
+            raise ConfigError(
                 f"Estimator: compass_gain must be in [0, 1000] 1/s, got {compass_gain}"
             )
         if isinstance(counter_bits, bool) or not 8 <= counter_bits <= 64:
-            raise ValueError(f"Estimator: counter_bits must be in 8..64, got {counter_bits}")
+            raise ConfigError(f"Estimator: counter_bits must be in 8..64, got {counter_bits}")
         if not (math.isfinite(speed_window) and 0.0 < speed_window <= 10.0):
-            raise ValueError(f"Estimator: speed_window must be in (0, 10] s, got {speed_window}")
+            raise ConfigError(f"Estimator: speed_window must be in (0, 10] s, got {speed_window}")
         drift = 0.01 / (2.0 * spec.half_track) if drift_per_metre is None else drift_per_metre
         if not (math.isfinite(drift) and drift >= 0.0):
-            raise ValueError(f"Estimator: drift_per_metre must be >= 0, got {drift}")
+            raise ConfigError(f"Estimator: drift_per_metre must be >= 0, got {drift}")
         self.spec = spec
         self.compass_gain = compass_gain
         self.counter_bits = counter_bits
@@ -276,7 +277,7 @@ class Estimator:
         """Start again from a known pose: the next update only sets the reference counts."""
         for value in (x, y, theta):
             if not math.isfinite(value):
-                raise ValueError(f"Estimator: non-finite pose {(x, y, theta)!r}")
+                raise ConfigError(f"Estimator: non-finite pose {(x, y, theta)!r}")
         self._x, self._y, self._theta = float(x), float(y), wrap_angle(float(theta))
         self._arc = 0.0
         self._doubt = 0.0
@@ -317,7 +318,7 @@ class Estimator:
         the ticks.
         """
         if not math.isfinite(robot_time):
-            raise ValueError(f"Estimator: non-finite robot_time {robot_time!r}")
+            raise ConfigError(f"Estimator: non-finite robot_time {robot_time!r}")
         if self._raw is None:
             self._raw = (left_ticks, right_ticks)
             self._time = robot_time

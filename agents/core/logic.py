@@ -37,6 +37,7 @@ from convoy.agents.core.trajectories import (
     Trajectory,
     trajectory_from_path,
 )
+from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Path, Pose
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
 
@@ -315,7 +316,7 @@ class FollowerLogic(_RobotLogic):
     ) -> None:
         super().__init__(spec, start, compass_std)
         if mode not in ("track", "mimic"):
-            raise ValueError(f"follower mode must be 'track' or 'mimic', got {mode!r}")
+            raise ConfigError(f"follower mode must be 'track' or 'mimic', got {mode!r}")
         self.mode = mode
         self.gap = gap
         kwargs: dict[str, object] = {}

@@ -36,7 +36,7 @@ from convoy.agents.runtime.agent import (
 )
 from convoy.agents.runtime.flags import add_path_args, count, positive
 from convoy.protocol import keys
-from convoy.protocol.bus import Bus, Publisher, QoS, Received, Subscription
+from convoy.protocol.bus import Bus, Publisher, Received, Subscription
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import (
     CONTROLLERS,
@@ -146,7 +146,7 @@ class GroundStation:
         }
         unknown = set(streams) - set(table)
         if unknown:
-            raise ValueError(f"GroundStation: unknown streams {sorted(unknown)}")
+            raise ConfigError(f"GroundStation: unknown streams {sorted(unknown)}")
         # Each stream costs a decode per message: a tool that only needs statuses asks for those.
         self.subs: dict[str, Subscription[Any]] = {
             name: bus.subscribe(builder(fleet, any_), cls, mode="queue", maxlen=maxlen)
@@ -349,7 +349,7 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
     # route: resend until acknowledged (the leader ignores a path_id it already has).
     give_up = time.monotonic() + wait
     while True:
-        sent = station.bus.publish(keys.path_key(station.fleet, leader), path, QoS.COMMAND)
+        sent = station.bus.publish(keys.path_key(station.fleet, leader), path)
         if wait_for(acked, station, min(0.5, max(0.0, give_up - time.monotonic()))):
             break
         if time.monotonic() >= give_up:
@@ -511,7 +511,7 @@ def _put3(bus: Bus, fleet: str, msg: Message, publisher: Publisher | None) -> No
         if publisher is not None:
             publisher.put(msg)
         else:
-            bus.publish(keys.estop_key(fleet), msg, QoS.COMMAND)
+            bus.publish(keys.estop_key(fleet), msg)
 
 
 def send_estop(bus: Bus, fleet: str, reason: str, publisher: Publisher | None = None) -> EStop:

@@ -42,7 +42,6 @@ from convoy.agents.runtime.agent import (
 )
 from convoy.agents.runtime.flags import parse_assignments, positive
 from convoy.protocol import keys
-from convoy.protocol.bus import QoS
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import Pose
 from convoy.protocol.robot import PROFILES, RobotSpec
@@ -205,7 +204,7 @@ class McuSim:
         self.omega_full = omega_full
         self.pins_log = pins_log
         bus, fleet = ctx.bus, ctx.fleet
-        self.truth_pub = bus.publisher(keys.truth_key(fleet, robot_id), QoS.STATE)
+        self.truth_pub = bus.publisher(keys.truth_key(fleet, robot_id))
         self.token = bus.declare_token(keys.alive_key(fleet, "sim", ctx.robot_id))
         self.status = StatusPublisher(ctx, "sim", None)
         self.step = 0

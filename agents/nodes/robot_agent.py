@@ -68,7 +68,7 @@ from convoy.agents.runtime.agent import (
 from convoy.agents.runtime.flags import positive
 from convoy.agents.runtime.intake import PoseIntake
 from convoy.protocol import keys
-from convoy.protocol.bus import QoS, Received
+from convoy.protocol.bus import Publisher, Received
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import (
     CONTROLLERS,
@@ -231,10 +231,13 @@ class RobotAgent:
                 self.lead_enc_sub = bus.subscribe(
                     keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024
                 )
-        qos = QoS.LOCKSTEP if lockstep else QoS.STATE
-        self.pose_pub = bus.publisher(keys.pose_key(fleet, rid), qos)
-        self.ref_pub = bus.publisher(keys.ref_key(fleet, rid), qos)
-        self.cmd_pub = bus.publisher(keys.cmd_key(fleet, rid), qos)
+
+        def pub(key: str) -> Publisher:
+            return bus.publisher(key, keys.qos_of(key, lockstep=lockstep))
+
+        self.pose_pub = pub(keys.pose_key(fleet, rid))
+        self.ref_pub = pub(keys.ref_key(fleet, rid))
+        self.cmd_pub = pub(keys.cmd_key(fleet, rid))
         self.status = StatusPublisher(
             ctx, "leader" if self.is_leader else "follower", follows, latches=self.estop
         )

@@ -54,7 +54,7 @@ from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_com
 from convoy.agents.runtime.flags import positive
 from convoy.protocol import keys
 from convoy.protocol.angles import wrap_angle
-from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.bus import Subscription
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, SpecMessage, WheelCommand
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, PROFILES, RobotSpec, saturate_wheels
@@ -346,7 +346,7 @@ class SerialDriver:
         self.cmd_sub: Subscription[WheelCommand] = bus.subscribe(
             keys.cmd_key(fleet, robot_id), WheelCommand, mode="queue", maxlen=64
         )
-        self.enc_pub = bus.publisher(keys.encoder_key(fleet, robot_id), QoS.STATE)
+        self.enc_pub = bus.publisher(keys.encoder_key(fleet, robot_id))
         served = SpecMessage(spec=spec, compass_std=compass_std)
         self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: served)
         self.token = bus.declare_token(keys.alive_key(fleet, "robot", ctx.robot_id))

@@ -41,12 +41,12 @@ from convoy.agents.runtime.agent import (
 from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
 from convoy.agents.runtime.flags import parse_assignments, positive
 from convoy.protocol import keys
-from convoy.protocol.bus import QoS, Subscription
+from convoy.protocol.bus import Subscription
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile, load_profile
-from convoy.sim.world import World, simulated_spec
+from convoy.sim.world import World, control_substeps, simulated_spec
 
 __all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
 
@@ -108,17 +108,20 @@ class SimHost:
         poses = np.array([p for _, p in robots], dtype=np.float64)
         self.world = World(spec, len(robots), noise, dt=dt, seed=seed, poses=poses)
         self.spec = spec
-        self.substeps = max(1, round(control_dt / dt))
+        self.substeps = control_substeps(control_dt, dt)
         self.every_ticks = every_ticks
         self.lockstep = lockstep
         self.step_timeout = step_timeout
-        qos = QoS.LOCKSTEP if lockstep else QoS.STATE
+
+        def pub(key: str) -> Any:
+            return bus.publisher(key, keys.qos_of(key, lockstep=lockstep))
+
         self.robots = [
             HostedRobot(
                 rid,
                 bus.subscribe(keys.cmd_key(fleet, rid), WheelCommand, mode="queue", maxlen=64),
-                bus.publisher(keys.encoder_key(fleet, rid), qos),
-                bus.publisher(keys.truth_key(fleet, rid), qos),
+                pub(keys.encoder_key(fleet, rid)),
+                pub(keys.truth_key(fleet, rid)),
                 # One gate per robot, counting into the sim's status; the world waits for
                 # commands in lockstep, so their stamps say nothing there.
                 gate=CommandGate(max_ttl, check_stamps and not lockstep, ctx.app_rejected),
@@ -304,6 +307,7 @@ def run_sim(ns: argparse.Namespace) -> int:
     noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     spec = PROFILES[ns.robot_profile]
     sim_id = keys.validate_id(ns.id, "--id")
+    control_substeps(ns.control_dt, ns.dt)  # refused here, before the session opens
     with agent_session(ns, "sim", sim_id) as ctx:
         host = SimHost(
             ctx,

@@ -46,7 +46,6 @@ from importlib import resources
 from typing import TYPE_CHECKING, Any
 
 from convoy.protocol import keys
-from convoy.protocol.bus import QoS
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, Path, Pose
 
@@ -366,7 +365,7 @@ class UiServer:
         station.listeners.append(self.state)
         self._pending: queue.Queue[_Pending] = queue.Queue(maxsize=8)
         # Declared now, not at the first press: a fresh COMMAND publisher waits to match.
-        self._stop_pub = station.bus.publisher(keys.estop_key(station.fleet), QoS.COMMAND)
+        self._stop_pub = station.bus.publisher(keys.estop_key(station.fleet))
         # One thread each, so a stop never waits behind anything else the page asked for.
         self._stop_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-estop")
         self._loop: asyncio.AbstractEventLoop | None = None

@@ -20,7 +20,7 @@ from typing import Any
 
 from convoy.agents.core.safety import REPORTED_LATCHES, Latches, new_latch_id
 from convoy.protocol import keys
-from convoy.protocol.bus import Bus, QoS, Subscription
+from convoy.protocol.bus import Bus, Subscription
 from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
 from convoy.protocol.messages import EStop, Resume, Status
 from convoy.protocol.text import SafeFormatter
@@ -171,7 +171,7 @@ class StatusPublisher:
         self.role = role
         self.follows = follows
         self.period = period
-        self.pub = ctx.bus.publisher(keys.status_key(ctx.fleet, ctx.robot_id), QoS.STATE)
+        self.pub = ctx.bus.publisher(keys.status_key(ctx.fleet, ctx.robot_id))
         self._last = 0.0
         self._state = ""
         self._detail = ""

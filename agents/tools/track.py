@@ -28,7 +28,7 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, EncoderFeedback, Path, Pose
 from convoy.protocol.robot import PROFILES, RobotSpec
 from convoy.sim.noise import NoiseProfile, load_profile
-from convoy.sim.world import World, simulated_spec
+from convoy.sim.world import World, control_substeps, simulated_spec
 
 __all__ = [
     "Progress",
@@ -100,9 +100,7 @@ class RunSpec:
                 raise ConfigError(f"--{name} must be a positive number, got {v}")
         if self.duration > 24 * 3600:
             raise ConfigError("--duration must be at most 86400 s")
-        ratio = self.control_dt / self.sim_dt
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ConfigError("control period must be a whole number of simulator steps")
+        control_substeps(self.control_dt, self.sim_dt)
 
     @property
     def robot_spec(self) -> RobotSpec:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 from convoy.protocol import keys
@@ -121,3 +123,32 @@ def test_validate_id_names_what_and_returns_value() -> None:
 def test_parse_key_refusals(key: str) -> None:
     with pytest.raises(InvalidKeyError):
         keys.parse_key(key)
+
+
+def _doc_qos() -> dict[str, str]:
+    """stream -> QoS class, from the key table of docs/wire.md."""
+    doc = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
+    out: dict[str, str] = {}
+    for m in re.finditer(r"^\| `convoy/v1/<fleet>/([^`]+)` \|.*\| (\w+|-) \| [^|]+ \|$",
+                         doc.read_text(encoding="utf-8"), re.MULTILINE):  # fmt: skip
+        out[m.group(1).rsplit("/", 1)[-1]] = m.group(2)
+    return out
+
+
+def test_stream_qos_is_the_wire_docs_table() -> None:
+    doc = _doc_qos()
+    assert doc.pop("<id>") == "-"  # the liveliness token
+    assert {k: v.value.upper() for k, v in keys.STREAM_QOS.items()} == doc
+    assert set(keys.STREAM_QOS) == {*keys.STREAMS, "estop"}
+
+
+def test_qos_of_keys() -> None:
+    assert keys.qos_of(keys.estop_key("lab")) is keys.QoS.COMMAND
+    assert keys.qos_of(keys.estop_key("lab"), lockstep=True) is keys.QoS.COMMAND
+    assert keys.qos_of(keys.path_key("lab", "L")) is keys.QoS.COMMAND
+    assert keys.qos_of(keys.pose_key("lab", "L")) is keys.QoS.STATE
+    assert keys.qos_of(keys.pose_key("lab", "L"), lockstep=True) is keys.QoS.LOCKSTEP
+    # Status stays best-effort in lockstep: nothing waits for it.
+    assert keys.qos_of(keys.status_key("lab", "L"), lockstep=True) is keys.QoS.STATE
+    with pytest.raises(InvalidKeyError):
+        keys.qos_of(keys.alive_key("lab", "leader", "L"))

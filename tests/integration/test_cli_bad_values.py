@@ -1,0 +1,67 @@
+"""Every ``convoy`` command refuses a bad value the same way: exit 2, one line naming the flag, no
+traceback, and nothing opened (no connection reaches the endpoint it was told to use)."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from agent_helpers import run_convoy
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def listener() -> Iterator[socket.socket]:
+    """A TCP port that counts connections: any session a command opened would connect to it."""
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(16)
+    sock.setblocking(False)
+    yield sock
+    sock.close()
+
+
+def _endpoint(sock: socket.socket) -> str:
+    return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+#: (argv with {ep} for the endpoint, the flag the message must name)
+CASES: list[tuple[list[str], str]] = [
+    (["track", "--speed", "-1"], "--speed"),
+    (["track", "--noise-set", "slip_std"], "--noise-set"),
+    (["track", "--robot-profile", "huge"], "--robot-profile"),
+    (["sim", "--connect", "{ep}", "--robot", "A", "--dt", "2"], "--dt"),
+    (["sim", "--connect", "{ep}", "--robot", "A", "--control-dt", "0.015"], "--control-dt"),
+    (["sim", "--connect", "{ep}", "--robot", "A@1,2"], "--robot"),
+    (["sim", "--connect", "{ep}", "--robot", "A", "--noise", "loud"], "--noise"),
+    (["leader", "--connect", "{ep}", "--id", "a/b"], "--id"),
+    (["leader", "--connect", "{ep}", "--id", "L", "--start", "1,2"], "--start"),
+    (["follower", "--connect", "{ep}", "--id", "F", "--follow", "L", "--gap", "0"], "--gap"),
+    (["agents", "--connect", "{ep}", "--robot", "L:F:abc"], "--robot"),
+    (["ground", "path", "--connect", "{ep}", "--speed", "0"], "--speed"),
+    (["ground", "run", "--connect", "{ep}", "--robot", "x:y"], "--robot"),
+    (["demo", "--followers", "999"], "--followers"),
+    (["demo", "--duration", "nan"], "--duration"),
+    (["serial", "--connect", "{ep}", "--robot", "L", "--port", "/dev/null", "--baud", "x"],
+     "--baud"),
+    (["router", "--listen", "nonsense"], "--listen"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("argv", "flag"), CASES, ids=[" ".join(a[:2]) + " " + f for a, f in CASES])
+def test_bad_value_exits_2_naming_the_flag(
+    listener: socket.socket, argv: list[str], flag: str, tmp_path: Path
+) -> None:
+    args = [a.replace("{ep}", _endpoint(listener)) for a in argv]
+    res = run_convoy(*args, timeout=60.0)
+    err = res.stderr.strip()
+    assert res.returncode == 2, (res.returncode, res.stdout, err)
+    assert "Traceback" not in err and "Traceback" not in res.stdout
+    lines = err.splitlines()
+    assert lines and flag in lines[-1], err
+    assert len([ln for ln in lines if ln.startswith("convoy") and "error" in ln]) == 1, err
+    with pytest.raises(BlockingIOError):
+        listener.accept()  # nobody connected: nothing was opened

@@ -109,9 +109,6 @@ class Message:
     VERSION: ClassVar[int]
     header: Header
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-
 
 def _finite(name: str, *values: float) -> None:
     if all(map(math.isfinite, values)):  # every message built or decoded passes here: one C loop

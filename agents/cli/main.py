@@ -1,8 +1,9 @@
 """The ``convoy`` command: one entry point, one subcommand per role or tool.
 
 Every argument is validated before anything is opened or moves; a bad value exits with status 2
-and a message naming the flag. Subcommand modules are imported lazily so ``convoy --help`` and the
-robot-side agents do not pay for numpy-heavy or optional imports they do not use.
+and a message naming the flag (tests/integration/test_cli_bad_values.py runs every command so).
+Every subcommand's module is imported to build the parser; optional imports (Rerun, pyserial) and
+the Zenoh session happen only inside the commands that use them.
 """
 
 from __future__ import annotations

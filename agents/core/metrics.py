@@ -29,13 +29,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from convoy.protocol.angles import wrap_angles
 from numpy.typing import NDArray
 
 __all__ = ["MetricsRecorder", "RobotSeries", "polyline_distance"]
-
-
-def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.asarray(np.pi - np.mod(np.pi - a, 2.0 * np.pi), dtype=np.float64)
 
 
 def polyline_distance(
@@ -156,7 +153,7 @@ class MetricsRecorder:
         ok = np.isfinite(ref[:, 0])
         arr, ref = arr[ok], ref[ok]
         pos = np.hypot(arr[:, 0] - ref[:, 0], arr[:, 1] - ref[:, 1])
-        head = _wrap(arr[:, 2] - ref[:, 2])
+        head = wrap_angles(arr[:, 2] - ref[:, 2])
         traj = self.lateral_ref.get(s.robot_id)
         if traj is not None:
             lat = np.array([traj.lateral_distance(float(x), float(y)) for x, y in arr[:, :2]])
@@ -192,7 +189,7 @@ class MetricsRecorder:
         path_xyh = np.vstack([back, parr[:, :3]])
         target = _point_behind(path_s, path_xyh, s_pred - s.gap)
         pos = np.hypot(arr[:, 0] - target[:, 0], arr[:, 1] - target[:, 1])
-        head = _wrap(arr[:, 2] - target[:, 2])
+        head = wrap_angles(arr[:, 2] - target[:, 2])
         return {
             "rms_position_m": _rms(pos),
             "max_position_m": _max(pos),
@@ -237,7 +234,8 @@ class MetricsRecorder:
         t = np.asarray(self.series[leader].t, dtype=np.float64)
         n = min(len(a), len(b))
         return np.stack(
-            [t[:n], a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1], _wrap(a[:n, 2] - b[:n, 2])], axis=1
+            [t[:n], a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1], wrap_angles(a[:n, 2] - b[:n, 2])],
+            axis=1,
         )
 
 

@@ -26,6 +26,7 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
+from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Received
 from convoy.protocol.messages import Path, Pose, Status, WheelCommand
 from convoy.protocol.robot import RobotSpec
@@ -234,7 +235,7 @@ class RerunSink:
         for fid in self.follower_ids:
             if fid in row and (fid == rid or rid == leader):
                 f = row[fid]
-                dth = math.atan2(math.sin(lead.theta - f.theta), math.cos(lead.theta - f.theta))
+                dth = wrap_angle(lead.theta - f.theta)
                 self.rec.log(f"paper/dx/{fid}", rr.Scalars(lead.x - f.x))
                 self.rec.log(f"paper/dy/{fid}", rr.Scalars(lead.y - f.y))
                 self.rec.log(f"paper/dtheta/{fid}", rr.Scalars(dth))

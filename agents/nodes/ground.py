@@ -107,9 +107,7 @@ class RobotView:
     status: Status | None = None
     status_ns: int = 0
     pose: Pose | None = None
-    pose_ns: int = 0
     truth: Pose | None = None
-    cmd: WheelCommand | None = None
     #: path_id -> the first status that answered it (``Status.path_id``; ``path_refused`` says
     #: whether the leader refused it).
     path_acks: dict[int, Status] = field(default_factory=dict)
@@ -213,7 +211,7 @@ class GroundStation:
             self.remember_path(rid, rec.message)
         elif stream == "pose":
             with self._lock:
-                view.pose, view.pose_ns = rec.message, rec.recv_ns
+                view.pose = rec.message
             if rid not in self._pose_served:
                 self._pose_served.add(rid)
                 self._serve(keys.pose_key(self.fleet, rid), lambda: self._last_pose(rid))
@@ -240,8 +238,6 @@ class GroundStation:
                         f"({printable(rec.message.detail)})",
                     )
                 )
-        elif stream == "cmd":
-            view.cmd = rec.message
         if self.record_steps and stream in ("pose", "truth", "ref"):
             if len(view.by_step) < MAX_RECORDED_STEPS:
                 view.by_step[getattr(msg, "step", 0)][stream] = rec.message

@@ -65,7 +65,7 @@ from convoy.agents.runtime.agent import (
     add_agent_args,
     agent_session,
 )
-from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.flags import parse_pose, positive
 from convoy.agents.runtime.intake import PoseIntake
 from convoy.protocol import keys
 from convoy.protocol.bus import Publisher, Received
@@ -102,20 +102,6 @@ SYNC_BUILD_SAMPLES = 20_000
 MAX_CLOCK_RATE = 10.0
 TIME_JUMP_SLACK = 0.25
 NS = 1_000_000_000
-
-
-def parse_pose(text: str, flag: str = "--start") -> tuple[float, float, float]:
-    """'x,y,theta_deg' -> (x m, y m, theta rad)."""
-    parts = text.split(",")
-    try:
-        if len(parts) != 3:
-            raise ValueError
-        x, y, deg = (float(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"{flag} expects x,y,heading_deg (m, m, degrees), got {text!r}") from None
-    if not all(math.isfinite(v) for v in (x, y, deg)):
-        raise ConfigError(f"{flag}: values must be finite, got {text!r}")
-    return x, y, math.radians(deg)
 
 
 def add_robot_args(p: argparse.ArgumentParser) -> None:

@@ -39,7 +39,7 @@ from convoy.agents.runtime.agent import (
     agent_session,
 )
 from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
-from convoy.agents.runtime.flags import parse_assignments, positive
+from convoy.agents.runtime.flags import parse_assignments, parse_pose, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import Subscription
 from convoy.protocol.errors import ConfigError
@@ -60,14 +60,7 @@ def parse_robot(text: str) -> tuple[str, tuple[float, float, float]]:
     rid = keys.validate_id(rid, "--robot id")
     if not pose:
         return rid, (0.0, 0.0, math.pi / 2)
-    parts = pose.split(",")
-    try:
-        x, y, deg = (float(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"--robot expects ID@x,y,heading_deg, got {text!r}") from None
-    if not all(math.isfinite(v) for v in (x, y, deg)):
-        raise ConfigError(f"--robot {text!r}: pose values must be finite")
-    return rid, (x, y, math.radians(deg))
+    return rid, parse_pose(pose, f"--robot {rid}@")
 
 
 @dataclass

@@ -14,7 +14,14 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES
 from convoy.protocol.robot import PROFILES
 
-__all__ = ["add_path_args", "add_run_args", "count", "parse_assignments", "positive"]
+__all__ = [
+    "add_path_args",
+    "add_run_args",
+    "count",
+    "parse_assignments",
+    "parse_pose",
+    "positive",
+]
 
 
 def positive(flag: str) -> Any:
@@ -42,6 +49,20 @@ def parse_assignments(items: list[str], flag: str) -> dict[str, str]:
             raise ConfigError(f"{flag} expects FIELD=VALUE, got {item!r}")
         out[k.strip()] = v.strip()
     return out
+
+
+def parse_pose(text: str, flag: str = "--start") -> tuple[float, float, float]:
+    """'x,y,theta_deg' -> (x m, y m, theta rad)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        x, y, deg = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"{flag} expects x,y,heading_deg (m, m, degrees), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, deg)):
+        raise ConfigError(f"{flag}: values must be finite, got {text!r}")
+    return x, y, math.radians(deg)
 
 
 def count(name: str, hi: int) -> Any:

@@ -23,16 +23,13 @@ import os
 from typing import Any
 
 import numpy as np
+from convoy.protocol.angles import wrap_angles
 from convoy.protocol.errors import ConfigError
 from numpy.typing import NDArray
 
 __all__ = ["load_run", "markdown_table", "write_report"]
 
 Trails = dict[str, NDArray[np.float64]]  # id -> columns t, x, y, theta
-
-
-def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.asarray(np.arctan2(np.sin(a), np.cos(a)), dtype=np.float64)
 
 
 def _from_rrd(path: str) -> tuple[dict[str, Any], Trails]:
@@ -257,7 +254,7 @@ def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[s
             n = min(len(lt), len(ft))
             d = lt[:n, col] - ft[:n, col]
             if col == 3:
-                d = _wrap(d)
+                d = wrap_angles(d)
             ax.plot(lt[:n, 0], d, lw=1, label=f"{leader} - {fid}")
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"{name} difference ({unit})")

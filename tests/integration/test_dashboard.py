@@ -17,7 +17,7 @@ rerun = pytest.importorskip("rerun")
 matplotlib = pytest.importorskip("matplotlib")
 
 DURATION = 4.0
-STEPS = int(DURATION / 0.02) + 1  # steps 0..N: the simulator publishes the final state too
+STEPS = int(DURATION / 0.02)  # steps 0..N-1: no feedback after the last step, as in convoy track
 
 
 def _convoy(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:

@@ -48,6 +48,7 @@ __all__ = [
     "AliveWatch",
     "Bus",
     "Publisher",
+    "PublisherCache",
     "QoS",
     "Received",
     "RejectCounter",
@@ -64,6 +65,25 @@ log = logging.getLogger("convoy.bus")
 
 M = TypeVar("M", bound=Message)
 M_co = TypeVar("M_co", bound=Message, covariant=True)
+P = TypeVar("P")
+
+
+class PublisherCache(Generic[P]):
+    """The publishers a bus's one-off ``publish`` calls go through: one per key, made under a lock
+    (two threads publishing on a new key at once would otherwise declare two), read without one."""
+
+    def __init__(self) -> None:
+        self._pubs: dict[str, P] = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: str, make: Callable[[], P]) -> P:
+        pub = self._pubs.get(key)
+        if pub is None:
+            with self._lock:
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self._pubs[key] = make()
+        return pub
 
 
 @dataclass(frozen=True)

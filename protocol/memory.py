@@ -20,6 +20,7 @@ from types import TracebackType
 from typing import Any, Literal, TypeVar, cast
 
 from convoy.protocol.bus import (
+    PublisherCache,
     QoS,
     Received,
     RejectCounter,
@@ -229,8 +230,7 @@ class MemoryBus:
         self.wakeup = threading.Event()
         self.closed = False
         self._rejects = RejectCounter()
-        self._publishers: dict[str, _MemoryPublisher] = {}
-        self._pub_lock = threading.Lock()
+        self._publishers: PublisherCache[_MemoryPublisher] = PublisherCache()
         self._snapshot_stamper = Stamper(self.source, self.epoch, self.clock)
 
     def _check_open(self) -> None:
@@ -246,11 +246,7 @@ class MemoryBus:
         return _MemoryPublisher(self, key, qos_of(key) if qos is None else qos)
 
     def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
-        with self._pub_lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._publishers[key] = self.publisher(key, qos)
-        return pub.put(msg)
+        return self._publishers.get(key, lambda: self.publisher(key, qos)).put(msg)
 
     def subscribe(
         self,

@@ -34,6 +34,7 @@ from typing import Any, Literal, TypeVar
 import zenoh
 from convoy.protocol.bus import (
     AliveSet,
+    PublisherCache,
     QoS,
     Received,
     RejectCounter,
@@ -194,7 +195,7 @@ class ZenohBus:
         self._rejects = RejectCounter()
         self._lock = threading.Lock()
         self._entities: list[Any] = []  # strong references: zenoh undeclares on GC
-        self._publishers: dict[str, _ZenohPublisher] = {}
+        self._publishers: PublisherCache[_ZenohPublisher] = PublisherCache()
         self._snapshot_stamper = Stamper(source, self.epoch, clock)
         self._closed = False
 
@@ -231,10 +232,7 @@ class ZenohBus:
         return _ZenohPublisher(self, key, qos_of(key) if qos is None else qos)
 
     def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self._publishers.setdefault(key, self.publisher(key, qos))
-        return pub.put(msg)
+        return self._publishers.get(key, lambda: self.publisher(key, qos)).put(msg)
 
     def subscribe(
         self,

@@ -278,6 +278,10 @@ class RejectCounter:
             return dict(self._counts)
 
 
+#: Distinct keys whose latest message one subscription keeps for :meth:`snapshot`.
+MAX_SNAPSHOT_KEYS = 4096
+
+
 class SubscriptionState(Generic[M]):
     """The storage behind a subscription, fed by :meth:`deliver` from a transport callback."""
 
@@ -311,7 +315,11 @@ class SubscriptionState(Generic[M]):
         with self._lock:
             self._latest = item
             self._fresh = True
-            self._per_key[item.key] = item
+            per_key = self._per_key
+            if len(per_key) >= MAX_SNAPSHOT_KEYS and item.key not in per_key:
+                # Bounded: a flood of made-up keys evicts the oldest key, never grows memory.
+                del per_key[next(iter(per_key))]
+            per_key[item.key] = item
             if self._queue:
                 if len(self._pending) >= self._maxlen:
                     self._pending.popleft()

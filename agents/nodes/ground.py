@@ -20,7 +20,7 @@ import math
 import sys
 import threading
 import time
-from collections import Counter, defaultdict, deque
+from collections import Counter, OrderedDict, defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -105,6 +105,11 @@ def parse_robot_entry(text: str) -> RobotEntry:
 @dataclass
 class RobotView:
     status: Status | None = None
+    #: the last pose from this robot's own agent (its status's source and epoch, its token
+    #: alive): the only pose served to a restarting agent
+    vouched_pose: Pose | None = None
+    #: a path heard on the key but not yet accepted by the leader: never served
+    pending_path: Path | None = None
     status_ns: int = 0
     pose: Pose | None = None
     truth: Pose | None = None
@@ -114,8 +119,40 @@ class RobotView:
     by_step: dict[int, dict[str, Pose]] = field(default_factory=lambda: defaultdict(dict))
 
 
+#: Robots a station keeps (``--max-robots``): the least recently heard is dropped past it, so
+#: statuses from 50,000 made-up ids cost a table of this size, not 50,000 rows.
+DEFAULT_MAX_ROBOTS = 256
+#: Path answers kept per robot (the newest).
+MAX_PATH_ACKS = 16
+
+
+class RobotTable(OrderedDict[str, RobotView]):
+    """id -> RobotView, created on first use, least recently used dropped past ``maxlen`` (with
+    ``on_evict(id)`` called so what was served for it is withdrawn)."""
+
+    def __init__(self, maxlen: int, on_evict: Callable[[str], None]) -> None:
+        super().__init__()
+        self.maxlen = maxlen
+        self.on_evict = on_evict
+        self.evicted = 0
+
+    def __missing__(self, rid: str) -> RobotView:
+        view = self[rid] = RobotView()
+        while len(self) > self.maxlen:
+            old, _ = self.popitem(last=False)
+            self.evicted += 1
+            self.on_evict(old)
+        return view
+
+
 class GroundStation:
-    """Subscribes to every robot's streams of one fleet; keeps what the tools and metrics need."""
+    """Subscribes to every robot's streams of one fleet; keeps what the tools and metrics need.
+
+    It serves (to agents restarting mid-run) only what it can vouch for: a pose published by the
+    robot's own agent (the source and epoch of that robot's leader/follower status, with its
+    token alive) and a path the leader has accepted. Its robot table is bounded (``max_robots``,
+    least recently heard dropped) and so is every queue and log it keeps.
+    """
 
     def __init__(
         self,
@@ -126,6 +163,7 @@ class GroundStation:
         record_steps: bool = False,
         serve: bool = True,
         streams: tuple[str, ...] = STREAMS,
+        max_robots: int = DEFAULT_MAX_ROBOTS,
     ) -> None:
         self.bus = bus
         self.fleet = fleet
@@ -155,7 +193,7 @@ class GroundStation:
             keys.estop_key(fleet), (EStop, Resume), mode="queue"
         )
         self.alive = bus.watch_alive(keys.alive_key(fleet, any_, any_))
-        self.robots: dict[str, RobotView] = defaultdict(RobotView)
+        self.robots = RobotTable(max_robots, self._forget)
         self.paths: dict[str, Path] = {}
         self._served: dict[str, Any] = {}
         self._pose_served: set[str] = set()
@@ -165,6 +203,7 @@ class GroundStation:
         self.rejected: Counter[str] = Counter()
         self.events: deque[tuple[float, str]] = deque(maxlen=MAX_EVENTS)
         self.listeners: list[Any] = []
+        self._alive_now: dict[str, frozenset[str]] = {}
 
     # -- serving --------------------------------------------------------------------------------
     def _serve(self, key: str, getter: Any) -> None:
@@ -178,11 +217,33 @@ class GroundStation:
 
     def _last_pose(self, robot: str) -> Pose | None:
         with self._lock:
-            return self.robots[robot].pose if robot in self.robots else None
+            view = self.robots.get(robot)
+            return None if view is None else view.vouched_pose
+
+    def _forget(self, robot: str) -> None:
+        """A robot dropped from the table: withdraw what was served for it."""
+        self.rejected["robot_table_full"] += 1
+        self.paths.pop(robot, None)
+        self._pose_served.discard(robot)
+        for key in (keys.pose_key(self.fleet, robot), keys.path_key(self.fleet, robot)):
+            handle = self._served.pop(key, None)
+            if handle is not None:
+                handle.close()
+
+    def _agent_of(self, view: RobotView, rid: str) -> tuple[str, int] | None:
+        """(source, epoch) of the robot's own agent: its leader/follower status's, while it holds
+        the token for that role and id."""
+        st = view.status
+        if st is None or st.role not in ("leader", "follower"):
+            return None
+        if st.role not in self._alive_now.get(rid, ()):
+            return None
+        return st.header.source, st.header.epoch
 
     # -- ingest ---------------------------------------------------------------------------------
     def poll(self) -> None:
         """Apply everything received since the last poll."""
+        self._alive_now = self.alive_robots()  # once per poll, not per message
         for stream, sub in self.subs.items():
             for rec in sub.drain():
                 self._ingest(stream, rec)
@@ -207,11 +268,22 @@ class GroundStation:
                 self._robot_of[rec.key] = rid
         msg: Message = rec.message
         view = self.robots[rid]
+        self.robots.move_to_end(rid)
         if stream == "path":
-            self.remember_path(rid, rec.message)
+            # Served only once the leader has accepted it (whoever put it on the key).
+            ack = view.path_acks.get(rec.message.path_id)
+            if ack is not None and not ack.path_refused:
+                self.remember_path(rid, rec.message)
+            else:
+                view.pending_path = rec.message
         elif stream == "pose":
+            h = rec.message.header
             with self._lock:
                 view.pose = rec.message
+                if self._agent_of(view, rid) == (h.source, h.epoch):
+                    view.vouched_pose = rec.message
+                else:
+                    self.rejected["pose_unvouched"] += 1
             if rid not in self._pose_served:
                 self._pose_served.add(rid)
                 self._serve(keys.pose_key(self.fleet, rid), lambda: self._last_pose(rid))
@@ -230,6 +302,13 @@ class GroundStation:
             # forger, or a misconfigured process) is no answer from the leader.
             if rec.message.role == "leader" and rec.message.path_id >= 0:
                 view.path_acks.setdefault(rec.message.path_id, rec.message)
+                while len(view.path_acks) > MAX_PATH_ACKS:
+                    del view.path_acks[next(iter(view.path_acks))]
+                pending = view.pending_path
+                if pending is not None and pending.path_id == rec.message.path_id:
+                    view.pending_path = None
+                    if not rec.message.path_refused and self._agent_of(view, rid) is not None:
+                        self.remember_path(rid, pending)
             if old is None or old.state != rec.message.state:
                 self.events.append(
                     (

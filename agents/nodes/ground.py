@@ -686,7 +686,11 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
     bus, st = _station(
-        ns, "ground", record_steps=bool(ns.report) or bool(layout and sink), streams=streams
+        ns,
+        "ground",
+        record_steps=bool(ns.report) or bool(layout and sink),
+        streams=streams,
+        max_robots=max(1, ns.max_robots),
     )
     stop = threading.Event()
     install_stop_signals(stop, bus)
@@ -746,6 +750,12 @@ def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
     p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
     p.add_argument("--duration", type=positive("--duration"), default=None)
+    p.add_argument(
+        "--max-robots",
+        type=count("--max-robots", 100_000),
+        default=DEFAULT_MAX_ROBOTS,
+        help=f"robots kept, least recently heard dropped past it (default {DEFAULT_MAX_ROBOTS})",
+    )
 
 
 def register(sub: Any) -> Any:

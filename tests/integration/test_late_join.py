@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -15,6 +16,7 @@ from pathlib import Path
 import pytest
 from convoy.protocol import keys
 from convoy.protocol.config import free_port, loopback_peer
+from convoy.protocol.messages import Path as PathMsg
 from convoy.protocol.messages import Pose, Status
 from convoy.protocol.zenoh_bus import open_bus
 
@@ -62,8 +64,26 @@ def test_restarted_leader_picks_up_the_current_path(
     started.append(_convoy(["ground", "run", "--listen", ep], tmp_path / "ground.log"))
     with open_bus(loopback_peer(connect_ports=[port]), source="watcher") as bus:
         status = bus.subscribe(keys.status_key(FLEET, "L"), Status, mode="queue", maxlen=256)
-        leader = _convoy(["leader", "--id", "L", *net], tmp_path / "L1.log")
-        started.append(leader)
+        # L's first life is played by this session: the station serves a restarting agent only
+        # what came from that robot's own agent (the source and epoch of its leader status, its
+        # token alive) and a path that agent accepted, so the pose and the acknowledgement come
+        # from one session here, as they do from a real leader that was driving.
+        first = open_bus(loopback_peer(connect_ports=[port]), source="L")
+        token = first.declare_token(keys.alive_key(FLEET, "leader", "L"))
+        paths = first.subscribe(keys.path_key(FLEET, "L"), PathMsg, mode="queue")
+        first.publish(keys.status_key(FLEET, "L"), Status(role="leader", state="idle"))
+        stop = threading.Event()
+
+        def first_life() -> None:
+            while not stop.is_set():
+                for rec in paths.drain():
+                    ack = Status(role="leader", state="tracking", path_id=rec.message.path_id)
+                    first.publish(keys.status_key(FLEET, "L"), ack)
+                first.publish(keys.pose_key(FLEET, "L"), Pose(x=0.42, y=-0.17, theta=0.5))
+                stop.wait(0.05)
+
+        life = threading.Thread(target=first_life, daemon=True)
+        life.start()
         sent = subprocess.run(
             [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
              "--leader", "L", "--shape", "square", "--size", "1.5", "--wait", "30"],
@@ -74,15 +94,16 @@ def test_restarted_leader_picks_up_the_current_path(
         assert m is not None, sent.stdout
         path_id = int(m.group(1))
 
-        # A pose the station will hold for L (as if L had been driving), then L dies.
-        def station_holds_pose() -> bool:
-            # Published the way an agent does, periodically, until the station serves it.
-            bus.publish(keys.pose_key(FLEET, "L"), Pose(x=0.42, y=-0.17, theta=0.5))
-            return bool(bus.get(keys.pose_key(FLEET, "L"), Pose, timeout=0.5))
+        def station_holds_pose_and_path() -> bool:
+            return bool(bus.get(keys.pose_key(FLEET, "L"), Pose, timeout=0.5)) and bool(
+                bus.get(keys.path_key(FLEET, "L"), PathMsg, timeout=0.5)
+            )
 
-        wait_until(station_holds_pose, 10, "the station to hold L's pose")
-        os.kill(leader.pid, signal.SIGKILL)
-        leader.wait()
+        wait_until(station_holds_pose_and_path, 10, "the station to hold L's pose and path")
+        stop.set()
+        life.join(5)
+        token.close()
+        first.close()
         status.drain()
 
         restarted = _convoy(

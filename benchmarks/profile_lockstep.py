@@ -8,8 +8,8 @@ Each sample is attributed to the innermost frame that names a stage (numpy and o
 count for the convoy code that called them), so "estimator" includes the numpy the estimator calls.
 Each process's CPU seconds over the window come from ``/proc``; the split inside a process from
 the samples (``all`` weighs each process by its CPU). The CPU per step is ``./scripts/bench``'s.
-py-spy is a dev dependency (``pip install py-spy``); it needs ptrace rights (root, or
-``kernel.yama.ptrace_scope = 0``).
+py-spy is not a project dependency (``.venv/bin/pip install py-spy``); it needs ptrace rights
+(root, or ``kernel.yama.ptrace_scope = 0``).
 """
 
 from __future__ import annotations

@@ -280,11 +280,14 @@ class GroundStation:
             h = rec.message.header
             with self._lock:
                 view.pose = rec.message
-                if self._agent_of(view, rid) == (h.source, h.epoch):
+                vouched = self._agent_of(view, rid) == (h.source, h.epoch)
+                if vouched:
                     view.vouched_pose = rec.message
                 else:
                     self.rejected["pose_unvouched"] += 1
-            if rid not in self._pose_served:
+            # A queryable only for a pose worth serving: declaring one per made-up id would make
+            # a flood of ids a flood of declarations.
+            if vouched and rid not in self._pose_served:
                 self._pose_served.add(rid)
                 self._serve(keys.pose_key(self.fleet, rid), lambda: self._last_pose(rid))
         elif stream == "truth":

@@ -19,7 +19,6 @@ prints the ``convoy track`` table.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -34,6 +33,7 @@ from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
 from convoy.agents.runtime.flags import add_run_args
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 from convoy.agents.tools.track import (
     Progress,
     RunSpec,
@@ -57,11 +57,6 @@ def _pose_arg(p: tuple[float, float, float]) -> str:
     if math.radians(deg) != p[2]:
         raise ConvoyError(f"start heading {p[2]!r} rad does not survive the flag in degrees")
     return f"{p[0]!r},{p[1]!r},{deg!r}"
-
-
-def _tail(path: str, n: int = 2000) -> str:
-    with open(path, errors="replace") as fh:
-        return fh.read()[-n:]
 
 
 @dataclass
@@ -97,16 +92,7 @@ class Demo:
     # -- processes ------------------------------------------------------------------------------
     def spawn(self, name: str, args: list[str]) -> Child:
         log = os.path.join(self.log_dir, f"{name}.log")
-        fh = open(log, "wb")  # noqa: SIM115 - owned by the child for its lifetime
-        cmd = [sys.executable, "-m", "convoy.agents.cli", *args, "--fleet", self.fleet]
-        proc = subprocess.Popen(
-            cmd,
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        fh.close()
+        proc = spawn_logged(convoy_command([*args, "--fleet", self.fleet]), log)
         child = Child(name, proc, log)
         self.children.append(child)
         return child
@@ -115,26 +101,14 @@ class Demo:
         for c in self.children:
             code = c.proc.poll()
             if code is not None and c.name != "sim":
-                tail = _tail(c.log)
-                raise ConvoyError(f"{c.name} exited early with code {code}; its log:\n{tail}")
+                log_tail = tail(c.log)
+                raise ConvoyError(f"{c.name} exited early with code {code}; its log:\n{log_tail}")
 
     def terminate(self, grace: float = 10.0) -> None:
-        """SIGTERM every child's process group (ground station last), then SIGKILL stragglers."""
-        order = [c for c in self.children if c.name != "ground"] + [
-            c for c in self.children if c.name == "ground"
-        ]
-        for group in (order[:-1], order[-1:]):
-            for c in group:
-                if c.proc.poll() is None:
-                    with contextlib.suppress(ProcessLookupError):
-                        os.killpg(c.proc.pid, signal.SIGTERM)
-            give_up = time.monotonic() + grace
-            for c in group:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    c.proc.wait(timeout=max(0.1, give_up - time.monotonic()))
-                with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.killpg(c.proc.pid, signal.SIGKILL)
-                c.proc.wait()
+        """Stop every child, the ground station last (it writes the report when it stops)."""
+        ground = [c.proc for c in self.children if c.name == "ground"]
+        rest = [c.proc for c in self.children if c.name != "ground"]
+        stop_groups([rest, ground], grace)
 
     # -- the run --------------------------------------------------------------------------------
     def execute(self, report_path: str | None = None) -> dict[str, Any]:
@@ -257,8 +231,8 @@ class Demo:
         if self.stop.is_set():
             raise KeyboardInterrupt
         if sim_code not in (0, None):
-            tail = _tail(sim.log)
-            raise ConvoyError(f"simulator failed with code {sim_code}:\n{tail}")
+            log_tail = tail(sim.log)
+            raise ConvoyError(f"simulator failed with code {sim_code}:\n{log_tail}")
         with open(report_file) as fh:
             report: dict[str, Any] = json.load(fh)
         report["pids"] = {c.name: c.proc.pid for c in self.children}
@@ -292,7 +266,7 @@ class Demo:
         give_up = time.monotonic() + timeout
         while time.monotonic() < give_up:
             self.check_children()
-            for line in _tail(ground.log, 100_000).splitlines():
+            for line in tail(ground.log, 100_000).splitlines():
                 if line.startswith("convoy ui: "):
                     return line.split()[2]
             if self.stop.wait(0.05):

@@ -30,14 +30,12 @@ agents first, then the ground station and simulator, then the router.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import os
 import re
 import shlex
 import signal
 import subprocess
-import sys
 import threading
 import time
 import tomllib
@@ -45,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 
@@ -321,15 +320,7 @@ class Supervisor:
     def _start(self, it: Supervised) -> None:
         os.makedirs(self.log_dir, exist_ok=True)
         it.log = os.path.join(self.log_dir, f"{it.spec.host}-{it.spec.name}.log")
-        fh = open(it.log, "ab")  # noqa: SIM115 - handed to the child
-        it.proc = subprocess.Popen(
-            [sys.executable, "-m", "convoy.agents.cli", *it.spec.argv],
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        fh.close()
+        it.proc = spawn_logged(convoy_command(it.spec.argv), it.log, append=True)
         print(f"launch: started {it.spec.name} ({it.spec.role}) pid {it.proc.pid}", flush=True)
 
     def run(self, duration: float | None = None) -> int:
@@ -375,21 +366,14 @@ class Supervisor:
                 self._start(it)
 
     def shutdown(self, grace: float = 10.0) -> None:
-        for level in sorted(set(_STOP_ORDER.values())):
-            group = [i for i in self.items if _STOP_ORDER[i.spec.role] == level and i.proc]
-            for it in group:
-                assert it.proc is not None
-                if it.proc.poll() is None:
-                    with contextlib.suppress(ProcessLookupError):
-                        os.killpg(it.proc.pid, signal.SIGTERM)
-            give_up = time.monotonic() + grace
-            for it in group:
-                assert it.proc is not None
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    it.proc.wait(timeout=max(0.1, give_up - time.monotonic()))
-                with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.killpg(it.proc.pid, signal.SIGKILL)
-                it.proc.wait()
+        levels = sorted(set(_STOP_ORDER.values()))
+        stop_groups(
+            [
+                [i.proc for i in self.items if _STOP_ORDER[i.spec.role] == lv and i.proc]
+                for lv in levels
+            ],
+            grace,
+        )
 
 
 def cmd_launch(ns: argparse.Namespace) -> int:

@@ -9,7 +9,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
@@ -17,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 from typing import Any
 
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 from convoy.agents.tools.track import chain_layout, start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received, Subscription
@@ -29,7 +29,7 @@ NS = 1_000_000_000
 
 
 def convoy_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "convoy.agents.cli", *args]
+    return convoy_command(args)
 
 
 def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> float:
@@ -91,15 +91,7 @@ class Procs:
     def spawn(self, name: str, *args: str, wrap: Sequence[str] = ()) -> subprocess.Popen[bytes]:
         """Start ``convoy ARGS`` (behind ``wrap``, e.g. ``ip netns exec NS``, which execs it)."""
         log = self.log_dir / f"{name}.log"
-        with log.open("ab") as fh:
-            proc = subprocess.Popen(
-                [*wrap, *convoy_argv(*args)],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
+        proc = spawn_logged([*wrap, *convoy_argv(*args)], log, append=True, cwd=str(REPO))
         self.procs[name], self.logs[name] = proc, log
         return proc
 
@@ -123,17 +115,7 @@ class Procs:
         os.killpg(self.procs[name].pid, sig)
 
     def close(self, grace: float = 5.0) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGTERM)
-        give_up = time.monotonic() + grace
-        for proc in self.procs.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(timeout=max(0.1, give_up - time.monotonic()))
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+        stop_groups([list(self.procs.values())], grace)
 
 
 class Watcher:

@@ -40,14 +40,21 @@ def positive(flag: str) -> Any:
     return conv
 
 
-def parse_assignments(items: list[str], flag: str) -> dict[str, str]:
-    """``["FIELD=VALUE", ...]`` -> dict, refusing an item without ``=`` (names the flag)."""
+def parse_assignments(
+    items: list[str], flag: str, form: str = "FIELD=VALUE", *, strip: bool = True
+) -> dict[str, str]:
+    """``["FIELD=VALUE", ...]`` -> dict, refusing an item without ``=`` or a name (names the flag).
+
+    ``strip=False`` keeps the text around ``=`` as given: a launch variable is substituted
+    verbatim into a command line."""
     out: dict[str, str] = {}
     for item in items:
         k, sep, v = item.partition("=")
+        if strip:
+            k, v = k.strip(), v.strip()
         if not sep or not k.strip():
-            raise ConfigError(f"{flag} expects FIELD=VALUE, got {item!r}")
-        out[k.strip()] = v.strip()
+            raise ConfigError(f"{flag} expects {form}, got {item!r}")
+        out[k] = v
     return out
 
 

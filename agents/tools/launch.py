@@ -42,7 +42,7 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
-from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.flags import parse_assignments, positive
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
@@ -377,12 +377,7 @@ class Supervisor:
 
 
 def cmd_launch(ns: argparse.Namespace) -> int:
-    variables: dict[str, str] = {}
-    for item in ns.var:
-        k, sep, v = item.partition("=")
-        if not sep or not k:
-            raise ConfigError(f"--var expects NAME=VALUE, got {item!r}")
-        variables[k] = v
+    variables = parse_assignments(ns.var, "--var", "NAME=VALUE", strip=False)
     fleet = load_fleet(ns.fleet_file, variables)
     if ns.host not in fleet.hosts:
         raise ConfigError(

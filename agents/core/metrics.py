@@ -29,35 +29,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from convoy.agents.core.geometry import polyline_distance
 from convoy.protocol.angles import wrap_angles
 from numpy.typing import NDArray
 
 __all__ = ["MetricsRecorder", "RobotSeries", "polyline_distance"]
-
-
-def polyline_distance(
-    px: NDArray[np.float64], py: NDArray[np.float64], line: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Distance from each point (px[i], py[i]) to the polyline ``line`` (shape (m, 2)), vectorised.
-
-    Works in chunks so a long run does not build an n x m matrix at once.
-    """
-    out = np.empty(len(px), dtype=np.float64)
-    if len(line) == 1:
-        return np.asarray(np.hypot(px - line[0, 0], py - line[0, 1]), dtype=np.float64)
-    a = line[:-1]
-    d = line[1:] - a
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
-    chunk = max(1, 2_000_000 // max(len(a), 1))
-    for lo in range(0, len(px), chunk):
-        hi = min(len(px), lo + chunk)
-        qx = px[lo:hi, None] - a[None, :, 0]
-        qy = py[lo:hi, None] - a[None, :, 1]
-        t = np.clip((qx * d[None, :, 0] + qy * d[None, :, 1]) / dd[None, :], 0.0, 1.0)
-        ex = qx - t * d[None, :, 0]
-        ey = qy - t * d[None, :, 1]
-        out[lo:hi] = np.sqrt(np.min(ex * ex + ey * ey, axis=1))
-    return out
 
 
 @dataclass
@@ -155,10 +131,7 @@ class MetricsRecorder:
         pos = np.hypot(arr[:, 0] - ref[:, 0], arr[:, 1] - ref[:, 1])
         head = wrap_angles(arr[:, 2] - ref[:, 2])
         traj = self.lateral_ref.get(s.robot_id)
-        if traj is not None:
-            lat = np.array([traj.lateral_distance(float(x), float(y)) for x, y in arr[:, :2]])
-        else:
-            lat = pos
+        lat = traj.lateral_distances(arr[:, 0], arr[:, 1]) if traj is not None else pos
         return {
             "rms_position_m": _rms(pos),
             "max_position_m": _max(pos),

@@ -60,6 +60,7 @@ from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
+from convoy.agents.core.geometry import polyline_distance
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError, InfeasibleError
 from convoy.protocol.messages import MAX_WAYPOINTS, SHAPES, Path
@@ -173,9 +174,7 @@ class Trajectory:
         self.start = (float(x[0]), float(y[0]), wrap_angle(th_start))
         step = max(1, n // _LATERAL_POINTS)
         idx = np.unique(np.concatenate((np.arange(0, n + 1, step), [n])))
-        self._px, self._py = x[idx], y[idx]
-        self._pdx, self._pdy = np.diff(self._px), np.diff(self._py)
-        self._pl2 = np.maximum(self._pdx**2 + self._pdy**2, 1e-18)
+        self._lateral_line = np.column_stack((x[idx], y[idx]))
 
     def __repr__(self) -> str:
         return (
@@ -256,10 +255,13 @@ class Trajectory:
 
     def lateral_distance(self, x: float, y: float) -> float:
         """Distance (m) from the point (x, y) to the reference path (polyline, <= 20k points)."""
-        ax, ay = self._px[:-1], self._py[:-1]
-        u = np.clip(((x - ax) * self._pdx + (y - ay) * self._pdy) / self._pl2, 0.0, 1.0)
-        d2 = (ax + u * self._pdx - x) ** 2 + (ay + u * self._pdy - y) ** 2
-        return float(math.sqrt(float(np.min(d2)))) if len(d2) else math.hypot(x - ax[0], y - ay[0])
+        return float(self.lateral_distances(np.array([x]), np.array([y]))[0])
+
+    def lateral_distances(self, x: Array, y: Array) -> Array:
+        """:meth:`lateral_distance` of each point (x[i], y[i]), vectorised."""
+        return polyline_distance(
+            np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64), self._lateral_line
+        )
 
     def points(self, n: int = 500) -> Array:
         """``n`` points (x, y) evenly spaced in arc length, shape (n, 2), for plots."""

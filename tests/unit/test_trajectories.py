@@ -238,6 +238,11 @@ def test_lateral_distance() -> None:
     assert traj.lateral_distance(-0.5, 0.0) == pytest.approx(0.5, abs=1e-4)  # the centre
     assert traj.lateral_distance(0.1, 0.0) == pytest.approx(0.1, abs=1e-4)
     assert traj.points(7).shape == (7, 2)
+    # The vectorised form (the metrics' path) gives each point's scalar answer.
+    xs, ys = np.array([0.0, -0.5, 0.1, 2.0]), np.array([0.0, 0.0, 0.0, -1.0])
+    many = traj.lateral_distances(xs, ys)
+    assert many.tolist() == [traj.lateral_distance(x, y) for x, y in zip(xs, ys, strict=True)]
+    assert many[3] == pytest.approx(math.hypot(2.5, -1.0) - 0.5, abs=1e-4)  # outside the circle
 
 
 @settings(max_examples=30, deadline=None)

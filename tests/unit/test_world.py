@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.robot import RobotSpec, unicycle_to_wheels
+from convoy.protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels
 from convoy.sim.noise import PROFILES, NoiseProfile, load_profile
 from convoy.sim.plain import PlainWorld
 from convoy.sim.world import World, noise_units, noise_word
@@ -334,3 +334,21 @@ def test_load_profile_refusals_name_the_file(tmp_path: Path) -> None:
         load_profile(toml_path=str(tmp_path / "missing.toml"))
     with pytest.raises(ConfigError, match="motor_tau"):
         NoiseProfile(motor_tau=-1.0)
+
+
+def test_vectorised_saturation_is_saturate_wheels_bit_for_bit() -> None:
+    # The sim's one vectorised copy of the rule may stay only while it equals the scalar rule.
+    rng = np.random.default_rng(7)
+    n = 400
+    left = rng.normal(0.0, 2.0 * SPEC.max_wheel_speed, n)
+    right = rng.normal(0.0, 2.0 * SPEC.max_wheel_speed, n)
+    left[:4] = [np.nan, np.inf, SPEC.max_wheel_speed, -SPEC.max_wheel_speed]
+    right[:4] = [1.0, 1.0, -SPEC.max_wheel_speed * 3, 0.0]
+    w = World(SPEC, n, NOISY, seed=1)
+    w.set_commands(left, right)
+    want = [saturate_wheels(SPEC, float(a), float(b)) for a, b in zip(left, right, strict=True)]
+    assert w.command.tolist() == [list(p) for p in want]
+    assert (
+        sum(max(abs(a), abs(b)) > SPEC.max_wheel_speed for a, b in zip(left, right, strict=True))
+        > n // 4
+    )

@@ -28,12 +28,13 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
 from convoy.agents.runtime.flags import add_run_args
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
+from convoy.agents.tools.nodespec import NodeSpec
 from convoy.agents.tools.track import (
     Progress,
     RunSpec,
@@ -90,9 +91,9 @@ class Demo:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
 
     # -- processes ------------------------------------------------------------------------------
-    def spawn(self, name: str, args: list[str]) -> Child:
+    def spawn(self, name: str, node: NodeSpec) -> Child:
         log = os.path.join(self.log_dir, f"{name}.log")
-        proc = spawn_logged(convoy_command([*args, "--fleet", self.fleet]), log)
+        proc = spawn_logged(convoy_command(replace(node, fleet=self.fleet).to_argv()), log)
         child = Child(name, proc, log)
         self.children.append(child)
         return child
@@ -121,19 +122,28 @@ class Demo:
         window = configs[-1].window if len(configs) > 1 else None
         trail = [] if window is None else ["--window", repr(window)]
         report_file = report_path or os.path.join(self.log_dir, "ground-report.json")
-        ground_args = ["ground", "run", "--listen", self.endpoint, "--report", report_file]
+        ground_flags = ["--report", report_file]
+        ground_cmd: tuple[str, ...] = ("ground", "run")
         if self.ui is not None:
-            ground_args[1:2] = ["ui", "--http", self.ui, "--leader", layout[0][0]]
-            ground_args += ["--require-token"] if self.ui_token else []
+            ground_cmd = ("ground", "ui")
+            ground_flags += ["--http", self.ui, "--leader", layout[0][0]]
+            ground_flags += ["--require-token"] if self.ui_token else []
         for rid, follows, gap in layout:
-            ground_args += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap!r}"]
+            ground_flags += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap!r}"]
         if self.rrd:
-            ground_args += ["--rrd", self.rrd]
+            ground_flags += ["--rrd", self.rrd]
+        ground = NodeSpec(
+            "ground", command=ground_cmd, listen=(self.endpoint,), flags=tuple(ground_flags)
+        )
         # Everyone listens on loopback only: a peer's default listener binds every interface.
-        connect = ["--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0"]
-        lock = ["--lockstep"] if self.lockstep else []
-        profile = ["--robot-profile", run.robot_profile]
-        self.spawn("ground", ground_args)
+        net = NodeSpec(
+            "",
+            connect=(self.endpoint,),
+            listen=("tcp/127.0.0.1:0",),
+            lockstep=self.lockstep,
+            robot_profile=run.robot_profile,
+        )
+        self.spawn("ground", ground)
         config = loopback_peer(connect_ports=[self.port])
         with open_bus(config, source="demo") as bus:
             station = GroundStation(
@@ -143,62 +153,44 @@ class Demo:
             if self.ui is not None:
                 self.ui_url = self._wait_url(30.0)
             if self.one_agent_process:
-                host = ["agents", *connect, *lock, *profile, *trail, "--controller",
-                        run.controller, "--follower-mode", run.follower_mode]  # fmt: skip
+                robots: list[str] = []
                 for i, (rid, follows, gap) in enumerate(layout):
                     who = rid if follows is None else f"{rid}:{follows}:{gap!r}"
-                    host += ["--robot", f"{who}@{_pose_arg(poses[i])}"]
+                    robots += ["--robot", f"{who}@{_pose_arg(poses[i])}"]
+                host = replace(
+                    net,
+                    role="agents",
+                    controller=run.controller,
+                    follower_mode=run.follower_mode,
+                    flags=(*trail, *robots),
+                )
                 self.spawn("agents", host)
             for i, (rid, follows, gap) in enumerate(layout):
                 if self.one_agent_process:
                     break
-                args = [
-                    "--id",
-                    rid,
-                    f"--start={_pose_arg(poses[i])}",
-                    "--no-bootstrap",
-                    *connect,
-                    *lock,
-                    *profile,
-                ]
+                robot = replace(net, id=rid, start=_pose_arg(poses[i]), flags=("--no-bootstrap",))
                 if follows is None:
-                    self.spawn(rid, ["leader", *args, "--controller", run.controller])
+                    self.spawn(rid, replace(robot, role="leader", controller=run.controller))
                 else:
-                    self.spawn(
-                        rid,
-                        [
-                            "follower",
-                            *args,
-                            "--follow",
-                            follows,
-                            "--gap",
-                            repr(gap),
-                            "--follower-mode",
-                            run.follower_mode,
-                            *trail,
-                        ],
+                    follower = replace(
+                        robot,
+                        role="follower",
+                        follow=follows,
+                        gap=repr(gap),
+                        follower_mode=run.follower_mode,
+                        flags=(*robot.flags, *trail),
                     )
+                    self.spawn(rid, follower)
             self._wait_alive(station, {rid for rid, _, _ in layout}, 60.0)
             if self.ui is None:
                 send_path(station, layout[0][0], run.path(), wait=10.0)
-            sim_args = [
-                "sim",
-                *connect,
-                *lock,
-                *profile,
-                "--seed",
-                str(run.seed),
-                "--duration",
-                repr(run.duration),
-                "--dt",
-                repr(run.sim_dt),
-                "--control-dt",
-                repr(run.control_dt),
-            ]
-            sim_args += self._noise_args()
+            sim_flags = ["--seed", str(run.seed), "--duration", repr(run.duration)]
+            sim_flags += ["--dt", repr(run.sim_dt), "--control-dt", repr(run.control_dt)]
+            sim_flags += self._noise_args()
             for i, (rid, _, _) in enumerate(layout):
-                sim_args += ["--robot", f"{rid}@{_pose_arg(poses[i])}"]
-            sim = self.spawn("sim", sim_args)
+                sim_flags += ["--robot", f"{rid}@{_pose_arg(poses[i])}"]
+            sim_node = replace(net, role="sim", flags=tuple(sim_flags))
+            sim = self.spawn("sim", sim_node)
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
             states: dict[str, str] = {}
             # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up

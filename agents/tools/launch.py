@@ -44,6 +44,7 @@ from typing import Any
 
 from convoy.agents.runtime.flags import parse_assignments, positive
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
+from convoy.agents.tools.nodespec import NodeSpec
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 
@@ -164,43 +165,32 @@ def _subst(value: Any, env: dict[str, str], where: str) -> Any:
     return value
 
 
-def _agent_argv(
+def _agent_spec(
     a: dict[str, Any], defaults: dict[str, Any], fleet: str, where: str, name: str
-) -> list[str]:
+) -> NodeSpec:
     role = a["role"]
     merged = {**defaults, **a}
-    argv: list[str] = [role] if role != "ground" else ["ground", "run"]
-    if role != "router":
-        argv += ["--fleet", fleet]
     mode = merged.get("mode")
-    if role == "router":
-        mode = "router"
-    elif mode:
-        argv += ["--mode", str(mode)]
-    for ep in merged.get("connect", []) if role != "router" or "connect" in a else []:
-        argv += ["--connect", str(ep)]
-    for ep in merged.get("listen", []) if (role == "router" or "listen" in a) else []:
-        argv += ["--listen", str(ep)]
-    if merged.get("config"):
-        argv += ["--config", str(merged["config"])]
-    for kv in merged.get("cfg", []):
-        argv += ["--cfg", str(kv)]
+    connect = merged.get("connect", []) if role != "router" or "connect" in a else []
+    listen = merged.get("listen", []) if (role == "router" or "listen" in a) else []
+    node: dict[str, Any] = {}
+    flags: list[str] = []
     if role in ("leader", "follower"):
         if "id" not in a:
             raise ConfigError(f"{where}: a {role} needs an 'id'")
-        argv += ["--id", keys.validate_id(str(a["id"]))]
+        node["id"] = keys.validate_id(str(a["id"]))
         if role == "follower":
             if "follow" not in a:
                 raise ConfigError(f"{where}: a follower needs 'follow' (the id it follows)")
-            argv += ["--follow", keys.validate_id(str(a["follow"]), "follow")]
+            node["follow"] = keys.validate_id(str(a["follow"]), "follow")
             if "gap" in a:  # a positive finite number, checked with every field's type
-                argv += ["--gap", str(a["gap"])]
+                node["gap"] = str(a["gap"])
             if "follower_mode" in a:
-                argv += ["--follower-mode", str(a["follower_mode"])]
+                node["follower_mode"] = str(a["follower_mode"])
         if "start" in a:
-            argv.append(f"--start={a['start']}")  # "=" form: a pose may start with "-"
+            node["start"] = str(a["start"])
         if "controller" in a:
-            argv += ["--controller", str(a["controller"])]
+            node["controller"] = str(a["controller"])
         driver = a.get("driver", "sim")
         if driver not in ("sim", "serial"):
             raise ConfigError(f"{where}: 'driver' must be 'sim' or 'serial', got {driver!r}")
@@ -209,30 +199,40 @@ def _agent_argv(
             raise ConfigError(f"{where}: a serial driver needs 'id' (the robot) and 'port'")
         if "baud" in a and a["baud"] <= 0:
             raise ConfigError(f"{where}: 'baud' must be a positive whole number")
-        argv += ["--robot", keys.validate_id(str(a["id"])), "--port", str(a["port"])]
-        argv += ["--id", keys.validate_id(name, "name")] if "name" in a else []
+        flags += ["--robot", keys.validate_id(str(a["id"])), "--port", str(a["port"])]
+        if "name" in a:
+            node["id"] = keys.validate_id(name, "name")
         if "baud" in a:
-            argv += ["--baud", str(a["baud"])]
+            flags += ["--baud", str(a["baud"])]
     if role == "sim":
         # Each simulator needs its own id: two on one fleet must not share a token or status key.
-        argv += ["--id", keys.validate_id(name, "name")]
+        node["id"] = keys.validate_id(name, "name")
         robots = a.get("robots", [])
         if not robots:
             raise ConfigError(f"{where}: a sim needs 'robots' = [\"ID@x,y,deg\", ...]")
         for r in robots:
-            argv += ["--robot", str(r)]
+            flags += ["--robot", str(r)]
         for k in ("noise", "seed", "duration"):
             if k in a:
-                argv += [f"--{k}", str(a[k])]
-    if a.get("lockstep"):
-        argv.append("--lockstep")
+                flags += [f"--{k}", str(a[k])]
     if role == "ground":
         for r in a.get("robots", []):
-            argv += ["--robot", str(r)]
+            flags += ["--robot", str(r)]
         if "duration" in a:
-            argv += ["--duration", str(a["duration"])]
-    argv += [str(x) for x in a.get("args", [])]
-    return argv
+            flags += ["--duration", str(a["duration"])]
+    flags += [str(x) for x in a.get("args", [])]
+    return NodeSpec(
+        role,
+        fleet=fleet if role != "router" else None,
+        mode=str(mode) if mode and role != "router" else None,
+        connect=tuple(str(ep) for ep in connect),
+        listen=tuple(str(ep) for ep in listen),
+        config=str(merged["config"]) if merged.get("config") else None,
+        cfg=tuple(str(kv) for kv in merged.get("cfg", [])),
+        lockstep=bool(a.get("lockstep")),
+        flags=tuple(flags),
+        **node,
+    )
 
 
 def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
@@ -290,7 +290,7 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
                 raise ConfigError(f"{where}: 'restart' must be one of {', '.join(RESTART)}")
             mr = a.get("max_restarts", 5)
             name = keys.validate_id(a.get("name") or a.get("id") or role, f"{where}: name")
-            argv = _agent_argv(a, d, fleet, where, name)
+            argv = _agent_spec(a, d, fleet, where, name).to_argv()
             agents.append(AgentSpec(hname, name, role, tuple(argv), restart, mr))
         if hname in hosts:
             raise ConfigError(f"{path}: host {hname!r} appears twice")

@@ -3,7 +3,8 @@ enforces it):
 
 * ``core``: pure logic and control (estimator, controllers, followers, trajectories, metrics);
   no bus, clock or files.
-* ``runtime``: what every process shares (bus session, signals, status, e-stop latch, flags).
+* ``runtime``: what every process shares (bus session, signals, status, e-stop latch, flags,
+  starting and stopping child processes).
 * ``nodes``: the long-running processes (sim host, robot agents, serial driver, ground station).
 * ``tools``: whole-convoy runs and orchestration (track, demo, launch, report).
 * ``cli``: the ``convoy`` command; nothing imports it.

@@ -682,6 +682,10 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
     """The station's loop. ``web_page(station, ns)``, when given, starts a page served beside it
     (``convoy ground ui``): its ``run_pending()`` runs on this loop and ``close()`` at the end."""
     layout = [parse_robot_entry(r) for r in ns.robot]
+    # Before anything listens: a SIGTERM while the viewer server or the session is starting must
+    # end the run cleanly (exit 0, report written), not by the default action.
+    stop = threading.Event()
+    install_stop_signals(stop)
     sink = None
     if ns.rrd or ns.serve is not None:
         from convoy.agents.nodes.dashboard import open_sink
@@ -695,8 +699,7 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         streams=streams,
         max_robots=max(1, ns.max_robots),
     )
-    stop = threading.Event()
-    install_stop_signals(stop, bus)
+    install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
     if sink is not None:
         st.listeners.append(sink)
     end = None if ns.duration is None else time.monotonic() + ns.duration

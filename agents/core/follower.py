@@ -144,6 +144,17 @@ class Trail:
         self._push(x, y, float(last[2]) + wrap_angle(theta - float(last[2])), s)
         return True
 
+    def turn_rate(self, s: float, half: float) -> float:
+        """Mean |curvature| (1/m) over [s - half, s + half] of the trail (clamped to it): the
+        heading change over that arc divided by its length."""
+        d = self._buf[: self._n]
+        ss = d[:, 3]
+        lo, hi = max(s - half, float(ss[0])), min(s + half, float(ss[-1]))
+        if hi - lo <= 1e-6:
+            return 0.0
+        th_lo, th_hi = np.interp((lo, hi), ss, d[:, 2])
+        return abs(float(th_hi - th_lo)) / (hi - lo)
+
     def at(self, s: float) -> tuple[float, float, float, float]:
         """(x, y, theta, kappa) at arc length ``s`` (clamped to the window). theta is wrapped;
         kappa (1/m) is the heading change over +-2 cm of trail divided by that arc."""
@@ -210,6 +221,13 @@ class FollowerCommand:
 
 #: s over which a follower's gap correction comes back after a resume.
 SOFT_START = 3.0
+#: A follower's wheels stay within this share above its predecessor's wheel-speed need (the
+#: issue's bound is the path's profile + 10 %; the rest is left for sensing and motor lag).
+SPEED_MARGIN = 0.05
+_FF_TAU: Final = 0.5  # s: low-pass on the predecessor's speed (pose noise must not open the cap)
+_GOV_HALF: Final = 0.1  # m: half the arc the governor's curvature is averaged over
+_LEAD_MAX: Final = 0.05  # m: the reference point's largest lead on the follower's own progress
+_FLOOR_SHARE: Final = 0.1  # of max_wheel_speed: the cap near rest (start, creep into the gap)
 
 
 class PathFollower:
@@ -239,6 +257,7 @@ class PathFollower:
         window: float | None = None,
         k_gap: float = 0.5,
         v_corr_max: float = 0.1,
+        speed_margin: float = SPEED_MARGIN,
         **gains: float,
     ) -> None:
         self.spec = spec
@@ -248,6 +267,7 @@ class PathFollower:
             raise ConfigError(f"window ({self.window} m) must be longer than gap ({self.gap} m)")
         self.k_gap = _positive("k_gap", k_gap)
         self.v_corr_max = _positive("v_corr_max", v_corr_max)
+        self.speed_margin = _positive("speed_margin", speed_margin)
         if controller not in TRACKING_CONTROLLERS:
             raise ConfigError(
                 f"a follower's inner law must be one of {', '.join(TRACKING_CONTROLLERS)} "
@@ -263,11 +283,38 @@ class PathFollower:
         self._pred_v: float | None = None
         self._dv = 0.0
         self._soft = 1.0  # share of v_corr_max allowed: ramps from 0 after a resume
+        self._pred_v_lp = 0.0  # m/s: the predecessor's speed, low-passed (the governor)
+        self._floor = _FLOOR_SHARE * spec.max_wheel_speed
 
     def soft_start(self) -> None:
         """After a resume: close the gap error built up while stopped over SOFT_START s, not at
         once, so a follower does not sprint to catch up after an outage."""
         self._soft = 0.0
+
+    def _cap(self, pred_v: float, kappa: float, dt: float) -> float:
+        """The largest wheel speed (rad/s) this step may use: (1 + speed_margin) times what the
+        predecessor's own motion needs at the reference point, or the floor near rest. Its speed
+        is the larger of now and a low-pass over _FF_TAU (so a dip does not close the cap on a
+        follower still catching up with it); the curvature is the trail's mean over
+        +-_GOV_HALF (spatial, so no lag into a curve). Without it a follower that had fallen
+        behind (a partition, a lossy link) closed the gap at the wheel cap, 2.4x the path's
+        profile."""
+        if dt > 0:
+            self._pred_v_lp += min(1.0, dt / _FF_TAU) * (pred_v - self._pred_v_lp)
+        per_v = (1.0 + self.spec.half_track * kappa) / self.spec.wheel_radius
+        return max(self._floor, (1.0 + self.speed_margin) * max(pred_v, self._pred_v_lp) * per_v)
+
+    def _govern(self, v: float, w: float, cap: float) -> tuple[float, float]:
+        """(v, w) with no wheel above ``cap``: slower, at the turn rate the law asked for (its w
+        does not depend on the speed driven, so its lateral feedback settles the curvature;
+        scaling both would dilute the turn by the speed's catch-up share)."""
+        r, half = self.spec.wheel_radius, self.spec.half_track
+        if (abs(v) + half * abs(w)) / r <= cap:
+            return v, w
+        v_room = cap * r - half * abs(w)
+        if v_room >= 0.0:
+            return min(v, v_room), w
+        return 0.0, math.copysign(cap * r / half, w)
 
     def _progress(
         self, trail: Trail, x: float, y: float, s_star: float, pred_s: float
@@ -276,6 +323,9 @@ class PathFollower:
         # search edge; never beyond +-0.5 m of s*, which keeps a figure-eight's crossing branch out.
         lo_lim, hi_lim = s_star - _SEARCH, min(pred_s, s_star + _SEARCH)
         prev = self._s_own
+        if prev is not None:
+            # A follower held back further than that (a partition) is still where it was.
+            lo_lim = min(lo_lim, prev - 0.15)
         if prev is not None and lo_lim + 0.1 < prev < hi_lim - 0.1:
             lo, hi = prev - 0.05, prev + 0.1
             s_own, lateral = trail.project(x, y, lo, hi)
@@ -329,21 +379,29 @@ class PathFollower:
         v_now = max(0.0, pred_v + self._dv * age)
         pred_s_now = pred_s + 0.5 * (max(0.0, pred_v) + v_now) * age
         s_star = min(pred_s, pred_s_now - self.gap)
-        xr, yr, thr, kappa = trail.at(s_star)
         s_own, lateral = self._progress(trail, own_x, own_y, s_star, pred_s)
+        # Far behind (after a hold), a reference at s* would sit round the next curve: the law
+        # would steer across the chord and sprint. It stays at most _LEAD_MAX ahead instead, and
+        # the gap closes at the governed speed.
+        s_ref = min(s_star, s_own + _LEAD_MAX)
+        xr, yr, thr, kappa = trail.at(s_ref)
         gap_error = (pred_s_now - s_own) - self.gap
         if self._soft < 1.0 and dt > 0:
             self._soft = min(1.0, self._soft + dt / SOFT_START)
         lim = self.v_corr_max * self._soft
         corr = max(-lim, min(lim, self.k_gap * gap_error))
-        v_ref = max(0.0, min(self._v_lim, v_now + corr))
+        cap = self._cap(v_now, trail.turn_rate(s_ref, _GOV_HALF), dt)
+        # The reference itself stays within the cap, so its feed-forward (w = kappa v) matches
+        # the speed the robot will be allowed to drive.
+        v_cap = cap * self.spec.wheel_radius / (1.0 + self.spec.half_track * abs(kappa))
+        v_ref = max(0.0, min(self._v_lim, v_now + corr, v_cap))
         # The reference acceleration (the SMC feeds it forward): the predecessor's, low-passed.
         if self._pred_v is not None and dt > 0:
             raw = (max(0.0, pred_v) - self._pred_v) / dt
             self._dv += min(1.0, dt / _DV_TAU) * (raw - self._dv)
         self._pred_v = max(0.0, pred_v)
         dv = self._dv
-        ref = RefSample(xr, yr, thr, v_ref, kappa * v_ref, dv, kappa * dv, 0.0, s_star, kappa)
+        ref = RefSample(xr, yr, thr, v_ref, kappa * v_ref, dv, kappa * dv, 0.0, s_ref, kappa)
         if self._holding:
             self.controller.reset(0.0)
             self._holding = False
@@ -352,6 +410,7 @@ class PathFollower:
             return self.hold()
         v = max(0.0, min(self._v_lim, v))  # never backwards (see the module docstring)
         w = max(-self._w_lim, min(self._w_lim, w))
+        v, w = self._govern(v, w, cap)
         self._last = FollowerCommand(v, w, gap_error, lateral, ref, "tracking")
         return self._last
 

@@ -23,21 +23,27 @@ def _listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _vars(port: int) -> list[str]:
+def _vars(port: int, robot_ports: tuple[int, int] = (7448, 7449)) -> list[str]:
+    """The base's router on ``port``; each robot's own router on its own loopback port (one
+    machine here, so they cannot share the example's 7448)."""
     ep = f"tcp/127.0.0.1:{port}"
-    return ["--var", f"ROUTER={ep}", "--var", f"ROUTER_LISTEN={ep}"]
+    out = ["--var", f"ROUTER={ep}", "--var", f"ROUTER_LISTEN={ep}"]
+    for i, p in enumerate(robot_ports, start=1):
+        out += ["--var", f"ROBOT{i}_ROUTER=tcp/127.0.0.1:{p}"]
+    return out
 
 
 @pytest.mark.slow
 def test_launch_example_fleet_on_loopback_tracks(tmp_path: Path) -> None:
     port = free_port()
+    robots = (free_port(), free_port())
     endpoint = f"tcp/127.0.0.1:{port}"
     procs = Procs(tmp_path)
     watcher: Watcher | None = None
     try:
         for host in ("base", "robot-1", "robot-2"):
             procs.spawn(
-                host, "launch", FLEET, "--host", host, *_vars(port),
+                host, "launch", FLEET, "--host", host, *_vars(port, robots),
                 "--log-dir", str(tmp_path / "logs"), "--duration", "120",
             )  # fmt: skip
         wait_until(lambda: _listening(port), 20.0, "the router to listen")
@@ -68,7 +74,9 @@ def test_launch_example_fleet_on_loopback_tracks(tmp_path: Path) -> None:
         log = "".join(procs.log(n) for n in procs.procs)
         runs = re.findall(r"started (\S+) \((\w+)\) pid (\d+)", log)
         names = {n for n, _, _ in runs}
-        assert names == {"router", "ground", "driver-L", "driver-F1", "L", "F1"}, log
+        assert names == {"router", "robot-router", "ground", "driver-L", "driver-F1", "L", "F1"}, (
+            log
+        )
         started = [int(p) for _, _, p in runs]
         wait_until(lambda: all(pid_gone(p) for p in started), 10.0, "every agent gone")
     finally:
@@ -81,10 +89,14 @@ def test_launch_dry_run_prints_each_agents_command() -> None:
     res = run_convoy("launch", FLEET, "--host", "robot-2", *_vars(7447), "--dry-run")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
-    assert len(lines) == 2
-    assert lines[0].startswith("convoy sim --fleet yard --mode client")
-    assert "--connect tcp/127.0.0.1:7447" in lines[0] and "--robot F1@0,-0.3,90" in lines[0]
-    assert "convoy follower" in lines[1] and "--follow L" in lines[1] and "--gap 0.3" in lines[1]
+    assert len(lines) == 3
+    # The robot's own router first, up to the base; its driver and agent talk through it.
+    assert lines[0].startswith("convoy router --connect tcp/127.0.0.1:7447")
+    assert "--listen tcp/127.0.0.1:7449" in lines[0] and "robot-router.json5" in lines[0]
+    assert lines[1].startswith("convoy sim --fleet yard --mode client")
+    assert "--connect tcp/127.0.0.1:7449" in lines[1] and "--robot F1@0,-0.3,90" in lines[1]
+    assert "convoy follower" in lines[2] and "--follow L" in lines[2] and "--gap 0.3" in lines[2]
+    assert "--connect tcp/127.0.0.1:7449" in lines[2]
 
 
 def test_launch_unknown_host_refused() -> None:

@@ -1,8 +1,10 @@
 """Networks that misbehave, for real: the fleet across network namespaces, loss and a partition.
 
-The base namespace runs the router; each robot (L, F1, F2) has a namespace of its own holding its
-driver (``convoy sim --id driver-<id>`` for that one robot) and its agent, both clients of the
-router over their host's veth link, with the deploy/zenoh files, as on real machines. The test
+The base namespace runs the fleet's router; each robot (L, F1, F2) has a namespace of its own
+holding a local router connected to the base's over the host's veth link, and its driver
+(``convoy sim --id driver-<id>`` for that one robot) and its agent, both clients of that local
+router, with the deploy/zenoh files, as on real machines (deploy/README.md): a robot's own
+control loop stays on board, and only what other machines subscribe to crosses its link. The test
 process watches through the router's Unix socket (see ``netns.py``). One fleet serves the whole
 module, phase after phase, in real time (loss cannot be lockstepped):
 
@@ -62,6 +64,8 @@ IDS = ("L", "F1", "F2")
 LOSSY = "F1"
 CLIENT = str(REPO / "deploy" / "zenoh" / "client.json5")
 ROUTER = str(REPO / "deploy" / "zenoh" / "router.json5")
+ROBOT_ROUTER = str(REPO / "deploy" / "zenoh" / "robot-router.json5")
+ON_BOARD = "tcp/127.0.0.1:7448"  # the robot router's listener (robot-router.json5)
 START = 3.0  # s after the path is acknowledged: every follower is on the circle by then
 WINDOW = 5.0  # s of real time measured per run
 SPEC = PROFILES["default"]
@@ -196,6 +200,17 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Lab, Path]]:
             wrap=lab.base_prefix(),
         )
         _connect_watcher("probe", lab.router_socket).close()
+        for rid, h in lab.hosts.items():
+            # Its Unix socket is the test's readiness probe (the namespace's loopback is not
+            # reachable from here); the robot's own processes use the loopback listener.
+            sock = f"unixsock-stream/{lab.sockdir / f'{rid}.sock'}"
+            procs.spawn(
+                f"router-{rid}",
+                *("router", "-c", ROBOT_ROUTER, "-e", f"tcp/{h.base_addr}:7447"),
+                *("-l", ON_BOARD, "-l", sock),
+                wrap=h.exec_prefix(),
+            )
+            _connect_watcher("probe", sock).close()
         yield lab, out
     finally:
         procs.close()
@@ -227,7 +242,7 @@ def run_fleet(lab: Lab, out: Path, name: str) -> Iterator[Fleet]:
         poses = start_poses(len(IDS) - 1, 0.30, (0.0, 0.0, math.pi / 2))
         for (rid, follows, gap), pose in zip(layout, poses, strict=True):
             h = lab.hosts[rid]
-            conn = ["--fleet", name, "-m", "client", "-e", f"tcp/{h.base_addr}:7447", "-c", CLIENT]
+            conn = ["--fleet", name, "-m", "client", "-e", ON_BOARD, "-c", CLIENT]
             driver = ["sim", "--id", f"driver-{rid}", "--robot", f"{rid}@{pose_arg(pose)}"]
             procs.spawn(f"driver-{rid}", *driver, "--seed", "3", *conn, wrap=h.exec_prefix())
             common = ["--id", rid, f"--start={pose_arg(pose)}", "--no-bootstrap", *conn]
@@ -290,8 +305,8 @@ def _partition(f: Fleet) -> dict[str, Any]:
     host.heal()
     heal_ns = time.time_ns()
     heard = f.wait(lambda: len(w.truth[LOSSY]) > n_truth, 15.0, "F1's driver heard again")
-    # An outage past --rearm-after (2 s) latches a hold in F1 (its feedback) and F2 (its
-    # predecessor): they wait for an operator's Resume naming the latches, then rejoin.
+    # An outage past --rearm-after (2 s) latches a hold in F1 (L's poses did not reach it) and
+    # F2 (F1's did not reach it): they wait for an operator's Resume naming the latches.
     f.wait(lambda: all(latched(w, r) for r in ("F1", "F2")), 10.0, "F1 and F2 to latch their holds")
     held = {r: (w.state(r), w.status[r][-1].message.detail) for r in ("F1", "F2")}
     f.pause(1.0)
@@ -340,14 +355,6 @@ def clean(lab: tuple[Lab, Path]) -> dict[str, Any]:
     return figures
 
 
-LOSS_STALLS = pytest.mark.xfail(
-    strict=True,
-    reason="not met: over TCP a lost segment stalls F1's whole link for a retransmission "
-    "timeout (its own encoder->agent->cmd loop crosses it four times via the router), so F1 "
-    "falls behind, then catches up at the wheel cap; see docs/faults.md",
-)
-
-
 @pytest.fixture(scope="module")
 def loss10(lab: tuple[Lab, Path]) -> dict[str, Any]:
     with run_fleet(*lab, "nloss10") as f:
@@ -364,9 +371,15 @@ def loss30(lab: tuple[Lab, Path]) -> dict[str, Any]:
     return figures
 
 
-def _over_profile(figures: dict[str, Any], key: str = "peak_wheel_rad_s") -> dict[str, float]:
-    limit = 1.1 * figures["profile_rad_s"]
+def _over(
+    figures: dict[str, Any], factor: float, key: str = "peak_wheel_rad_s"
+) -> dict[str, float]:
+    limit = factor * figures["profile_rad_s"]
     return {rid: v for rid, v in figures[key].items() if v > limit}
+
+
+def _over_profile(figures: dict[str, Any], key: str = "peak_wheel_rad_s") -> dict[str, float]:
+    return _over(figures, 1.1, key)
 
 
 def test_clean_links_track_within_the_wheel_profile(clean: dict[str, Any]) -> None:
@@ -375,7 +388,6 @@ def test_clean_links_track_within_the_wheel_profile(clean: dict[str, Any]) -> No
     assert _over_profile(clean) == {}, clean
 
 
-@LOSS_STALLS
 def test_10pct_loss_on_a_follower_link_tracks_within_twice_the_clean_run(
     clean: dict[str, Any], loss10: dict[str, Any]
 ) -> None:
@@ -391,19 +403,36 @@ def test_10pct_loss_on_a_follower_link_leaves_the_leader_undisturbed(
     assert loss10["tracking"][LOSSY]["rms_path_m"] < 0.1, loss10
 
 
-CATCH_UP = pytest.mark.xfail(
-    strict=True,
-    reason="a follower that fell behind catches up at the wheel cap (16.7 rad/s): issue 10's "
-    "'no catch-up after outages' bounds it; strict, so this flags when that lands",
+#: No sprint: before the follower's governor, F1 and F2 closed a lost gap at the wheel cap
+#: (16.7 rad/s, 2.36x the profile); now each follower stays within 5 % of its predecessor's
+#: speed, and the largest peak measured in any phase was 8.8 rad/s (1.25x).
+NO_SPRINT = 1.5
+
+#: The issue's bound (profile + 10 %) is still missed by tracking noise, not by catch-up: the
+#: leader itself reaches 8.1 rad/s (+14 %) in some runs, and each follower may add 5 % over its
+#: predecessor's speed to correct its own errors. Not strict: the peaks sit at 7.6-8.8 rad/s
+#: against the 7.77 rad/s bound, on either side of it from run to run.
+NOISE_OVER_BOUND = pytest.mark.xfail(
+    strict=False,
+    reason="tracking noise, not catch-up: the leader itself peaks at up to +14 % of the profile "
+    "and a follower may add 5 % over its predecessor (docs/faults.md)",
 )
 
 
-@CATCH_UP
+def test_no_follower_sprints_to_catch_up_after_loss_or_a_partition(
+    clean: dict[str, Any], loss10: dict[str, Any], loss30: dict[str, Any]
+) -> None:
+    assert _over(loss10, NO_SPRINT) == {}, loss10
+    assert _over(loss30, NO_SPRINT) == {}, loss30
+    assert _over(clean["partition"], NO_SPRINT, "peak_wheel_after_cut_rad_s") == {}, clean
+
+
+@NOISE_OVER_BOUND
 def test_10pct_loss_never_drives_a_wheel_beyond_the_profile(loss10: dict[str, Any]) -> None:
     assert _over_profile(loss10) == {}, loss10
 
 
-@CATCH_UP
+@NOISE_OVER_BOUND
 def test_30pct_loss_never_drives_a_wheel_beyond_the_profile(loss30: dict[str, Any]) -> None:
     assert _over_profile(loss30) == {}, loss30
 
@@ -421,8 +450,8 @@ def test_partitioned_follower_stops_its_successor_holds_and_both_rejoin(
 ) -> None:
     part = clean["partition"]
     assert part["f2_holding_after_s"] < 1.0, part
-    # Cut off from everything, F1 is stopped by its command time-to-live; had it kept going it
-    # would have covered 0.6 m in the 3 s.
+    # Cut off from the fleet (its driver and agent still talk through its own router), F1 holds
+    # on its stale predecessor; had it kept going it would have covered 0.6 m in the 3 s.
     assert part["f1_travel_during_cut_m"] < 0.15, part
     assert abs(part["f1_speed_at_heal_m_s"]) < 0.01, part
     assert part["still_until_resume"], part
@@ -430,7 +459,7 @@ def test_partitioned_follower_stops_its_successor_holds_and_both_rejoin(
     assert part["rejoin_after_resume_s"] < 10.0, part
 
 
-@CATCH_UP
+@NOISE_OVER_BOUND
 def test_partitioned_follower_rejoins_without_a_wheel_beyond_the_profile(
     clean: dict[str, Any],
 ) -> None:

@@ -244,6 +244,47 @@ def test_follower_validation() -> None:
         PathFollower(SPEC, GAP, k_gap=-1.0)
 
 
+def wheel_profile(traj: Trajectory) -> float:
+    """The largest wheel speed (rad/s) the reference itself asks for."""
+    peak = 0.0
+    for t in np.linspace(0.0, traj.duration, 2000):
+        r = traj.sample(float(t))
+        peak = max(peak, *(abs(x) for x in to_wheels(SPEC, r.v, r.w)))
+    return peak
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_a_follower_held_behind_closes_the_gap_without_a_sprint(soft: bool) -> None:
+    # The leader drives on while the follower holds for 3 s (a partition): 0.6 m of arc lost.
+    # Before the governor it closed that at the wheel cap (16.7 rad/s against a 7.1 rad/s
+    # profile); now no wheel exceeds the profile + 10 %, and the gap still closes.
+    traj = make_trajectory("circle", 1.0, 0.2, spec=SPEC)
+    profile = wheel_profile(traj)
+    f = PathFollower(SPEC, GAP)
+    body = behind(traj, GAP)
+    peak, gaps, lateral = 0.0, [], []
+    for k in range(int(40.0 / DT)):
+        ref = traj.sample(k * DT)
+        if 1.0 <= k * DT < 4.0:
+            out = f.hold()
+        else:
+            if soft and abs(k * DT - 4.0) < DT / 2:
+                f.soft_start()  # what a resume does
+            out = f.compute(*body.pose[:3], ref.x, ref.y, ref.theta, ref.v, ref.s, DT)
+        drive(body, out.v, out.w)
+        peak = max(peak, *(abs(x) for x in to_wheels(SPEC, out.v, out.w)))
+        gaps.append(out.gap_error)
+        lateral.append(abs(out.lateral_error))
+    assert max(gaps) > 0.5  # it really fell behind
+    assert peak <= 1.1 * profile, (peak, profile)
+    # The gap closes, slowly: at most 5 % above the leader's speed until the leader stops at
+    # the end of its lap (31.8 s), then at the floor of the cap.
+    assert gaps[-1] < max(gaps) - 0.4, gaps[-1]
+    # Near its predecessor's trail all along: the reference stays at most 2 cm ahead of the
+    # follower (it was 0.6 m ahead, round the curve: 8.4 cm off the trail, at the wheel cap).
+    assert max(lateral) < 0.04, max(lateral)
+
+
 @pytest.mark.parametrize("topology", ["predecessor", "leader"])
 def test_chain_of_ten(topology: str) -> None:
     traj = make_trajectory("figure8", 0.35, 0.2, spec=SPEC)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 import pytest
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.core.logic import LeaderLogic
+from convoy.agents.core.safety import MAX_LATCHES
 from convoy.agents.nodes.robot_agent import RobotAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
@@ -178,6 +179,36 @@ def test_estop_zero_command_at_once_and_stays_stopped_until_resume(rig: Rig) -> 
     rig.step(1)
     assert rig.state("L") == "stopped" and rig.state("F1") == "stopped"
     rig.ground.publish(keys.estop_key(FLEET), Resume(reason="go", clears=(7,)), QoS.COMMAND)
+    rig.step(50)
+    assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
+    assert rig.truth_of("L").v > 0.1
+
+
+def test_an_estop_flood_stops_everyone_keeps_every_loop_answering_and_is_cleared(
+    rig: Rig,
+) -> None:
+    """Issue 11: 5,000 e-stops with distinct ids from one session between two steps. Every robot
+    stops at once; each loop still answers every step; the latches kept stay bounded; an operator
+    clears what the statuses report, round after round, and the fleet tracks again."""
+    rig.send_path()
+    rig.step(100)
+    flood = rig.net.bus("X")
+    for i in range(1, 5001):
+        flood.publish(keys.estop_key(FLEET), EStop(reason="flood", estop_id=i), QoS.COMMAND)
+    rig.cmds.drain()
+    rig.step(1)
+    sent = rig.cmds.drain()
+    assert {r.key for r in sent} == {keys.cmd_key(FLEET, "L"), keys.cmd_key(FLEET, "F1")}
+    assert all(r.message.left == 0.0 == r.message.right for r in sent)
+    assert rig.state("L") == "stopped" and rig.state("F1") == "stopped"
+    for agent in (rig.leader, rig.follower):
+        assert 0 < len(agent.estop.estops) <= MAX_LATCHES
+    rounds = 0
+    while any(r.message.latches for r in rig.status.snapshot().values()):
+        _resume_all(rig)
+        rig.step(60)  # a status heartbeat (1 s) carries the next latches
+        rounds += 1
+        assert rounds < 40, "the flood's latches never cleared"
     rig.step(50)
     assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
     assert rig.truth_of("L").v > 0.1
@@ -396,6 +427,85 @@ def test_a_sixty_second_ttl_moves_a_robot_for_the_sims_max_ttl_only(rig: Rig) ->
     assert any(moving[:10])
     assert not any(moving[25:])  # 0.3 s of command, then the stop (the motor lag aside)
     assert rig.host.ctx.app_rejected["cmd_ttl_capped"] == 1
+
+
+def test_an_extreme_in_bounds_wheel_command_is_refused_then_saturated_and_lapses(rig: Rig) -> None:
+    """Issue 11: another session sends L the largest command the wire allows (+-1e4 rad/s, ttl
+    60 s). While L's agent drives, the sim refuses it (one sender at a time); once the agent is
+    gone, the sim obeys it at the robot's wheel limit, for its own 0.3 s only."""
+    rig.send_path()
+    rig.step(100)
+    forger = rig.net.bus("X")
+    extreme = Cmd(left=1e4, right=-1e4, ttl=60.0)
+    limit = rig.host.spec.max_wheel_speed
+    for _ in range(20):
+        forger.publish(keys.cmd_key(FLEET, "L"), extreme, QoS.COMMAND)
+        rig.step(1)
+        assert abs(rig.host.world.wheel_speed).max() <= limit * (1 + 1e-9)
+    assert rig.host.ctx.app_rejected["cmd_other_source"] == 20
+    assert rig.state("L") == "tracking"
+    # The agent stops (killed): once its last command has lapsed, the forger's is obeyed.
+    rig.step(20, agents=())
+    forger.publish(keys.cmd_key(FLEET, "L"), extreme, QoS.COMMAND)
+    speeds = []
+    for _ in range(50):
+        rig.host.advance()
+        rig.clock.ns += PERIOD_NS
+        speeds.append(float(abs(rig.host.world.wheel_speed[0]).max()))
+    assert max(speeds) > 0.5 * limit  # it did move (a spin in place at the limit)
+    assert max(speeds) <= limit * (1 + 1e-9)
+    assert max(speeds[25:]) < 0.01  # stopped after the sim's 0.3 s, not the 60 s asked
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        Path(
+            path_id=7,
+            shape="waypoints",
+            points=((0.0, 0.0), (0.0, 0.0), (0.0, 0.0)),
+            size=1.0,
+            speed=0.2,
+        ),
+        Path(path_id=7, shape="waypoints", points=((0.0, 0.0), (0.0, 1e-4)), size=1.0, speed=0.2),
+        Path(path_id=7, shape="circle", size=0.01, speed=0.2),
+        Path(path_id=7, shape="circle", size=1.0, speed=100.0),
+    ],
+    ids=["one-point", "0.1-mm", "radius-1-cm", "speed-100"],
+)
+def test_a_degenerate_path_is_refused_and_the_current_one_kept(rig: Rig, bad: Path) -> None:
+    """Issue 11: a degenerate path (no length, or beyond the robot's wheels) is refused with a
+    reason; the leader keeps tracking the path it had and answers every step meanwhile. (A size or
+    speed of 0 cannot be decoded at all: the codec drops and counts it.)"""
+    rig.send_path()
+    rig.step(50)
+    rig.cmds.drain()
+    rig.ground.publish(keys.path_key(FLEET, "L"), bad, QoS.COMMAND)
+    rig.step(10)
+    assert len(_cmds_of(rig, "L")) == 10
+    refusals = [d for st, d in _leader_details(rig) if "path 7 refused" in d]
+    assert refusals, "no refusal published"
+    assert _leader_path(rig) == 1
+    rig.step(10)
+    assert rig.state("L") == "tracking"
+
+
+def test_ten_thousand_waypoints_are_built_aside_and_the_loop_keeps_answering(rig: Rig) -> None:
+    """Issue 11: a 10,000-point path (a zigzag 1 cm wide, 100 m long) is the dearest waypoint
+    path the wire carries; it is built off the control loop, and every step is answered."""
+    rig.send_path()
+    rig.step(20)
+    pts = tuple((0.01 * (k % 2), 0.01 * k) for k in range(10_000))
+    big = Path(path_id=8, shape="waypoints", points=pts, size=1.0, speed=0.2)
+    rig.ground.publish(keys.path_key(FLEET, "L"), big, QoS.COMMAND)
+    rig.cmds.drain()
+    rig.step(5)
+    assert len(_cmds_of(rig, "L")) == 5
+    if rig.leader._build is not None:  # still building: let it finish, the loop never waited
+        rig.leader._build[1].result(timeout=60)
+    rig.step(2)
+    details = _leader_details(rig)
+    assert _leader_path(rig) == 8, details  # feasible: adopted, after the build
 
 
 def test_copies_of_real_feedback_with_a_forged_robot_time_are_refused(rig: Rig) -> None:

@@ -405,12 +405,12 @@ def test_10pct_loss_on_a_follower_link_leaves_the_leader_undisturbed(
 
 #: No sprint: before the follower's governor, F1 and F2 closed a lost gap at the wheel cap
 #: (16.7 rad/s, 2.36x the profile); now each follower stays within 5 % of its predecessor's
-#: speed, and the largest peak measured in any phase was 8.8 rad/s (1.25x).
+#: speed, and the largest peak measured in any phase was 9.1 rad/s (1.29x).
 NO_SPRINT = 1.5
 
 #: The issue's bound (profile + 10 %) is still missed by tracking noise, not by catch-up: the
 #: leader itself reaches 8.1 rad/s (+14 %) in some runs, and each follower may add 5 % over its
-#: predecessor's speed to correct its own errors. Not strict: the peaks sit at 7.6-8.8 rad/s
+#: predecessor's speed to correct its own errors. Not strict: the peaks sit at 7.5-9.1 rad/s
 #: against the 7.77 rad/s bound, on either side of it from run to run.
 NOISE_OVER_BOUND = pytest.mark.xfail(
     strict=False,

@@ -368,3 +368,73 @@ def test_acl_robot_forgeries_of_issue_15_refused(acl_router: Router) -> None:
         assert station.rejected["status_role"] == 1
         for t in forged_tokens + tokens:
             t.close()
+
+
+def test_acl_stops_a_robot_that_copies_the_leaders_source_and_run_id(acl_router: Router) -> None:
+    """What no receiver can refuse from the header: robot F1's computer publishing on L's pose key
+    with L's source, L's epoch and a seq ahead of L's (a follower would take it for L's next
+    pose), and a Resume during an e-stop. The router refuses both for robot-F1's certificate;
+    L's own poses and the ground's e-stop still pass."""
+    import itertools
+
+    from convoy.protocol.bus import Stamper
+    from convoy.protocol.messages import Resume
+
+    with (
+        acl_router.connect("ground", "ground") as ground,
+        acl_router.connect("robot-L", "L") as robot_l,
+        acl_router.connect("robot-F1", "F1") as robot_f1,
+        acl_router.connect("robot-F1", "L") as impostor,
+    ):
+        at_ground: Subscription[Pose] = ground.subscribe(
+            keys.pose_key(FLEET, "L"), Pose, mode="queue"
+        )
+        at_f1: Subscription[Pose] = robot_f1.subscribe(
+            keys.pose_key(FLEET, "L"), Pose, mode="queue"
+        )
+        estops_at_l: Subscription[Any] = robot_l.subscribe(
+            keys.estop_key(FLEET), (EStop, Resume), mode="queue"
+        )
+        heard: dict[str, list[Any]] = {"ground": [], "f1": [], "l": []}
+
+        def drain() -> None:
+            heard["ground"] += at_ground.drain()
+            heard["f1"] += at_f1.drain()
+            heard["l"] += estops_at_l.drain()
+
+        def l_heard(x: float) -> Callable[[], bool]:
+            def check() -> bool:
+                robot_l.publish(keys.pose_key(FLEET, "L"), Pose(x=x, y=0.0, theta=0.0))
+                drain()
+                return all(any(r.message.x == x for r in heard[w]) for w in ("ground", "f1"))
+
+            return check
+
+        wait_for(ground, l_heard(1.0), 10.0, "L's pose at the ground and at F1")
+        ground.publish(keys.estop_key(FLEET), EStop(reason="test", estop_id=5), QoS.COMMAND)
+
+        def l_stopped() -> bool:
+            drain()
+            return bool(heard["l"])
+
+        wait_for(ground, l_stopped, 10.0, "the e-stop at L")
+        real = heard["f1"][-1].message.header
+        # The impostor's header is L's in every field a receiver can check: source, epoch, a seq
+        # beyond L's.
+        pub = impostor.publisher(keys.pose_key(FLEET, "L"))
+        forged = Stamper("L", real.epoch, impostor.clock)
+        forged._seq = itertools.count(real.seq + 1000)
+        pub._stamper = forged
+        resume = Resume(reason="forged", clears=(5,))
+
+        def forged_then_l() -> bool:
+            # Each round the forgeries first, then L's own pose as the sentinel behind them.
+            pub.put(Pose(x=3.0, y=3.0, theta=0.0, v=0.2, arc_length=3.0))
+            impostor.publish(keys.estop_key(FLEET), resume, QoS.COMMAND)
+            return l_heard(9.0)()
+
+        wait_for(ground, forged_then_l, 10.0, "L's later pose")
+        drain()
+        forged_seen = [r for w in ("ground", "f1") for r in heard[w] if r.message.x == 3.0]
+        assert forged_seen == []
+        assert [type(r.message).__name__ for r in heard["l"]] == ["EStop"]

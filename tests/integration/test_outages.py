@@ -1,11 +1,13 @@
 """Outages across real processes, every one a client of a ``convoy router``: the router killed and
-restarted, the simulator killed and restarted. Checked from the simulator's truth (what the wheels
+restarted or frozen (SIGSTOP), the simulator killed and restarted or frozen, the ground station
+killed or frozen. Checked from the simulator's truth (what the wheels
 did) and from a ground station's status table in the test process."""
 
 from __future__ import annotations
 
 import math
 import re
+import signal
 import socket
 import time
 from collections.abc import Iterator
@@ -176,3 +178,97 @@ def test_sim_killed_shows_holding_then_restart_is_a_fault_until_resume(fleet: Fl
     assert res.returncode == 0 and "clears" in res.stdout, (res.stdout, res.stderr)
     f.running()
     assert all(not latched(f.w, r) for r in IDS)
+
+
+def test_sim_sigstopped_briefly_holds_then_tracks_by_itself(fleet: Fleet) -> None:
+    """Issue 11: the simulator (every robot's driver) frozen for 1 s, shorter than --rearm-after:
+    the agents hold on their feedback deadline, then track again by themselves, no latch."""
+    f = fleet
+    f.start()
+    t_run = time.time_ns()
+    f.w.wait(lambda: time.time_ns() > t_run + 2 * NS, 5.0, "2 s of normal tracking")
+    before = {r: f.max_wheel(r, t_run, time.time_ns()) for r in IDS}
+    n_status = {r: len(f.w.status[r]) for r in IDS}
+    f.procs.signal("sim", signal.SIGSTOP)
+    stop_ns = time.time_ns()
+    try:
+        held = f.w.wait(
+            lambda: all(
+                any(s.message.state == "holding" for s in f.w.status[r][n_status[r] :]) for r in IDS
+            ),
+            3.0,
+            "the agents to hold on their stale feedback",
+        )
+        f.w.wait(lambda: time.time_ns() > stop_ns + NS, 3.0, "1 s frozen")
+    finally:
+        f.procs.signal("sim", signal.SIGCONT)
+    cont_ns = time.time_ns()
+    back = f.w.wait(
+        lambda: all(f.w.state(r) == "tracking" and f.w.moving(r, cont_ns) for r in IDS),
+        10.0,
+        "tracking again without a resume",
+    )
+    assert all(not latched(f.w, r) for r in IDS)
+    f.w.wait(lambda: time.time_ns() > cont_ns + 3 * NS, 6.0, "3 s after")
+    after = {r: f.max_wheel(r, cont_ns, time.time_ns()) for r in IDS}
+    print(f"sim SIGSTOP: held after {held:.2f} s, tracking {back:.2f} s after SIGCONT; "
+          f"max wheel before {before}, after {after}")  # fmt: skip
+    assert held < 1.0
+    for r in IDS:
+        assert after[r] <= 1.1 * max(PROFILE_MAX, before[r]), (r, before, after)
+
+
+def test_router_sigstopped_holds_until_resume(fleet: Fleet) -> None:
+    """Issue 11: the router frozen for 3 s (its links stay up until their lease): nothing moves
+    while it is frozen (commands stop: the sim's ttl), and after it, the agents latch their holds
+    (an outage past --rearm-after) until a resume names them."""
+    f = fleet
+    f.start()
+    f.procs.signal("router", signal.SIGSTOP)
+    stop_ns = time.time_ns()
+    try:
+        f.w.wait(lambda: time.time_ns() > stop_ns + 3 * NS, 6.0, "3 s frozen")
+    finally:
+        f.procs.signal("router", signal.SIGCONT)
+    cont_ns = time.time_ns()
+    f.w.wait(lambda: all(latched(f.w, r) for r in IDS), 30.0, "the agents to latch their holds")
+    latched_s = (time.time_ns() - cont_ns) / NS
+    # The sim's truth while the router was frozen arrives late; by robot time it shows the
+    # robots stopped within the ttl of the last command that got through.
+    frozen = [
+        r.message
+        for r in f.w.truth["L"]
+        if r.message.header.stamp_ns > stop_ns + NS and r.message.header.stamp_ns < cont_ns
+    ]
+    assert all(abs(p.v) < 0.01 for p in frozen), [p.v for p in frozen][:5]
+    held_ns = time.time_ns()
+    f.w.wait(lambda: time.time_ns() > held_ns + NS, 3.0, "1 s held")
+    assert not any(f.w.moving(r, held_ns) for r in IDS), "moved before the resume"
+    resume_all(f.w, [*IDS, "sim"])
+    resume_ns = time.time_ns()
+    f.running()
+    print(f"router SIGSTOP 3 s: latched {latched_s:.2f} s after SIGCONT, "
+          f"tracking {(time.time_ns() - resume_ns) / NS:.2f} s after the resume")  # fmt: skip
+
+
+@pytest.mark.parametrize("how", ["kill9", "sigstop"])
+def test_station_killed_or_frozen_leaves_the_fleet_tracking(fleet: Fleet, how: str) -> None:
+    """Issue 11: the ground station is not in any control loop: kill -9 or SIGSTOP of it leaves
+    every robot tracking (late joiners lose its pose and path service meanwhile)."""
+    f = fleet
+    f.procs.spawn("ground", "ground", "run", *f.client, "--robot", "L", "--robot", "F1:L:0.30")
+    f.w.wait(lambda: "ground" in f.w.alive_ids(), 30.0, "the station alive")
+    f.start()
+    if how == "kill9":
+        f.procs.kill9("ground")
+    else:
+        f.procs.signal("ground", signal.SIGSTOP)
+    gone_ns = time.time_ns()
+    try:
+        f.w.wait(lambda: time.time_ns() > gone_ns + 3 * NS, 6.0, "3 s without the station")
+        f.running(timeout=1.0)  # still tracking and moving, no hold
+        for r in IDS:
+            assert all(s.message.state == "tracking" for s in f.w.status[r] if s.recv_ns > gone_ns)
+    finally:
+        if how == "sigstop":
+            f.procs.signal("ground", signal.SIGCONT)

@@ -438,3 +438,55 @@ def test_acl_stops_a_robot_that_copies_the_leaders_source_and_run_id(acl_router:
         forged_seen = [r for w in ("ground", "f1") for r in heard[w] if r.message.x == 3.0]
         assert forged_seen == []
         assert [type(r.message).__name__ for r in heard["l"]] == ["EStop"]
+
+
+def test_acl_robot_router_carries_its_robots_traffic_and_nothing_more(
+    acl_router: Router,
+) -> None:
+    """A robot's own router (deploy/zenoh/robot-router.json5) connected to the ACL router with
+    robot L's certificate: L's driver and agent, clients of it on loopback, reach the fleet as
+    robot L, and what robot L may not send is still dropped at the base."""
+    local = f"tcp/127.0.0.1:{free_port()}"
+    tls = _tls(acl_router.certs, "robot-L", "connect")
+    config = ZenohConfig(
+        mode="router",
+        connect=(acl_router.endpoint,),
+        listen=(local,),
+        config_file=str(ROOT / "deploy" / "zenoh" / "robot-router.json5"),
+        overrides=(*tls, (f"{TLS}/enable_mtls", "true")),
+    )
+    with (
+        open_bus(config, "robot-router") as _router,
+        acl_router.connect("ground", "ground") as ground,
+        open_bus(ZenohConfig(mode="client", connect=(local,)), "L") as agent_l,
+    ):
+        everything: Subscription[Any] = ground.subscribe(
+            f"convoy/v1/{FLEET}/**", ALL_TYPES, mode="queue"
+        )
+        path_at_l = agent_l.subscribe(keys.path_key(FLEET, "L"), PathMsg, mode="queue")
+        seen: list[Any] = []
+
+        def heard_pose() -> bool:
+            agent_l.publish(keys.pose_key(FLEET, "L"), Pose(x=1.0, y=0.0, theta=0.0))
+            seen.extend(everything.drain())
+            return keys.pose_key(FLEET, "L") in _keys_seen(seen)
+
+        wait_for(ground, heard_pose, 15.0, "L's pose through its robot router")
+        ground.publish(
+            keys.path_key(FLEET, "L"),
+            PathMsg(path_id=3, shape="line", size=1.0, speed=0.1),
+            QoS.COMMAND,
+        )
+        wait_for(agent_l, lambda: bool(path_at_l.drain()), 10.0, "the ground's path at L")
+        agent_l.publish(keys.cmd_key(FLEET, "F1"), WheelCommand(left=5.0, right=5.0), QoS.COMMAND)
+        agent_l.publish(keys.estop_key(FLEET), EStop(reason="forged"), QoS.COMMAND)
+
+        def sentinel() -> bool:
+            agent_l.publish(keys.pose_key(FLEET, "L"), Pose(x=9.0, y=0.0, theta=0.0))
+            seen.extend(everything.drain())
+            return any(isinstance(r.message, Pose) and r.message.x == 9.0 for r in seen)
+
+        wait_for(ground, sentinel, 10.0, "L's later pose")
+        got = _keys_seen(seen)
+        assert keys.cmd_key(FLEET, "F1") not in got
+        assert keys.estop_key(FLEET) not in got

@@ -42,10 +42,13 @@ def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float 
     return time.monotonic() - start
 
 
-def run_convoy(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    """Run a one-shot ``convoy`` command to completion in its own process group."""
+def run_grouped(
+    argv: Sequence[str], timeout: float, grace: float = 0.0
+) -> subprocess.CompletedProcess[str]:
+    """Run ``argv`` to completion in its own process group. Past ``timeout`` the group is stopped
+    (SIGTERM and ``grace`` s to clean up, when given, then SIGKILL) and the timeout raised."""
     proc = subprocess.Popen(
-        convoy_argv(*args),
+        list(argv),
         cwd=REPO,
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
@@ -57,10 +60,21 @@ def run_convoy(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess
         out, err = proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+            if grace > 0:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.communicate(timeout=grace)
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate()
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def run_convoy(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """Run a one-shot ``convoy`` command to completion in its own process group."""
+    return run_grouped(convoy_argv(*args), timeout)
 
 
 def pid_gone(pid: int) -> bool:

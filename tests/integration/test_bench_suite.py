@@ -6,14 +6,11 @@ Only the shape is checked: timing does not belong in tests (the figures are in d
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from agent_helpers import REPO
+from agent_helpers import REPO, run_grouped
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -24,26 +21,14 @@ def test_bench_quick_prints_every_row_and_writes_json(tmp_path: Path) -> None:
     from suite import ROWS
 
     out_json = tmp_path / "bench.json"
-    proc = subprocess.Popen(
+    # SIGTERM first on a timeout: the benchmark then stops what it started
+    res = run_grouped(
         [sys.executable, str(REPO / "benchmarks" / "suite.py"), "--quick", "--json", str(out_json)],
-        cwd=REPO,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
+        240,
+        grace=15,
     )
-    try:
-        out, err = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:  # SIGTERM first: the benchmark then kills what it started
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.communicate(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate()
-    assert proc.returncode == 0, err[-3000:]
+    out, err = res.stdout, res.stderr
+    assert res.returncode == 0, err[-3000:]
     assert "| figure | convoy | target | raw zenoh | ratio |" in out
     for row in ROWS:
         assert f"| {row}" in out, row

@@ -204,6 +204,8 @@ class GroundStation:
         self.events: deque[tuple[float, str]] = deque(maxlen=MAX_EVENTS)
         self.listeners: list[Any] = []
         self._alive_now: dict[str, frozenset[str]] = {}
+        self._alive_keys: set[str] | None = None
+        self._alive_cached: dict[str, frozenset[str]] = {}
 
     # -- serving --------------------------------------------------------------------------------
     def _serve(self, key: str, getter: Any) -> None:
@@ -293,7 +295,7 @@ class GroundStation:
         elif stream == "truth":
             view.truth = rec.message
         elif stream == "status":
-            own_row = rec.message.header.source == rid and self.is_alive("ground", rid)
+            own_row = rec.message.header.source == rid and "ground" in self._alive_now.get(rid, ())
             if rec.message.role == "ground" and not own_row:
                 # A station publishes only its own row (on its id, holding a station token):
                 # anything else claiming the role is not to be shown.
@@ -332,15 +334,21 @@ class GroundStation:
     def alive_robots(self) -> dict[str, frozenset[str]]:
         """id -> the roles it holds a liveliness token for. A set, not one role: a second token
         under the same id (``@alive/sim/L`` beside ``@alive/leader/L``) must not hide the first."""
+        now = self.alive.alive()
+        if now == self._alive_keys:
+            # Tokens come and go rarely and the loop asks every period: parse only on a change.
+            return dict(self._alive_cached)
         out: dict[str, set[str]] = defaultdict(set)
-        for k in self.alive.alive():
+        for k in now:
             try:
                 p = keys.parse_key(k)
             except ConvoyError:
                 continue
             if p.robot:
                 out[p.robot].add(p.role or "?")
-        return {rid: frozenset(roles) for rid, roles in out.items()}
+        self._alive_cached = {rid: frozenset(roles) for rid, roles in out.items()}
+        self._alive_keys = now
+        return dict(self._alive_cached)
 
     def is_alive(self, role: str, robot: str) -> bool:
         """Whether an agent holds the token for exactly this role and id."""
@@ -666,13 +674,22 @@ def cmd_resume(ns: argparse.Namespace) -> int:
     return 0
 
 
+#: The station's loop runs at most one turn per this many s (the latency it adds to an e-stop, a
+#: status or a served pose).
+STATION_PERIOD = 0.02
+#: With nothing arriving, a turn still runs this often (the status heartbeat, stale rows).
+IDLE_WAKE = 0.1
+
+
 def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
     """The station's own row: ``stopped`` while it knows of an e-stop, ``tracking`` while it serves
     a path to a live leader, else ``idle``."""
     if latch.stopped:
         return "stopped", f"e-stop: {latch.reason}"
-    live = [r for r in st.paths if st.is_alive("leader", r)]
-    n = sum(1 for r in status_table(st) if r["id"] != "ground" and r["alive"])
+    alive = st.alive_robots()
+    live = [r for r in st.paths if "leader" in alive.get(r, ())]
+    # status_table's rows marked alive, without building the table every period
+    n = sum(1 for r in alive if r != "ground")
     if live:
         return "tracking", f"serving the path of {', '.join(sorted(live))}; {n} live processes"
     return "idle", f"no live leader with a path; {n} live processes"
@@ -711,14 +728,21 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         web = web_page(st, ns) if web_page is not None else None
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
+                bus.wakeup.clear()  # before reading: what arrives from here on wakes the next turn
+                began = time.monotonic()
                 st.poll()
                 latch.poll()
                 state, detail = _station_state(st, latch)
                 own.update(state, detail=detail)
                 if web is not None:
                     web.run_pending()
-                bus.wakeup.wait(0.1)
-                bus.wakeup.clear()
+                # At most one turn a period: waking per message (a thread switch and a GIL
+                # hand-over each) was most of the station's CPU, and a turn drains whatever came
+                # meanwhile. So an e-stop is handled within a period of its arrival.
+                rest = STATION_PERIOD - (time.monotonic() - began)
+                if rest > 0 and stop.wait(rest):
+                    break
+                bus.wakeup.wait(IDLE_WAKE)
             st.poll()
         finally:
             own.update("stopped", detail="station exiting")

@@ -8,15 +8,26 @@ they look exactly like separate agents.
 
 Agents are served in chain order (a robot after the one it follows), so in lockstep the pose of
 step k-1 a follower needs was published by its predecessor in the previous pass.
+
+The agents share their subscriptions (:class:`SharedBus`): one wildcard subscription per stream
+(encoder, pose, path) and one on the e-stop key serve every robot, routed by key on the loop's
+thread, and one liveliness watch serves every follower. Each zenoh subscription has its own
+Python callback thread; with one per robot and stream, 50 robots meant some 200 threads handing
+the GIL to each other on every message, and the loop starved (50 robots kept 2 % of their steps).
+Each pass spins only the agents something arrived for, plus every agent at least every
+:data:`SWEEP_S` for the wall-clock supervision.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import math
 import threading
 import time
-from typing import Any
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any, Literal, TypeVar
 
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.robot_agent import RobotAgent, add_supervision_args, parse_pose
@@ -28,11 +39,264 @@ from convoy.agents.runtime.agent import (
 )
 from convoy.agents.runtime.flags import positive
 from convoy.protocol import keys
+from convoy.protocol.bus import AliveWatch, Bus, Publisher, QoS, Received, Subscription, Token
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import CONTROLLERS
+from convoy.protocol.messages import CONTROLLERS, Message
 from convoy.protocol.robot import PROFILES
 
-__all__ = ["AgentEntry", "parse_entry", "run_agents"]
+__all__ = ["AgentEntry", "SharedBus", "parse_entry", "run_agents"]
+
+M = TypeVar("M", bound=Message)
+
+#: Every agent is spun at least this often (s), whether or not anything arrived for it: its
+#: supervision (feedback deadline, predecessor liveliness, status heartbeat) runs on the wall clock.
+SWEEP_S = 0.05
+#: Backlog of one shared subscription between two passes of the loop (bounded, as every queue).
+SHARED_MAXLEN = 100_000
+#: How long a spec fetched for every robot at once answers a robot's own query, s.
+SPEC_FRESH_S = 2.0
+
+
+def _matches(pattern: tuple[str, ...], key: str) -> bool:
+    """Whether a concrete key matches a key expression whose wildcards are whole ``*`` chunks."""
+    chunks = key.split("/")
+    return len(chunks) == len(pattern) and all(
+        p == keys.ANY or p == c for p, c in zip(pattern, chunks, strict=True)
+    )
+
+
+class _View(Subscription[M]):
+    """One agent's subscription on a concrete key, fed by a :class:`_Fanout` on the loop's thread.
+
+    Same semantics as the bus's own subscriptions (bounded queue dropping the oldest and
+    counting it, or the latest value), without a thread of its own."""
+
+    def __init__(self, fanout: _Fanout, owner: int, mode: str, maxlen: int) -> None:
+        self._fanout = fanout
+        self.owner = owner
+        self._queue = mode == "queue"
+        self._maxlen = maxlen
+        self._pending: collections.deque[Received[M]] = collections.deque()
+        self._latest: Received[M] | None = None
+        self._per_key: dict[str, Received[M]] = {}
+        self._fresh = False
+        self.dropped = 0
+        self.closed = False
+
+    def push(self, rec: Received[M]) -> None:
+        self._latest = rec
+        self._per_key[rec.key] = rec
+        self._fresh = True
+        if self._queue:
+            if len(self._pending) >= self._maxlen:
+                self._pending.popleft()
+                self.dropped += 1
+                self._fanout.shared.overflow["overflow"] += 1
+            self._pending.append(rec)
+
+    def latest(self) -> Received[M] | None:
+        self._fanout.pump()
+        return self._latest
+
+    def take(self) -> Received[M] | None:
+        self._fanout.pump()
+        if not self._fresh:
+            return None
+        self._fresh = False
+        self._pending.clear()
+        return self._latest
+
+    def snapshot(self) -> dict[str, Received[M]]:
+        self._fanout.pump()
+        return dict(self._per_key)
+
+    def drain(self) -> list[Received[M]]:
+        self._fanout.pump()
+        if not self._fresh:
+            return []
+        self._fresh = False
+        if not self._queue:
+            assert self._latest is not None
+            return [self._latest]
+        out = list(self._pending)
+        self._pending.clear()
+        return out
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class _Fanout:
+    """One subscription on the real bus (a wildcard, or a key every agent wants) routed by
+    concrete key to the agents' views."""
+
+    def __init__(self, shared: SharedBus, key_expr: str, expect: Any) -> None:
+        self.shared = shared
+        self.sub: Subscription[Any] = shared.bus.subscribe(
+            key_expr, expect, mode="queue", maxlen=SHARED_MAXLEN
+        )
+        self.routes: dict[str, list[_View[Any]]] = {}
+
+    def view(self, key: str, owner: int, mode: str, maxlen: int) -> _View[Any]:
+        v: _View[Any] = _View(self, owner, mode, maxlen)
+        self.routes.setdefault(key, []).append(v)
+        return v
+
+    def pump(self) -> None:
+        routes, touched = self.routes, self.shared.touched
+        for rec in self.sub.drain():
+            for v in routes.get(rec.key, ()):
+                if not v.closed:
+                    v.push(rec)
+                    touched.add(v.owner)
+
+
+class _SharedAlive(AliveWatch):
+    """A follower's watch of its predecessor's tokens, filtered from one watch of the fleet's."""
+
+    def __init__(self, shared: SharedBus, key_expr: str) -> None:
+        self._shared = shared
+        self._pattern = tuple(key_expr.split("/"))
+        self._seen: frozenset[str] | None = None
+        self._mine: set[str] = set()
+
+    def alive(self) -> set[str]:
+        every = self._shared.alive_now()
+        if every is not self._seen:
+            self._seen = every
+            self._mine = {k for k in every if _matches(self._pattern, k)}
+        return set(self._mine)
+
+    def close(self) -> None:
+        pass
+
+
+class SharedBus(Bus):
+    """The bus as the hosted agents see it: subscriptions on their robots' streams are views of
+    shared ones; everything else is the real bus's.
+
+    ``owner`` is the index of the agent being built (its views report to it); :attr:`touched` is
+    the set of owners something was routed to since the loop last took it. Views are pumped on
+    the loop's thread only (a view's ``drain`` pumps its stream, so an agent waiting for its
+    predecessor in lockstep sees it arrive)."""
+
+    def __init__(self, bus: Bus, fleet: str) -> None:
+        self.bus = bus
+        self.source, self.epoch, self.wakeup = bus.source, bus.epoch, bus.wakeup
+        self.owner = -1
+        self.touched: set[int] = set()
+        self.overflow: collections.Counter[str] = collections.Counter()
+        self._fleet = fleet
+        self._wild = {
+            tuple(builder(fleet, keys.ANY).split("/")): builder(fleet, keys.ANY)
+            for builder in (keys.encoder_key, keys.pose_key, keys.path_key)
+        }
+        self._estop = keys.estop_key(fleet)
+        self._fanouts: dict[tuple[str, Any], _Fanout] = {}
+        self._alive_expr = keys.alive_key(fleet, keys.ANY, keys.ANY)
+        self._alive: AliveWatch | None = None
+        self._alive_at = -1.0
+        self._alive_set: frozenset[str] = frozenset()
+        self._spec_expr = keys.spec_key(fleet, keys.ANY)
+        self._spec_pattern = tuple(self._spec_expr.split("/"))
+        self._specs: dict[str, Received[Any]] = {}
+        self._specs_at = -1e9
+
+    def pump(self) -> set[int]:
+        """Route everything received to the views; return (and reset) the owners touched."""
+        for f in self._fanouts.values():
+            f.pump()
+        touched, self.touched = self.touched, set()
+        return touched
+
+    # -- shared liveliness --------------------------------------------------------------------
+    def alive_now(self) -> frozenset[str]:
+        """The fleet's live tokens, read from the one watch at most once per millisecond: a
+        follower asks on every feedback, and tokens change on the scale of a lease."""
+        now = time.monotonic()
+        if now - self._alive_at >= 0.001:
+            if self._alive is None:
+                # Made at first use, after every hosted agent declared its token: the watch's
+                # initial query then finds them all (as each agent's own watch did).
+                self._alive = self.bus.watch_alive(self._alive_expr)
+            got = frozenset(self._alive.alive())
+            if got != self._alive_set:
+                self._alive_set = got
+            self._alive_at = now
+        return self._alive_set
+
+    # -- Bus ----------------------------------------------------------------------------------
+    def rejected(self) -> dict[str, int]:
+        out = dict(self.bus.rejected())
+        for k, v in self.overflow.items():
+            out[k] = out.get(k, 0) + v
+        return out
+
+    def publisher(self, key: str, qos: QoS | None = None) -> Publisher:
+        return self.bus.publisher(key, qos)
+
+    def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
+        return self.bus.publish(key, msg, qos)
+
+    def subscribe(
+        self,
+        key_expr: str,
+        expect: type[M] | tuple[type, ...],
+        *,
+        mode: Literal["latest", "queue"] = "latest",
+        maxlen: int = 256,
+    ) -> Subscription[M]:
+        chunks = key_expr.split("/")
+        wild = None
+        if key_expr == self._estop:
+            wild = key_expr
+        elif keys.ANY not in chunks:
+            wild = next((w for p, w in self._wild.items() if _matches(p, key_expr)), None)
+        if wild is None:
+            return self.bus.subscribe(key_expr, expect, mode=mode, maxlen=maxlen)
+        fan = self._fanouts.get((wild, expect))
+        if fan is None:
+            fan = self._fanouts[(wild, expect)] = _Fanout(self, wild, expect)
+        view: _View[M] = fan.view(key_expr, self.owner, mode, maxlen)
+        return view
+
+    def declare_token(self, key: str) -> Token:
+        return self.bus.declare_token(key)
+
+    def watch_alive(self, key_expr: str) -> AliveWatch:
+        if _matches(tuple(self._alive_expr.split("/")), key_expr.replace(keys.ANY, "x")):
+            return _SharedAlive(self, key_expr)
+        return self.bus.watch_alive(key_expr)
+
+    def serve(self, key: str, handler: Callable[[], Message | None]) -> Token:
+        return self.bus.serve(key, handler)
+
+    def get(self, key_expr: str, expect: type[M], timeout: float = 1.0) -> list[Received[M]]:
+        """A robot's spec comes from one query for every robot's (each agent asks on its first
+        feedback, and 50 queries in a row held the loop for seconds)."""
+        if keys.ANY in key_expr.split("/") or not _matches(self._spec_pattern, key_expr):
+            return self.bus.get(key_expr, expect, timeout)
+        if time.monotonic() - self._specs_at > SPEC_FRESH_S or key_expr not in self._specs:
+            self._specs = {r.key: r for r in self.bus.get(self._spec_expr, expect, timeout)}
+            self._specs_at = time.monotonic()
+        rec = self._specs.get(key_expr)
+        if rec is not None and not isinstance(rec.message, expect):
+            return self.bus.get(key_expr, expect, timeout)
+        return [] if rec is None else [rec]
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self) -> SharedBus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
 
 
 class AgentEntry:
@@ -86,12 +350,14 @@ def run_agents(ns: argparse.Namespace) -> int:
     entries = _chain_order([parse_entry(r, ns.gap) for r in ns.robot])
     spec = PROFILES[ns.robot_profile]
     source = keys.validate_id(ns.id, "--id")
-    bus = open_bus_from_args(ns, source=source)
+    real = open_bus_from_args(ns, source=source)
     stop = threading.Event()
-    with bus:
-        install_stop_signals(stop, bus)
+    with real:
+        install_stop_signals(stop, real)
+        bus = SharedBus(real, ns.fleet)
         agents: list[RobotAgent] = []
-        for e in entries:
+        for i, e in enumerate(entries):
+            bus.owner = i
             config = RobotConfig(
                 follows=e.follows,
                 spec=spec,
@@ -117,11 +383,21 @@ def run_agents(ns: argparse.Namespace) -> int:
         for a in agents:
             a.status.update("idle", detail="started")
         end = None if ns.duration is None else time.monotonic() + ns.duration
-        while not stop.is_set() and (end is None or time.monotonic() < end):
-            bus.wakeup.wait(0.1)
+        sweep_due = 0.0
+        while not stop.is_set():
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            if not bus.touched:  # routed during the last pass: due now, whatever the event says
+                bus.wakeup.wait(max(0.0, min(SWEEP_S, sweep_due - now)))
             bus.wakeup.clear()
-            for a in agents:
-                a.spin_once()
+            touched = bus.pump()
+            now = time.monotonic()
+            if now >= sweep_due:
+                sweep_due = now + SWEEP_S
+                touched = set(range(len(agents)))
+            for i in sorted(touched):
+                agents[i].spin_once()
         for a in agents:
             a.shutdown()
     return 0

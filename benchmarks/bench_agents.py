@@ -228,7 +228,7 @@ def _name(pid: int) -> str:
         return "?"
     if "--id" in argv:
         return argv[argv.index("--id") + 1]
-    for role in ("sim", "ground"):
+    for role in ("sim", "ground", "agents"):
         if role in argv:
             return role
     return "?"
@@ -255,15 +255,127 @@ def _cpu_s(pid: int) -> float:
         return 0.0
 
 
+def _listen_port(pid: int) -> int | None:
+    """The loopback port a child listens on (the station's, which everyone connects to)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            argv = fh.read().decode(errors="replace").split("\0")
+    except OSError:
+        return None
+    if "--listen" not in argv:
+        return None
+    end = argv[argv.index("--listen") + 1]
+    port = end.rsplit(":", 1)[-1]
+    return int(port) if port.isdigit() and port != "0" else None
+
+
+class Observer:
+    """A raw zenoh session beside the demo, recording every encoder, pose and command.
+
+    Samples go to zenoh ring channels (no Python callback per message, never blocking a
+    publisher) and are decoded after the run, so the run pays only for one more subscriber on
+    those keys. Gives what the station cannot: where a step was lost (the sim never published it,
+    an agent skipped it, or the station missed it) and each command's age when the sim applied
+    it."""
+
+    STREAMS = ("encoder", "pose", "cmd")
+
+    def __init__(self, port: int, fleet: str) -> None:
+        import zenoh
+        from convoy.protocol.zenoh_bus import to_zenoh_config
+
+        self._session = zenoh.open(to_zenoh_config(loopback_peer(None, [port])))
+        builders = {"encoder": keys.encoder_key, "pose": keys.pose_key, "cmd": keys.cmd_key}
+        self._subs = {
+            name: self._session.declare_subscriber(
+                builders[name](fleet, keys.ANY), zenoh.handlers.RingChannel(1_000_000)
+            )
+            for name in self.STREAMS
+        }
+        self.raw: dict[str, list[tuple[str, bytes]]] = {name: [] for name in self.STREAMS}
+
+    def drain(self) -> None:
+        for name, sub in self._subs.items():
+            out = self.raw[name]
+            while (sample := sub.try_recv()) is not None:
+                out.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def close(self) -> None:
+        self.drain()
+        for sub in self._subs.values():
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        self._session.close()  # type: ignore[no-untyped-call]
+
+    def analyse(self, robots: int) -> dict[str, Any]:
+        """Per stream, the steps seen from every robot; per robot and sim step, the age in
+        control steps of the newest command the sim had when it applied its commands (the sim
+        publishes step k's feedback, then applies what it has: the command answering step k
+        arrives after that, so 1 is the best age a real-time loop can have)."""
+        from convoy.protocol.codec import decode
+        from convoy.protocol.messages import EncoderFeedback, WheelCommand
+
+        types = {"encoder": EncoderFeedback, "pose": Pose, "cmd": WheelCommand}
+        steps: dict[str, dict[str, set[int]]] = {name: {} for name in self.STREAMS}
+        stamped: dict[str, dict[str, list[tuple[int, int]]]] = {n: {} for n in ("encoder", "cmd")}
+        for name, raw in self.raw.items():
+            for key, payload in raw:
+                try:
+                    msg: Any = decode(payload, types[name])
+                except Exception:
+                    continue
+                rid = key.split("/")[-2]
+                steps[name].setdefault(rid, set()).add(msg.step)
+                if name in stamped:
+                    stamped[name].setdefault(rid, []).append((msg.header.stamp_ns, msg.step))
+        ages: list[int] = []
+        for rid, fbs in stamped["encoder"].items():
+            cmds = sorted(stamped["cmd"].get(rid, []))
+            if not cmds:
+                continue
+            j, newest = 0, None
+            for stamp, k in sorted(fbs):
+                while j < len(cmds) and cmds[j][0] < stamp:
+                    newest = cmds[j][1] if newest is None else max(newest, cmds[j][1])
+                    j += 1
+                if newest is not None:
+                    ages.append(k - newest)
+
+        def common(name: str) -> int:
+            got = list(steps[name].values())
+            if len(got) < robots:
+                return 0
+            return len(set.intersection(*got)) if got else 0
+
+        return {
+            "steps_every_robot": {name: common(name) for name in self.STREAMS},
+            "steps_per_robot_mean": {
+                name: statistics.fmean(len(v) for v in steps[name].values()) if steps[name] else 0
+                for name in self.STREAMS
+            },
+            "cmd_age_steps": {
+                "n": len(ages),
+                "median": _pct([float(a) for a in ages], 0.5),
+                "p99": _pct([float(a) for a in ages], 0.99),
+                "max": max(ages) if ages else float("nan"),
+            },
+        }
+
+
 def run_demo(
-    followers: int, duration: float, lockstep: bool, one_process: bool = False
+    followers: int,
+    duration: float,
+    lockstep: bool,
+    one_process: bool = False,
+    observe: bool = False,
 ) -> dict[str, Any]:
-    """One ``convoy demo``; returns its report plus wall time and max RSS per child."""
+    """One ``convoy demo``; returns its report plus wall time and max RSS per child (and, with
+    ``observe``, what an :class:`Observer` saw, under ``observed``)."""
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
+        fleet = f"b{os.getpid()}"
         args = ["-m", "convoy.agents.cli", "demo", "--followers", str(followers), "--duration",
                 f"{duration:g}", "--report", report, "--log-dir", os.path.join(tmp, "logs"),
-                "--fleet", f"b{os.getpid()}", "--quiet"]  # fmt: skip
+                "--fleet", fleet, "--quiet"]  # fmt: skip
         if lockstep:
             args.append("--lockstep")
         if one_process:
@@ -272,15 +384,33 @@ def run_demo(
         proc = _spawn(args)
         rss: dict[str, int] = {}
         cpu: list[tuple[int, float]] = []  # (wall ns, CPU s of every child so far)
+        by_name: dict[str, float] = {}  # CPU s of each child, the last seen
+        at_sim: dict[str, float] = {}  # ... when the simulator was first seen
+        sim_end: dict[str, float] = {}  # ... when it was gone (its run over)
+        observer: Observer | None = None
         try:
             while proc.poll() is None:
-                now, total = time.time_ns(), 0.0
+                now, total, names = time.time_ns(), 0.0, set()
                 for c in _children(proc.pid):
                     name, kib = _name(c), _rss_kib(c)
+                    names.add(name)
+                    if observe and observer is None and name == "ground":
+                        port = _listen_port(c)
+                        if port is not None:
+                            observer = Observer(port, fleet)
                     if name != "?" and kib > 0:
                         rss[name] = max(rss.get(name, 0), kib)
-                    total += _cpu_s(c)
+                    used = _cpu_s(c)
+                    if name != "?":
+                        by_name[name] = max(by_name.get(name, 0.0), used)
+                    total += used
+                if not at_sim and "sim" in by_name:
+                    at_sim = dict(by_name)
+                if at_sim and not sim_end and "sim" not in names:
+                    sim_end = dict(by_name)
                 cpu.append((now, total))
+                if observer is not None:
+                    observer.drain()
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.5)  # sampling interval
             wall = time.perf_counter() - t0
@@ -289,6 +419,8 @@ def run_demo(
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+            if observer is not None:
+                observer.close()
         if proc.returncode != 0:
             raise RuntimeError(f"demo failed ({proc.returncode}):\n{err[-2000:]}")
         with open(report) as fh:
@@ -296,6 +428,15 @@ def run_demo(
     rep["wall_s"] = wall
     rep["rss_kib"] = rss
     rep["cpu_samples"] = cpu
+    if observe:
+        if observer is None:
+            raise RuntimeError("the observer never found the station's port")
+        rep["observed"] = observer.analyse(followers + 1)
+    rep["cpu_s_by_process"] = by_name
+    # From the simulator's start to its exit: each process's CPU while the robots move (the
+    # station's report and every shut-down excluded).
+    end = sim_end or by_name
+    rep["cpu_s_while_sim"] = {k: v - at_sim.get(k, 0.0) for k, v in end.items()}
     return rep
 
 

@@ -15,7 +15,15 @@ Figures:
   zenoh); CPU per step: every process's CPU time over the same difference of runs;
 * real-time 50 Hz chain of 10 followers, one process per robot: fraction of the control steps
   whose pose, truth and reference reached the ground station from every robot;
+* the same chain's command age: for every robot and simulated step, how many control periods old
+  the newest command the simulator had when it applied its commands was (median / p99 / max;
+  from a raw zenoh observer beside the run, ``bench_agents.Observer``, which reads encoder and
+  command headers; 1 is the best a real-time loop can do: a step's command answers its feedback);
 * 50 robots in one ``convoy agents`` process, real time at 50 Hz: the same fraction;
+
+Below the table, for both real-time runs, where the steps were lost: the steps for which the
+observer saw every robot's encoder (the simulator published it) and every robot's pose (the
+agents decided it), beside what the station recorded.
 * one-way pose latency, decoded and stored in the receiver's subscription (``bench_protocol``),
   median, against raw zenoh's median in the same session;
 * RSS of the agent processes (max VmRSS seen during the chain run).
@@ -46,6 +54,7 @@ ROWS = (
     "lockstep 1+3 steps/s vs raw zenoh",
     "CPU per lockstep 1+3 step, all processes",
     "50 Hz chain, one process per robot: steps delivered",
+    "50 Hz chain, one process per robot: command age when applied (median / p99 / max)",
     "50 Hz, robots in one agents process: steps delivered",
     "one-way pose latency, decoded (median)",
     "RSS per agent process (max)",
@@ -90,8 +99,8 @@ def measure(quick: bool) -> dict[str, Any]:
     chain_n = 4 if quick else 10
     many_n = 10 if quick else 50
     duration = 3.0 if quick else 20.0
-    chain, _ = _demo(chain_n, duration, lockstep=False)
-    many, _ = _demo(many_n - 1, duration, lockstep=False, one_process=True)
+    chain, _ = _demo(chain_n, duration, lockstep=False, observe=True)
+    many, _ = _demo(many_n - 1, duration, lockstep=False, one_process=True, observe=True)
     want = round(duration / 0.02)
     lat = bench_protocol.parent(200 if quick else 2000, 0.002)
     agents_rss = [v for k, v in chain["rss_kib"].items() if k not in ("sim", "ground")]
@@ -100,9 +109,13 @@ def measure(quick: bool) -> dict[str, Any]:
         "raw": raw,
         "lockstep": lk,
         "chain": {"followers": chain_n, "delivered": chain["steps"] / want,
-                  "final_states": chain["final_states"]},
+                  "final_states": chain["final_states"], "observed": chain["observed"],
+                  "cpu_s_while_sim": chain["cpu_s_while_sim"], "want": want,
+                  "station_steps": chain["steps"]},
         "one_process": {"robots": many_n, "delivered": many["steps"] / want,
-                        "final_states": many["final_states"]},
+                        "final_states": many["final_states"], "observed": many["observed"],
+                        "cpu_s_while_sim": many["cpu_s_while_sim"], "want": want,
+                        "station_steps": many["steps"]},
         "latency": lat,
         "rss_mib": {"agent_max": max(agents_rss) / 1024 if agents_rss else float("nan"),
                     "per_process": {k: v / 1024 for k, v in chain["rss_kib"].items()}},
@@ -113,8 +126,21 @@ def _ok(good: bool) -> str:
     return "meets" if good else "**misses**"
 
 
+def _where_lost(name: str, run: dict[str, Any]) -> str:
+    obs, want = run["observed"]["steps_every_robot"], run["want"]
+    cpu = run["cpu_s_while_sim"]
+    agents = sum(v for k, v in cpu.items() if k not in ("sim", "ground"))
+    dur = want * 0.02
+    return (f"{name}: steps with every robot's encoder {100 * obs['encoder'] / want:.1f} %, "
+            f"pose {100 * obs['pose'] / want:.1f} %, recorded by the station "
+            f"{100 * run['station_steps'] / want:.1f} %; cores used while the sim ran: sim "
+            f"{cpu.get('sim', 0) / dur:.2f}, agents {agents / dur:.2f}, "
+            f"station {cpu.get('ground', 0) / dur:.2f}")  # fmt: skip
+
+
 def table(f: dict[str, Any]) -> str:
     raw, lk, lat = f["raw"], f["lockstep"], f["latency"]
+    age = f["chain"]["observed"]["cmd_age_steps"]
     ratio = lk["steps_per_s"] / raw["steps_per_s"]
     lat_ratio = lat["slot_median_us"] / lat["raw_median_us"]
     rss = f["rss_mib"]["agent_max"]
@@ -128,16 +154,25 @@ def table(f: dict[str, Any]) -> str:
         (f"{ROWS[3]} ({f['chain']['followers']} followers)",
          f"{100 * f['chain']['delivered']:.1f} %", ">= 99 %", "", "",
          _ok(f["chain"]["delivered"] >= 0.99)),
-        (f"{ROWS[4]} ({f['one_process']['robots']} robots)",
+        (f"{ROWS[4]} ({f['chain']['followers']} followers)",
+         f"{age['median']:.0f} / {age['p99']:.0f} / {age['max']:.0f} periods", "<= 2 periods",
+         "", "", _ok(age["max"] <= 2)),
+        (f"{ROWS[5]} ({f['one_process']['robots']} robots)",
          f"{100 * f['one_process']['delivered']:.1f} %", ">= 99 %", "", "",
          _ok(f["one_process"]["delivered"] >= 0.99)),
-        (ROWS[5], f"{lat['slot_median_us']:.0f} us", "<= 1.25x raw",
+        (ROWS[6], f"{lat['slot_median_us']:.0f} us", "<= 1.25x raw",
          f"{lat['raw_median_us']:.0f} us", f"{lat_ratio:.2f}", _ok(lat_ratio <= 1.25)),
-        (ROWS[6], f"{rss:.1f} MiB", "<= 60 MiB", "", "", _ok(rss <= 60)),
+        (ROWS[7], f"{rss:.1f} MiB", "<= 60 MiB", "", "", _ok(rss <= 60)),
     ]  # fmt: skip
     out = ["| figure | convoy | target | raw zenoh | ratio | |", "|---|---:|---|---:|---:|---|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
     load = os.getloadavg()[0]
+    out.append("")
+    out.append("Where the real-time runs lost steps (a raw zenoh observer beside each run):")
+    out.append("")
+    out.append("* " + _where_lost(f"chain of {f['chain']['followers']}", f["chain"]))
+    out.append("* " + _where_lost(f"{f['one_process']['robots']} robots in one process",
+                                  f["one_process"]))  # fmt: skip
     out.append("")
     out.append(f"({'quick sizes; ' if f['quick'] else ''}load average at the end {load:.1f} "
                f"on {os.cpu_count()} CPUs)")  # fmt: skip

@@ -35,3 +35,5 @@ def test_bench_quick_prints_every_row_and_writes_json(tmp_path: Path) -> None:
     data = json.loads(out_json.read_text())
     assert {"raw", "lockstep", "chain", "one_process", "latency", "rss_mib", "table"} <= set(data)
     assert data["lockstep"]["steps"] > 0 and data["raw"]["steps_per_s"] > 0
+    for run in ("chain", "one_process"):
+        assert {"steps_every_robot", "cmd_age_steps"} <= set(data[run]["observed"])

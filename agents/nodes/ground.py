@@ -151,7 +151,8 @@ class GroundStation:
     It serves (to agents restarting mid-run) only what it can vouch for: a pose published by the
     robot's own agent (the source and epoch of that robot's leader/follower status, with its
     token alive) and a path the leader has accepted. Its robot table is bounded (``max_robots``,
-    least recently heard dropped) and so is every queue and log it keeps.
+    least recently heard dropped) and so is every queue and log it keeps. ``ref_robots`` names
+    the robots whose reference it follows (None: every robot's).
     """
 
     def __init__(
@@ -164,6 +165,7 @@ class GroundStation:
         serve: bool = True,
         streams: tuple[str, ...] = STREAMS,
         max_robots: int = DEFAULT_MAX_ROBOTS,
+        ref_robots: tuple[str, ...] | None = None,
     ) -> None:
         self.bus = bus
         self.fleet = fleet
@@ -183,12 +185,14 @@ class GroundStation:
         unknown = set(streams) - set(table)
         if unknown:
             raise ConfigError(f"GroundStation: unknown streams {sorted(unknown)}")
-        # Each stream costs a decode per message: a tool that only needs statuses asks for those.
-        self.subs: dict[str, Subscription[Any]] = {
-            name: bus.subscribe(builder(fleet, any_), cls, mode="queue", maxlen=maxlen)
+        # Each stream costs a decode per message: a tool that only needs statuses asks for those,
+        # and a station whose report reads only the leaders' references follows only theirs.
+        self.subs: list[tuple[str, Subscription[Any]]] = [
+            (name, bus.subscribe(builder(fleet, rid), cls, mode="queue", maxlen=maxlen))
             for name, (builder, cls, maxlen) in table.items()
             if name in streams
-        }
+            for rid in (ref_robots if name == "ref" and ref_robots is not None else (any_,))
+        ]
         self.estop_sub: Subscription[Any] = bus.subscribe(
             keys.estop_key(fleet), (EStop, Resume), mode="queue"
         )
@@ -246,7 +250,7 @@ class GroundStation:
     def poll(self) -> None:
         """Apply everything received since the last poll."""
         self._alive_now = self.alive_robots()  # once per poll, not per message
-        for stream, sub in self.subs.items():
+        for stream, sub in self.subs:
             for rec in sub.drain():
                 self._ingest(stream, rec)
         for rec in self.estop_sub.drain():
@@ -709,12 +713,16 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
 
         sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
+    # The report reads a reference for leaders only: without a dashboard or a page to draw the
+    # followers' references, not receiving them saves a third of what the station decodes.
+    leaders = tuple(dict.fromkeys(e.robot_id for e in layout if e.follows is None))
     bus, st = _station(
         ns,
         "ground",
         record_steps=bool(ns.report) or bool(layout and sink),
         streams=streams,
         max_robots=max(1, ns.max_robots),
+        ref_robots=None if sink is not None or web_page is not None else leaders,
     )
     install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
     if sink is not None:

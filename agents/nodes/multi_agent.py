@@ -10,10 +10,12 @@ Agents are served in chain order (a robot after the one it follows), so in locks
 step k-1 a follower needs was published by its predecessor in the previous pass.
 
 The agents share their subscriptions (:class:`SharedBus`): one wildcard subscription per stream
-(encoder, pose, path) and one on the e-stop key serve every robot, routed by key on the loop's
-thread, and one liveliness watch serves every follower. Each zenoh subscription has its own
-Python callback thread; with one per robot and stream, 50 robots meant some 200 threads handing
-the GIL to each other on every message, and the loop starved (50 robots kept 2 % of their steps).
+(encoder, path) and one on the e-stop key serve every robot, routed by key on the loop's thread,
+and one liveliness watch serves every follower. A hosted robot's pose goes to the bus as always
+and to its hosted follower straight from the publisher (the same stamped message the follower
+would have decoded); only the pose of a predecessor hosted elsewhere comes through zenoh.
+Each zenoh subscription has its own Python callback thread: with one per robot and stream, 50
+robots meant some 200 threads handing the GIL to each other on every message.
 Each pass spins only the agents something arrived for, plus every agent at least every
 :data:`SWEEP_S` for the wall-clock supervision.
 """
@@ -39,9 +41,18 @@ from convoy.agents.runtime.agent import (
 )
 from convoy.agents.runtime.flags import positive
 from convoy.protocol import keys
-from convoy.protocol.bus import AliveWatch, Bus, Publisher, QoS, Received, Subscription, Token
+from convoy.protocol.bus import (
+    AliveWatch,
+    Bus,
+    Publisher,
+    QoS,
+    Received,
+    Subscription,
+    Token,
+    received,
+)
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import CONTROLLERS, Message
+from convoy.protocol.messages import CONTROLLERS, Message, Pose
 from convoy.protocol.robot import PROFILES
 
 __all__ = ["AgentEntry", "SharedBus", "parse_entry", "run_agents"]
@@ -128,12 +139,15 @@ class _View(Subscription[M]):
 
 class _Fanout:
     """One subscription on the real bus (a wildcard, or a key every agent wants) routed by
-    concrete key to the agents' views."""
+    concrete key to the agents' views; with no ``key_expr``, only what :meth:`deliver` hands it
+    (a hosted robot's pose, straight from its publisher)."""
 
-    def __init__(self, shared: SharedBus, key_expr: str, expect: Any) -> None:
+    def __init__(self, shared: SharedBus, key_expr: str | None, expect: Any) -> None:
         self.shared = shared
-        self.sub: Subscription[Any] = shared.bus.subscribe(
-            key_expr, expect, mode="queue", maxlen=SHARED_MAXLEN
+        self.sub: Subscription[Any] | None = (
+            None
+            if key_expr is None
+            else shared.bus.subscribe(key_expr, expect, mode="queue", maxlen=SHARED_MAXLEN)
         )
         self.routes: dict[str, list[_View[Any]]] = {}
 
@@ -142,13 +156,37 @@ class _Fanout:
         self.routes.setdefault(key, []).append(v)
         return v
 
+    def deliver(self, rec: Received[Any]) -> None:
+        for v in self.routes.get(rec.key, ()):
+            if not v.closed:
+                v.push(rec)
+                self.shared.touched.add(v.owner)
+
     def pump(self) -> None:
+        if self.sub is None:
+            return
         routes, touched = self.routes, self.shared.touched
         for rec in self.sub.drain():
             for v in routes.get(rec.key, ()):
                 if not v.closed:
                     v.push(rec)
                     touched.add(v.owner)
+
+
+class _TeePublisher(Publisher):
+    """A hosted robot's pose publisher: puts on the bus as any, and hands the stamped message to
+    the hosted followers of that robot at once (no loop back through zenoh, no decode, no
+    callback thread: half the messages a host of many robots received were its own poses)."""
+
+    def __init__(self, pub: Publisher, local: _Fanout) -> None:
+        self.key = pub.key
+        self._pub = pub
+        self._local = local
+
+    def put(self, msg: Message) -> Message:
+        stamped = self._pub.put(msg)
+        self._local.deliver(received(self.key, stamped, time.time_ns()))
+        return stamped
 
 
 class _SharedAlive(AliveWatch):
@@ -180,7 +218,7 @@ class SharedBus(Bus):
     the loop's thread only (a view's ``drain`` pumps its stream, so an agent waiting for its
     predecessor in lockstep sees it arrive)."""
 
-    def __init__(self, bus: Bus, fleet: str) -> None:
+    def __init__(self, bus: Bus, fleet: str, hosted: frozenset[str] = frozenset()) -> None:
         self.bus = bus
         self.source, self.epoch, self.wakeup = bus.source, bus.epoch, bus.wakeup
         self.owner = -1
@@ -189,8 +227,12 @@ class SharedBus(Bus):
         self._fleet = fleet
         self._wild = {
             tuple(builder(fleet, keys.ANY).split("/")): builder(fleet, keys.ANY)
-            for builder in (keys.encoder_key, keys.pose_key, keys.path_key)
+            for builder in (keys.encoder_key, keys.path_key)
         }
+        # A hosted robot's pose reaches its hosted followers from its publisher; a robot hosted
+        # elsewhere has its own subscription (a chain may continue from another process).
+        self._local_poses = {keys.pose_key(fleet, rid) for rid in hosted}
+        self._pose_feed = _Fanout(self, None, Pose)
         self._estop = keys.estop_key(fleet)
         self._fanouts: dict[tuple[str, Any], _Fanout] = {}
         self._alive_expr = keys.alive_key(fleet, keys.ANY, keys.ANY)
@@ -233,7 +275,10 @@ class SharedBus(Bus):
         return out
 
     def publisher(self, key: str, qos: QoS | None = None) -> Publisher:
-        return self.bus.publisher(key, qos)
+        pub = self.bus.publisher(key, qos)
+        if key in self._local_poses:
+            return _TeePublisher(pub, self._pose_feed)
+        return pub
 
     def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
         return self.bus.publish(key, msg, qos)
@@ -246,6 +291,9 @@ class SharedBus(Bus):
         mode: Literal["latest", "queue"] = "latest",
         maxlen: int = 256,
     ) -> Subscription[M]:
+        if key_expr in self._local_poses and expect is Pose:
+            local: _View[M] = self._pose_feed.view(key_expr, self.owner, mode, maxlen)
+            return local
         chunks = key_expr.split("/")
         wild = None
         if key_expr == self._estop:
@@ -354,7 +402,7 @@ def run_agents(ns: argparse.Namespace) -> int:
     stop = threading.Event()
     with real:
         install_stop_signals(stop, real)
-        bus = SharedBus(real, ns.fleet)
+        bus = SharedBus(real, ns.fleet, frozenset(e.robot_id for e in entries))
         agents: list[RobotAgent] = []
         for i, e in enumerate(entries):
             bus.owner = i

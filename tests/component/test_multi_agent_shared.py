@@ -1,0 +1,107 @@
+"""Component tests: a chain's agents on one :class:`SharedBus` decide exactly what the same agents
+decide on buses of their own (in-memory bus, stepped by hand on a fake clock, paper noise so the
+estimator and the follower have work to do)."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import pytest
+from convoy.agents.core.build import RobotConfig
+from convoy.agents.nodes.multi_agent import SharedBus
+from convoy.agents.nodes.robot_agent import RobotAgent
+from convoy.agents.nodes.sim_host import SimHost
+from convoy.agents.runtime.agent import AgentContext
+from convoy.protocol import keys
+from convoy.protocol.bus import Bus, QoS
+from convoy.protocol.memory import MemoryNetwork
+from convoy.protocol.messages import EStop, Path, Pose, Resume
+from convoy.protocol.messages import WheelCommand as Cmd
+from convoy.protocol.robot import RobotSpec
+from convoy.sim.noise import load_profile
+
+FLEET = "shared"
+NS = 1_000_000_000
+PERIOD_NS = 20_000_000
+CHAIN = [("L", None), ("F1", "L"), ("F2", "F1"), ("F3", "F2")]
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.ns = 1_700_000_000 * NS
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def monotonic(self) -> float:
+        return self.ns / NS
+
+
+def _run(monkeypatch: pytest.MonkeyPatch, shared: bool, steps: int) -> dict[str, Any]:
+    clock = FakeClock()
+    monkeypatch.setattr(time, "time_ns", clock)
+    monkeypatch.setattr(time, "monotonic", clock.monotonic)
+    net = MemoryNetwork()
+    spec = RobotSpec()
+    ground = net.bus("ground")
+    cmds = ground.subscribe(keys.cmd_key(FLEET, keys.ANY), Cmd, mode="queue", maxlen=100_000)
+    poses = ground.subscribe(keys.pose_key(FLEET, keys.ANY), Pose, mode="queue", maxlen=100_000)
+    starts = [(0.0, -0.3 * i, math.pi / 2) for i in range(len(CHAIN))]
+    host = SimHost(
+        AgentContext(net.bus("sim"), FLEET, "sim", "sim"),
+        [(rid, s) for (rid, _), s in zip(CHAIN, starts, strict=True)],
+        spec,
+        load_profile("paper"),
+        seed=3,
+    )
+    one = SharedBus(net.bus("agents"), FLEET, frozenset(r for r, _ in CHAIN)) if shared else None
+    agents = []
+    for i, ((rid, follows), start) in enumerate(zip(CHAIN, starts, strict=True)):
+        bus: Bus
+        if one is not None:
+            one.owner = i
+            bus = one
+        else:
+            bus = net.bus(rid)
+        role = "leader" if follows is None else "follower"
+        config = RobotConfig(follows=follows, spec=spec, gap=0.30, start=start)
+        agents.append(RobotAgent(AgentContext(bus, FLEET, role, rid), config))
+
+    def step(n: int) -> None:
+        for _ in range(n):
+            host.advance()
+            for a in agents:
+                a.spin_once()
+            clock.ns += PERIOD_NS
+
+    step(5)
+    path = Path(path_id=1, shape="circle", size=1.0, speed=0.2, repetitions=5)
+    ground.publish(keys.path_key(FLEET, "L"), path, QoS.COMMAND)
+    step(steps)
+    # An e-stop reaches every hosted agent at once; a resume naming it releases them.
+    stop = ground.publish(keys.estop_key(FLEET), EStop(reason="test", estop_id=7), QoS.COMMAND)
+    step(3)
+    assert isinstance(stop, EStop)
+    ground.publish(keys.estop_key(FLEET), Resume(clears=(7,)), QoS.COMMAND)
+    step(20)
+    return {
+        "cmds": [(r.key, r.message.left, r.message.right, r.message.step) for r in cmds.drain()],
+        "poses": [
+            (r.key, r.message.x, r.message.y, r.message.theta, r.message.step)
+            for r in poses.drain()
+        ],
+        "states": [a.status.state for a in agents],
+        "rejected": [dict(a.ctx.app_rejected) for a in agents],
+    }
+
+
+def test_a_chain_on_one_shared_bus_decides_exactly_as_on_buses_of_its_own(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    alone = _run(monkeypatch, shared=False, steps=150)
+    together = _run(monkeypatch, shared=True, steps=150)
+    assert len(alone["cmds"]) > 4 * 150
+    assert together == alone
+    assert together["states"] == ["tracking"] * len(CHAIN)

@@ -142,6 +142,18 @@ class Subscription(Protocol[M]):
         """Undeclare; idempotent. The stored messages stay readable."""
         ...
 
+    def wake_when(self, test: Callable[[Received[M]], bool] | None) -> None:
+        """Set the bus's ``wakeup`` for a delivered message only when ``test(item)`` is true
+        (None, the default: for every message). The message is stored either way.
+
+        For a loop that needs a stream only at certain moments (a step's last answer, the pose it
+        is waiting for), so it is not woken, to find nothing to do, once per message. ``test``
+        runs on the transport thread after the message is stored: it must be fast and not raise.
+        This default (for subscriptions that do not wake a loop themselves) ignores ``test``:
+        waking for every message is always correct, only slower.
+        """
+        return None
+
 
 class Publisher(Protocol):
     """A declared publisher on one concrete key."""
@@ -305,7 +317,11 @@ class SubscriptionState(Generic[M]):
         self._fresh = False
         self._per_key: dict[str, Received[M]] = {}
         self._pending: collections.deque[Received[M]] = collections.deque()
+        self._wake_if: Callable[[Received[M]], bool] | None = None
         self.dropped = 0
+
+    def wake_when(self, test: Callable[[Received[M]], bool] | None) -> None:
+        self._wake_if = test
 
     def deliver(self, item: Received[M]) -> None:
         if from_the_future(item.message, item.recv_ns):
@@ -328,6 +344,13 @@ class SubscriptionState(Generic[M]):
                 self._pending.append(item)
         if overflow:
             self._rejects.count("overflow", item.key, "subscription queue full, oldest dropped")
+        test = self._wake_if
+        if test is not None:
+            try:
+                if not test(item):
+                    return
+            except Exception:  # a broken test must not lose a wake-up (nor raise into zenoh)
+                log.exception("wake_when test failed on %s", item.key)
         # Already set: the loop has not cleared it yet and will read after clearing, so skipping
         # the (condition-variable) set is safe and saves a lock round trip per message.
         if not self._wakeup.is_set():

@@ -102,6 +102,8 @@ SYNC_BUILD_SAMPLES = 20_000
 MAX_CLOCK_RATE = 10.0
 TIME_JUMP_SLACK = 0.25
 NS = 1_000_000_000
+#: Above every step: "no step wanted".
+NO_STEP = 2**63
 
 
 def add_robot_args(p: argparse.ArgumentParser) -> None:
@@ -210,13 +212,24 @@ class RobotAgent:
         self.pred_alive = None
         self.lead_enc_sub = None
         self.intake = PoseIntake(follows or "", self.deadline_ns)
+        #: Lockstep: the predecessor step the loop is waiting for (none: its data need not wake
+        #: the loop).
+        self._pred_wanted = NO_STEP
         if follows is not None:
+            # Predecessor data is used at our own feedback, which wakes the loop anyway (and the
+            # loop passes at least every 0.1 s for supervision): only a lockstep loop waiting for
+            # step k-1 needs waking by it, which halves a follower's wake-ups.
+            def wanted(rec: Received[Pose] | Received[EncoderFeedback]) -> bool:
+                return rec.message.step >= self._pred_wanted
+
             self.pred_sub = bus.subscribe(keys.pose_key(fleet, follows), Pose, mode="queue")
+            self.pred_sub.wake_when(wanted)
             self.pred_alive = bus.watch_alive(keys.alive_key(fleet, keys.ANY, follows))
             if isinstance(logic, FollowerLogic) and logic.mode == "mimic":
                 self.lead_enc_sub = bus.subscribe(
                     keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024
                 )
+                self.lead_enc_sub.wake_when(wanted)
 
         def pub(key: str) -> Publisher:
             return bus.publisher(key, keys.qos_of(key, lockstep=lockstep))
@@ -539,19 +552,24 @@ class RobotAgent:
             return
         mimic = self.lead_enc_sub is not None
         give_up = time.monotonic() + self.lockstep_timeout
-        while not self.ctx.stop.is_set():
-            self._poll_events()
-            have = self.lead_fb_step >= step - 1 if mimic else (step - 1) in self.pred_buf
-            if have or self.logic.stopped or not self._pred_alive():
-                return
-            if time.monotonic() > give_up:
-                self.ctx.app_rejected["lockstep_timeout"] += 1
-                log.warning(
-                    "step %d: no predecessor data after %.1f s", step, self.lockstep_timeout
-                )
-                return
-            self.ctx.bus.wakeup.wait(0.05)
-            self.ctx.bus.wakeup.clear()
+        # Set before the first poll: a pose arriving after that poll wakes the wait below.
+        self._pred_wanted = step - 1
+        try:
+            while not self.ctx.stop.is_set():
+                self._poll_events()
+                have = self.lead_fb_step >= step - 1 if mimic else (step - 1) in self.pred_buf
+                if have or self.logic.stopped or not self._pred_alive():
+                    return
+                if time.monotonic() > give_up:
+                    self.ctx.app_rejected["lockstep_timeout"] += 1
+                    log.warning(
+                        "step %d: no predecessor data after %.1f s", step, self.lockstep_timeout
+                    )
+                    return
+                self.ctx.bus.wakeup.wait(0.05)
+                self.ctx.bus.wakeup.clear()
+        finally:
+            self._pred_wanted = NO_STEP
 
     def _decide(self, rec: Received[EncoderFeedback]) -> Decision:
         fb = rec.message

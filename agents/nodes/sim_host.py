@@ -27,6 +27,7 @@ import argparse
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,7 +42,7 @@ from convoy.agents.runtime.agent import (
 from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
 from convoy.agents.runtime.flags import parse_assignments, parse_pose, positive
 from convoy.protocol import keys
-from convoy.protocol.bus import Subscription
+from convoy.protocol.bus import Received, Subscription
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
@@ -73,6 +74,8 @@ class HostedRobot:
     right: float = 0.0
     expires_ns: int = 0
     answered_step: int = -1
+    #: The newest step a command (accepted or not) was heard for, written on the transport thread.
+    heard_step: int = -1
     ticks_at_last_report: tuple[int, int] = (0, 0)
     gate: CommandGate = field(default_factory=CommandGate)
 
@@ -121,6 +124,11 @@ class SimHost:
             )
             for rid, _ in robots
         ]
+        if lockstep:
+            # The loop has nothing to do until the step's last answer is here: one wake-up a step
+            # instead of one per robot.
+            for r in self.robots:
+                r.cmd_sub.wake_when(self._answer_test(r))
         served = simulated_spec(spec, noise)
         self.spec_served = [
             bus.serve(keys.spec_key(fleet, rid), lambda: served) for rid, _ in robots
@@ -133,6 +141,18 @@ class SimHost:
         self.timeouts = 0
 
     # -- commands -------------------------------------------------------------------------------
+    def _answer_test(self, robot: HostedRobot) -> Callable[[Received[WheelCommand]], bool]:
+        robots = self.robots
+
+        def test(rec: Received[WheelCommand]) -> bool:
+            step = rec.message.step
+            if step > robot.heard_step:
+                robot.heard_step = step
+            want = self.step
+            return all(r.heard_step >= want for r in robots)
+
+        return test
+
     def _poll(self) -> None:
         change = self.estop.poll()
         if change == "estop":
@@ -210,6 +230,9 @@ class SimHost:
     def wait_answers(self) -> None:
         """Lockstep: block until every robot answered the current step, or the step timeout."""
         give_up = time.monotonic() + self.step_timeout
+        # Whatever set it so far is read by the poll below; a set left over from the previous
+        # step would only cost a wasted pass.
+        self.ctx.bus.wakeup.clear()
         while not self.ctx.stop.is_set():
             self._poll()
             missing = [r.robot_id for r in self.robots if r.answered_step < self.step]

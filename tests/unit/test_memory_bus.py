@@ -78,6 +78,34 @@ def test_queue_mode_drain_and_overflow(net: MemoryNetwork) -> None:
     assert sub.take() is not None and sub.drain() == []  # take consumes the backlog too
 
 
+def test_wake_when_filters_the_wakeup_never_the_data(
+    net: MemoryNetwork, caplog: pytest.LogCaptureFixture
+) -> None:
+    a, b = net.bus("r1"), net.bus("r2")
+    sub = b.subscribe(keys.pose_key(F, "r1"), Pose, mode="queue")
+    sub.wake_when(lambda rec: rec.message.x >= 2.0)
+    for i in range(2):
+        a.publish(keys.pose_key(F, "r1"), pose(float(i)))
+    assert not b.wakeup.is_set()
+    assert [r.message.x for r in sub.drain()] == [0.0, 1.0]  # stored all the same
+    a.publish(keys.pose_key(F, "r1"), pose(2.0))
+    assert b.wakeup.is_set()
+    b.wakeup.clear()
+    sub.wake_when(None)  # back to waking on everything
+    a.publish(keys.pose_key(F, "r1"), pose(0.0))
+    assert b.wakeup.is_set()
+    b.wakeup.clear()
+
+    def broken(rec: object) -> bool:
+        raise RuntimeError("bug in a test")
+
+    sub.wake_when(broken)
+    with caplog.at_level(logging.ERROR, logger="convoy.bus"):
+        a.publish(keys.pose_key(F, "r1"), pose(0.0))
+    assert b.wakeup.is_set() and "wake_when test failed" in caplog.text  # woken, not lost
+    assert [r.message.x for r in sub.drain()] == [2.0, 0.0, 0.0]
+
+
 def test_wildcards_and_snapshot(net: MemoryNetwork) -> None:
     a, b, g = net.bus("r1"), net.bus("r2"), net.bus("ground")
     poses = g.subscribe(keys.pose_key(F, ANY), Pose)

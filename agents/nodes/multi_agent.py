@@ -142,8 +142,11 @@ class _Fanout:
     concrete key to the agents' views; with no ``key_expr``, only what :meth:`deliver` hands it
     (a hosted robot's pose, straight from its publisher)."""
 
-    def __init__(self, shared: SharedBus, key_expr: str | None, expect: Any) -> None:
+    def __init__(
+        self, shared: SharedBus, key_expr: str | None, expect: Any, *, touch: bool = True
+    ) -> None:
         self.shared = shared
+        self.touch = touch
         self.sub: Subscription[Any] | None = (
             None
             if key_expr is None
@@ -160,7 +163,8 @@ class _Fanout:
         for v in self.routes.get(rec.key, ()):
             if not v.closed:
                 v.push(rec)
-                self.shared.touched.add(v.owner)
+                if self.touch:
+                    self.shared.touched.add(v.owner)
 
     def pump(self) -> None:
         if self.sub is None:
@@ -232,7 +236,9 @@ class SharedBus(Bus):
         # A hosted robot's pose reaches its hosted followers from its publisher; a robot hosted
         # elsewhere has its own subscription (a chain may continue from another process).
         self._local_poses = {keys.pose_key(fleet, rid) for rid in hosted}
-        self._pose_feed = _Fanout(self, None, Pose)
+        # A follower reads its predecessor's pose at its own feedback (which spins it anyway; in
+        # lockstep it waits for it there): a pose alone need not spin it.
+        self._pose_feed = _Fanout(self, None, Pose, touch=False)
         self._estop = keys.estop_key(fleet)
         self._fanouts: dict[tuple[str, Any], _Fanout] = {}
         self._alive_expr = keys.alive_key(fleet, keys.ANY, keys.ANY)

@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/station_cost.py                 # lockstep 1+3, 20 simulated s
     .venv/bin/python benchmarks/station_cost.py --followers 9 --duration 10
+    .venv/bin/python benchmarks/station_cost.py --rrd             # the station also records Rerun
 
 Runs one ``convoy demo --lockstep`` and samples each child's user+system CPU from ``/proc`` every
 0.2 s; the window is the sim's first to last status (start-up and shut-down excluded, as in the
@@ -39,12 +40,14 @@ def _at(samples: list[tuple[int, float]], ns: float) -> float:
     raise ValueError("the window is outside the samples")
 
 
-def run(followers: int, duration: float) -> dict[str, Any]:
+def run(followers: int, duration: float, rrd: bool = False) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
         args = ["-m", "convoy.agents.cli", "demo", "--lockstep", "--followers", str(followers),
                 "--duration", f"{duration:g}", "--report", report, "--log-dir",
                 os.path.join(tmp, "logs"), "--fleet", f"sc{os.getpid()}", "--quiet"]  # fmt: skip
+        if rrd:
+            args += ["--rrd", os.path.join(tmp, "run.rrd")]
         proc = _spawn(args)
         samples: dict[str, list[tuple[int, float]]] = {}
         try:
@@ -69,8 +72,9 @@ def run(followers: int, duration: float) -> dict[str, Any]:
     (w0, w1), (t0, t1) = pace["wall_ns"], pace["sim_s"]
     steps = (t1 - t0) / 0.02
     cpu = {name: _at(s, w1) - _at(s, w0) for name, s in sorted(samples.items())}
-    # pose, truth and ref from every robot, each step
-    msgs = 3 * (followers + 1)
+    # pose and truth from every robot each step, and the references the station follows: every
+    # robot's for a recording, else the leader's only
+    msgs = 3 * (followers + 1) if rrd else 2 * (followers + 1) + 1
     ground_ms = 1e3 * cpu["ground"] / steps
     return {
         "followers": followers,
@@ -87,9 +91,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--followers", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0, help="simulated s")
+    ap.add_argument("--rrd", action="store_true", help="the station also records a Rerun file")
     ap.add_argument("--json", action="store_true")
     ns = ap.parse_args()
-    r = run(ns.followers, ns.duration)
+    r = run(ns.followers, ns.duration, ns.rrd)
     if ns.json:
         print(json.dumps(r, indent=2))
         return
@@ -99,7 +104,7 @@ def main() -> None:
     for k, v in r["cpu_per_step_ms"].items():
         print(f"| {k} | {v:.3f} |")
     print(f"| all | {sum(r['cpu_per_step_ms'].values()):.3f} |")
-    print(f"station: {r['ground_us_per_msg']:.1f} us of CPU per recorded message, "
+    print(f"station: {r['ground_us_per_msg']:.1f} us of CPU per message it receives, "
           f"{r['ground_msgs_per_core_s']:.0f} messages/s at 100 % of a core")  # fmt: skip
 
 

@@ -260,10 +260,13 @@ class Status(Message):
     outage or a robot restart), which a :class:`Resume` must name to clear them. ``path_id`` is the
     last path a leader received (-1: none; always -1 for other roles) and ``path_refused`` whether
     it refused that one: every status repeats them, so they acknowledge a path whatever is lost.
+    ``wheel_envelope`` (rad/s, 0: none) is the largest wheel speed the robot's path allows it: a
+    leader's from its path, a follower's passed down from its predecessor's status, so every robot
+    of a chain is bounded by the path's profile, not by a predecessor that is itself catching up.
     """
 
     SCHEMA: ClassVar[str] = "convoy/status"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     role: str = field_spec("str", choices=ROLES)
     state: str = field_spec("str", choices=ROBOT_STATES)
@@ -275,10 +278,11 @@ class Status(Message):
     latches: tuple[int, ...] = field_spec("ids", (), lo=0, hi=MAX_LATCH_ID, max_len=64)
     path_id: int = field_spec("int", -1, lo=-1, hi=2**63 - 1)
     path_refused: bool = field_spec("bool", False)
+    wheel_envelope: float = field_spec("float", 0.0, lo=0.0, hi=1e4)
     header: Header = field_spec("header", EMPTY_HEADER)
 
     def __post_init__(self) -> None:
-        _finite("Status", self.tracking_error, self.robot_time)
+        _finite("Status", self.tracking_error, self.robot_time, self.wheel_envelope)
         if self.role not in ROLES:
             raise ConfigError(f"Status.role must be one of {ROLES}, got {self.role!r}")
         if self.state not in ROBOT_STATES:

@@ -93,6 +93,7 @@ __all__ = [
     "PursuitGains",
     "SMCGains",
     "SlidingModeController",
+    "govern",
     "make_controller",
     "to_wheels",
     "tracking_errors",
@@ -125,6 +126,19 @@ def to_wheels(spec: RobotSpec, v: float, w: float) -> tuple[float, float]:
     takes to a robot (saturation scales both wheels, so the commanded curvature is kept)."""
     left, right = unicycle_to_wheels(spec, v, w)
     return saturate_wheels(spec, left, right)
+
+
+def govern(spec: RobotSpec, v: float, w: float, cap: float) -> tuple[float, float]:
+    """(v, w) with no wheel above ``cap`` rad/s: slower, at the turn rate the law asked for (a
+    tracking law's w settles the curvature through its lateral feedback; scaling both would dilute
+    the turn by the share the speed is cut). A turn alone beyond the cap is a spin at the cap."""
+    r, half = spec.wheel_radius, spec.half_track
+    if (abs(v) + half * abs(w)) / r <= cap:
+        return v, w
+    v_room = cap * r - half * abs(w)
+    if v_room >= 0.0:
+        return math.copysign(min(abs(v), v_room), v), w
+    return 0.0, math.copysign(cap * r / half, w)
 
 
 def tracking_errors(x: float, y: float, theta: float, ref: RefSample) -> tuple[float, float, float]:

@@ -43,7 +43,12 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from convoy.agents.core.controllers import TRACKING_CONTROLLERS, Controller, make_controller
+from convoy.agents.core.controllers import (
+    TRACKING_CONTROLLERS,
+    Controller,
+    govern,
+    make_controller,
+)
 from convoy.agents.core.trajectories import RefSample
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError
@@ -221,13 +226,15 @@ class FollowerCommand:
 
 #: s over which a follower's gap correction comes back after a resume.
 SOFT_START = 3.0
-#: A follower's wheels stay within this share above its predecessor's wheel-speed need (the
-#: issue's bound is the path's profile + 10 %; the rest is left for sensing and motor lag).
+#: A follower's wheels stay within this share above its predecessor's wheel-speed need (and
+#: within the path's wheel envelope once the chain has passed it down: logic.wheel_envelope).
 SPEED_MARGIN = 0.05
 _FF_TAU: Final = 0.5  # s: low-pass on the predecessor's speed (pose noise must not open the cap)
 _GOV_HALF: Final = 0.1  # m: half the arc the governor's curvature is averaged over
 _LEAD_MAX: Final = 0.05  # m: the reference point's largest lead on the follower's own progress
-_FLOOR_SHARE: Final = 0.1  # of max_wheel_speed: the cap near rest (start, creep into the gap)
+#: Share of max_wheel_speed every wheel cap allows at least: near rest (the start, a creep into
+#: the gap) and on slow paths, a robot must still be able to steer.
+FLOOR_SHARE: Final = 0.1
 
 
 class PathFollower:
@@ -284,7 +291,10 @@ class PathFollower:
         self._dv = 0.0
         self._soft = 1.0  # share of v_corr_max allowed: ramps from 0 after a resume
         self._pred_v_lp = 0.0  # m/s: the predecessor's speed, low-passed (the governor)
-        self._floor = _FLOOR_SHARE * spec.max_wheel_speed
+        self._floor = FLOOR_SHARE * spec.max_wheel_speed
+        #: The largest wheel speed (rad/s) the path allows this robot (see logic.wheel_envelope),
+        #: or None while the chain has not passed one down.
+        self.envelope: float | None = None
 
     def soft_start(self) -> None:
         """After a resume: close the gap error built up while stopped over SOFT_START s, not at
@@ -302,19 +312,11 @@ class PathFollower:
         if dt > 0:
             self._pred_v_lp += min(1.0, dt / _FF_TAU) * (pred_v - self._pred_v_lp)
         per_v = (1.0 + self.spec.half_track * kappa) / self.spec.wheel_radius
-        return max(self._floor, (1.0 + self.speed_margin) * max(pred_v, self._pred_v_lp) * per_v)
-
-    def _govern(self, v: float, w: float, cap: float) -> tuple[float, float]:
-        """(v, w) with no wheel above ``cap``: slower, at the turn rate the law asked for (its w
-        does not depend on the speed driven, so its lateral feedback settles the curvature;
-        scaling both would dilute the turn by the speed's catch-up share)."""
-        r, half = self.spec.wheel_radius, self.spec.half_track
-        if (abs(v) + half * abs(w)) / r <= cap:
-            return v, w
-        v_room = cap * r - half * abs(w)
-        if v_room >= 0.0:
-            return min(v, v_room), w
-        return 0.0, math.copysign(cap * r / half, w)
+        cap = max(self._floor, (1.0 + self.speed_margin) * max(pred_v, self._pred_v_lp) * per_v)
+        # A predecessor that is itself catching up is faster than the path: relative to it
+        # alone, the margins would compound along a chain (1.05^n). The path's envelope, when
+        # the chain has passed it down, bounds every robot alike.
+        return cap if self.envelope is None else min(cap, self.envelope)
 
     def _progress(
         self, trail: Trail, x: float, y: float, s_star: float, pred_s: float
@@ -410,7 +412,7 @@ class PathFollower:
             return self.hold()
         v = max(0.0, min(self._v_lim, v))  # never backwards (see the module docstring)
         w = max(-self._w_lim, min(self._w_lim, w))
-        v, w = self._govern(v, w, cap)
+        v, w = govern(self.spec, v, w, cap)
         self._last = FollowerCommand(v, w, gap_error, lateral, ref, "tracking")
         return self._last
 

@@ -21,6 +21,12 @@ coasted to a stop on its command time-to-live while the network was down) or whe
 reached: it re-times it from the point nearest the robot and ramps the reference speed up from the
 robot's own speed at the path's acceleration, so no wheel exceeds the path's own speed profile
 because of the gap.
+
+Every robot of a convoy keeps its wheels within the path's **wheel envelope**
+(:func:`wheel_envelope`: the reference's peak wheel speed + 8 %). A leader scales both wheels
+down to it and its reference clock gives way by the same share; a follower's governor is bounded
+by it once the chain has passed it down (each agent's status carries it to the next robot), so a
+follower catching up behind another that is catching up does not compound the two margins.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from dataclasses import dataclass, replace
 
 from convoy.agents.core.controllers import PointToPointController, make_controller, to_wheels
 from convoy.agents.core.estimator import Estimate, Estimator
-from convoy.agents.core.follower import MimicFollower, PathFollower
+from convoy.agents.core.follower import FLOOR_SHARE, MimicFollower, PathFollower
 from convoy.agents.core.trajectories import (
     DEFAULT_ACCEL,
     RefSample,
@@ -41,7 +47,14 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Path, Pose
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
 
-__all__ = ["Decision", "FollowerLogic", "LeaderLogic", "goto_targets", "pose_from_estimate"]
+__all__ = [
+    "Decision",
+    "FollowerLogic",
+    "LeaderLogic",
+    "goto_targets",
+    "pose_from_estimate",
+    "wheel_envelope",
+]
 
 #: How every robot fuses its encoders and compass (see :mod:`convoy.agents.core.estimator`).
 ESTIMATOR_FUSION = "auto"
@@ -54,6 +67,19 @@ RETIME_GAP = 0.5
 RETIME_WINDOW = 2.0
 #: Spacing (m) of the points a named shape becomes for the point-to-point law.
 GOTO_SPACING = 0.1
+#: Share above the path's peak wheel speed that no robot's wheel command exceeds (the fleet's
+#: promise is the profile + 10 %; 2 % is left for a motor that overshoots its command).
+ENVELOPE_MARGIN = 0.08
+
+
+def wheel_envelope(traj: Trajectory, spec: RobotSpec) -> float:
+    """The wheel speed (rad/s) no robot of a convoy on ``traj`` is commanded beyond: the path's own
+    peak wheel speed plus :data:`ENVELOPE_MARGIN`, and never below the floor every robot needs to
+    steer near rest. Tracking noise (the leader correcting its position, a follower its gap)
+    otherwise drove wheels 14-29 % above the profile, and catching up after an outage 136 %."""
+    return max(
+        FLOOR_SHARE * spec.max_wheel_speed, (1.0 + ENVELOPE_MARGIN) * traj.peak_wheel_speed(spec)
+    )
 
 
 def goto_targets(path: Path, traj: Trajectory) -> list[tuple[float, float]]:
@@ -168,6 +194,9 @@ class LeaderLogic(_RobotLogic):
         self._speed = 0.0
         self._retime = False
         self.retimes = 0
+        #: The path's wheel envelope (rad/s), or None: no path, or the point-to-point law, whose
+        #: own speed law stops at every point.
+        self.envelope: float | None = None
 
     def set_path(self, path: Path) -> Trajectory:
         """Adopt a new path (raises InfeasibleError/ConfigError before changing anything)."""
@@ -184,6 +213,11 @@ class LeaderLogic(_RobotLogic):
         if isinstance(self.controller, PointToPointController):
             self.controller.set_targets(goto_targets(path, traj), path.speed)
         self.trajectory = traj
+        self.envelope = (
+            None
+            if isinstance(self.controller, PointToPointController)
+            else wheel_envelope(traj, self.spec)
+        )
         self.path_id = path.path_id
         self.t_ref = 0.0
         self.finished = False
@@ -267,6 +301,16 @@ class LeaderLogic(_RobotLogic):
             return self._zero(pose, "idle", fb.step, "path complete", err)
         v, w = self.controller.compute(est.x, est.y, est.theta, ref, dt if dt > 0 else 1e-3)
         left, right = to_wheels(self.spec, v, w)
+        peak = max(abs(left), abs(right))
+        if self.envelope is not None and peak > self.envelope:
+            # Both wheels scaled: the leader keeps the curvature its law asked for (cutting the
+            # speed alone turned noisy heading corrections into spins on the spot).
+            k = self.envelope / peak
+            left, right = left * k, right * k
+            # The schedule gives way: a reference that kept its pace would run away from a robot
+            # its envelope holds back (2-pulse encoders: 0.8 m behind after 10 s). It slows by the
+            # share cut and ramps back at the path's acceleration, as after a re-time.
+            self.rate = min(self.rate, k)
         return Decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
 
     def _goto(self, est: Estimate, pose: Pose, step: int, dt: float) -> Decision:
@@ -326,6 +370,17 @@ class FollowerLogic(_RobotLogic):
             kwargs["window"] = window
         self.follower = PathFollower(spec, gap=gap, **kwargs, **(gains or {}))  # type: ignore[arg-type]
         self.mimic = MimicFollower(spec, gap=gap)
+
+    @property
+    def envelope(self) -> float | None:
+        """The path's wheel envelope (rad/s) as passed down the chain, or None: until one is
+        known only the predecessor-relative governor bounds the wheels."""
+        return self.follower.envelope
+
+    @envelope.setter
+    def envelope(self, rad_s: float | None) -> None:
+        ok = rad_s is not None and math.isfinite(rad_s) and rad_s > 0
+        self.follower.envelope = rad_s if ok else None
 
     def resume(self) -> None:
         super().resume()

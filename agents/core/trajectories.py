@@ -253,6 +253,16 @@ class Trajectory:
         f = min(1.0, max(0.0, (v0 * tau + 0.5 * a * tau * tau) / self._ds))
         return self._at(i, f, v, a, t)
 
+    def peak_wheel_speed(self, spec: RobotSpec) -> float:
+        """The largest wheel speed (rad/s) the reference itself asks of ``spec``'s wheels: the
+        path's wheel-speed profile at its peak (the turn in place included), which every robot's
+        wheel envelope is measured against (see :mod:`convoy.agents.core.logic`)."""
+        drive = self._v * (1.0 + spec.half_track * np.abs(self._k)) / spec.wheel_radius
+        peak = float(np.max(drive)) if len(drive) else 0.0
+        if self._pivot is not None:
+            peak = max(peak, spec.half_track * self._pivot[3] / spec.wheel_radius)
+        return peak
+
     def lateral_distance(self, x: float, y: float) -> float:
         """Distance (m) from the point (x, y) to the reference path (polyline, <= 20k points)."""
         return float(self.lateral_distances(np.array([x]), np.array([y]))[0])

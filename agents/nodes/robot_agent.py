@@ -76,6 +76,7 @@ from convoy.protocol.messages import (
     Path,
     Pose,
     SpecMessage,
+    Status,
     WheelCommand,
 )
 from convoy.protocol.robot import PROFILES
@@ -210,7 +211,10 @@ class RobotAgent:
         )
         self.pred_sub = None
         self.pred_alive = None
+        self.pred_status_sub = None
         self.lead_enc_sub = None
+        #: The wheel envelope the chain passed down (rad/s), or None before one is heard.
+        self.envelope: float | None = None
         self.intake = PoseIntake(follows or "", self.deadline_ns)
         #: Lockstep: the predecessor step the loop is waiting for (none: its data need not wake
         #: the loop).
@@ -225,6 +229,7 @@ class RobotAgent:
             self.pred_sub = bus.subscribe(keys.pose_key(fleet, follows), Pose, mode="queue")
             self.pred_sub.wake_when(wanted)
             self.pred_alive = bus.watch_alive(keys.alive_key(fleet, keys.ANY, follows))
+            self.pred_status_sub = bus.subscribe(keys.status_key(fleet, follows), Status)
             if isinstance(logic, FollowerLogic) and logic.mode == "mimic":
                 self.lead_enc_sub = bus.subscribe(
                     keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024
@@ -297,6 +302,7 @@ class RobotAgent:
         if isinstance(self.logic, LeaderLogic) and self.path is not None:
             try:
                 self.logic.set_path(self.path)
+                self.status.envelope(self.logic.envelope)
             except (ConvoyError, ValueError) as exc:
                 self.ctx.app_rejected["infeasible_path"] += 1
                 self.status.path(self.path.path_id, refused=True)
@@ -372,6 +378,7 @@ class RobotAgent:
         self.logic.adopt(path, traj)
         self.path = path
         self.status.path(path.path_id)
+        self.status.envelope(self.logic.envelope)
         self.status.update(
             "idle" if self.logic.stopped else "tracking", detail=f"path {path.path_id}"
         )
@@ -503,6 +510,10 @@ class RobotAgent:
                     self.pred_buf.popitem(last=False)
             if accepted:
                 self._accept_predecessor()
+        if self.pred_status_sub is not None:
+            srec = self.pred_status_sub.take()
+            if srec is not None:
+                self._envelope_from(srec.message)
         if self.lead_enc_sub is not None and isinstance(self.logic, FollowerLogic):
             for erec in self.lead_enc_sub.drain():
                 self.lead_pending.append(erec.message)
@@ -519,6 +530,17 @@ class RobotAgent:
             else:
                 keep.append(fb)
         self.lead_pending = keep
+
+    def _envelope_from(self, st: Status) -> None:
+        """Adopt the predecessor's wheel envelope (0 in its status: none) and pass it on in ours.
+        Only from the source whose poses are followed: another session must not be able to
+        loosen (or choke) a follower's wheels by publishing on the predecessor's status key."""
+        src = st.header.source
+        if src != self.follows and src != self.intake.source:
+            self.ctx.app_rejected["wrong_source"] += 1
+            return
+        self.envelope = st.wheel_envelope if st.wheel_envelope > 0 else None
+        self.status.envelope(self.envelope)
 
     def _pred_alive(self) -> bool:
         return self.pred_alive is not None and bool(self.pred_alive.alive())
@@ -584,6 +606,7 @@ class RobotAgent:
             fresh = fresh and self._pred_alive()
             return self.logic.on_feedback(fb, None, fresh)
         pred, fresh = self._predecessor_for(rec)
+        self.logic.envelope = self.envelope
         return self.logic.on_feedback(fb, pred, fresh)
 
     def _time_jumps(self, rec: Received[EncoderFeedback]) -> bool:

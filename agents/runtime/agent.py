@@ -178,10 +178,17 @@ class StatusPublisher:
         self._latch_ids: tuple[int, ...] = ()
         self._path_id = -1
         self._path_refused = False
+        self._envelope = 0.0
+        self._envelope_sent = 0.0
 
     def path(self, path_id: int, *, refused: bool = False) -> None:
         """The last path received and whether it was refused: carried by every later status."""
         self._path_id, self._path_refused = path_id, refused
+
+    def envelope(self, rad_s: float | None) -> None:
+        """The wheel envelope in force (None: none), carried by every later status; a change is
+        published at the next update, so a chain passes a new path's envelope down at once."""
+        self._envelope = 0.0 if rad_s is None else max(0.0, min(rad_s, 1e4))
 
     @property
     def state(self) -> str:
@@ -198,7 +205,12 @@ class StatusPublisher:
         force: bool = False,
     ) -> None:
         now = time.monotonic()
-        same = state == self._state and detail == self._detail and self._ids() == self._latch_ids
+        same = (
+            state == self._state
+            and detail == self._detail
+            and self._ids() == self._latch_ids
+            and self._envelope == self._envelope_sent
+        )
         if same and now - self._last < self.period and not force:
             return
         if state != self._state:
@@ -217,6 +229,7 @@ class StatusPublisher:
     def _publish(self, state: str, detail: str, error: float, robot_time: float) -> None:
         self._state, self._detail, self._last = state, detail, time.monotonic()
         self._latch_ids = self._ids()
+        self._envelope_sent = self._envelope
         rejected = tuple(sorted(self.ctx.rejected().items()))[:64]
         self.pub.put(
             Status(
@@ -230,5 +243,6 @@ class StatusPublisher:
                 latches=self._latch_ids,
                 path_id=self._path_id,
                 path_refused=self._path_refused,
+                wheel_envelope=self._envelope,
             )
         )

@@ -242,6 +242,8 @@ def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> 
             pred_i = index[layout[j][1] or "L"]
             if run.follower_mode == "mimic" and prev_leader_fb is not None:
                 fl.on_leader_feedback(prev_leader_fb)
+            # The envelope passes down the chain as the agents' statuses pass it (the newest).
+            fl.envelope = logics[pred_i].envelope
             pred = prev_poses[pred_i]
             fresh = (
                 (prev_leader_fb is not None) if run.follower_mode == "mimic" else pred is not None

@@ -12,6 +12,7 @@ from collections.abc import Iterator
 
 import pytest
 from convoy.agents.core.build import RobotConfig
+from convoy.agents.core.logic import LeaderLogic, wheel_envelope
 from convoy.agents.nodes.robot_agent import RobotAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
@@ -130,3 +131,33 @@ def test_replayed_leader_poses_are_refused(rig: Rig) -> None:
     rig.step(20, forge=Header(source="L", epoch=epoch, seq=1))
     assert rig.follower.ctx.app_rejected["replay"] == 20
     assert rig.last_status().state == "tracking"
+
+
+def test_the_leaders_wheel_envelope_passes_down_and_an_impostors_status_is_refused(
+    rig: Rig,
+) -> None:
+    rig.step(60)
+    leader_logic = rig.leader.logic
+    assert isinstance(leader_logic, LeaderLogic) and leader_logic.trajectory is not None
+    want = wheel_envelope(leader_logic.trajectory, SPEC)
+    assert leader_logic.envelope == want
+    # 1 m circle at 0.2 m/s: 7.07 rad/s at the wheels, + 8 %.
+    assert want == pytest.approx(1.08 * 0.2 * (1 + SPEC.half_track) / SPEC.wheel_radius)
+    assert rig.follower.envelope == want
+    rig.ns += NS  # the next status repeats it
+    rig.step(1)
+    assert rig.last_status().wheel_envelope == want  # and F1 passes it on to its successor
+    # A status on L's key from another session would choke (or loosen) F1's wheels.
+    forged = Status(role="leader", state="tracking", wheel_envelope=0.5)
+    hdr = Header(source="X", epoch=5, seq=1, stamp_ns=rig.ns)
+    rig.net.inject(keys.status_key(FLEET, "L"), encode(with_header(forged, hdr)))
+    rig.step(50)
+    assert rig.follower.ctx.app_rejected["wrong_source"] == 1
+    assert rig.follower.envelope == want
+    assert rig.peak_cmd() > 5.0  # still driving at the path's pace
+
+
+def test_no_follower_wheel_command_exceeds_the_envelope(rig: Rig) -> None:
+    rig.step(400)
+    assert rig.follower.envelope is not None
+    assert 6.5 < rig.peak_cmd() <= rig.follower.envelope

@@ -416,19 +416,9 @@ def test_10pct_loss_on_a_follower_link_leaves_the_leader_undisturbed(
 
 
 #: No sprint: before the follower's governor, F1 and F2 closed a lost gap at the wheel cap
-#: (16.7 rad/s, 2.36x the profile); now each follower stays within 5 % of its predecessor's
-#: speed, and the largest peak measured in any phase was 9.1 rad/s (1.29x).
+#: (16.7 rad/s, 2.36x the profile). This coarser bound stays beside the profile + 10 % tests
+#: below, so a regression shows which of the two it broke.
 NO_SPRINT = 1.5
-
-#: The issue's bound (profile + 10 %) is still missed by tracking noise, not by catch-up: the
-#: leader itself reaches 8.1 rad/s (+14 %) in some runs, and each follower may add 5 % over its
-#: predecessor's speed to correct its own errors. Not strict: the peaks sit at 7.5-9.1 rad/s
-#: against the 7.77 rad/s bound, on either side of it from run to run.
-NOISE_OVER_BOUND = pytest.mark.xfail(
-    strict=False,
-    reason="tracking noise, not catch-up: the leader itself peaks at up to +14 % of the profile "
-    "and a follower may add 5 % over its predecessor (docs/faults.md)",
-)
 
 
 def test_no_follower_sprints_to_catch_up_after_loss_or_a_partition(
@@ -439,12 +429,10 @@ def test_no_follower_sprints_to_catch_up_after_loss_or_a_partition(
     assert _over(clean["partition"], NO_SPRINT, "peak_wheel_after_cut_rad_s") == {}, clean
 
 
-@NOISE_OVER_BOUND
 def test_10pct_loss_never_drives_a_wheel_beyond_the_profile(loss10: dict[str, Any]) -> None:
     assert _over_profile(loss10) == {}, loss10
 
 
-@NOISE_OVER_BOUND
 def test_30pct_loss_never_drives_a_wheel_beyond_the_profile(loss30: dict[str, Any]) -> None:
     assert _over_profile(loss30) == {}, loss30
 
@@ -471,7 +459,6 @@ def test_partitioned_follower_stops_its_successor_holds_and_both_rejoin(
     assert part["rejoin_after_resume_s"] < 10.0, part
 
 
-@NOISE_OVER_BOUND
 def test_partitioned_follower_rejoins_without_a_wheel_beyond_the_profile(
     clean: dict[str, Any],
 ) -> None:

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 from convoy.agents.cli.main import main
+from convoy.agents.core.trajectories import trajectory_from_path
 from convoy.agents.tools.track import RunSpec, run_track
 from convoy.protocol.errors import ConfigError
 from convoy.sim.noise import load_profile
@@ -225,3 +226,32 @@ def test_target_chain_of_ten() -> None:
     # Predecessor topology, realistic, circle. Measured rms lateral F1 8.4 mm, F10 13.4 mm (1.6x).
     robots = _robots(followers=10, duration=60, topology="predecessor")
     assert _f(robots["F10"], "rms_lateral_m") <= 2 * _f(robots["F1"], "rms_lateral_m")
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        {"noise": "paper", "shape": "sine"},
+        {"shape": "figure8", "topology": "leader"},
+        # Far from the start: the leader must catch its reference up, the followers their gap.
+        {"robot_offset": (0.15, -0.15, 0.4), "followers": 3},
+    ],
+    ids=["paper-sine", "figure8-leader-topology", "offset-start"],
+)
+def test_no_wheel_of_the_convoy_exceeds_the_paths_profile_plus_ten_percent(
+    case: dict[str, object],
+) -> None:
+    run = RunSpec(**{"duration": 10.0, "followers": 2, "seed": 4, **case})  # type: ignore[arg-type]
+    profile = trajectory_from_path(run.path(), run.robot_spec).peak_wheel_speed(run.robot_spec)
+    result = run_track(run)
+    for rid, s in result.recorder.series.items():
+        peak = float(np.max(np.abs(np.asarray(s.wheels))))
+        assert peak <= 1.10 * profile, (rid, peak, profile)
+
+
+def test_a_leader_held_back_by_its_envelope_is_not_left_behind_by_its_schedule() -> None:
+    # 2-pulse encoders: heading corrections take a share of the envelope. With the schedule kept,
+    # the leader ended 0.8 m behind its reference after 10 s; it gives way instead.
+    leader = _robots(noise="paper", shape="sine", followers=0, duration=10, seed=7)["L"]
+    assert _f(leader, "rms_position_m") < 0.1
+    assert _f(leader, "max_position_m") < 0.2

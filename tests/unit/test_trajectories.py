@@ -327,3 +327,32 @@ def test_a_waypoint_path_too_short_to_track_is_refused_with_its_length() -> None
     # Found by property testing: an 8 mm path that turns back on itself left nothing to sample.
     with pytest.raises(ConfigError, match="mm long once its corners"):
         make_trajectory("waypoints", 0.0, 0.3, spec=SPEC, points=[(0.0, 0.0078125), (0.0, 0.0)])
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        Path(path_id=1, shape="circle", size=1.0, speed=0.2),
+        Path(path_id=1, shape="sine", size=0.5, speed=0.25),
+        Path(path_id=1, shape="figure8", size=0.6, speed=0.15),
+        # Starts facing away from its first leg: a turn in place first.
+        Path(
+            path_id=1,
+            shape="waypoints",
+            size=0.0,
+            points=((0.0, 0.0), (-1.0, 0.0), (-1.0, 1.0)),
+            speed=0.2,
+        ),
+    ],
+    ids=lambda p: p.shape,
+)
+def test_peak_wheel_speed_is_the_largest_the_reference_asks_for(path: Path) -> None:
+    traj = trajectory_from_path(path, SPEC)
+    sampled = 0.0
+    for t in np.linspace(0.0, traj.duration, 20_000):
+        ref = traj.sample(float(t))
+        sampled = max(sampled, (abs(ref.v) + SPEC.half_track * abs(ref.w)) / SPEC.wheel_radius)
+    assert sampled > 0.0
+    # Between grid points the reference interpolates: the peak over the grid is the bound.
+    assert sampled <= traj.peak_wheel_speed(SPEC) * (1 + 1e-9)
+    assert sampled >= 0.99 * traj.peak_wheel_speed(SPEC)

@@ -230,6 +230,8 @@ class RobotAgent:
             self.pred_sub.wake_when(wanted)
             self.pred_alive = bus.watch_alive(keys.alive_key(fleet, keys.ANY, follows))
             self.pred_status_sub = bus.subscribe(keys.status_key(fleet, follows), Status)
+            # Its wheel envelope is read at our next feedback: no wake-up of its own.
+            self.pred_status_sub.wake_when(lambda _rec: False)
             if isinstance(logic, FollowerLogic) and logic.mode == "mimic":
                 self.lead_enc_sub = bus.subscribe(
                     keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024

@@ -11,9 +11,9 @@ step k-1 a follower needs was published by its predecessor in the previous pass.
 
 The agents share their subscriptions (:class:`SharedBus`): one wildcard subscription per stream
 (encoder, path) and one on the e-stop key serve every robot, routed by key on the loop's thread,
-and one liveliness watch serves every follower. A hosted robot's pose goes to the bus as always
-and to its hosted follower straight from the publisher (the same stamped message the follower
-would have decoded); only the pose of a predecessor hosted elsewhere comes through zenoh.
+and one liveliness watch serves every follower. A hosted robot's pose and status go to the bus as
+always and to its hosted follower straight from the publisher (the same stamped message the
+follower would have decoded); only those of a predecessor hosted elsewhere come through zenoh.
 Each zenoh subscription has its own Python callback thread: with one per robot and stream, 50
 robots meant some 200 threads handing the GIL to each other on every message.
 Each pass spins only the agents something arrived for, plus every agent at least every
@@ -52,7 +52,7 @@ from convoy.protocol.bus import (
     received,
 )
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import CONTROLLERS, Message, Pose
+from convoy.protocol.messages import CONTROLLERS, Message, Pose, Status
 from convoy.protocol.robot import PROFILES
 
 __all__ = ["AgentEntry", "SharedBus", "parse_entry", "run_agents"]
@@ -178,9 +178,9 @@ class _Fanout:
 
 
 class _TeePublisher(Publisher):
-    """A hosted robot's pose publisher: puts on the bus as any, and hands the stamped message to
-    the hosted followers of that robot at once (no loop back through zenoh, no decode, no
-    callback thread: half the messages a host of many robots received were its own poses)."""
+    """A hosted robot's pose (or status) publisher: puts on the bus as any, and hands the stamped
+    message to the hosted followers of that robot at once (no loop back through zenoh, no decode,
+    no callback thread: half the messages a host of many robots received were its own poses)."""
 
     def __init__(self, pub: Publisher, local: _Fanout) -> None:
         self.key = pub.key
@@ -233,12 +233,16 @@ class SharedBus(Bus):
             tuple(builder(fleet, keys.ANY).split("/")): builder(fleet, keys.ANY)
             for builder in (keys.encoder_key, keys.path_key)
         }
-        # A hosted robot's pose reaches its hosted followers from its publisher; a robot hosted
-        # elsewhere has its own subscription (a chain may continue from another process).
-        self._local_poses = {keys.pose_key(fleet, rid) for rid in hosted}
-        # A follower reads its predecessor's pose at its own feedback (which spins it anyway; in
-        # lockstep it waits for it there): a pose alone need not spin it.
-        self._pose_feed = _Fanout(self, None, Pose, touch=False)
+        # A hosted robot's pose and status reach its hosted followers from its publishers; a
+        # robot hosted elsewhere has its own subscriptions (a chain may continue from another
+        # process). A follower reads both at its own feedback (which spins it anyway; in lockstep
+        # it waits for the pose there): they need not spin it.
+        pose_feed = _Fanout(self, None, Pose, touch=False)
+        status_feed = _Fanout(self, None, Status, touch=False)
+        self._local: dict[str, tuple[type, _Fanout]] = {}
+        for rid in hosted:
+            self._local[keys.pose_key(fleet, rid)] = (Pose, pose_feed)
+            self._local[keys.status_key(fleet, rid)] = (Status, status_feed)
         self._estop = keys.estop_key(fleet)
         self._fanouts: dict[tuple[str, Any], _Fanout] = {}
         self._alive_expr = keys.alive_key(fleet, keys.ANY, keys.ANY)
@@ -282,9 +286,8 @@ class SharedBus(Bus):
 
     def publisher(self, key: str, qos: QoS | None = None) -> Publisher:
         pub = self.bus.publisher(key, qos)
-        if key in self._local_poses:
-            return _TeePublisher(pub, self._pose_feed)
-        return pub
+        local = self._local.get(key)
+        return pub if local is None else _TeePublisher(pub, local[1])
 
     def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
         return self.bus.publish(key, msg, qos)
@@ -297,9 +300,10 @@ class SharedBus(Bus):
         mode: Literal["latest", "queue"] = "latest",
         maxlen: int = 256,
     ) -> Subscription[M]:
-        if key_expr in self._local_poses and expect is Pose:
-            local: _View[M] = self._pose_feed.view(key_expr, self.owner, mode, maxlen)
-            return local
+        local = self._local.get(key_expr)
+        if local is not None and expect is local[0]:
+            view: _View[M] = local[1].view(key_expr, self.owner, mode, maxlen)
+            return view
         chunks = key_expr.split("/")
         wild = None
         if key_expr == self._estop:
@@ -311,8 +315,8 @@ class SharedBus(Bus):
         fan = self._fanouts.get((wild, expect))
         if fan is None:
             fan = self._fanouts[(wild, expect)] = _Fanout(self, wild, expect)
-        view: _View[M] = fan.view(key_expr, self.owner, mode, maxlen)
-        return view
+        shared: _View[M] = fan.view(key_expr, self.owner, mode, maxlen)
+        return shared
 
     def declare_token(self, key: str) -> Token:
         return self.bus.declare_token(key)

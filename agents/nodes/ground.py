@@ -678,11 +678,17 @@ def cmd_resume(ns: argparse.Namespace) -> int:
     return 0
 
 
-#: The station's loop runs at most one turn per this many s (the latency it adds to an e-stop, a
-#: status or a served pose).
+#: The station's loop takes in the per-step streams once per this many s (the latency it adds to
+#: a recorded step, a status row or a served pose; an e-stop is handled on arrival).
 STATION_PERIOD = 0.02
-#: With nothing arriving, a turn still runs this often (the status heartbeat, stale rows).
-IDLE_WAKE = 0.1
+#: Streams that arrive every step or often: they do not wake the station's loop, whose turn each
+#: period drains them (waking per message, a thread switch and a GIL hand-over each, was most of
+#: the station's CPU).
+PERIODIC_STREAMS = ("pose", "truth", "ref", "cmd", "status")
+
+
+def _never(_item: Received[Any]) -> bool:
+    return False
 
 
 def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
@@ -725,6 +731,9 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         ref_robots=None if sink is not None or web_page is not None else leaders,
     )
     install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
+    for stream, sub in st.subs:
+        if stream in PERIODIC_STREAMS:
+            sub.wake_when(_never)
     if sink is not None:
         st.listeners.append(sink)
     end = None if ns.duration is None else time.monotonic() + ns.duration
@@ -737,20 +746,15 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 bus.wakeup.clear()  # before reading: what arrives from here on wakes the next turn
-                began = time.monotonic()
                 st.poll()
                 latch.poll()
                 state, detail = _station_state(st, latch)
                 own.update(state, detail=detail)
                 if web is not None:
                     web.run_pending()
-                # At most one turn a period: waking per message (a thread switch and a GIL
-                # hand-over each) was most of the station's CPU, and a turn drains whatever came
-                # meanwhile. So an e-stop is handled within a period of its arrival.
-                rest = STATION_PERIOD - (time.monotonic() - began)
-                if rest > 0 and stop.wait(rest):
-                    break
-                bus.wakeup.wait(IDLE_WAKE)
+                # One turn a period drains what the streams brought meanwhile; anything else that
+                # sets wakeup (an e-stop, a path, a token, the page, a signal) starts one at once.
+                bus.wakeup.wait(STATION_PERIOD)
             st.poll()
         finally:
             own.update("stopped", detail="station exiting")

@@ -192,6 +192,15 @@ class Demo:
             sim_node = replace(net, role="sim", flags=tuple(sim_flags))
             sim = self.spawn("sim", sim_node)
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
+            ids = {r for r, _, _ in layout}
+
+            def robot_states() -> dict[str, str]:
+                return {
+                    rid: (v.status.state if v.status else "?")
+                    for rid, v in station.robots.items()
+                    if rid in ids
+                }
+
             states: dict[str, str] = {}
             # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up
             pace: list[tuple[int, float]] = []
@@ -202,16 +211,18 @@ class Demo:
                 if simv is not None and simv.status is not None:
                     progress(simv.status.robot_time)
                     if simv.status.robot_time > 0:
+                        if not pace or simv.status.robot_time > pace[-1][1]:
+                            # The states while the world still runs: once it has stopped,
+                            # every agent goes holding (no feedback) after its deadline, and on
+                            # a loaded machine the sim's exit can take longer than that.
+                            states = robot_states()
                         pace.append((simv.status_ns, simv.status.robot_time))
                 bus.wakeup.wait(0.2)
                 bus.wakeup.clear()
             progress.done()
             station.poll()
-            states = {
-                rid: (v.status.state if v.status else "?")
-                for rid, v in station.robots.items()
-                if rid in {r for r, _, _ in layout}
-            }
+            if not states:
+                states = robot_states()
             # Stop every robot first, then the processes.
             for _ in range(3):
                 bus.publish(

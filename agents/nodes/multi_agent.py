@@ -23,7 +23,6 @@ Each pass spins only the agents something arrived for, plus every agent at least
 from __future__ import annotations
 
 import argparse
-import collections
 import math
 import threading
 import time
@@ -47,7 +46,9 @@ from convoy.protocol.bus import (
     Publisher,
     QoS,
     Received,
+    RejectCounter,
     Subscription,
+    SubscriptionState,
     Token,
     received,
 )
@@ -79,59 +80,42 @@ def _matches(pattern: tuple[str, ...], key: str) -> bool:
 class _View(Subscription[M]):
     """One agent's subscription on a concrete key, fed by a :class:`_Fanout` on the loop's thread.
 
-    Same semantics as the bus's own subscriptions (bounded queue dropping the oldest and
-    counting it, or the latest value), without a thread of its own."""
+    The bus's own storage (:class:`SubscriptionState`: a bounded queue dropping the oldest and
+    counting it, or the latest value), without a thread of its own: its wake-up event is its own
+    and unused, since views are filled on the thread that reads them."""
 
-    def __init__(self, fanout: _Fanout, owner: int, mode: str, maxlen: int) -> None:
+    def __init__(
+        self, fanout: _Fanout, owner: int, mode: Literal["latest", "queue"], maxlen: int
+    ) -> None:
         self._fanout = fanout
         self.owner = owner
-        self._queue = mode == "queue"
-        self._maxlen = maxlen
-        self._pending: collections.deque[Received[M]] = collections.deque()
-        self._latest: Received[M] | None = None
-        self._per_key: dict[str, Received[M]] = {}
-        self._fresh = False
-        self.dropped = 0
+        self._state: SubscriptionState[M] = SubscriptionState(
+            mode, maxlen, threading.Event(), fanout.shared.overflow
+        )
         self.closed = False
 
+    @property
+    def dropped(self) -> int:
+        return self._state.dropped
+
     def push(self, rec: Received[M]) -> None:
-        self._latest = rec
-        self._per_key[rec.key] = rec
-        self._fresh = True
-        if self._queue:
-            if len(self._pending) >= self._maxlen:
-                self._pending.popleft()
-                self.dropped += 1
-                self._fanout.shared.overflow["overflow"] += 1
-            self._pending.append(rec)
+        self._state.deliver(rec)
 
     def latest(self) -> Received[M] | None:
         self._fanout.pump()
-        return self._latest
+        return self._state.latest()
 
     def take(self) -> Received[M] | None:
         self._fanout.pump()
-        if not self._fresh:
-            return None
-        self._fresh = False
-        self._pending.clear()
-        return self._latest
+        return self._state.take()
 
     def snapshot(self) -> dict[str, Received[M]]:
         self._fanout.pump()
-        return dict(self._per_key)
+        return self._state.snapshot()
 
     def drain(self) -> list[Received[M]]:
         self._fanout.pump()
-        if not self._fresh:
-            return []
-        self._fresh = False
-        if not self._queue:
-            assert self._latest is not None
-            return [self._latest]
-        out = list(self._pending)
-        self._pending.clear()
-        return out
+        return self._state.drain()
 
     def close(self) -> None:
         self.closed = True
@@ -154,7 +138,9 @@ class _Fanout:
         )
         self.routes: dict[str, list[_View[Any]]] = {}
 
-    def view(self, key: str, owner: int, mode: str, maxlen: int) -> _View[Any]:
+    def view(
+        self, key: str, owner: int, mode: Literal["latest", "queue"], maxlen: int
+    ) -> _View[Any]:
         v: _View[Any] = _View(self, owner, mode, maxlen)
         self.routes.setdefault(key, []).append(v)
         return v
@@ -227,7 +213,8 @@ class SharedBus(Bus):
         self.source, self.epoch, self.wakeup = bus.source, bus.epoch, bus.wakeup
         self.owner = -1
         self.touched: set[int] = set()
-        self.overflow: collections.Counter[str] = collections.Counter()
+        #: What the views dropped (their queues' overflow), beside the real bus's own counts.
+        self.overflow = RejectCounter()
         self._fleet = fleet
         self._wild = {
             tuple(builder(fleet, keys.ANY).split("/")): builder(fleet, keys.ANY)
@@ -280,7 +267,7 @@ class SharedBus(Bus):
     # -- Bus ----------------------------------------------------------------------------------
     def rejected(self) -> dict[str, int]:
         out = dict(self.bus.rejected())
-        for k, v in self.overflow.items():
+        for k, v in self.overflow.snapshot().items():
             out[k] = out.get(k, 0) + v
         return out
 

@@ -17,7 +17,8 @@ from convoy.agents.runtime.agent import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS
 from convoy.protocol.memory import MemoryNetwork
-from convoy.protocol.messages import EStop, Path, Pose, Resume
+from convoy.protocol.errors import ConfigError
+from convoy.protocol.messages import EncoderFeedback, EStop, Path, Pose, Resume
 from convoy.protocol.messages import WheelCommand as Cmd
 from convoy.protocol.robot import RobotSpec
 from convoy.sim.noise import load_profile
@@ -105,3 +106,30 @@ def test_a_chain_on_one_shared_bus_decides_exactly_as_on_buses_of_its_own(
     assert len(alone["cmds"]) > 4 * 150
     assert together == alone
     assert together["states"] == ["tracking"] * len(CHAIN)
+
+
+def test_a_view_keeps_the_bus_bounds_and_counts_what_it_drops() -> None:
+    net = MemoryNetwork()
+    shared = SharedBus(net.bus("agents"), FLEET, frozenset({"L"}))
+    sim = net.bus("sim")
+    key = keys.encoder_key(FLEET, "L")
+    view = shared.subscribe(key, EncoderFeedback, mode="queue", maxlen=2)
+    newest = shared.subscribe(key, EncoderFeedback)  # latest mode
+    for k in range(5):
+        fb = EncoderFeedback(
+            left_ticks=k,
+            right_ticks=k,
+            ticks_per_rev=360,
+            robot_time=0.02 * k,
+            step=k,
+            heading=None,
+        )
+        sim.publish(key, fb)
+    assert [r.message.step for r in view.drain()] == [3, 4]  # the oldest dropped
+    assert view.dropped == 3
+    assert shared.rejected()["overflow"] == 3
+    taken = newest.take()
+    assert taken is not None and taken.message.step == 4
+    assert newest.take() is None  # nothing new since
+    with pytest.raises(ConfigError, match="mode"):
+        shared.subscribe(key, EncoderFeedback, mode="lifo")  # type: ignore[arg-type]

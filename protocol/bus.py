@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Generic, Literal, Protocol, TypeVar
+from typing import Any, Generic, Literal, Protocol, TypeVar
 
 from convoy.protocol.codec import with_header
 from convoy.protocol.errors import ConfigError, InvalidKeyError
@@ -58,6 +58,7 @@ __all__ = [
     "Token",
     "check_key_expr",
     "from_the_future",
+    "never",
     "received",
 ]
 
@@ -220,9 +221,16 @@ class Bus(Protocol):
         *,
         mode: Literal["latest", "queue"] = "latest",
         maxlen: int = 256,
+        polled: bool = False,
     ) -> Subscription[M]:
         """Subscribe to a key or wildcard expression; messages not of type ``expect`` are rejected
-        (reason ``unexpected``)."""
+        (reason ``unexpected``).
+
+        ``polled``: for a loop that reads this stream at its own pace (a period, or when another
+        event wakes it). Such a subscription never sets ``wakeup``, and a transport may keep its
+        samples undecoded until a read (``latest``/``take``/``snapshot``/``drain``) takes them
+        in, so a message costs no thread hand-over on arrival; ``recv_ns`` is then the time of
+        that read. The rest is as for any subscription."""
         ...
 
     def declare_token(self, key: str) -> Token:
@@ -417,6 +425,11 @@ class AliveSet:
     def alive(self) -> set[str]:
         with self._lock:
             return set(self._keys)
+
+
+def never(_item: Received[Any]) -> bool:
+    """A ``wake_when`` test for a stream that never wakes its loop."""
+    return False
 
 
 def from_the_future(msg: Message, recv_ns: int) -> bool:

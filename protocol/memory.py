@@ -28,6 +28,7 @@ from convoy.protocol.bus import (
     SubscriptionState,
     check_key_expr,
     from_the_future,
+    never,
     received,
 )
 from convoy.protocol.codec import decode, encode
@@ -255,11 +256,14 @@ class MemoryBus:
         *,
         mode: Literal["latest", "queue"] = "latest",
         maxlen: int = 256,
+        polled: bool = False,
     ) -> _MemorySubscription[M]:
         self._check_open()
         sub: _MemorySubscription[M] = _MemorySubscription(
             self, check_key_expr(key_expr, concrete=False), expect, mode, maxlen
         )
+        if polled:  # stored at once, as ever here; only the wake-up goes
+            sub.wake_when(never)
         self.network._add(sub)
         return sub
 

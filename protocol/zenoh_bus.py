@@ -42,6 +42,7 @@ from convoy.protocol.bus import (
     SubscriptionState,
     check_key_expr,
     from_the_future,
+    never,
     received,
 )
 from convoy.protocol.codec import decode, encode
@@ -112,6 +113,11 @@ def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
     return conf
 
 
+#: Samples a polled subscription's channel holds between two reads: 1.6 s of a 50-robot fleet's
+#: poses at 50 Hz, for a reader that reads every 20 ms.
+POLLED_RING = 4096
+
+
 class _ZenohSubscription(SubscriptionState[M]):
     def __init__(self, bus: ZenohBus, expect: Any, mode: Any, maxlen: int) -> None:
         super().__init__(mode, maxlen, bus.wakeup, bus._rejects)
@@ -137,6 +143,38 @@ class _ZenohSubscription(SubscriptionState[M]):
 
     def close(self) -> None:
         self._bus._undeclare(self._entity)
+
+
+class _PolledZenohSubscription(_ZenohSubscription[M]):
+    """Samples wait undecoded in zenoh's own channel until a read takes them in: no callback
+    thread, so no thread switch and GIL hand-over per message (about 50 us of a station's CPU
+    each), and no wake-up."""
+
+    _channel: Any = None
+
+    def _pull(self) -> None:
+        channel = self._channel
+        if channel is None:
+            return
+        on_sample = self.on_sample
+        while (sample := channel.try_recv()) is not None:
+            on_sample(sample)
+
+    def latest(self) -> Received[M] | None:
+        self._pull()
+        return super().latest()
+
+    def take(self) -> Received[M] | None:
+        self._pull()
+        return super().take()
+
+    def snapshot(self) -> dict[str, Received[M]]:
+        self._pull()
+        return super().snapshot()
+
+    def drain(self) -> list[Received[M]]:
+        self._pull()
+        return super().drain()
 
 
 class _ZenohPublisher:
@@ -241,8 +279,18 @@ class ZenohBus:
         *,
         mode: Literal["latest", "queue"] = "latest",
         maxlen: int = 256,
+        polled: bool = False,
     ) -> _ZenohSubscription[M]:
         check_key_expr(key_expr, concrete=False)
+        if polled:
+            psub: _PolledZenohSubscription[M] = _PolledZenohSubscription(self, expect, mode, maxlen)
+            psub.wake_when(never)
+            # A ring, not a FIFO: a reader that falls behind must never block zenoh's receive
+            # thread (which also carries this process's e-stops); it loses the oldest instead.
+            ring: Any = zenoh.handlers.RingChannel(POLLED_RING)
+            entity = self._declare(lambda s: s.declare_subscriber(key_expr, ring), key_expr)
+            psub._entity, psub._channel = entity, entity.handler
+            return psub
         sub: _ZenohSubscription[M] = _ZenohSubscription(self, expect, mode, maxlen)
         handler = zenoh.handlers.Callback(sub.on_sample)
         sub._entity = self._declare(lambda s: s.declare_subscriber(key_expr, handler), key_expr)

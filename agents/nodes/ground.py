@@ -74,6 +74,11 @@ MAX_EVENTS = 1000
 
 #: The per-robot streams a station can follow.
 STREAMS = ("pose", "truth", "ref", "status", "cmd", "path")
+#: Streams that arrive every step or often. A station that drains them once a period (its own
+#: loop) takes them polled: they do not wake it, and each message costs no callback thread's
+#: hand-over (waking per message, a thread switch and a GIL hand-over each, was most of the
+#: station's CPU; the hand-over alone about 50 us a message).
+PERIODIC_STREAMS = ("pose", "truth", "ref", "cmd", "status")
 
 
 @dataclass(frozen=True)
@@ -152,7 +157,8 @@ class GroundStation:
     robot's own agent (the source and epoch of that robot's leader/follower status, with its
     token alive) and a path the leader has accepted. Its robot table is bounded (``max_robots``,
     least recently heard dropped) and so is every queue and log it keeps. ``ref_robots`` names
-    the robots whose reference it follows (None: every robot's).
+    the robots whose reference it follows (None: every robot's). ``polled``: its loop calls
+    ``poll`` once a period, so it takes the per-step streams polled (see ``Bus.subscribe``).
     """
 
     def __init__(
@@ -166,6 +172,7 @@ class GroundStation:
         streams: tuple[str, ...] = STREAMS,
         max_robots: int = DEFAULT_MAX_ROBOTS,
         ref_robots: tuple[str, ...] | None = None,
+        polled: bool = False,
     ) -> None:
         self.bus = bus
         self.fleet = fleet
@@ -188,7 +195,16 @@ class GroundStation:
         # Each stream costs a decode per message: a tool that only needs statuses asks for those,
         # and a station whose report reads only the leaders' references follows only theirs.
         self.subs: list[tuple[str, Subscription[Any]]] = [
-            (name, bus.subscribe(builder(fleet, rid), cls, mode="queue", maxlen=maxlen))
+            (
+                name,
+                bus.subscribe(
+                    builder(fleet, rid),
+                    cls,
+                    mode="queue",
+                    maxlen=maxlen,
+                    polled=polled and name in PERIODIC_STREAMS,
+                ),
+            )
             for name, (builder, cls, maxlen) in table.items()
             if name in streams
             for rid in (ref_robots if name == "ref" and ref_robots is not None else (any_,))
@@ -681,14 +697,6 @@ def cmd_resume(ns: argparse.Namespace) -> int:
 #: The station's loop takes in the per-step streams once per this many s (the latency it adds to
 #: a recorded step, a status row or a served pose; an e-stop is handled on arrival).
 STATION_PERIOD = 0.02
-#: Streams that arrive every step or often: they do not wake the station's loop, whose turn each
-#: period drains them (waking per message, a thread switch and a GIL hand-over each, was most of
-#: the station's CPU).
-PERIODIC_STREAMS = ("pose", "truth", "ref", "cmd", "status")
-
-
-def _never(_item: Received[Any]) -> bool:
-    return False
 
 
 def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
@@ -729,11 +737,9 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         streams=streams,
         max_robots=max(1, ns.max_robots),
         ref_robots=None if sink is not None or web_page is not None else leaders,
+        polled=True,
     )
     install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
-    for stream, sub in st.subs:
-        if stream in PERIODIC_STREAMS:
-            sub.wake_when(_never)
     if sink is not None:
         st.listeners.append(sink)
     end = None if ns.duration is None else time.monotonic() + ns.duration

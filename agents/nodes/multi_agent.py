@@ -50,6 +50,7 @@ from convoy.protocol.bus import (
     Subscription,
     SubscriptionState,
     Token,
+    never,
     received,
 )
 from convoy.protocol.errors import ConfigError
@@ -286,10 +287,13 @@ class SharedBus(Bus):
         *,
         mode: Literal["latest", "queue"] = "latest",
         maxlen: int = 256,
+        polled: bool = False,
     ) -> Subscription[M]:
         local = self._local.get(key_expr)
         if local is not None and expect is local[0]:
             view: _View[M] = local[1].view(key_expr, self.owner, mode, maxlen)
+            if polled:
+                view.wake_when(never)
             return view
         chunks = key_expr.split("/")
         wild = None
@@ -298,11 +302,13 @@ class SharedBus(Bus):
         elif keys.ANY not in chunks:
             wild = next((w for p, w in self._wild.items() if _matches(p, key_expr)), None)
         if wild is None:
-            return self.bus.subscribe(key_expr, expect, mode=mode, maxlen=maxlen)
+            return self.bus.subscribe(key_expr, expect, mode=mode, maxlen=maxlen, polled=polled)
         fan = self._fanouts.get((wild, expect))
         if fan is None:
             fan = self._fanouts[(wild, expect)] = _Fanout(self, wild, expect)
         shared: _View[M] = fan.view(key_expr, self.owner, mode, maxlen)
+        if polled:
+            shared.wake_when(never)
         return shared
 
     def declare_token(self, key: str) -> Token:

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -216,3 +217,52 @@ def test_clients_through_a_python_router(spawn: Spawn) -> None:
     finally:
         stop.set()
         thread.join(timeout=10)
+
+
+def test_a_polled_subscription_takes_everything_in_at_a_read_and_never_wakes(
+    bus: ZenohBus, port: int, spawn: Spawn
+) -> None:
+    """A polled subscription (the station's per-step streams) over real zenoh from another
+    process: every message, in order, at the reader's next read; a malformed one counted then;
+    and its bus's wakeup never set by them (the station's loop is not woken per message)."""
+    start_peer(bus, spawn, peer_args(port))
+    with open_bus(loopback_peer(None, [port]), "poller") as quiet:
+        poses: Subscription[Pose] = quiet.subscribe(
+            keys.pose_key(ECHO, "a"), Pose, mode="queue", maxlen=4096, polled=True
+        )
+        probe = quiet.subscribe(keys.ref_key(ECHO, "a"), Pose)  # a woken stream, for the match
+        probe.wake_when(lambda _item: True)
+        wait_for(
+            quiet,
+            lambda: (
+                bool(bus.publish(keys.ref_key(FLEET, "a"), Pose(x=0, y=0, theta=0)))
+                and probe.latest() is not None
+            ),
+            20.0,
+            "the poller to be reachable",
+        )
+        probe.close()
+        quiet.wakeup.clear()
+        n = 300
+        for i in range(n):
+            bus.publish(keys.pose_key(FLEET, "a"), Pose(x=float(i), y=0.0, theta=0.0, step=i))
+        with zenoh.open(to_zenoh_config(loopback_peer(None, [port]))) as raw:
+            junk: Any = raw.declare_publisher(keys.pose_key(ECHO, "a"))
+            wait_for(bus, lambda: bool(junk.matching_status.matching), 10.0, "the junk to match")
+            junk.put(b"\xc1not msgpack")
+            junk.undeclare()
+        got: list[int] = []
+
+        def all_in() -> bool:
+            got.extend(r.message.step for r in poses.drain())
+            return len(got) >= n and quiet.rejected().get("msgpack", 0) >= 1
+
+        start = time.monotonic()
+        while not all_in():
+            assert time.monotonic() - start < 20.0, f"only {len(got)} of {n} poses read"
+            # The reader's own period, which is what a polled stream is for; a wake-up fails.
+            assert not quiet.wakeup.wait(0.02), "a polled stream woke the loop"
+        assert got == list(range(n))
+        assert not quiet.wakeup.is_set()
+        last = poses.latest()
+        assert last is not None and last.message.step == n - 1

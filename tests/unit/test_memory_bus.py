@@ -78,6 +78,18 @@ def test_queue_mode_drain_and_overflow(net: MemoryNetwork) -> None:
     assert sub.take() is not None and sub.drain() == []  # take consumes the backlog too
 
 
+def test_a_polled_subscription_stores_everything_and_never_wakes(net: MemoryNetwork) -> None:
+    a, b = net.bus("r1"), net.bus("r2")
+    sub = b.subscribe(keys.pose_key(F, "r1"), Pose, mode="queue", polled=True)
+    for i in range(3):
+        a.publish(keys.pose_key(F, "r1"), pose(float(i)))
+    assert not b.wakeup.is_set()
+    assert [r.message.x for r in sub.drain()] == [0.0, 1.0, 2.0]
+    woken = b.subscribe(keys.pose_key(F, "r1"), Pose)  # the same stream, not polled: wakes
+    a.publish(keys.pose_key(F, "r1"), pose(3.0))
+    assert b.wakeup.is_set() and woken.latest() is not None
+
+
 def test_wake_when_filters_the_wakeup_never_the_data(
     net: MemoryNetwork, caplog: pytest.LogCaptureFixture
 ) -> None:

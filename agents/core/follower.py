@@ -37,6 +37,7 @@ follower path at the end").
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from collections import deque
 from dataclasses import dataclass
 from typing import Final
@@ -83,6 +84,11 @@ class Trail:
     Bounds: points older than ``latest_s - window`` are dropped, and moves shorter than ``min_ds``
     (chosen so the window fits in ``max_points``, at least 1 mm) are not recorded, so memory is
     O(max_points) however long the run.
+
+    The samples are kept twice: as Python lists, for the scalar look-ups (``at``, ``turn_rate``,
+    bisection), where a numpy call's fixed cost is most of the work, and in arrays with each
+    segment's (dx, dy, ds, squared length) beside them, for :meth:`project`'s vectorised search;
+    a segment's differences are taken once, when its end point arrives, not at every search.
     """
 
     def __init__(
@@ -101,7 +107,12 @@ class Trail:
         self.max_points = max_points
         self.min_ds = max(0.001, 2.0 * self.window / max_points)
         self._buf = np.empty((max_points, 4))  # columns x, y, theta (unwrapped), s
-        self._n = 0
+        # Row i: the segment from sample i to sample i + 1 (dx, dy, ds, max(dx^2 + dy^2, 1e-18)).
+        self._seg = np.empty((max_points, 4))
+        self._xs: list[float] = []
+        self._ys: list[float] = []
+        self._ths: list[float] = []
+        self._ss: list[float] = []
         n_seed = max(2, min(max_points // 4, math.ceil(self.window / 0.05) + 1))
         c, si = math.cos(theta), math.sin(theta)
         for k in range(n_seed):
@@ -109,33 +120,44 @@ class Trail:
             self._push(x - c * back, y - si * back, theta, s - back)
 
     def _push(self, x: float, y: float, th: float, s: float) -> None:
-        if self._n == self.max_points:
+        if len(self._ss) == self.max_points:
             self._compact()
-        self._buf[self._n] = (x, y, th, s)
-        self._n += 1
+        n = len(self._ss)
+        self._buf[n] = (x, y, th, s)
+        if n:
+            dx, dy = x - self._xs[-1], y - self._ys[-1]
+            self._seg[n - 1] = (dx, dy, s - self._ss[-1], max(dx * dx + dy * dy, 1e-18))
+        self._xs.append(x)
+        self._ys.append(y)
+        self._ths.append(th)
+        self._ss.append(s)
 
     def _compact(self) -> None:
-        data = self._buf[: self._n]
+        data = self._buf[: len(self._ss)]
         keep = data[:, 3] >= data[-1, 3] - self.window
         keep[max(0, int(np.argmax(keep)) - 1)] = True  # one point before the window: interpolation
         kept = data[keep]
         if len(kept) > 0.75 * self.max_points:  # denser than min_ds promised: thin the oldest half
             half = len(kept) // 2
             kept = np.concatenate((kept[:half:2], kept[half:]))
-        self._buf[: len(kept)] = kept
-        self._n = len(kept)
+        n = len(kept)
+        self._buf[:n] = kept
+        seg = self._seg[: n - 1]
+        seg[:, :3] = kept[1:, (0, 1, 3)] - kept[:-1, (0, 1, 3)]
+        seg[:, 3] = np.maximum(seg[:, 0] * seg[:, 0] + seg[:, 1] * seg[:, 1], 1e-18)
+        self._xs, self._ys, self._ths, self._ss = (kept[:, c].tolist() for c in range(4))
 
     @property
     def latest_s(self) -> float:
         """Arc length of the newest sample, m."""
-        return float(self._buf[self._n - 1, 3])
+        return self._ss[-1]
 
     @property
     def oldest_s(self) -> float:
-        return float(self._buf[0, 3])
+        return self._ss[0]
 
     def __len__(self) -> int:
-        return self._n
+        return len(self._ss)
 
     def add(self, x: float, y: float, theta: float, s: float) -> bool:
         """Record a predecessor sample; False (ignored) unless ``min_ds`` beyond the newest."""
@@ -143,43 +165,52 @@ class Trail:
             math.isfinite(x) and math.isfinite(y) and math.isfinite(theta) and math.isfinite(s)
         ):
             return False
-        last = self._buf[self._n - 1]
-        if s < last[3] + self.min_ds:
+        if s < self._ss[-1] + self.min_ds:
             return False
-        self._push(x, y, float(last[2]) + wrap_angle(theta - float(last[2])), s)
+        last_th = self._ths[-1]
+        self._push(x, y, last_th + wrap_angle(theta - last_th), s)
         return True
+
+    def _theta_at(self, s: float) -> float:
+        """The unwrapped heading at ``s`` within the window, as ``np.interp`` computes it (the same
+        branches and the same operations, so the same bits)."""
+        ss, ths = self._ss, self._ths
+        j = bisect_right(ss, s) - 1
+        if j < 0:
+            return ths[0]
+        if j >= len(ss) - 1 or ss[j] == s:
+            return ths[j]
+        slope = (ths[j + 1] - ths[j]) / (ss[j + 1] - ss[j])
+        return slope * (s - ss[j]) + ths[j]
 
     def turn_rate(self, s: float, half: float) -> float:
         """Mean |curvature| (1/m) over [s - half, s + half] of the trail (clamped to it): the
         heading change over that arc divided by its length."""
-        d = self._buf[: self._n]
-        ss = d[:, 3]
-        lo, hi = max(s - half, float(ss[0])), min(s + half, float(ss[-1]))
+        ss = self._ss
+        lo, hi = max(s - half, ss[0]), min(s + half, ss[-1])
         if hi - lo <= 1e-6:
             return 0.0
-        th_lo, th_hi = np.interp((lo, hi), ss, d[:, 2])
-        return abs(float(th_hi - th_lo)) / (hi - lo)
+        return abs(self._theta_at(hi) - self._theta_at(lo)) / (hi - lo)
 
     def at(self, s: float) -> tuple[float, float, float, float]:
         """(x, y, theta, kappa) at arc length ``s`` (clamped to the window). theta is wrapped;
         kappa (1/m) is the heading change over +-2 cm of trail divided by that arc."""
-        d = self._buf[: self._n]
-        ss = d[:, 3]
-        s = min(max(s, float(ss[0])), float(ss[-1]))
-        i = int(np.searchsorted(ss, s, side="right")) - 1
-        i = min(max(i, 0), self._n - 2)
-        s0, s1 = float(ss[i]), float(ss[i + 1])
+        ss = self._ss
+        n = len(ss)
+        s = min(max(s, ss[0]), ss[-1])
+        i = bisect_right(ss, s) - 1
+        i = min(max(i, 0), n - 2)
+        s0, s1 = ss[i], ss[i + 1]
         f = (s - s0) / (s1 - s0) if s1 > s0 else 0.0
-        p, q = d[i], d[i + 1]
-        x = float(p[0]) + f * float(q[0] - p[0])
-        y = float(p[1]) + f * float(q[1] - p[1])
-        th = float(p[2]) + f * float(q[2] - p[2])
-        lo = max(s - _KAPPA_HALF, float(ss[0]))
-        hi = min(s + _KAPPA_HALF, float(ss[-1]))
+        xs, ys, ths = self._xs, self._ys, self._ths
+        x = xs[i] + f * (xs[i + 1] - xs[i])
+        y = ys[i] + f * (ys[i + 1] - ys[i])
+        th = ths[i] + f * (ths[i + 1] - ths[i])
+        lo = max(s - _KAPPA_HALF, ss[0])
+        hi = min(s + _KAPPA_HALF, ss[-1])
         kappa = 0.0
         if hi - lo > 1e-6:
-            th_lo, th_hi = np.interp((lo, hi), ss, d[:, 2])
-            kappa = float(th_hi - th_lo) / (hi - lo)
+            kappa = (self._theta_at(hi) - self._theta_at(lo)) / (hi - lo)
         return x, y, wrap_angle(th), kappa
 
     def project(
@@ -187,22 +218,44 @@ class Trail:
     ) -> tuple[float, float]:
         """(s, lateral): the arc length of the trail point nearest (x, y), searching only the
         segments within [s_lo, s_hi] when given, and the signed distance to it (m, + = left)."""
-        d = self._buf[: self._n]
-        ss = d[:, 3]
-        i0 = 0 if s_lo is None else max(0, int(np.searchsorted(ss, s_lo)) - 1)
-        i1 = self._n if s_hi is None else min(self._n, int(np.searchsorted(ss, s_hi)) + 1)
+        ss = self._ss
+        n = len(ss)
+        i0 = 0 if s_lo is None else max(0, bisect_left(ss, s_lo) - 1)
+        i1 = n if s_hi is None else min(n, bisect_left(ss, s_hi) + 1)
         if i1 - i0 < 2:
-            i0, i1 = max(0, min(i0, self._n - 2)), max(2, min(i1, self._n))
-        seg = d[i0:i1]
-        ax, ay, sa = seg[:-1, 0], seg[:-1, 1], seg[:-1, 3]
-        dx, dy, dsg = seg[1:, 0] - ax, seg[1:, 1] - ay, seg[1:, 3] - sa
-        l2 = np.maximum(dx * dx + dy * dy, 1e-18)
-        u = np.clip(((x - ax) * dx + (y - ay) * dy) / l2, 0.0, 1.0)
-        ex, ey = x - (ax + u * dx), y - (ay + u * dy)
-        k = int(np.argmin(ex * ex + ey * ey))
-        cross = float(dx[k] * ey[k] - dy[k] * ex[k])
-        dist = math.hypot(float(ex[k]), float(ey[k]))
-        return float(sa[k] + u[k] * dsg[k]), math.copysign(dist, cross) if dist > 0 else 0.0
+            i0, i1 = max(0, min(i0, n - 2)), max(2, min(i1, n))
+        j = i1 - 1  # segments i0 .. j - 1
+        ax, ay = self._buf[i0:j, 0], self._buf[i0:j, 1]
+        seg = self._seg
+        dx, dy, l2 = seg[i0:j, 0], seg[i0:j, 1], seg[i0:j, 3]
+        # The nearest point of each segment: u = clip(((x - ax) dx + (y - ay) dy) / l2, 0, 1),
+        # then (ex, ey) = (x, y) - (a + u d); in place, each step the same operation as ever.
+        u = np.subtract(x, ax)
+        u *= dx
+        qy = np.subtract(y, ay)
+        qy *= dy
+        u += qy
+        u /= l2
+        np.maximum(u, 0.0, out=u)
+        np.minimum(u, 1.0, out=u)
+        ex = u * dx
+        ex += ax
+        np.subtract(x, ex, out=ex)
+        ey = u * dy
+        ey += ay
+        np.subtract(y, ey, out=ey)
+        e2 = ex * ex
+        ey *= ey
+        e2 += ey
+        k = int(e2.argmin())
+        i = i0 + k
+        uk = float(u[k])
+        exk = x - (self._xs[i] + uk * float(dx[k]))
+        eyk = y - (self._ys[i] + uk * float(dy[k]))
+        cross = float(dx[k]) * eyk - float(dy[k]) * exk
+        dist = math.hypot(exk, eyk)
+        s_k = ss[i] + uk * float(seg[i, 2])
+        return s_k, math.copysign(dist, cross) if dist > 0 else 0.0
 
     def distance_to(self, x: float, y: float) -> float:
         """Distance (m) from (x, y) to the trail polyline (the whole window)."""

@@ -359,3 +359,40 @@ def test_mimic_follower_waits_then_moves_with_the_leader_and_stays_saturated() -
     assert max(abs(left), abs(right)) <= SPEC.max_wheel_speed
     with pytest.raises(ConfigError, match="gap"):
         MimicFollower(SPEC, -1.0)
+
+
+def _reference_project(trail: Trail, x: float, y: float, i0: int, i1: int) -> tuple[float, float]:
+    """The search as a whole-array numpy expression (how it was first written)."""
+    d = trail._buf[i0:i1]
+    ax, ay, sa = d[:-1, 0], d[:-1, 1], d[:-1, 3]
+    dx, dy, dsg = d[1:, 0] - ax, d[1:, 1] - ay, d[1:, 3] - sa
+    l2 = np.maximum(dx * dx + dy * dy, 1e-18)
+    u = np.clip(((x - ax) * dx + (y - ay) * dy) / l2, 0.0, 1.0)
+    ex, ey = x - (ax + u * dx), y - (ay + u * dy)
+    k = int(np.argmin(ex * ex + ey * ey))
+    cross = float(dx[k] * ey[k] - dy[k] * ex[k])
+    dist = math.hypot(float(ex[k]), float(ey[k]))
+    return float(sa[k] + u[k] * dsg[k]), math.copysign(dist, cross) if dist > 0 else 0.0
+
+
+def test_trail_lookups_are_bit_identical_to_whole_array_numpy() -> None:
+    # The scalar look-ups and the cached segments must give numpy's own bits (the pinned runs
+    # depend on it), through compactions too.
+    rng = np.random.default_rng(4)
+    trail = Trail(0.0, 0.0, 0.3, 0.0, window=0.6, max_points=64)
+    s = 0.0
+    for _ in range(400):
+        s += float(rng.uniform(0.005, 0.02))
+        trail.add(math.cos(s) + 0.01 * rng.normal(), math.sin(2 * s), float(rng.normal()), s)
+        ss = trail._buf[: len(trail), 3]
+        for q in (*rng.uniform(ss[0] - 0.05, ss[-1] + 0.05, 3), ss[0], ss[-1], ss[len(ss) // 2]):
+            q = float(q)
+            if ss[0] <= q <= ss[-1]:
+                assert trail._theta_at(q) == float(np.interp(q, ss, trail._buf[: len(trail), 2]))
+        px, py = math.cos(s) + float(rng.normal(0, 0.05)), math.sin(2 * s)
+        assert trail.project(px, py) == _reference_project(trail, px, py, 0, len(trail))
+        n = len(trail)
+        i0 = int(rng.integers(0, n - 2))
+        i1 = int(rng.integers(i0 + 2, n + 1))
+        got = trail.project(px, py, float(ss[i0 + 1]) - 1e-9, float(ss[i1 - 1]) - 1e-9)
+        assert got == _reference_project(trail, px, py, i0, i1)

@@ -150,9 +150,15 @@ class _PoseKF:
         # The odometric heading is quantised to a tick's turn (two wheels, each off by [0, 1) tick):
         # seen against the compass, that is measurement noise of std tick_turn / sqrt(6).
         self.r = compass_std * compass_std + tick_turn * tick_turn / 6.0
-        self.s = np.zeros(8)
+        # The state is plain floats: it is read and written one element at a time, where a numpy
+        # element access costs more than the arithmetic. The covariance stays numpy, in whole-
+        # matrix operations (``.dot``: on 8x8 its call costs half of ``@``'s; same BLAS, same bits).
+        self.s = [0.0] * 8
         self.p = np.diag(np.array([0.0, 0.0, 0.0, *(v * v for v in self.PRIOR_STD)]))
         self._f = np.eye(8)
+        self._q = np.zeros((8, 8))  # the process noise, written in place at every step
+        self._h = np.zeros(8)  # the compass Jacobian: entry 5 is always 1; 2, 6 and 7 vary
+        self._h[5] = 1.0
 
     def reset(self, x: float, y: float, theta: float) -> None:
         """A known pose: its variance and correlations go; calibration and its covariance stay."""
@@ -162,49 +168,50 @@ class _PoseKF:
 
     @property
     def pose(self) -> tuple[float, float, float]:
-        return float(self.s[0]), float(self.s[1]), float(self.s[2])
+        s = self.s
+        return s[0], s[1], s[2]
 
     def predict(self, ds: float, dth_odo: float) -> None:
         s = self.s
-        b, eps = float(s[3]), float(s[4])
-        dth = (1.0 + eps) * dth_odo + b * ds
-        x, y, th = arc_step(float(s[0]), float(s[1]), float(s[2]), ds, dth)
-        mid = float(s[2]) + 0.5 * dth
+        th0 = s[2]
+        dth = (1.0 + s[4]) * dth_odo + s[3] * ds
+        x, y, th = arc_step(s[0], s[1], th0, ds, dth)
+        mid = th0 + 0.5 * dth
         cm, sm = math.cos(mid), math.sin(mid)
         f = self._f
         # d(x, y)/d(theta, b, eps) through the mid-step heading; d(theta)/d(b, eps).
         f[0, 2], f[0, 3], f[0, 4] = -ds * sm, -0.5 * ds * ds * sm, -0.5 * ds * dth_odo * sm
         f[1, 2], f[1, 3], f[1, 4] = ds * cm, 0.5 * ds * ds * cm, 0.5 * ds * dth_odo * cm
         f[2, 3], f[2, 4] = ds, dth_odo
-        p = f @ self.p @ f.T
         a = abs(ds)
         qa = self.q_along * a
-        p[0, 0] += qa * cm * cm
-        p[0, 1] += qa * cm * sm
-        p[1, 0] += qa * cm * sm
-        p[1, 1] += qa * sm * sm
-        p[2, 2] += self.q_theta * a
+        q = self._q
+        q[0, 0], q[0, 1], q[1, 0] = qa * cm * cm, qa * cm * sm, qa * cm * sm
+        q[1, 1], q[2, 2] = qa * sm * sm, self.q_theta * a
+        p = f.dot(self.p).dot(f.T)
+        p += q  # every other entry of q is 0: adding it changes nothing
         self.p = p
         s[0], s[1], s[2] = x, y, th
 
     def fix(self, heading: float) -> float:
         """Fold in one compass reading (rad); returns the gain it had on the heading."""
         s = self.s
-        th, c, d1, d2 = float(s[2]), float(s[5]), float(s[6]), float(s[7])
+        th, c, d1, d2 = s[2], s[5], s[6], s[7]
         st, ct = math.sin(th), math.cos(th)
-        h = np.zeros(8)
-        h[2], h[5], h[6], h[7] = 1.0 + d1 * ct - d2 * st, 1.0, st, ct
+        h = self._h
+        h[2], h[6], h[7] = 1.0 + d1 * ct - d2 * st, st, ct
         p = self.p
-        ph = p @ h
-        hph = float(h @ ph)
+        ph = p.dot(h)
+        hph = float(h.dot(ph))
         innov = wrap_angle(heading - (th + c + d1 * st + d2 * ct))
         var = hph + self.r
         k = ph / var
-        s += k * innov
-        s[2] = wrap_angle(float(s[2]))
-        p -= np.outer(k, ph)
+        gains: list[float] = k.tolist()
+        s[:] = [u + g * innov for u, g in zip(s, gains, strict=True)]
+        s[2] = wrap_angle(s[2])
+        p -= k[:, None] * ph
         self.p = 0.5 * (p + p.T)
-        return float(k[2])
+        return gains[2]
 
 
 class Estimator:
@@ -298,9 +305,6 @@ class Estimator:
         self._left.clear()
         self._right.clear()
 
-    def _delta(self, new: int, old: int) -> int:
-        return (new - old + self._half) % self._modulus - self._half
-
     def update(
         self,
         left_ticks: int,
@@ -325,8 +329,9 @@ class Estimator:
             self._left.update(robot_time, 0)
             self._right.update(robot_time, 0)
             return self._estimate()
-        dl = self._delta(left_ticks, self._raw[0])
-        dr = self._delta(right_ticks, self._raw[1])
+        half, modulus = self._half, self._modulus
+        dl = (left_ticks - self._raw[0] + half) % modulus - half
+        dr = (right_ticks - self._raw[1] + half) % modulus - half
         self._raw = (left_ticks, right_ticks)
         dt = robot_time - self._time
         if dt < 0.0:
@@ -344,7 +349,7 @@ class Estimator:
         kf = self._kf
         if kf is not None:
             kf.predict(ds, dth)
-            self._x, self._y, self._theta = kf.pose
+            self._x, self._y, self._theta = kf.s[:3]
         else:
             self._x, self._y, self._theta = arc_step(self._x, self._y, self._theta, ds, dth)
         self._arc += ds
@@ -353,7 +358,7 @@ class Estimator:
         if heading is not None and math.isfinite(heading) and self.compass_gain > 0.0 and dt > 0:
             if kf is not None:
                 alpha = kf.fix(heading)
-                self._x, self._y, self._theta = kf.pose
+                self._x, self._y, self._theta = kf.s[:3]
             else:
                 alpha = 1.0 - math.exp(-self.compass_gain * dt)
                 self._theta = wrap_angle(self._theta + alpha * wrap_angle(heading - self._theta))
@@ -361,9 +366,11 @@ class Estimator:
 
         vl = self._left.update(robot_time, self._total_left) * mpt
         vr = self._right.update(robot_time, self._total_right) * mpt
-        if wheel_speeds is not None and all(math.isfinite(u) for u in wheel_speeds):
-            radius = self.spec.wheel_radius
-            vl, vr = wheel_speeds[0] * radius, wheel_speeds[1] * radius
+        if wheel_speeds is not None:
+            wl, wr = wheel_speeds
+            if math.isfinite(wl) and math.isfinite(wr):
+                radius = self.spec.wheel_radius
+                vl, vr = wl * radius, wr * radius
         self._v, self._w = 0.5 * (vl + vr), (vr - vl) / two_l
         return self._estimate()
 

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import json
 import math
+from bisect import bisect_right
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Final
@@ -170,6 +171,15 @@ class Trajectory:
             self._pivot_t = 2 * t_ramp + t_const
         self._t = np.concatenate(([0.0], np.cumsum(dt))) + self._pivot_t
         self.duration = float(self._t[-1])
+        # One row per sample (t, x, y, theta, kappa, v, a): sample() takes the two rows around t
+        # in one slice instead of a dozen numpy scalar reads, and bisects a list of the times
+        # (for a few thousand samples, a fifth of searchsorted's cost). The per-column arrays are
+        # views of the table, so the samples are stored once.
+        self._rows: Array = np.column_stack(
+            (self._t, x, y, theta, kappa, v, np.append(self._a, 0.0))
+        )
+        self._t, self._x, self._y, self._th, self._k, self._v = (self._rows[:, c] for c in range(6))
+        self._times: list[float] = self._t.tolist()
         th_start = float(theta[0]) if pivot is None else pivot[0]
         self.start = (float(x[0]), float(y[0]), wrap_angle(th_start))
         step = max(1, n // _LATERAL_POINTS)
@@ -208,15 +218,18 @@ class Trajectory:
             float(self._k[0]),
         )
 
-    def _at(self, i: int, f: float, v: float, a: float, t: float) -> RefSample:
+    def _at(
+        self, i: int, r0: list[float], r1: list[float], f: float, v: float, a: float, t: float
+    ) -> RefSample:
+        """The reference a share ``f`` of the way from sample ``i`` (row ``r0``) to the next."""
         g = 1.0 - f
-        k0, k1 = float(self._k[i]), float(self._k[i + 1])
+        k0, k1 = r0[4], r1[4]
         k = g * k0 + f * k1
         dk = (k1 - k0) / self._ds if self._ds > 0 else 0.0
         return RefSample(
-            g * float(self._x[i]) + f * float(self._x[i + 1]),
-            g * float(self._y[i]) + f * float(self._y[i + 1]),
-            wrap_angle(g * float(self._th[i]) + f * float(self._th[i + 1])),
+            g * r0[1] + f * r1[1],
+            g * r0[2] + f * r1[2],
+            wrap_angle(g * r0[3] + f * r1[3]),
             v,
             k * v,
             a,
@@ -244,14 +257,14 @@ class Trajectory:
                 s=self.length,
                 kappa=float(self._k[-1]),
             )
-        i = int(np.searchsorted(self._t, t, side="right")) - 1
-        i = min(max(i, 0), n - 1)
-        tau = t - float(self._t[i])
-        a = float(self._a[i])
-        v0 = float(self._v[i])
+        i = min(max(bisect_right(self._times, t) - 1, 0), n - 1)  # = searchsorted(side="right")
+        r0, r1 = self._rows[i : i + 2].tolist()
+        tau = t - r0[0]
+        a = r0[6]
+        v0 = r0[5]
         v = max(0.0, v0 + a * tau)
         f = min(1.0, max(0.0, (v0 * tau + 0.5 * a * tau * tau) / self._ds))
-        return self._at(i, f, v, a, t)
+        return self._at(i, r0, r1, f, v, a, t)
 
     def peak_wheel_speed(self, spec: RobotSpec) -> float:
         """The largest wheel speed (rad/s) the reference itself asks of ``spec``'s wheels: the

@@ -56,6 +56,7 @@ __all__ = [
     "DIST_PERIODS",
     "DIST_WEIGHTS",
     "RESYNC_STEPS",
+    "Reading",
     "RobotParams",
     "World",
     "control_substeps",
@@ -87,6 +88,11 @@ DIST_PERIODS: Final = (37.0, 13.0, 5.3)
 DIST_WEIGHTS: Final = (0.5, 0.3, 0.2)
 _K = len(DIST_PERIODS)
 RESYNC_STEPS: Final = 256
+
+#: One robot's feedback as a simulator publishes it, in plain Python numbers: (left ticks, right
+#: ticks, compass heading or NaN, left wheel speed, right wheel speed, x, y, theta, v, w, arc
+#: length). :meth:`World.readings` gives every robot's at once.
+Reading = tuple[int, int, float, float, float, float, float, float, float, float, float]
 
 
 def control_substeps(control_dt: float, dt: float) -> int:
@@ -361,7 +367,30 @@ class World:
             h = h + nz.compass_noise_std * self._compass_z
         return wrap_angles(h)
 
+    def readings(self) -> list[Reading]:
+        """Every robot's :data:`Reading` now: one conversion per array, not one per element."""
+        speed = self._speed
+        cols = (
+            self._ticks(0).tolist(),
+            self._ticks(1).tolist(),
+            self.compass().tolist(),
+            speed[:, 0].tolist(),
+            speed[:, 1].tolist(),
+            self._x.tolist(),
+            self._y.tolist(),
+            self._theta.tolist(),
+            self._v.tolist(),
+            self._w.tolist(),
+            self._s.tolist(),
+        )
+        return list(zip(*cols, strict=True))
+
     # -- commands ------------------------------------------------------------------------------
+
+    def set_command_lists(self, left: list[float], right: list[float]) -> None:
+        """:meth:`set_commands` from plain lists (the interface :class:`sim.scalar.ScalarWorld`
+        shares)."""
+        self.set_commands(left, right)
 
     def set_commands(self, left: npt.ArrayLike, right: npt.ArrayLike) -> None:
         """Commanded wheel angular speeds (rad/s) for all robots, shape (n,) each (or scalars).

@@ -47,7 +47,8 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile, load_profile
-from convoy.sim.world import World, control_substeps, simulated_spec
+from convoy.sim.scalar import make_world
+from convoy.sim.world import control_substeps, simulated_spec
 
 __all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
 
@@ -102,7 +103,8 @@ class SimHost:
         self.ctx = ctx
         bus, fleet = ctx.bus, ctx.fleet
         poses = np.array([p for _, p in robots], dtype=np.float64)
-        self.world = World(spec, len(robots), noise, dt=dt, seed=seed, poses=poses)
+        # A handful of robots steps faster in plain floats; both plants give identical results.
+        self.world = make_world(spec, len(robots), noise, dt=dt, seed=seed, poses=poses)
         self.spec = spec
         self.substeps = control_substeps(control_dt, dt)
         self.every_ticks = every_ticks
@@ -176,54 +178,58 @@ class SimHost:
 
     def _apply(self) -> None:
         now = time.time_ns()
-        left = np.zeros(len(self.robots))
-        right = np.zeros(len(self.robots))
+        n = len(self.robots)
+        left = [0.0] * n
+        right = [0.0] * n
         lapsed: list[str] = []
+        lockstep, step, stopped = self.lockstep, self.step, self.estop.stopped
         for i, r in enumerate(self.robots):
             # Lockstep: each command is valid for its step only; real time: for its ttl.
-            live = (r.answered_step >= self.step) if self.lockstep else now < r.expires_ns
-            if live and not self.estop.stopped:
+            live = (r.answered_step >= step) if lockstep else now < r.expires_ns
+            if live and not stopped:
                 left[i], right[i] = r.left, r.right
-            elif not live and not self.lockstep:
+            elif not live and not lockstep:
                 lapsed.append(r.robot_id)
         self.lapsed = lapsed
-        self.world.set_commands(left, right)
+        self.world.set_command_lists(left, right)
 
     # -- feedback -------------------------------------------------------------------------------
     def publish(self) -> None:
         w = self.world
-        compass = w.compass()
-        for i, r in enumerate(self.robots):
-            lt, rt = int(w.left_ticks[i]), int(w.right_ticks[i])
-            if self.every_ticks > 0 and not self.lockstep:
+        t, step, tpr = float(w.t), self.step, w.ticks_per_rev
+        by_ticks = self.every_ticks > 0 and not self.lockstep
+        isfinite = math.isfinite
+        for r, (lt, rt, heading, sl, sr, x, y, theta, v, om, s) in zip(
+            self.robots, w.readings(), strict=True
+        ):
+            if by_ticks:
                 last = r.ticks_at_last_report
                 moved = max(abs(lt - last[0]), abs(rt - last[1]))
                 if moved < self.every_ticks:
                     continue
                 r.ticks_at_last_report = (lt, rt)
-            heading = float(compass[i])
             r.enc_pub.put(
                 EncoderFeedback(
                     left_ticks=lt,
                     right_ticks=rt,
-                    ticks_per_rev=w.ticks_per_rev,
-                    robot_time=float(w.t),
-                    step=self.step,
-                    heading=heading if math.isfinite(heading) else None,
-                    left_speed=float(w.wheel_speed[i, 0]),
-                    right_speed=float(w.wheel_speed[i, 1]),
+                    ticks_per_rev=tpr,
+                    robot_time=t,
+                    step=step,
+                    heading=heading if isfinite(heading) else None,
+                    left_speed=sl,
+                    right_speed=sr,
                 )
             )
             r.truth_pub.put(
                 Pose(
-                    x=float(w.x[i]),
-                    y=float(w.y[i]),
-                    theta=float(w.theta[i]),
-                    v=float(w.v[i]),
-                    w=float(w.w[i]),
-                    arc_length=float(w.s[i]),
-                    robot_time=float(w.t),
-                    step=self.step,
+                    x=x,
+                    y=y,
+                    theta=theta,
+                    v=v,
+                    w=om,
+                    arc_length=s,
+                    robot_time=t,
+                    step=step,
                 )
             )
 

@@ -12,6 +12,7 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import RobotSpec, saturate_wheels, unicycle_to_wheels
 from convoy.sim.noise import PROFILES, NoiseProfile, load_profile
 from convoy.sim.plain import PlainWorld
+from convoy.sim.scalar import SCALAR_MAX, ScalarWorld, make_world
 from convoy.sim.world import World, noise_units, noise_word
 
 SPEC = RobotSpec()
@@ -352,3 +353,64 @@ def test_vectorised_saturation_is_saturate_wheels_bit_for_bit() -> None:
         sum(max(abs(a), abs(b)) > SPEC.max_wheel_speed for a, b in zip(left, right, strict=True))
         > n // 4
     )
+
+
+@pytest.mark.parametrize(
+    "noise",
+    [
+        IDEAL,
+        PROFILES["realistic"],
+        PROFILES["paper"],
+        NOISY,
+        dataclasses.replace(NOISY, compass=False),
+        dataclasses.replace(NOISY, motor_tau=0.0, compass_distortion=0.0),
+    ],
+    ids=["ideal", "realistic", "paper", "noisy", "no-compass", "no-lag"],
+)
+@pytest.mark.parametrize("n", [1, 4, 7])
+def test_scalar_world_is_world_bit_for_bit(noise: NoiseProfile, n: int) -> None:
+    rng = np.random.default_rng(n)
+    poses = rng.uniform(-3.0, 3.0, (n, 3))
+    a = World(SPEC, n, noise, seed=5, poses=poses)
+    b = ScalarWorld(SPEC, n, noise, seed=5, poses=poses)
+
+    def everything(w: World | ScalarWorld) -> list[np.ndarray]:
+        return [
+            w.x, w.y, w.theta, w.v, w.w, w.s, w.wheel_speed, w.wheel_angle, w.command,
+            w.left_ticks, w.right_ticks, w.compass(), np.array(w.readings(), dtype=np.float64),
+        ]  # fmt: skip
+
+    # Past RESYNC_STEPS more than once, through saturation, reversals, NaN commands, a brake
+    # and a teleport: every state variable equal with ==, not approximately.
+    for k in range(1200):
+        if k % 37 == 0:
+            left, right = rng.uniform(-30.0, 30.0, n), rng.uniform(-30.0, 30.0, n)
+            if k % 111 == 0:
+                left[0] = np.nan
+            a.set_commands(left, right)
+            b.set_commands(left, right)
+        if k == 600:
+            a.brake(0)
+            b.brake(0)
+        if k == 700:
+            a.set_pose(n - 1, 1.0, 2.0, 4.0)
+            b.set_pose(n - 1, 1.0, 2.0, 4.0)
+        a.step()
+        b.step()
+        if k % 97 == 0 or k == 1199:
+            for u, v in zip(everything(a), everything(b), strict=True):
+                assert np.array_equal(u, v, equal_nan=True), k
+    assert a.t == b.t
+
+
+def test_numpy_sin_cos_are_math_s() -> None:
+    # ScalarWorld's identity with World rests on it (sim/scalar.py's docstring).
+    x = np.random.default_rng(0).uniform(-100.0, 100.0, 20_000)
+    assert np.sin(x).tolist() == [math.sin(v) for v in x.tolist()]
+    assert np.cos(x).tolist() == [math.cos(v) for v in x.tolist()]
+    assert np.cos(x[:3]).tolist() == [math.cos(v) for v in x[:3].tolist()]
+
+
+def test_make_world_picks_by_size() -> None:
+    assert isinstance(make_world(SPEC, SCALAR_MAX, IDEAL), ScalarWorld)
+    assert isinstance(make_world(SPEC, SCALAR_MAX + 1, IDEAL), World)

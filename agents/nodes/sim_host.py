@@ -27,7 +27,6 @@ import argparse
 import logging
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -68,7 +67,6 @@ def parse_robot(text: str) -> tuple[str, tuple[float, float, float]]:
 @dataclass
 class HostedRobot:
     robot_id: str
-    cmd_sub: Subscription[WheelCommand]
     enc_pub: Any
     truth_pub: Any
     left: float = 0.0
@@ -117,7 +115,6 @@ class SimHost:
         self.robots = [
             HostedRobot(
                 rid,
-                bus.subscribe(keys.cmd_key(fleet, rid), WheelCommand, mode="queue", maxlen=64),
                 pub(keys.encoder_key(fleet, rid)),
                 pub(keys.truth_key(fleet, rid)),
                 # One gate per robot, counting into the sim's status; the world waits for
@@ -126,11 +123,19 @@ class SimHost:
             )
             for rid, _ in robots
         ]
+        self._by_key = {keys.cmd_key(fleet, r.robot_id): r for r in self.robots}
+        # One subscription for every robot's commands: one transport callback thread instead of
+        # one per robot. Commands to robots hosted elsewhere are dropped in _poll; the queue holds
+        # what a queue per robot held.
+        self.cmd_sub: Subscription[WheelCommand] = bus.subscribe(
+            keys.cmd_key(fleet, keys.ANY), WheelCommand, mode="queue", maxlen=64 * len(robots)
+        )
+        #: (step, robots known to have been heard for it): how far _answered's scan got.
+        self._heard_upto = (0, 0)
         if lockstep:
             # The loop has nothing to do until the step's last answer is here: one wake-up a step
             # instead of one per robot.
-            for r in self.robots:
-                r.cmd_sub.wake_when(self._answer_test(r))
+            self.cmd_sub.wake_when(self._answered)
         served = simulated_spec(spec, noise)
         self.spec_served = [
             bus.serve(keys.spec_key(fleet, rid), lambda: served) for rid, _ in robots
@@ -143,17 +148,29 @@ class SimHost:
         self.timeouts = 0
 
     # -- commands -------------------------------------------------------------------------------
-    def _answer_test(self, robot: HostedRobot) -> Callable[[Received[WheelCommand]], bool]:
+    def _answered(self, rec: Received[WheelCommand]) -> bool:
+        """Transport thread: whether ``rec`` completes the current step's answers.
+
+        Each robot's heard step only grows, so robots found answered stay answered for this step
+        and the scan resumes where it stopped: O(robots) per step, not per message. A stale scan
+        state (another delivering thread, a step change) can only wake the loop early, which
+        costs a pass, never a wake-up."""
+        robot = self._by_key.get(rec.key)
+        if robot is None:
+            return False
+        step = rec.message.step
+        if step > robot.heard_step:
+            robot.heard_step = step
+        want = self.step
+        at, i = self._heard_upto
+        if at != want:
+            i = 0
         robots = self.robots
-
-        def test(rec: Received[WheelCommand]) -> bool:
-            step = rec.message.step
-            if step > robot.heard_step:
-                robot.heard_step = step
-            want = self.step
-            return all(r.heard_step >= want for r in robots)
-
-        return test
+        n = len(robots)
+        while i < n and robots[i].heard_step >= want:
+            i += 1
+        self._heard_upto = (want, i)
+        return i == n
 
     def _poll(self) -> None:
         change = self.estop.poll()
@@ -164,17 +181,21 @@ class SimHost:
                 r.expires_ns = 0
             log.info("e-stop: all wheels braked")
         now = time.time_ns()
-        for r in self.robots:
-            for rec in r.cmd_sub.drain():
-                ttl = r.gate.accept(rec, now)
-                if ttl is None:
-                    continue
-                cmd = rec.message
-                r.answered_step = max(r.answered_step, cmd.step)
-                if self.estop.stopped:
-                    continue
-                r.left, r.right = saturate_wheels(self.spec, cmd.left, cmd.right)
-                r.expires_ns = now + int(ttl * NS)
+        by_key, stopped = self._by_key, self.estop.stopped
+        for rec in self.cmd_sub.drain():
+            robot = by_key.get(rec.key)
+            if robot is None:
+                continue
+            ttl = robot.gate.accept(rec, now)
+            if ttl is None:
+                continue
+            cmd = rec.message
+            if cmd.step > robot.answered_step:
+                robot.answered_step = cmd.step
+            if stopped:
+                continue
+            robot.left, robot.right = saturate_wheels(self.spec, cmd.left, cmd.right)
+            robot.expires_ns = now + int(ttl * NS)
 
     def _apply(self) -> None:
         now = time.time_ns()

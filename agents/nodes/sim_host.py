@@ -126,9 +126,15 @@ class SimHost:
         self._by_key = {keys.cmd_key(fleet, r.robot_id): r for r in self.robots}
         # One subscription for every robot's commands: one transport callback thread instead of
         # one per robot. Commands to robots hosted elsewhere are dropped in _poll; the queue holds
-        # what a queue per robot held.
+        # what a queue per robot held. In real time the loop reads them at its own pace (the wall
+        # clock paces it, a command never wakes it), so they wait undecoded for the read: no
+        # callback thread at all.
         self.cmd_sub: Subscription[WheelCommand] = bus.subscribe(
-            keys.cmd_key(fleet, keys.ANY), WheelCommand, mode="queue", maxlen=64 * len(robots)
+            keys.cmd_key(fleet, keys.ANY),
+            WheelCommand,
+            mode="queue",
+            maxlen=64 * len(robots),
+            polled=not lockstep,
         )
         #: (step, robots known to have been heard for it): how far _answered's scan got.
         self._heard_upto = (0, 0)

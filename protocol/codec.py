@@ -470,6 +470,20 @@ def encode(msg: Message) -> bytes:
         ValueError: a field would be refused by receivers (names the field and the reason), or the
             payload would exceed :data:`MAX_PAYLOAD`.
     """
+    fast = _FAST_ENCODE.get(type(msg))
+    if fast is not None:
+        try:
+            payload = fast(msg)
+        except Exception:  # the checked path below names the field and the reason
+            payload = None
+        if payload is not None:
+            return payload
+    return _encode_checked(msg)
+
+
+def _encode_checked(msg: Message) -> bytes:
+    """:func:`encode` field by field: converts what it can (numpy scalars, lists) and otherwise
+    names the field that cannot be sent."""
     plan = _PLANS.get(type(msg))
     if plan is None:
         raise TypeError(f"not a convoy message type: {type(msg).__name__}")
@@ -542,9 +556,23 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
     try:
         # raw=False, strict_map_key=True, use_list=True are msgpack 1.x's defaults (pyproject pins
         # >= 1.0); passing them costs a keyword parse per message.
-        obj = msgpack.unpackb(payload)
+        obj = _unpackb(payload)
     except Exception as exc:  # msgpack raises a zoo of types (ExtraData, ValueError, ...)
         raise DecodeError(f"not msgpack: {type(exc).__name__}", "payload", "msgpack") from None
+    # The common case (a well-formed message from a convoy sender) in one straight-line function
+    # per schema; it accepts only what the checks below accept and builds the same message, and
+    # anything else (or any exception in it) leaves it to the checks, which give the reason.
+    try:
+        msg = _FAST_DECODE[obj["schema"]](obj, expect)
+    except Exception:
+        msg = None
+    if msg is not None:
+        return msg
+    return _decode_checked(obj, expect)
+
+
+def _decode_checked(obj: Any, expect: type[Message] | tuple[type, ...] | None) -> Message:
+    """The rest of :func:`decode` after unpacking: every check, each with its own reason."""
     if type(obj) is not dict:
         raise DecodeError(f"envelope must be a map, got {_tname(obj)}", "payload", "type")
     try:  # the common case in one go; anything else is told apart below
@@ -615,3 +643,147 @@ def decode(payload: bytes, expect: type[Message] | tuple[type, ...] | None = Non
     except (ValueError, TypeError) as exc:
         field = _guess_field(plan.cls, str(exc), plan.names)
         raise DecodeError(str(exc), field, "invalid", schema=schema) from None
+
+
+# --- straight-line fast paths, generated once per message type ------------------------------------
+#
+# Every publish and every receipt runs these: one function per schema with each field's check
+# written out inline (no loop over a table, no call per field), so a message costs a fraction of
+# the interpreted table walk. Each accepts only values the table walk accepts and builds the same
+# message or bytes; on anything else it returns None (or raises) and the table walk above runs,
+# so error reasons, wire bytes and field order stay exactly those of the checked path.
+
+_unpackb = msgpack.unpackb
+
+
+def _inline_check(kind: str, var: str, i: int, spec: FieldSpec) -> str | None:
+    """A Python condition accepting exactly what the field's checker accepts unchanged; None for
+    kinds that need their checker (or a conversion)."""
+    # Bounds and choices as literals (a constant load is cheaper than a global one), each of
+    # its own type so every comparison is the checked path's; repr round-trips ints and floats.
+    if not all(type(b) in (int, float) and math.isfinite(b) for b in (spec.lo, spec.hi)):
+        return None
+    bounds = f"{spec.lo!r} <= {var} <= {spec.hi!r}"
+    text = f"type({var}) is str and len({var}) <= {spec.max_len}"
+    if spec.choices:
+        text += f" and {var} in {spec.choices!r}"
+    simple = {
+        "float": f"type({var}) is float and {bounds}",
+        "int": f"type({var}) is int and {bounds}",
+        "bool": f"type({var}) is bool",
+        "str": text,
+        "opt_float": f"({var} is None or (type({var}) is float and {bounds}))",
+        "opt_str": f"({var} is None or ({text}))",
+    }
+    return simple.get(kind)
+
+
+def _constants(plan: _Plan) -> dict[str, Any]:
+    env: dict[str, Any] = {
+        "CLS": plan.cls, "HEADER": Header, "NEW": object.__new__, "EXPECTED": _EXPECTED,
+        "KNOWN": _KNOWN_SOURCES, "MAX_INT": _MAX_INT, "MAX_PAYLOAD": MAX_PAYLOAD,
+        "PACKER": _packer,
+        # a rule __post_init__ checks that the field checks already imply is not run twice
+        "POST_INIT": None if plan.cls.POST_INIT_IMPLIED else plan.post_init,
+    }  # fmt: skip
+    for i in range(len(plan.fields)):
+        env[f"CHECK{i}"] = plan.fields[i][1]
+        env[f"TO_WIRE{i}"] = plan.fields[i][2]
+    return env
+
+
+def _compile(source: str, name: str, env: dict[str, Any]) -> Callable[..., Any]:
+    exec(compile(source, f"<convoy.protocol.codec {name}>", "exec"), env)
+    return env[name]  # type: ignore[no-any-return]
+
+
+def _fast_decoder(plan: _Plan) -> Callable[[dict[str, Any], Any], Message | None]:
+    specs = wire_fields(plan.cls)
+    lines = [
+        "def fast_decode(obj, expect):",
+        "    if len(obj) != 4:",
+        "        return None",
+        "    version = obj['v']",
+        f"    if type(version) is not int or version != {plan.cls.VERSION}:",
+        "        return None",
+        "    if expect is not None and expect is not CLS and not EXPECTED.get((CLS, expect)):",
+        "        return None",
+        "    h = obj['h']",
+        "    if type(h) is not list or len(h) != 4:",
+        "        return None",
+        "    source, epoch, seq, stamp_ns = h",
+        "    if not (type(epoch) is int and type(seq) is int and type(stamp_ns) is int",
+        "            and 0 <= epoch <= MAX_INT and 0 <= seq <= MAX_INT",
+        "            and 0 <= stamp_ns <= MAX_INT",
+        "            and type(source) is str and source in KNOWN):",
+        "        return None",
+        "    b = obj['b']",
+        f"    if type(b) is not dict or len(b) != {len(specs)}:",
+        "        return None",
+    ]
+    conds = []
+    for i, (name, spec) in enumerate(specs):
+        cond = _inline_check(spec.kind, f"v{i}", i, spec)
+        if cond is None:
+            lines.append(f"    v{i} = CHECK{i}(b[{name!r}])")
+        else:
+            lines.append(f"    v{i} = b[{name!r}]")
+            conds.append(cond)
+    if conds:
+        lines.append("    if not (" + "\n            and ".join(conds) + "):")
+        lines.append("        return None")
+    fields = ", ".join(f"{name}=v{i}" for i, (name, _) in enumerate(specs))
+    lines += [
+        "    header = NEW(HEADER)",
+        "    header.__dict__.update(source=source, epoch=epoch, seq=seq, stamp_ns=stamp_ns)",
+        "    msg = NEW(CLS)",
+        f"    msg.__dict__.update({fields}, header=header)",
+    ]
+    if plan.post_init is not None and not plan.cls.POST_INIT_IMPLIED:
+        lines.append("    POST_INIT(msg)")
+    lines.append("    return msg")
+    return _compile("\n".join(lines) + "\n", "fast_decode", _constants(plan))
+
+
+def _fast_encoder(plan: _Plan) -> Callable[[Message], bytes | None]:
+    specs = wire_fields(plan.cls)
+    index = {name: i for i, (name, _) in enumerate(specs)}
+    # The checked encode's body order: the float fields, the int fields, then the rest.
+    first = [name for name, _, _ in plan.fast_float] + [name for name, _, _ in plan.fast_int]
+    order = first + [name for name, _ in specs if name not in first]
+    lines = ["def fast_encode(msg):", "    d = msg.__dict__"]
+    conds = []
+    wire: dict[str, str] = {}
+    for name in order:
+        i = index[name]
+        spec = specs[i][1]
+        lines.append(f"    v{i} = d[{name!r}]")
+        cond = _inline_check(spec.kind, f"v{i}", i, spec)
+        if cond is not None:
+            conds.append(cond)
+            wire[name] = f"v{i}"
+        elif plan.fields[i][2] is _identity:  # checked as is (points): sent as given
+            lines.append(f"    CHECK{i}(v{i})")
+            wire[name] = f"v{i}"
+        else:
+            lines.append(f"    w{i} = TO_WIRE{i}(v{i})")
+            lines.append(f"    CHECK{i}(w{i})")
+            wire[name] = f"w{i}"
+    if conds:
+        lines.append("    if not (" + "\n            and ".join(conds) + "):")
+        lines.append("        return None")
+    body = ", ".join(f"{name!r}: {wire[name]}" for name in order)
+    lines += [
+        "    h = d['header']",
+        "    payload = PACKER().pack({",
+        f"        'schema': {plan.schema!r}, 'v': {plan.cls.VERSION},",
+        "        'h': (h.source, h.epoch, h.seq, h.stamp_ns),",
+        f"        'b': {{{body}}},",
+        "    })",
+        "    return payload if len(payload) <= MAX_PAYLOAD else None",
+    ]
+    return _compile("\n".join(lines) + "\n", "fast_encode", _constants(plan))
+
+
+_FAST_DECODE: Final = {plan.schema: _fast_decoder(plan) for plan in _PLANS.values()}
+_FAST_ENCODE: Final = {cls: _fast_encoder(plan) for cls, plan in _PLANS.items()}

@@ -107,6 +107,10 @@ class Message:
 
     SCHEMA: ClassVar[str]
     VERSION: ClassVar[int]
+    #: True when ``__post_init__`` checks nothing that the FieldSpec table does not already imply
+    #: (finiteness of bounded floats, a str among its field's choices): the codec then skips it on
+    #: decode. Set it only beside a ``__post_init__`` that stays so.
+    POST_INIT_IMPLIED: ClassVar[bool] = False
     header: Header
 
 
@@ -192,6 +196,8 @@ class EncoderFeedback(Message):
     right_speed: float = field_spec("float", 0.0, lo=-1e4, hi=1e4)
     header: Header = field_spec("header", EMPTY_HEADER)
 
+    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
+
     def __post_init__(self) -> None:
         _finite("EncoderFeedback", self.robot_time, self.left_speed, self.right_speed)
         if self.heading is not None:
@@ -223,6 +229,8 @@ class Pose(Message):
     step: int = field_spec("int", 0, lo=0, hi=2**63 - 1)
     header: Header = field_spec("header", EMPTY_HEADER)
 
+    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
+
     def __post_init__(self) -> None:
         _finite("Pose", self.x, self.y, self.theta, self.v, self.w, self.quality, self.arc_length)
 
@@ -243,6 +251,8 @@ class WheelCommand(Message):
     ttl: float = field_spec("float", 0.5, lo=0.0, hi=60.0)
     step: int = field_spec("int", 0, lo=0, hi=2**63 - 1)
     header: Header = field_spec("header", EMPTY_HEADER)
+
+    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
 
     def __post_init__(self) -> None:
         _finite("WheelCommand", self.left, self.right, self.ttl)
@@ -280,6 +290,8 @@ class Status(Message):
     path_refused: bool = field_spec("bool", False)
     wheel_envelope: float = field_spec("float", 0.0, lo=0.0, hi=1e4)
     header: Header = field_spec("header", EMPTY_HEADER)
+
+    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
 
     def __post_init__(self) -> None:
         _finite("Status", self.tracking_error, self.robot_time, self.wheel_envelope)

@@ -28,6 +28,7 @@ The concrete helpers below (:class:`SubscriptionState`, :class:`AliveSet`, :clas
 
 from __future__ import annotations
 
+import _thread
 import collections
 import itertools
 import logging
@@ -56,6 +57,7 @@ __all__ = [
     "Subscription",
     "SubscriptionState",
     "Token",
+    "Wakeup",
     "check_key_expr",
     "from_the_future",
     "never",
@@ -326,24 +328,29 @@ class SubscriptionState(Generic[M]):
         self._per_key: dict[str, Received[M]] = {}
         self._pending: collections.deque[Received[M]] = collections.deque()
         self._wake_if: Callable[[Received[M]], bool] | None = None
+        self._wake = wakeup.set if isinstance(wakeup, Wakeup) else _set_unless_set(wakeup)
         self.dropped = 0
 
     def wake_when(self, test: Callable[[Received[M]], bool] | None) -> None:
         self._wake_if = test
 
     def deliver(self, item: Received[M]) -> None:
-        if from_the_future(item.message, item.recv_ns):
-            self._rejects.count("future", item.key, "stamped more than 5 s ahead of this clock")
+        # Every received message passes here on a transport thread, between the transport's
+        # hand-over and the loop's wake-up: kept to the fewest calls (from_the_future inlined).
+        msg = item.message
+        key = item.key
+        if msg.header.stamp_ns - item.recv_ns > MAX_FUTURE_SKEW_NS and not isinstance(msg, EStop):
+            self._rejects.count("future", key, "stamped more than 5 s ahead of this clock")
             return
         overflow = False
         with self._lock:
             self._latest = item
             self._fresh = True
             per_key = self._per_key
-            if len(per_key) >= MAX_SNAPSHOT_KEYS and item.key not in per_key:
+            if key not in per_key and len(per_key) >= MAX_SNAPSHOT_KEYS:
                 # Bounded: a flood of made-up keys evicts the oldest key, never grows memory.
                 del per_key[next(iter(per_key))]
-            per_key[item.key] = item
+            per_key[key] = item
             if self._queue:
                 if len(self._pending) >= self._maxlen:
                     self._pending.popleft()
@@ -351,18 +358,15 @@ class SubscriptionState(Generic[M]):
                     overflow = True
                 self._pending.append(item)
         if overflow:
-            self._rejects.count("overflow", item.key, "subscription queue full, oldest dropped")
+            self._rejects.count("overflow", key, "subscription queue full, oldest dropped")
         test = self._wake_if
         if test is not None:
             try:
                 if not test(item):
                     return
             except Exception:  # a broken test must not lose a wake-up (nor raise into zenoh)
-                log.exception("wake_when test failed on %s", item.key)
-        # Already set: the loop has not cleared it yet and will read after clearing, so skipping
-        # the (condition-variable) set is safe and saves a lock round trip per message.
-        if not self._wakeup.is_set():
-            self._wakeup.set()
+                log.exception("wake_when test failed on %s", key)
+        self._wake()
 
     def latest(self) -> Received[M] | None:
         with self._lock:
@@ -391,6 +395,75 @@ class SubscriptionState(Generic[M]):
             out = list(self._pending)
             self._pending.clear()
             return out
+
+
+class Wakeup(threading.Event):
+    """The ``threading.Event`` a bus's ``wakeup`` is, with the same semantics, built on one plain
+    lock instead of a Condition: ``set`` runs on a transport thread for every message, between
+    the message being stored and the loop waking, and Event's Condition costs several Python
+    calls there (``notify_all``, ``notify``, ``_is_owned``) besides the one release that wakes a
+    waiter; each waiting thread blocks on a lock of its own, which ``set`` releases.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._state = _thread.allocate_lock()  # guards _flag and _waiters
+        self._waiters: list[_thread.LockType] = []
+        self._flag = False
+
+    def is_set(self) -> bool:
+        return self._flag
+
+    def set(self) -> None:
+        # Already set: the loop has not cleared it yet and reads everything after clearing, so
+        # skipping the lock round trip is safe.
+        if self._flag:
+            return
+        with self._state:
+            self._flag = True
+            waiters, self._waiters = self._waiters, []
+        for waiter in waiters:
+            waiter.release()
+
+    def clear(self) -> None:
+        with self._state:
+            self._flag = False
+
+    def wait(self, timeout: float | None = None) -> bool:
+        with self._state:
+            if self._flag:
+                return True
+            waiter = _thread.allocate_lock()
+            waiter.acquire()
+            self._waiters.append(waiter)
+        if timeout is None:
+            woken = waiter.acquire()
+        elif timeout > 0:
+            woken = waiter.acquire(True, timeout)
+        else:
+            woken = waiter.acquire(False)
+        if not woken:
+            with self._state:
+                if waiter in self._waiters:
+                    self._waiters.remove(waiter)
+            return self._flag  # a set() racing the timeout still counts
+        return True
+
+    def _at_fork_reinit(self) -> None:
+        super()._at_fork_reinit()  # type: ignore[misc]
+        self._state = _thread.allocate_lock()
+        self._waiters = []
+        self._flag = False
+
+
+def _set_unless_set(event: threading.Event) -> Callable[[], None]:
+    """For a plain Event: skip the set (and its lock round trip) when it is already set."""
+
+    def wake() -> None:
+        if not event.is_set():
+            event.set()
+
+    return wake
 
 
 class AliveSet:

@@ -26,6 +26,7 @@ from convoy.protocol.bus import (
     RejectCounter,
     Stamper,
     SubscriptionState,
+    Wakeup,
     check_key_expr,
     from_the_future,
     never,
@@ -228,7 +229,7 @@ class MemoryBus:
         self.network = network
         self.source = validate_id(source, "source")
         self.epoch = secrets.randbits(63)
-        self.wakeup = threading.Event()
+        self.wakeup: threading.Event = Wakeup()
         self.closed = False
         self._rejects = RejectCounter()
         self._publishers: PublisherCache[_MemoryPublisher] = PublisherCache()

@@ -40,10 +40,10 @@ from convoy.protocol.bus import (
     RejectCounter,
     Stamper,
     SubscriptionState,
+    Wakeup,
     check_key_expr,
     from_the_future,
     never,
-    received,
 )
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.config import ZenohConfig
@@ -80,6 +80,10 @@ _QOS: dict[QoS, dict[str, Any]] = {
         "express": True,
     },
 }
+
+
+_PUT: Any = zenoh.SampleKind.PUT
+_new = object.__new__
 
 
 def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
@@ -122,24 +126,28 @@ class _ZenohSubscription(SubscriptionState[M]):
     def __init__(self, bus: ZenohBus, expect: Any, mode: Any, maxlen: int) -> None:
         super().__init__(mode, maxlen, bus.wakeup, bus._rejects)
         self._bus = bus
+        self._clock = bus.clock
         self._expect = expect
         self._entity: Any = None
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        # Runs on a zenoh thread: decode, hand over, return. Never raise into zenoh.
-        recv_ns = self._bus.clock()
+        # Runs on a zenoh thread: decode, hand over, return. Never raise into zenoh. Every
+        # message's receive latency is this function: no lookup or call it can do without.
+        recv_ns = self._clock()
         key = str(sample.key_expr)
         try:
-            if sample.kind != zenoh.SampleKind.PUT:
+            if sample.kind != _PUT:
                 return
             msg = decode(sample.payload.to_bytes(), self._expect)
         except DecodeError as exc:
-            self._bus._rejects.count(exc.reason, key, exc)
+            self._rejects.count(exc.reason, key, exc)
             return
         except Exception as exc:  # a bug in our code, not in the payload: still never raise
-            self._bus._rejects.count("error", key, repr(exc))
+            self._rejects.count("error", key, repr(exc))
             return
-        self.deliver(received(key, msg, recv_ns))
+        item: Received[M] = _new(Received)  # received(), inlined
+        item.__dict__.update(key=key, message=msg, recv_ns=recv_ns)
+        self.deliver(item)
 
     def close(self) -> None:
         self._bus._undeclare(self._entity)
@@ -228,7 +236,7 @@ class ZenohBus:
         self.clock = clock
         self.source = source
         self.epoch = secrets.randbits(63)
-        self.wakeup = threading.Event()
+        self.wakeup: threading.Event = Wakeup()
         self._session = session
         self._rejects = RejectCounter()
         self._lock = threading.Lock()

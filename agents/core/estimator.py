@@ -156,6 +156,7 @@ class _PoseKF:
         self.s = [0.0] * 8
         self.p = np.diag(np.array([0.0, 0.0, 0.0, *(v * v for v in self.PRIOR_STD)]))
         self._f = np.eye(8)
+        self._ft = self._f.T  # a view: it follows every write to _f
         self._q = np.zeros((8, 8))  # the process noise, written in place at every step
         self._h = np.zeros(8)  # the compass Jacobian: entry 5 is always 1; 2, 6 and 7 vary
         self._h[5] = 1.0
@@ -188,7 +189,7 @@ class _PoseKF:
         q = self._q
         q[0, 0], q[0, 1], q[1, 0] = qa * cm * cm, qa * cm * sm, qa * cm * sm
         q[1, 1], q[2, 2] = qa * sm * sm, self.q_theta * a
-        p = f.dot(self.p).dot(f.T)
+        p = f.dot(self.p).dot(self._ft)
         p += q  # every other entry of q is 0: adding it changes nothing
         self.p = p
         s[0], s[1], s[2] = x, y, th
@@ -199,18 +200,20 @@ class _PoseKF:
         th, c, d1, d2 = s[2], s[5], s[6], s[7]
         st, ct = math.sin(th), math.cos(th)
         h = self._h
-        h[2], h[6], h[7] = 1.0 + d1 * ct - d2 * st, st, ct
-        p = self.p
-        ph = p.dot(h)
-        hph = float(h.dot(ph))
+        h2 = 1.0 + d1 * ct - d2 * st
+        h[2], h[6], h[7] = h2, st, ct
+        ph = self.p.dot(h)
+        phs: list[float] = ph.tolist()
+        hph = h2 * phs[2] + phs[5] + st * phs[6] + ct * phs[7]  # over H's non-zeros
         innov = wrap_angle(heading - (th + c + d1 * st + d2 * ct))
         var = hph + self.r
-        k = ph / var
-        gains: list[float] = k.tolist()
+        gains = [v / var for v in phs]
         s[:] = [u + g * innov for u, g in zip(s, gains, strict=True)]
         s[2] = wrap_angle(s[2])
-        p -= k[:, None] * ph
-        self.p = 0.5 * (p + p.T)
+        # K (P H^T)^T = m m^T with m = P H^T / sqrt(var): one product, and exactly symmetric, so
+        # P stays as symmetric as the prediction left it (to rounding) without a pass to force it.
+        ph *= 1.0 / math.sqrt(var)
+        self.p -= ph[:, None] * ph
         return gains[2]
 
 
@@ -379,13 +382,19 @@ class Estimator:
         return self._estimate()
 
     def _estimate(self) -> Estimate:
-        return Estimate(
-            x=self._x,
-            y=self._y,
-            theta=self._theta,
-            v=self._v,
-            w=self._w,
-            arc_length=self._arc,
-            quality=math.exp(-self._doubt / _QUALITY_SCALE),
-            robot_time=self._time,
-        )
+        # The frozen dataclass's __init__ sets each field through object.__setattr__; filling the
+        # new instance's __dict__ gives the same object at a third of the cost (once per update).
+        est = _new_object(Estimate)
+        d = est.__dict__
+        d["x"] = self._x
+        d["y"] = self._y
+        d["theta"] = self._theta
+        d["v"] = self._v
+        d["w"] = self._w
+        d["arc_length"] = self._arc
+        d["quality"] = math.exp(-self._doubt / _QUALITY_SCALE)
+        d["robot_time"] = self._time
+        return est
+
+
+_new_object = object.__new__

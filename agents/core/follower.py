@@ -421,8 +421,17 @@ class PathFollower:
         >= 0) is how old the predecessor's pose is: its arc length and speed are carried forward
         over it (speed plus the low-passed acceleration times the age) for the reference point,
         the gap error and the speed feed-forward; the trail records the pose as measured."""
-        vals = (own_x, own_y, own_theta, pred_x, pred_y, pred_theta, pred_v, pred_s)
-        if not all(math.isfinite(v) for v in vals):
+        fin = math.isfinite
+        if not (
+            fin(own_x)
+            and fin(own_y)
+            and fin(own_theta)
+            and fin(pred_x)
+            and fin(pred_y)
+            and fin(pred_theta)
+            and fin(pred_v)
+            and fin(pred_s)
+        ):
             return self.hold()
         if self.trail is None:
             self.trail = Trail(pred_x, pred_y, pred_theta, pred_s, window=self.window)

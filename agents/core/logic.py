@@ -107,6 +107,35 @@ class Decision:
     gap_error: float = 0.0
 
 
+_new_object = object.__new__
+
+
+def _decision(
+    pose: Pose,
+    left: float,
+    right: float,
+    state: str,
+    tracking_error: float,
+    step: int,
+    ref: tuple[float, float, float] | None = None,
+    gap_error: float = 0.0,
+) -> Decision:
+    """``Decision(...)`` for the per-feedback path: the frozen dataclass's __init__ sets each
+    field through object.__setattr__; filling the new instance's __dict__ costs a third."""
+    out = _new_object(Decision)
+    d = out.__dict__
+    d["pose"] = pose
+    d["left"] = left
+    d["right"] = right
+    d["state"] = state
+    d["tracking_error"] = tracking_error
+    d["step"] = step
+    d["ref"] = ref
+    d["detail"] = ""
+    d["gap_error"] = gap_error
+    return out
+
+
 def pose_from_estimate(est: Estimate, step: int) -> Pose:
     return Pose(
         x=est.x,
@@ -311,7 +340,7 @@ class LeaderLogic(_RobotLogic):
             # its envelope holds back (2-pulse encoders: 0.8 m behind after 10 s). It slows by the
             # share cut and ramps back at the path's acceleration, as after a re-time.
             self.rate = min(self.rate, k)
-        return Decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
+        return _decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
 
     def _goto(self, est: Estimate, pose: Pose, step: int, dt: float) -> Decision:
         ctrl = self.controller
@@ -426,13 +455,6 @@ class FollowerLogic(_RobotLogic):
         left, right = to_wheels(self.spec, out.v, out.w)
         ref = out.reference
         err = math.hypot(est.x - ref.x, est.y - ref.y)
-        return Decision(
-            pose,
-            left,
-            right,
-            "tracking",
-            err,
-            fb.step,
-            (ref.x, ref.y, ref.theta),
-            gap_error=out.gap_error,
+        return _decision(
+            pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta), out.gap_error
         )

@@ -15,6 +15,7 @@ from convoy.agents.core.trajectories import (
     make_trajectory,
     trajectory_from_path,
 )
+from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError, InfeasibleError
 from convoy.protocol.messages import Path
 from convoy.protocol.robot import RobotSpec
@@ -356,3 +357,33 @@ def test_peak_wheel_speed_is_the_largest_the_reference_asks_for(path: Path) -> N
     # Between grid points the reference interpolates: the peak over the grid is the bound.
     assert sampled <= traj.peak_wheel_speed(SPEC) * (1 + 1e-9)
     assert sampled >= 0.99 * traj.peak_wheel_speed(SPEC)
+
+
+def _reference_sample(traj: Trajectory, t: float) -> tuple[float, ...]:
+    """What sample(t) computes between the ends, straight from the per-column arrays."""
+    n = len(traj._x) - 1
+    i = min(max(int(np.searchsorted(traj._t, t, side="right")) - 1, 0), n - 1)
+    tau = t - float(traj._t[i])
+    a, v0 = float(traj._a[i]), float(traj._v[i])
+    v = max(0.0, v0 + a * tau)
+    f = min(1.0, max(0.0, (v0 * tau + 0.5 * a * tau * tau) / traj._ds))
+    g = 1.0 - f
+    k0, k1 = float(traj._k[i]), float(traj._k[i + 1])
+    k = g * k0 + f * k1
+    dk = (k1 - k0) / traj._ds
+    x = g * float(traj._x[i]) + f * float(traj._x[i + 1])
+    y = g * float(traj._y[i]) + f * float(traj._y[i + 1])
+    th = g * float(traj._th[i]) + f * float(traj._th[i + 1])
+    return x, y, wrap_angle(th), v, k * v, a, dk * v * v + k * a, t, (i + f) * traj._ds, k
+
+
+@pytest.mark.parametrize("shape", ["square", "figure8"])
+def test_sample_reads_the_same_bits_as_the_arrays(shape: str) -> None:
+    # The row table and the bisected time list are a faster route to the same numbers (the
+    # pinned runs depend on it), at sample times, between them, and where the times repeat.
+    traj = make_trajectory(shape, 0.5, 0.2, spec=RobotSpec())
+    times = np.concatenate((traj._t[1:-1:7], np.linspace(1e-3, traj.duration - 1e-3, 997)))
+    for t in times.tolist():
+        r = traj.sample(t)
+        got = (r.x, r.y, r.theta, r.v, r.w, r.dv, r.dw, r.t, r.s, r.kappa)
+        assert got == _reference_sample(traj, t)

@@ -42,23 +42,30 @@ def _group(pid: int, tid: int, comm: str) -> str:
     return "callbacks"
 
 
-def _threads(pid: int) -> dict[str, float]:
-    """CPU seconds so far per thread group of ``pid`` (threads gone since are not counted)."""
+def _threads(pid: int) -> dict[str, float] | None:
+    """CPU seconds so far per thread group of ``pid`` (threads gone since are not counted), None
+    once the process is gone (a zero sample would break the interpolation)."""
     out: dict[str, float] = {"main": 0.0, "zenoh": 0.0, "callbacks": 0.0}
-    with contextlib.suppress(OSError):
-        for t in os.listdir(f"/proc/{pid}/task"):
-            try:
-                with open(f"/proc/{pid}/task/{t}/stat") as fh:
-                    st = fh.read()
-            except OSError:
-                continue
-            comm = st[st.index("(") + 1 : st.rindex(")")]
-            f = st[st.rindex(")") + 2 :].split()
-            out[_group(pid, int(t), comm)] += (int(f[11]) + int(f[12])) / TICK
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    for t in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{t}/stat") as fh:
+                st = fh.read()
+        except OSError:
+            continue
+        comm = st[st.index("(") + 1 : st.rindex(")")]
+        f = st[st.rindex(")") + 2 :].split()
+        out[_group(pid, int(t), comm)] += (int(f[11]) + int(f[12])) / TICK
     return out
 
 
 def _at(samples: list[tuple[int, float]], ns: float) -> float:
+    # The sim may exit between its last status and the next sample: its CPU stopped there.
+    if ns >= samples[-1][0]:
+        return samples[-1][1]
     for (n0, c0), (n1, c1) in itertools.pairwise(samples):
         if n0 <= ns <= n1:
             return c0 + (c1 - c0) * (ns - n0) / max(1, n1 - n0)
@@ -79,8 +86,8 @@ def run(followers: int, duration: float, lockstep: bool) -> dict[str, Any]:
             while proc.poll() is None:
                 now = time.time_ns()
                 for c in _children(proc.pid):
-                    if _name(c) == "sim":
-                        for group, used in _threads(c).items():
+                    if _name(c) == "sim" and (groups := _threads(c)) is not None:
+                        for group, used in groups.items():
                             samples.setdefault(group, []).append((now, used))
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.2)

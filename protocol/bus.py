@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
-from convoy.protocol.codec import with_header
+from convoy.protocol.codec import encode_stamped, with_header
 from convoy.protocol.errors import ConfigError, InvalidKeyError
 from convoy.protocol.keys import QoS
 from convoy.protocol.messages import MAX_FUTURE_SKEW_NS, EStop, Header, Message
@@ -521,13 +521,24 @@ class Stamper:
         self._clock = clock
 
     def stamp(self, msg: M) -> M:
+        return self.stamped(msg, next(self._seq), self._clock())
+
+    def encode(self, msg: Message) -> tuple[bytes, int, int]:
+        """The wire bytes of the next stamp of ``msg``, its ``seq`` and ``stamp_ns``: what a
+        publisher puts, then returns as :meth:`stamped` (built after the put, not before it).
+        The bytes are ``encode(self.stamp(msg))``'s, with the clock read after the field checks.
+        """
+        seq = next(self._seq)
+        payload, stamp_ns = encode_stamped(msg, self._source, self._epoch, seq, self._clock)
+        return payload, seq, stamp_ns
+
+    def stamped(self, msg: M, seq: int, stamp_ns: int) -> M:
+        """A copy of ``msg`` with this publisher's header for ``seq`` and ``stamp_ns``."""
         # Every publish comes here: fill the instances' __dict__ directly instead of running the
         # frozen dataclasses' __init__ (Header has no checks; msg's fields were checked when it
         # was built), which costs a setattr per field.
         header = object.__new__(Header)
-        header.__dict__.update(
-            source=self._source, epoch=self._epoch, seq=next(self._seq), stamp_ns=self._clock()
-        )
+        header.__dict__.update(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=stamp_ns)
         out = object.__new__(type(msg))
         values = out.__dict__
         values.update(msg.__dict__)

@@ -40,7 +40,7 @@ from convoy.protocol.keys import validate_id
 from convoy.protocol.messages import MESSAGE_TYPES, FieldSpec, Header, Message, wire_fields
 from convoy.protocol.robot import RobotSpec
 
-__all__ = ["MAX_PAYLOAD", "REASONS", "decode", "encode", "with_header"]
+__all__ = ["MAX_PAYLOAD", "REASONS", "decode", "encode", "encode_stamped", "with_header"]
 
 #: Largest payload accepted (and produced): a 10,000-waypoint Path is about 190 KB.
 MAX_PAYLOAD: Final = 512 * 1024
@@ -462,6 +462,27 @@ def with_header(msg: M, header: Header) -> M:
     return out
 
 
+def encode_stamped(
+    msg: Message, source: str, epoch: int, seq: int, clock: Callable[[], int]
+) -> tuple[bytes, int]:
+    """``encode(msg)`` with the header ``(source, epoch, seq, clock())`` in place of its own, and
+    that ``stamp_ns``: the bytes of ``encode(with_header(msg, Header(...)))``. The clock is read
+    after the field checks, just before packing, so the stamp is as close to the send as it gets.
+
+    Raises: as :func:`encode`.
+    """
+    fast = _FAST_STAMPED.get(type(msg))
+    if fast is not None:
+        try:
+            out: tuple[bytes, int] | None = fast(msg, source, epoch, seq, clock)
+        except Exception:  # the checked path below names the field and the reason
+            out = None
+        if out is not None:
+            return out
+    stamp_ns = clock()
+    return encode(with_header(msg, _make_header(source, epoch, seq, stamp_ns))), stamp_ns
+
+
 def encode(msg: Message) -> bytes:
     """Serialise a message (header included, as stamped) to the wire form above.
 
@@ -473,7 +494,7 @@ def encode(msg: Message) -> bytes:
     fast = _FAST_ENCODE.get(type(msg))
     if fast is not None:
         try:
-            payload = fast(msg)
+            payload: bytes | None = fast(msg)
         except Exception:  # the checked path below names the field and the reason
             payload = None
         if payload is not None:
@@ -745,13 +766,16 @@ def _fast_decoder(plan: _Plan) -> Callable[[dict[str, Any], Any], Message | None
     return _compile("\n".join(lines) + "\n", "fast_decode", _constants(plan))
 
 
-def _fast_encoder(plan: _Plan) -> Callable[[Message], bytes | None]:
+def _fast_encoder(plan: _Plan, *, stamping: bool = False) -> Callable[..., Any]:
+    """``fast_encode(msg) -> bytes | None``; with ``stamping``, ``fast_encode(msg, source, epoch,
+    seq, clock) -> (bytes, stamp_ns) | None``, which reads the clock after the checks."""
     specs = wire_fields(plan.cls)
     index = {name: i for i, (name, _) in enumerate(specs)}
     # The checked encode's body order: the float fields, the int fields, then the rest.
     first = [name for name, _, _ in plan.fast_float] + [name for name, _, _ in plan.fast_int]
     order = first + [name for name, _ in specs if name not in first]
-    lines = ["def fast_encode(msg):", "    d = msg.__dict__"]
+    args = "msg, source, epoch, seq, clock" if stamping else "msg"
+    lines = [f"def fast_encode({args}):", "    d = msg.__dict__"]
     conds = []
     wire: dict[str, str] = {}
     for name in order:
@@ -773,17 +797,23 @@ def _fast_encoder(plan: _Plan) -> Callable[[Message], bytes | None]:
         lines.append("    if not (" + "\n            and ".join(conds) + "):")
         lines.append("        return None")
     body = ", ".join(f"{name!r}: {wire[name]}" for name in order)
+    if stamping:
+        lines += ["    stamp_ns = clock()", "    header = (source, epoch, seq, stamp_ns)"]
+    else:
+        lines += ["    h = d['header']", "    header = (h.source, h.epoch, h.seq, h.stamp_ns)"]
     lines += [
-        "    h = d['header']",
         "    payload = PACKER().pack({",
         f"        'schema': {plan.schema!r}, 'v': {plan.cls.VERSION},",
-        "        'h': (h.source, h.epoch, h.seq, h.stamp_ns),",
+        "        'h': header,",
         f"        'b': {{{body}}},",
         "    })",
-        "    return payload if len(payload) <= MAX_PAYLOAD else None",
+        "    if len(payload) > MAX_PAYLOAD:",
+        "        return None",
+        "    return (payload, stamp_ns)" if stamping else "    return payload",
     ]
     return _compile("\n".join(lines) + "\n", "fast_encode", _constants(plan))
 
 
 _FAST_DECODE: Final = {plan.schema: _fast_decoder(plan) for plan in _PLANS.values()}
 _FAST_ENCODE: Final = {cls: _fast_encoder(plan) for cls, plan in _PLANS.items()}
+_FAST_STAMPED: Final = {cls: _fast_encoder(plan, stamping=True) for cls, plan in _PLANS.items()}

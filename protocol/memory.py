@@ -85,9 +85,9 @@ class _MemoryPublisher:
     def put(self, msg: Message) -> Message:
         if self._bus.closed:
             raise BusError(f"bus {self._bus.source!r} is closed")
-        stamped = self._stamper.stamp(msg)
-        self._bus.network.inject(self.key, encode(stamped))
-        return stamped
+        payload, seq, stamp_ns = self._stamper.encode(msg)
+        self._bus.network.inject(self.key, payload)
+        return self._stamper.stamped(msg, seq, stamp_ns)
 
 
 class _Handle:

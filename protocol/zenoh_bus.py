@@ -136,9 +136,12 @@ class _ZenohSubscription(SubscriptionState[M]):
         recv_ns = self._clock()
         key = str(sample.key_expr)
         try:
-            if sample.kind != _PUT:
+            payload = sample.payload.to_bytes()
+            # A DELETE carries no payload (zenoh's delete takes none): only an empty one needs
+            # its kind read, which saves two calls into zenoh per message.
+            if not payload and sample.kind != _PUT:
                 return
-            msg = decode(sample.payload.to_bytes(), self._expect)
+            msg = decode(payload, self._expect)
         except DecodeError as exc:
             self._rejects.count(exc.reason, key, exc)
             return
@@ -200,13 +203,12 @@ class _ZenohPublisher:
                     time.sleep(0.002)  # polling zenoh's matching status
 
     def put(self, msg: Message) -> Message:
-        stamped = self._stamper.stamp(msg)
-        payload = encode(stamped)
+        payload, seq, stamp_ns = self._stamper.encode(msg)
         try:
             self._pub.put(payload)
         except zenoh.ZError as exc:
             raise BusError(f"put on {self.key} failed: {exc}") from exc
-        return stamped
+        return self._stamper.stamped(msg, seq, stamp_ns)
 
 
 class _ZenohToken:

@@ -9,7 +9,8 @@ Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.
    so one wall clock:
    - raw:       raw zenoh callback time - time just before ``put``;
    - bus:       ``Received.recv_ns`` - ``header.stamp_ns`` (stamp, encode, put, zenoh);
-   - bus->slot: when the decoded message is stored in the subscription (adds decode);
+   - bus->slot: when the decoded message is stored in the subscription and the loop's wake-up
+     set (adds decode; ``--split`` also prints bus->stored, before the wake-up);
    - bus->loop: the parent's own loop, woken by ``bus.wakeup``, after ``take()`` - stamp_ns.
    The target is bus median < 1.25 x raw median. This file imports zenoh only for the raw baseline.
 """
@@ -89,8 +90,12 @@ def pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
-def parent(pairs: int, period: float) -> dict[str, float]:
-    """Prints the figures and returns the medians (us) and their ratios to raw zenoh's."""
+def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
+    """Prints the figures and returns the medians (us) and their ratios to raw zenoh's.
+
+    ``split`` also times the moment the message is stored, before the loop's wake-up is set
+    (``bus->stored``): the difference to ``bus->slot`` is the wake-up's cost on the receiving
+    thread. It adds a clock read to each delivery, so the suite does not ask for it."""
     port = free_port()
     raw_lat: list[float] = []
     lock = threading.Lock()
@@ -108,13 +113,25 @@ def parent(pairs: int, period: float) -> dict[str, float]:
         raw_sub = session.declare_subscriber(RAW_KEY, zenoh.handlers.Callback(on_raw))
         poses = bus.subscribe(BUS_KEY, Pose)
         slot_lat: list[float] = []
+        stored_lat: list[float] = []
+        stored_at = [0]
         deliver = poses.deliver
+        wake = poses._wake
+
+        def timed_wake() -> None:
+            stored_at[0] = time.time_ns()
+            wake()
 
         def timed_deliver(item: Received[Pose]) -> None:  # instrumentation: decoded and stored
             deliver(item)
-            slot_lat.append((time.time_ns() - item.message.header.stamp_ns) / 1e3)
+            stamp = item.message.header.stamp_ns
+            slot_lat.append((time.time_ns() - stamp) / 1e3)
+            if split:
+                stored_lat.append((stored_at[0] - stamp) / 1e3)
 
         poses.deliver = timed_deliver  # type: ignore[method-assign]
+        if split:
+            poses._wake = timed_wake
         done = bus.subscribe(keys.estop_key(FLEET), EStop)
         bus.declare_token(keys.alive_key(FLEET, "ground", "parent"))
         proc = subprocess.Popen(
@@ -151,10 +168,17 @@ def parent(pairs: int, period: float) -> dict[str, float]:
         f"latency one way, Pose {size} B, {len(raw)} raw / {len(bus_only)} bus samples, "
         f"period {period * 1e3:.1f} ms:"
     )
-    rows = (("raw zenoh", raw), ("bus", bus_only), ("bus->slot", slot), ("bus->loop", loop))
+    rows: tuple[tuple[str, list[float]], ...] = (
+        ("raw zenoh", raw),
+        ("bus", bus_only),
+        ("bus->slot", slot),
+        ("bus->loop", loop),
+    )
+    if split:
+        rows = (*rows[:2], ("bus->stored", stored_lat[warm:]), *rows[2:])
     for name, data in rows:
         print(
-            f"  {name:10s} median {statistics.median(data):7.1f} us   p99 {pct(data, 0.99):7.1f} us"
+            f"  {name:11s} median {statistics.median(data):7.1f} us   p99 {pct(data, 0.99):7.1f} us"
         )
     for name, data in (("bus", bus_only), ("bus->slot", slot)):
         ratio = statistics.median(data) / statistics.median(raw)
@@ -177,13 +201,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--pairs", type=int, default=2000)
     parser.add_argument("--period", type=float, default=0.002, help="s between bus messages")
+    parser.add_argument("--split", action="store_true", help="also time bus->stored (see parent)")
     parser.add_argument("--child", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
         child(args.child, args.pairs, args.period)
         return
     codec_figures()
-    parent(args.pairs, args.period)
+    parent(args.pairs, args.period, args.split)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 
@@ -59,11 +60,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _run(ns: argparse.Namespace) -> int:
+    """The command; with ``CONVOY_PROFILE_DIR`` set, under cProfile (main thread only), its stats
+    written to ``<dir>/<command>-<pid>.prof`` on the way out, also for every child a demo starts
+    (they inherit the variable): how docs/performance.md profiles one process of a real run."""
+    out = os.environ.get("CONVOY_PROFILE_DIR")
+    if not out:
+        return int(ns.func(ns))
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return int(prof.runcall(ns.func, ns))
+    finally:
+        prof.dump_stats(os.path.join(out, f"{ns.command}-{os.getpid()}.prof"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
     try:
-        return int(ns.func(ns))
+        return _run(ns)
     except ConvoyError as exc:
         # An error may quote what a peer sent (a refusal's detail): escaped, and one line.
         print(f"convoy {ns.command}: error: {printable(exc)}", file=sys.stderr)

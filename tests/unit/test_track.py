@@ -9,6 +9,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import pstats
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -255,3 +257,14 @@ def test_a_leader_held_back_by_its_envelope_is_not_left_behind_by_its_schedule()
     leader = _robots(noise="paper", shape="sine", followers=0, duration=10, seed=7)["L"]
     assert _f(leader, "rms_position_m") < 0.1
     assert _f(leader, "max_position_m") < 0.2
+
+
+def test_convoy_profile_dir_writes_the_commands_profile(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+
+    monkeypatch.setenv("CONVOY_PROFILE_DIR", str(tmp_path))
+    assert main(["track", "--duration", "1", "--quiet"]) == 0
+    (prof,) = tmp_path.glob("track-*.prof")
+    funcs = {name for (_file, _line, name) in pstats.Stats(str(prof)).stats}  # type: ignore[attr-defined]
+    assert "cmd_track" in funcs

@@ -19,7 +19,6 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import resource
 import threading
 import time
 from typing import Any
@@ -57,7 +56,7 @@ def _matched(pubs: list[Any], timeout: float = 30.0) -> None:
         time.sleep(0.01)  # polling zenoh's matching status
 
 
-def _agent(r: int, ports: list[int], ready: Any, go: Any, stop: Any) -> None:
+def _agent(r: int, ports: list[int], ready: Any, go: Any, stop: Any, cpu: Any) -> None:
     import zenoh
 
     with _session(1 + r, ports) as s:
@@ -75,11 +74,13 @@ def _agent(r: int, ports: list[int], ready: Any, go: Any, stop: Any) -> None:
         _matched(pubs)
         ready.release()
         go.wait()
+        cpu0 = time.process_time()
         stop.wait()
+        cpu.put((f"r{r}", time.process_time() - cpu0))
         del subs
 
 
-def _station(ports: list[int], ready: Any, go: Any, stop: Any) -> None:
+def _station(ports: list[int], ready: Any, go: Any, stop: Any, cpu: Any) -> None:
     import zenoh
 
     with _session(1 + ROBOTS, ports) as s:
@@ -91,7 +92,9 @@ def _station(ports: list[int], ready: Any, go: Any, stop: Any) -> None:
         ]
         ready.release()
         go.wait()
+        cpu0 = time.process_time()
         stop.wait()
+        cpu.put(("station", time.process_time() - cpu0))
         del subs
 
 
@@ -116,6 +119,7 @@ def _sim(steps: int, ports: list[int], ready: Any, go: Any, out: Any) -> None:
         _matched([p for pair in pubs for p in pair])
         ready.release()
         go.wait()
+        cpu0 = time.process_time()
 
         def run(first: int, last: int) -> bool:
             for k in range(first, last):
@@ -133,22 +137,26 @@ def _sim(steps: int, ports: list[int], ready: Any, go: Any, out: Any) -> None:
         ok = run(0, warm)
         t0 = time.perf_counter()
         ok = ok and run(warm, steps)
-        out.put({"ok": ok, "steps": steps - warm, "wall_s": time.perf_counter() - t0})
+        out.put({"ok": ok, "steps": steps - warm, "wall_s": time.perf_counter() - t0,
+                 "sim_cpu_s": time.process_time() - cpu0})  # fmt: skip
         del sub
 
 
-def run(steps: int = 2000) -> dict[str, float]:
-    """Steps/s of the raw pattern, and the CPU seconds of all six processes per step (start-up
-    included: a small overestimate)."""
+def run(steps: int = 2000) -> dict[str, Any]:
+    """Steps/s of the raw pattern, and the CPU of all six processes per step: each process's
+    own CPU from the start of the first step to the end of the last (start-up and the sessions'
+    opening excluded, as the lockstep row excludes convoy's), in total and per process."""
     from convoy.protocol.config import free_port
 
     ctx = mp.get_context("spawn")
     ports = [free_port() for _ in range(ROBOTS + 2)]
     ready, go, stop, out = ctx.Semaphore(0), ctx.Event(), ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=_agent, args=(r, ports, ready, go, stop)) for r in range(ROBOTS)]
-    procs.append(ctx.Process(target=_station, args=(ports, ready, go, stop)))
+    cpu_q = ctx.Queue()
+    procs = [
+        ctx.Process(target=_agent, args=(r, ports, ready, go, stop, cpu_q)) for r in range(ROBOTS)
+    ]
+    procs.append(ctx.Process(target=_station, args=(ports, ready, go, stop, cpu_q)))
     sim = ctx.Process(target=_sim, args=(steps, ports, ready, go, out))
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     for p in [*procs, sim]:
         p.start()
     try:
@@ -157,6 +165,11 @@ def run(steps: int = 2000) -> dict[str, float]:
                 raise RuntimeError("raw ceiling: a process did not come up")
         go.set()
         res = out.get(timeout=60 + steps * 0.05)
+        stop.set()
+        per = {"sim": res["sim_cpu_s"]}
+        for _ in procs:
+            name, used = cpu_q.get(timeout=30)
+            per[name] = used
     finally:
         stop.set()
         for p in [sim, *procs]:
@@ -164,12 +177,16 @@ def run(steps: int = 2000) -> dict[str, float]:
             if p.is_alive():
                 p.kill()
                 p.join()
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if not res["ok"]:
         raise RuntimeError("raw ceiling: a step timed out")
-    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     rate = res["steps"] / res["wall_s"]
-    return {"steps_per_s": rate, "realtime_x": rate * 0.02, "cpu_per_step_ms": 1e3 * cpu / steps}
+    per_ms = {k: 1e3 * v / steps for k, v in sorted(per.items())}
+    return {
+        "steps_per_s": rate,
+        "realtime_x": rate * 0.02,
+        "cpu_per_step_ms": sum(per_ms.values()),
+        "cpu_per_step_ms_by_process": per_ms,
+    }
 
 
 if __name__ == "__main__":

@@ -46,9 +46,15 @@ FLEET = "prof"
 STAGES: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("decode (all of it)", (("protocol/codec.py", "decode"),)),
     ("  header check", (("protocol/codec.py", "_header_check"),)),
+    ("  generated straight-line decode", (("<convoy.protocol.codec", "fast_decode"),)),
     ("  cross-field checks (__post_init__)", (("protocol/messages.py", "__post_init__"),)),
-    ("encode", (("protocol/codec.py", "encode"),)),
-    ("stamp (header + copy)", (("protocol/bus.py", "stamp"),)),
+    (
+        "encode (stamp included)",
+        (("protocol/codec.py", "encode"), ("protocol/codec.py", "encode_stamped")),
+    ),
+    ("  generated straight-line encode", (("<convoy.protocol.codec", "fast_encode"),)),
+    # stamp() is stamped() with the next seq and the clock: counting stamped covers both.
+    ("stamp (header + copy)", (("protocol/bus.py", "stamped"),)),
     ("message construction (dataclass __init__)", (("<string>", "__init__"),)),
     ("estimator", (("agents/core/estimator.py", "update"),)),
     ("leader controller + reference", (("agents/core/logic.py", "on_feedback"),)),

@@ -12,7 +12,6 @@ queryables and subscriptions are gone.
 from __future__ import annotations
 
 import functools
-import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -35,7 +34,7 @@ from convoy.protocol.bus import (
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.errors import BusError, DecodeError
 from convoy.protocol.keys import qos_of, validate_id
-from convoy.protocol.messages import Message
+from convoy.protocol.messages import Message, random_bits63
 
 __all__ = ["MemoryBus", "MemoryNetwork", "key_matches"]
 
@@ -228,7 +227,7 @@ class MemoryBus:
         self.clock: Callable[[], int] = clock or (lambda: time.time_ns())
         self.network = network
         self.source = validate_id(source, "source")
-        self.epoch = secrets.randbits(63)
+        self.epoch = random_bits63()
         self.wakeup: threading.Event = Wakeup()
         self.closed = False
         self._rejects = RejectCounter()

@@ -17,6 +17,7 @@ Units are SI (m, rad, s); wheel speeds are wheel angular speeds in rad/s; frames
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Final
 
@@ -45,6 +46,7 @@ __all__ = [
     "Status",
     "WheelCommand",
     "field_spec",
+    "random_bits63",
 ]
 
 MAX_WAYPOINTS: Final = 10_000
@@ -62,6 +64,12 @@ ROBOT_STATES: Final = ("idle", "tracking", "holding", "stopped", "fault")
 _F64 = 1e9  # generic bound on a coordinate or rate: anything beyond is garbage, not physics
 _MAX_TEXT = 256
 _MAX_ID = 64
+
+
+def random_bits63() -> int:
+    """63 random bits from the OS (a session's epoch, a latch id). ``secrets`` would do the same
+    but loads OpenSSL's libcrypto through ``hashlib``: about 4 MiB of every agent's memory."""
+    return int.from_bytes(os.urandom(8), "big") >> 1
 
 
 @dataclass(frozen=True)

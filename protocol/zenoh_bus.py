@@ -24,7 +24,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -49,7 +48,7 @@ from convoy.protocol.codec import decode, encode
 from convoy.protocol.config import ZenohConfig
 from convoy.protocol.errors import BusError, ConfigError, DecodeError
 from convoy.protocol.keys import qos_of, validate_id
-from convoy.protocol.messages import Message
+from convoy.protocol.messages import Message, random_bits63
 
 __all__ = ["ZenohBus", "open_bus", "run_router", "to_zenoh_config"]
 
@@ -237,7 +236,7 @@ class ZenohBus:
     ) -> None:
         self.clock = clock
         self.source = source
-        self.epoch = secrets.randbits(63)
+        self.epoch = random_bits63()
         self.wakeup: threading.Event = Wakeup()
         self._session = session
         self._rejects = RejectCounter()

@@ -21,11 +21,10 @@ No bus and no clock: times come in as arguments, so each rule is tested on its o
 
 from __future__ import annotations
 
-import secrets
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from convoy.protocol.messages import EncoderFeedback, Header
+from convoy.protocol.messages import EncoderFeedback, Header, random_bits63
 
 __all__ = ["AgeMeter", "Latches", "Outage", "Supervisor", "new_latch_id", "restart_reason"]
 
@@ -38,7 +37,7 @@ MAX_LATCHES = 1024
 
 def new_latch_id() -> int:
     """A random non-zero 63-bit latch id (e-stop requests and agents' own holds)."""
-    return secrets.randbits(63) or 1
+    return random_bits63() or 1
 
 
 class Latches:

@@ -28,16 +28,13 @@ nothing; the robots' own command time-to-live and the agents' staleness checks a
 from __future__ import annotations
 
 import argparse
-import asyncio
 import concurrent.futures
 import contextlib
-import hmac
 import ipaddress
 import json
 import logging
 import math
 import queue
-import secrets
 import threading
 import time
 from collections import deque
@@ -50,6 +47,8 @@ from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, Path, Pose
 
 if TYPE_CHECKING:
+    import asyncio
+
     from convoy.agents.nodes.ground import GroundStation
 
 __all__ = ["UiServer", "UiState", "add_ui_args", "cmd_ui", "parse_http", "register", "start_ui"]
@@ -354,6 +353,8 @@ class UiServer:
     """The web page's server; :meth:`run_pending` runs queued path sends on the station's thread."""
 
     def __init__(self, station: GroundStation, ns: argparse.Namespace) -> None:
+        import secrets
+
         self.station = station
         self.host, self.port = parse_http(ns.http)
         self.leader = keys.validate_id(ns.leader, "--leader")
@@ -416,6 +417,8 @@ class UiServer:
         self._stop_pool.shutdown(wait=False)
 
     def _serve(self) -> None:
+        import asyncio
+
         try:
             asyncio.run(self._main())
         except BaseException as exc:
@@ -423,6 +426,8 @@ class UiServer:
             self._ready.set()
 
     async def _main(self) -> None:
+        import asyncio
+
         from aiohttp import web
 
         self._loop = asyncio.get_running_loop()
@@ -459,6 +464,7 @@ class UiServer:
 
     def _refusal(self, request: Any) -> str | None:
         """Why a request must be refused (None: it may proceed)."""
+        import hmac
         from urllib.parse import urlsplit
 
         wildcard = self.host in ("0.0.0.0", "::")
@@ -537,6 +543,8 @@ class UiServer:
             raise ConfigError(f"the request body is not JSON: {exc}") from None
 
     async def _path(self, request: Any) -> Any:
+        import asyncio
+
         from aiohttp import web
 
         try:
@@ -553,6 +561,8 @@ class UiServer:
         return web.json_response(result, status=200 if result["ok"] else 409)
 
     async def _estop(self, request: Any) -> Any:
+        import asyncio
+
         from aiohttp import web
         from convoy.agents.nodes.ground import send_estop
 
@@ -569,6 +579,8 @@ class UiServer:
         return web.json_response({"ok": True, "estop_id": msg.estop_id})
 
     async def _resume(self, request: Any) -> Any:
+        import asyncio
+
         from aiohttp import web
         from convoy.agents.nodes.ground import send_resume
 
@@ -592,6 +604,8 @@ class UiServer:
         return web.json_response({"ok": True, "clears": list(ids)})
 
     async def _ws(self, request: Any) -> Any:
+        import asyncio
+
         from aiohttp import web
 
         ws = web.WebSocketResponse(heartbeat=10.0)

@@ -69,3 +69,21 @@ def test_the_web_page_is_shipped(wheel: zipfile.ZipFile) -> None:
     shipped = {f"convoy/agents/nodes/ui_static/{p.name}" for p in static.iterdir() if p.is_file()}
     assert {"index.html", "app.js", "estop.js", "app.css"} <= {p.name for p in static.iterdir()}
     assert shipped - names == set()
+
+
+def test_an_agent_process_loads_no_openssl_and_no_asyncio() -> None:
+    """Every agent builds the whole CLI parser; what that imports is in every agent's memory.
+    ``secrets``/``hashlib`` load OpenSSL's libcrypto and the web page's server loads asyncio:
+    together about 6 MiB of an agent's 60 MiB budget (issue 12), for a process that uses neither.
+    """
+    probe = (
+        "import sys\n"
+        "from convoy.agents.cli.main import build_parser\n"
+        "build_parser()\n"
+        "print(sorted(m for m in ('hashlib', '_hashlib', 'ssl', 'secrets', 'asyncio', 'hmac')"
+        " if m in sys.modules))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.strip() == "[]"

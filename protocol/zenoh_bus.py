@@ -17,6 +17,9 @@ STATE      best effort    DROP         DATA         yes
 LOCKSTEP   reliable       BLOCK        DATA         yes
 COMMAND    reliable       BLOCK        REAL_TIME    yes
 =========  =============  ===========  ===========  =======
+
+Each link queues up to :data:`TX_QUEUE_DATA` batches at the data priority (zenoh's default: 2),
+so a step's burst of state messages is not dropped at the sender on a busy machine.
 """
 
 from __future__ import annotations
@@ -85,12 +88,25 @@ _PUT: Any = zenoh.SampleKind.PUT
 _new = object.__new__
 
 
+#: Batches a link may queue at the data priority before a best-effort (DROP) put is dropped;
+#: zenoh's default is 2. Every express message is a batch of its own, so a simulator's step (a
+#: feedback and a truth per robot, in one burst) overflowed 2 whenever the link's sending thread
+#: was a millisecond late on a busy machine: a chain of 10 at 50 Hz lost a quarter of its steps'
+#: feedback on the way, and the station 36-48 % of the steps (97.6 % recorded with 16, the
+#: feedback 98.6-100 %). Batches are allocated when used, so an idle queue costs nothing.
+TX_QUEUE_DATA = 16
+_TX_QUEUE_KEY = "transport/link/tx/queue/size/data"
+
+
 def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
-    """Translate a :class:`ZenohConfig`; the config file first, then the fields, then overrides."""
+    """Translate a :class:`ZenohConfig`; the config file first, then the fields, then overrides.
+    convoy's own default (:data:`TX_QUEUE_DATA`) applies unless the file or an override sets it."""
     try:
         conf = zenoh.Config.from_file(config.config_file) if config.config_file else zenoh.Config()
     except (zenoh.ZError, OSError) as exc:
         raise ConfigError(f"config_file: cannot load {config.config_file!r}: {exc}") from exc
+    if conf.get_json(_TX_QUEUE_KEY) == zenoh.Config().get_json(_TX_QUEUE_KEY):
+        conf.insert_json5(_TX_QUEUE_KEY, str(TX_QUEUE_DATA))
 
     def insert(field: str, key: str, value: str) -> None:
         try:

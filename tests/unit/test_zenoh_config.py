@@ -106,3 +106,17 @@ def test_config_file_mode_is_kept_unless_a_flag_overrides_it(tmp_path: Path) -> 
     flagged = zenoh_config_from_args(parser.parse_args(["-c", str(cfg), "-m", "peer"]))
     assert '"peer"' in to_zenoh_config(flagged).get_json("mode")
     assert zenoh_config_from_args(parser.parse_args([])).mode == "peer"
+
+
+def test_the_data_queue_holds_a_simulators_step_unless_the_user_says_otherwise(
+    tmp_path: Path,
+) -> None:
+    from convoy.protocol.zenoh_bus import TX_QUEUE_DATA, to_zenoh_config
+
+    key = "transport/link/tx/queue/size/data"
+    assert to_zenoh_config(ZenohConfig()).get_json(key) == str(TX_QUEUE_DATA)
+    cfg = tmp_path / "queues.json5"
+    cfg.write_text("{ transport: { link: { tx: { queue: { size: { data: 5 } } } } } }")
+    assert to_zenoh_config(ZenohConfig(config_file=str(cfg))).get_json(key) == "5"
+    over = ZenohConfig(overrides=((key, "7"),))
+    assert to_zenoh_config(over).get_json(key) == "7"

@@ -243,9 +243,11 @@ def test_a_polled_subscription_takes_everything_in_at_a_read_and_never_wakes(
         )
         probe.close()
         quiet.wakeup.clear()
-        n = 300
+        # Reliable all the way and within the echo peer's queue (256): every one must arrive.
+        n = 200
         for i in range(n):
-            bus.publish(keys.pose_key(FLEET, "a"), Pose(x=float(i), y=0.0, theta=0.0, step=i))
+            pose = Pose(x=float(i), y=0.0, theta=0.0, step=i)
+            bus.publish(keys.pose_key(FLEET, "a"), pose, QoS.COMMAND)
         with zenoh.open(to_zenoh_config(loopback_peer(None, [port]))) as raw:
             junk: Any = raw.declare_publisher(keys.pose_key(ECHO, "a"))
             wait_for(bus, lambda: bool(junk.matching_status.matching), 10.0, "the junk to match")

@@ -111,8 +111,10 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
             10.0,
             "the restarted F1 to hold",
         )
-        hold_until = time.time_ns() + NS
-        w.wait(lambda: time.time_ns() > hold_until, 3.0, "1 s with the leader frozen")
+        # At least 1 s more, and frozen past --rearm-after (2 s): a quick restart of F1 must not
+        # make the outages below too short to latch (1.9 s once F1 started in under a second).
+        hold_until = max(time.time_ns() + NS, freeze_ns + 3 * NS)
+        w.wait(lambda: time.time_ns() > hold_until, 4.0, "the leader frozen for 3 s and 1 s more")
         after = [r.message.state for r in w.status["F1"][n_before:]]
         assert "tracking" not in after, f"F1 tracked without fresh predecessor data: {after}"
         assert not w.moving("F1", freeze_ns + NS // 2)

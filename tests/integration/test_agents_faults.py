@@ -103,6 +103,10 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
     try:
         freeze_ns = time.time_ns()
         w.wait(lambda: time.time_ns() > freeze_ns + NS // 5, 2.0, "the leader's last pose to age")
+        # F2's outage runs from the kill to the restarted F1's first pose: keep F1 down past
+        # --rearm-after (2 s) with a margin, or a quick start-up makes it too short to latch.
+        respawn_ns = kill_ns + 3 * NS
+        w.wait(lambda: time.time_ns() > respawn_ns, 4.0, "F1 down for 3 s")
         n_before = len(w.status["F1"])
         procs.spawn("F1", *f1_args)
         w.wait(lambda: "F1" in w.alive_ids(), 30.0, "F1 restarted")
@@ -123,7 +127,11 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
     cont_ns = time.time_ns()
     # The leader's loop missed its feedback for seconds and F2 its predecessor: both outages are
     # longer than --rearm-after, so they hold until an operator resumes.
-    w.wait(lambda: bool(latched(w, "L")) and bool(latched(w, "F2")), 10.0, "L and F2 to latch")
+    try:
+        w.wait(lambda: bool(latched(w, "L")) and bool(latched(w, "F2")), 10.0, "L and F2 to latch")
+    except AssertionError as exc:
+        last = {r: (w.status[r][-1].message.detail, latched(w, r)) for r in ids if w.status[r]}
+        raise AssertionError(f"{exc}: {last}") from None
     assert w.state("L") == "holding" and "waiting for resume" in w.status["L"][-1].message.detail
     # A command computed before the freeze may still go out as the loop thaws: at most one ttl.
     quiet = time.time_ns() + NS // 2

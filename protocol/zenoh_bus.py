@@ -13,13 +13,22 @@ QoS per :class:`~convoy.protocol.bus.QoS`:
 =========  =============  ===========  ===========  =======
 QoS        reliability    congestion   priority     express
 =========  =============  ===========  ===========  =======
-STATE      best effort    DROP         DATA         yes
+STATE      best effort    DROP         DATA         no
 LOCKSTEP   reliable       BLOCK        DATA         yes
 COMMAND    reliable       BLOCK        REAL_TIME    yes
 =========  =============  ===========  ===========  =======
 
 Each link queues up to :data:`TX_QUEUE_DATA` batches at the data priority (zenoh's default: 2),
 so a step's burst of state messages is not dropped at the sender on a busy machine.
+
+STATE is not express. An express message is a batch of its own, and a link queues at most 16
+batches (zenoh refuses more), so a step's burst of more than 16 state messages on one link (a
+simulator's 50 robots put 100 on its link to the station) was dropped at the sender whenever that
+link's thread was late. Without express, zenoh sends a message at once while the link is idle
+and packs what queues behind it into shared batches. Raw zenoh-python in the 50-robot pattern
+(``benchmarks/raw_realtime.py --robots 50 --one-process``): 31-59 % of steps reached the
+station with express, 100 % without, at half the CPU. A one-way pose took 5-15 us longer, within
+the noise of ``benchmarks/bench_protocol.py``.
 """
 
 from __future__ import annotations
@@ -67,7 +76,8 @@ _QOS: dict[QoS, dict[str, Any]] = {
         "reliability": zenoh.Reliability.BEST_EFFORT,
         "congestion_control": zenoh.CongestionControl.DROP,
         "priority": zenoh.Priority.DATA,
-        "express": True,
+        # Batched: see the module's docstring.
+        "express": False,
     },
     QoS.LOCKSTEP: {
         "reliability": zenoh.Reliability.RELIABLE,
@@ -93,7 +103,8 @@ _new = object.__new__
 #: feedback and a truth per robot, in one burst) overflowed 2 whenever the link's sending thread
 #: was a millisecond late on a busy machine: a chain of 10 at 50 Hz lost a quarter of its steps'
 #: feedback on the way, and the station 36-48 % of the steps (97.6 % recorded with 16, the
-#: feedback 98.6-100 %). Batches are allocated when used, so an idle queue costs nothing.
+#: feedback 98.6-100 %). Batches are allocated when used, so an idle queue costs nothing. 16 is
+#: the most zenoh takes (a larger size panics its link set-up).
 TX_QUEUE_DATA = 16
 _TX_QUEUE_KEY = "transport/link/tx/queue/size/data"
 
@@ -129,7 +140,29 @@ def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
         insert("lease_ms", "transport/link/tx/lease", str(config.lease_ms))
     for key, value in config.overrides:
         insert(f"overrides[{key}]", key, value)
+    _check_queue_sizes(conf, config)
     return conf
+
+
+#: The most batches zenoh lets a link queue at one priority.
+MAX_TX_QUEUE = 16
+
+
+def _check_queue_sizes(conf: zenoh.Config, config: ZenohConfig) -> None:
+    """zenoh refuses a queue size outside 1..16 in a config file, but takes one from an insert
+    without a word and then panics on every link it sets up, leaving a session that reaches no
+    one: refuse an override's here, naming it."""
+    sizes = json.loads(conf.get_json(_TX_QUEUE_KEY.rsplit("/", 1)[0]))
+    for priority, size in sizes.items():
+        if not (isinstance(size, int) and 1 <= size <= MAX_TX_QUEUE):
+            where = next(
+                (k for k, _ in reversed(config.overrides) if k.startswith("transport/link/tx/q")),
+                "transport/link/tx/queue",
+            )
+            raise ConfigError(
+                f"overrides[{where}]: transport/link/tx/queue/size/{priority} = {size}: zenoh "
+                f"takes 1..{MAX_TX_QUEUE} batches"
+            )
 
 
 #: Samples a polled subscription's channel holds between two reads: 1.6 s of a 50-robot fleet's

@@ -120,3 +120,19 @@ def test_the_data_queue_holds_a_simulators_step_unless_the_user_says_otherwise(
     assert to_zenoh_config(ZenohConfig(config_file=str(cfg))).get_json(key) == "5"
     over = ZenohConfig(overrides=((key, "7"),))
     assert to_zenoh_config(over).get_json(key) == "7"
+
+
+@pytest.mark.parametrize("size", ["0", "17", "64"])
+def test_a_queue_size_zenoh_would_panic_on_is_refused_naming_it(tmp_path: Path, size: str) -> None:
+    from convoy.protocol.zenoh_bus import to_zenoh_config
+
+    key = "transport/link/tx/queue/size/data"
+    with pytest.raises(ConfigError, match=rf"overrides\[{key}\].*data = {size}.*1\.\.16"):
+        to_zenoh_config(ZenohConfig(overrides=((key, size),)))
+    cfg = tmp_path / "queues.json5"
+    deep = f"{{ size: {{ control: {size} }} }}"
+    cfg.write_text(f"{{ transport: {{ link: {{ tx: {{ queue: {deep} }} }} }} }}")
+    with pytest.raises(ConfigError, match=r"config_file: cannot load .*queues.json5"):
+        to_zenoh_config(ZenohConfig(config_file=str(cfg)))  # zenoh's own check
+    # the largest it takes is fine
+    assert to_zenoh_config(ZenohConfig(overrides=((key, "16"),))).get_json(key) == "16"

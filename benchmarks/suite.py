@@ -20,6 +20,8 @@ Figures:
   from a raw zenoh observer beside the run, ``bench_agents.Observer``, which reads encoder and
   command headers; 1 is the best a real-time loop can do: a step's command answers its feedback);
 * 50 robots in one ``convoy agents`` process, real time at 50 Hz: the same fraction;
+* beside both real-time rows, raw zenoh-python in the same pattern (``raw_realtime.py``: the same
+  processes, puts and QoS, each agent's work a callback that puts its three messages);
 
 Below the table, for both real-time runs, where the steps were lost: the steps for which the
 observer saw every robot's encoder (the simulator published it) and every robot's pose (the
@@ -47,6 +49,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import bench_agents  # noqa: E402
 import bench_protocol  # noqa: E402
 import raw_ceiling  # noqa: E402
+import raw_realtime  # noqa: E402
 
 #: Every row the table has, in order (the test checks each appears).
 ROWS = (
@@ -101,12 +104,16 @@ def measure(quick: bool) -> dict[str, Any]:
     duration = 3.0 if quick else 20.0
     chain, _ = _demo(chain_n, duration, lockstep=False, observe=True)
     many, _ = _demo(many_n - 1, duration, lockstep=False, one_process=True, observe=True)
+    raw_chain = raw_realtime.run(chain_n + 1, duration)
+    raw_many = raw_realtime.run(many_n, duration, one_process=True)
     want = round(duration / 0.02)
     lat = bench_protocol.parent(200 if quick else 2000, 0.002)
     agents_rss = [v for k, v in chain["rss_kib"].items() if k not in ("sim", "ground")]
     return {
         "quick": quick,
         "raw": raw,
+        "raw_chain": raw_chain,
+        "raw_one_process": raw_many,
         "lockstep": lk,
         "chain": {"followers": chain_n, "delivered": chain["steps"] / want,
                   "final_states": chain["final_states"], "observed": chain["observed"],
@@ -124,6 +131,10 @@ def measure(quick: bool) -> dict[str, Any]:
 
 def _ok(good: bool) -> str:
     return "meets" if good else "**misses**"
+
+
+def _ratio(ours: float, raw: float) -> str:
+    return f"{ours / raw:.2f}" if raw > 0 else "-"
 
 
 def _where_lost(name: str, run: dict[str, Any]) -> str:
@@ -144,6 +155,8 @@ def table(f: dict[str, Any]) -> str:
     ratio = lk["steps_per_s"] / raw["steps_per_s"]
     lat_ratio = lat["slot_median_us"] / lat["raw_median_us"]
     rss = f["rss_mib"]["agent_max"]
+    rc, rm = f["raw_chain"], f["raw_one_process"]
+    rage = rc["cmd_age_steps"]
     rows = [
         (ROWS[0], f"{lk['realtime_x']:.1f}x", ">= 15x", f"{raw['realtime_x']:.1f}x",
          f"{lk['realtime_x'] / raw['realtime_x']:.2f}", _ok(lk["realtime_x"] >= 15)),
@@ -152,13 +165,15 @@ def table(f: dict[str, Any]) -> str:
         (ROWS[2], f"{lk['cpu_per_step_ms']:.2f} ms", "<= 2 ms", f"{raw['cpu_per_step_ms']:.2f} ms",
          f"{lk['cpu_per_step_ms'] / raw['cpu_per_step_ms']:.2f}", _ok(lk["cpu_per_step_ms"] <= 2)),
         (f"{ROWS[3]} ({f['chain']['followers']} followers)",
-         f"{100 * f['chain']['delivered']:.1f} %", ">= 99 %", "", "",
-         _ok(f["chain"]["delivered"] >= 0.99)),
+         f"{100 * f['chain']['delivered']:.1f} %", ">= 99 %", f"{100 * rc['delivered']:.1f} %",
+         _ratio(f["chain"]["delivered"], rc["delivered"]), _ok(f["chain"]["delivered"] >= 0.99)),
         (f"{ROWS[4]} ({f['chain']['followers']} followers)",
          f"{age['median']:.0f} / {age['p99']:.0f} / {age['max']:.0f} periods", "<= 2 periods",
-         "", "", _ok(age["max"] <= 2)),
+         f"{rage['median']:.0f} / {rage['p99']:.0f} / {rage['max']:.0f} periods", "",
+         _ok(age["max"] <= 2)),
         (f"{ROWS[5]} ({f['one_process']['robots']} robots)",
-         f"{100 * f['one_process']['delivered']:.1f} %", ">= 99 %", "", "",
+         f"{100 * f['one_process']['delivered']:.1f} %", ">= 99 %",
+         f"{100 * rm['delivered']:.1f} %", _ratio(f["one_process"]["delivered"], rm["delivered"]),
          _ok(f["one_process"]["delivered"] >= 0.99)),
         (ROWS[6], f"{lat['slot_median_us']:.0f} us", "<= 1.25x raw",
          f"{lat['raw_median_us']:.0f} us", f"{lat_ratio:.2f}", _ok(lat_ratio <= 1.25)),
@@ -173,6 +188,13 @@ def table(f: dict[str, Any]) -> str:
     out.append("* " + _where_lost(f"chain of {f['chain']['followers']}", f["chain"]))
     out.append("* " + _where_lost(f"{f['one_process']['robots']} robots in one process",
                                   f["one_process"]))  # fmt: skip
+    for name, r in (
+        (f"raw chain of {f['chain']['followers']}", rc),
+        (f"raw {rm['robots']} robots in one process", rm),
+    ):
+        c = r["cores"]
+        out.append(f"* {name} (`raw_realtime.py`): cores used: sim {c['sim']:.2f}, agents "
+                   f"{c['agents']:.2f}, station {c['station']:.2f}")  # fmt: skip
     out.append("")
     out.append(f"({'quick sizes; ' if f['quick'] else ''}load average at the end {load:.1f} "
                f"on {os.cpu_count()} CPUs)")  # fmt: skip

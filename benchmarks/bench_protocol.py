@@ -4,10 +4,12 @@ Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.
 
 1. encode + decode time per Pose and per 1,000-waypoint Path (best of 5 timeit repeats).
 2. A child process publishes, interleaved at a fixed period, a Pose through ``Bus.publish`` and the
-   same encoded bytes through a raw zenoh publisher on the same session (with the send time in the
-   attachment). The parent measures one-way latency on its receiving side, both on one machine and
-   so one wall clock:
+   same encoded bytes through two raw zenoh publishers on the same session (with the send time in
+   the attachment). The parent measures one-way latency on its receiving side, both on one machine
+   and so one wall clock:
    - raw:       raw zenoh callback time - time just before ``put``;
+   - raw+decode: the same raw put, its callback decoding it with convoy's codec and setting a
+     wake-up, the time after that: the floor of any decoded delivery in Python;
    - bus:       ``Received.recv_ns`` - ``header.stamp_ns`` (stamp, encode, put, zenoh);
    - bus->slot: when the decoded message is stored in the subscription and the loop's wake-up
      set (adds decode; ``--split`` also prints bus->stored, before the wake-up);
@@ -40,6 +42,9 @@ from convoy.protocol.zenoh_bus import _QOS, open_bus
 
 FLEET = "bench"
 RAW_KEY = f"convoy/v1/{FLEET}/raw/pose"
+#: The same raw put, received by a callback that decodes it with convoy's codec and sets a
+#: wake-up: the least a decoded, delivered message can cost over raw zenoh in Python.
+FLOOR_KEY = f"convoy/v1/{FLEET}/floor/pose"
 BUS_KEY = keys.pose_key(FLEET, "child")
 
 
@@ -65,6 +70,7 @@ def child(port: int, pairs: int, period: float) -> None:
     with open_bus(loopback_peer(None, [port]), "child") as bus:
         session: Any = bus._session  # benchmark only: the raw baseline shares the bus's session
         raw_pub = session.declare_publisher(RAW_KEY, **_QOS[QoS.STATE])
+        floor_pub = session.declare_publisher(FLOOR_KEY, **_QOS[QoS.STATE])
         watch = bus.watch_alive(keys.alive_key(FLEET, "ground", "parent"))
         deadline = time.monotonic() + 20
         while not watch.alive() and time.monotonic() < deadline:
@@ -73,13 +79,14 @@ def child(port: int, pairs: int, period: float) -> None:
         pose = Pose(x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, quality=0.9, arc_length=3.0, step=7)
         raw_payload = encode(bus.publish(BUS_KEY, pose))  # same bytes as a bus Pose
         for i in range(pairs):
-            # Alternate which goes first so neither always follows the same sleep.
-            first_bus = i % 2 == 0
-            for step in (0, 1):
-                if (step == 0) == first_bus:
+            # Rotate which goes first so none always follows the same sleep.
+            for step in range(3):
+                kind = (i + step) % 3
+                if kind == 0:
                     bus.publish(BUS_KEY, pose)
                 else:
-                    raw_pub.put(raw_payload, attachment=struct.pack("<q", time.time_ns()))
+                    pub = raw_pub if kind == 1 else floor_pub
+                    pub.put(raw_payload, attachment=struct.pack("<q", time.time_ns()))
                 time.sleep(period / 2)
         bus.publish(keys.estop_key(FLEET), EStop(reason="done"), QoS.COMMAND)
         time.sleep(0.2)  # let the last message leave before the session closes
@@ -111,6 +118,20 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
                     raw_lat.append((t1 - t0) / 1e3)
 
         raw_sub = session.declare_subscriber(RAW_KEY, zenoh.handlers.Callback(on_raw))
+        floor_lat: list[float] = []
+        floor_wake = threading.Event()
+
+        def on_floor(sample: zenoh.Sample) -> None:
+            decode(sample.payload.to_bytes(), Pose)
+            floor_wake.set()
+            t1 = time.time_ns()
+            att = sample.attachment
+            if att is not None:
+                (t0,) = struct.unpack("<q", att.to_bytes())
+                with lock:
+                    floor_lat.append((t1 - t0) / 1e3)
+
+        floor_sub = session.declare_subscriber(FLOOR_KEY, zenoh.handlers.Callback(on_floor))
         poses = bus.subscribe(BUS_KEY, Pose)
         slot_lat: list[float] = []
         stored_lat: list[float] = []
@@ -142,7 +163,7 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
         bus_lat: list[float] = []
         loop_lat: list[float] = []
         try:
-            deadline = time.monotonic() + 30 + pairs * period * 2
+            deadline = time.monotonic() + 30 + pairs * period * 3
             while done.latest() is None and time.monotonic() < deadline:
                 bus.wakeup.wait(0.5)
                 bus.wakeup.clear()
@@ -158,8 +179,10 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
             raw_sub.undeclare()
+            floor_sub.undeclare()
     warm = 100  # discard the start: connection set-up, first allocations
     raw, bus_only, loop = raw_lat[warm:], bus_lat[warm:], loop_lat[warm:]
+    floor = floor_lat[warm:]
     slot = slot_lat[warm:]
     if not raw or not bus_only:
         raise SystemExit("no latency samples: did the child connect?")
@@ -170,6 +193,7 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
     )
     rows: tuple[tuple[str, list[float]], ...] = (
         ("raw zenoh", raw),
+        ("raw+decode", floor),
         ("bus", bus_only),
         ("bus->slot", slot),
         ("bus->loop", loop),
@@ -187,6 +211,11 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
         print(
             f"  {name} / raw: median x{ratio:.2f} (target < x1.25: {verdict}), p99 x{ratio99:.2f}"
         )
+    floor_ratio = statistics.median(floor) / statistics.median(raw)
+    print(
+        f"  raw+decode / raw: median x{floor_ratio:.2f} (raw zenoh, then convoy's decode and a "
+        "wake-up in its callback: the least any decoded delivery costs)"
+    )
     loop_ratio = statistics.median(loop) / statistics.median(raw)
     print(f"  bus->loop / raw: median x{loop_ratio:.2f} (includes the wake-up of the agent loop)")
     return {
@@ -194,6 +223,7 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
         "bus_median_us": statistics.median(bus_only),
         "slot_median_us": statistics.median(slot),
         "loop_median_us": statistics.median(loop),
+        "floor_median_us": statistics.median(floor),
     }
 
 

@@ -188,6 +188,9 @@ def table(f: dict[str, Any]) -> str:
     out.append("* " + _where_lost(f"chain of {f['chain']['followers']}", f["chain"]))
     out.append("* " + _where_lost(f"{f['one_process']['robots']} robots in one process",
                                   f["one_process"]))  # fmt: skip
+    out.append(f"* latency floor (`bench_protocol.py`): raw zenoh, then convoy's decode and a "
+               f"wake-up in the callback, {lat['floor_median_us']:.0f} us, "
+               f"x{lat['floor_median_us'] / lat['raw_median_us']:.2f} of raw")  # fmt: skip
     for name, r in (
         (f"raw chain of {f['chain']['followers']}", rc),
         (f"raw {rm['robots']} robots in one process", rm),

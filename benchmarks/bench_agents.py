@@ -74,6 +74,14 @@ def _reap(proc: subprocess.Popen[str], timeout: float = 10.0) -> tuple[str, str]
     return out, err
 
 
+def _kill(proc: subprocess.Popen[str]) -> None:
+    """For a ``finally``: kill a child's process group (it and what it started) if it still runs."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
 def _pose() -> Pose:
     return Pose(x=1.234, y=-0.5, theta=0.7, v=0.2, w=0.1, arc_length=3.2, robot_time=12.3, step=615)
 
@@ -130,9 +138,7 @@ def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
                     break
             out, _err = _reap(proc, 30)
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            _kill(proc)
     lat = json.loads(out or "[]")
     return {
         "n": len(lat),
@@ -416,9 +422,7 @@ def run_demo(
             wall = time.perf_counter() - t0
             _out, err = _reap(proc, 60)
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            _kill(proc)
             if observer is not None:
                 observer.close()
         if proc.returncode != 0:

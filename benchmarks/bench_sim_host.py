@@ -18,7 +18,6 @@ import contextlib
 import itertools
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -29,7 +28,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_agents import _children, _name, _reap, _spawn  # noqa: E402
+from bench_agents import _children, _kill, _name, _reap, _spawn  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 
@@ -93,9 +92,7 @@ def run(followers: int, duration: float, lockstep: bool) -> dict[str, Any]:
                     proc.wait(timeout=0.2)
             _out, err = _reap(proc, 60)
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            _kill(proc)
         if proc.returncode != 0:
             raise RuntimeError(f"demo failed ({proc.returncode}):\n{err[-2000:]}")
         with open(report) as fh:

@@ -19,7 +19,6 @@ import contextlib
 import itertools
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -30,7 +29,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_agents import _children, _cpu_s, _name, _reap, _spawn  # noqa: E402
+from bench_agents import _children, _cpu_s, _kill, _name, _reap, _spawn  # noqa: E402
 
 
 def _at(samples: list[tuple[int, float]], ns: float) -> float:
@@ -61,9 +60,7 @@ def run(followers: int, duration: float, rrd: bool = False) -> dict[str, Any]:
                     proc.wait(timeout=0.2)
             _out, err = _reap(proc, 60)
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            _kill(proc)
         if proc.returncode != 0:
             raise RuntimeError(f"demo failed ({proc.returncode}):\n{err[-2000:]}")
         with open(report) as fh:

@@ -13,7 +13,6 @@ it can fall behind, and then the rate it reached is what was offered.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import os
@@ -28,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import zenoh  # noqa: E402
-from bench_agents import _cpu_s, _reap, _spawn  # noqa: E402
+from bench_agents import _cpu_s, _kill, _reap, _spawn  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
 from convoy.protocol.bus import Stamper  # noqa: E402
 from convoy.protocol.codec import encode  # noqa: E402
@@ -111,10 +110,7 @@ def run(robots: int, duration: float) -> dict[str, Any]:
             proc.send_signal(signal.SIGTERM)
             _out, err = _reap(proc, 60)
         finally:
-            if proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            _kill(proc)
         if proc.returncode != 0:
             raise RuntimeError(f"station failed ({proc.returncode}):\n{err[-2000:]}")
         with open(report) as fh:

@@ -98,7 +98,8 @@ def lockstep(duration: float) -> dict[str, float]:
 
 def measure(quick: bool) -> dict[str, Any]:
     raw = raw_ceiling.run(200 if quick else 2000)
-    lk = lockstep(4.0 if quick else 40.0)
+    # quick: long enough for the simulator to report its pace twice (a status every 0.5 s of wall)
+    lk = lockstep(12.0 if quick else 40.0)
     chain_n = 4 if quick else 10
     many_n = 10 if quick else 50
     duration = 3.0 if quick else 20.0

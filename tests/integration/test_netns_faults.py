@@ -409,8 +409,8 @@ def test_10pct_loss_on_a_follower_link_tracks_within_twice_the_clean_run(
     about half the first runs: the retransmission of a retransmission); F1 then holds, as it
     must on stale data, and closes the gap no faster than its governor allows (the sprint and
     profile tests below bound that), so its distance to the reference in that run measures the
-    hold, not its tracking (3.4-4.7 cm against 0.5-0.7 cm clean; each of the three such runs
-    whose holds were recorded had held, none of the passing ones had)."""
+    hold, not its tracking (3.1-4.7 cm against 0.5-0.7 cm clean: in 6 module runs each of the 4
+    misses had held, none of the 4 passing runs had)."""
 
     def within(figures: dict[str, Any]) -> bool:
         lossy, ref = figures["tracking"][LOSSY], clean["tracking"][LOSSY]

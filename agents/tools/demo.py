@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
-from convoy.agents.runtime.flags import add_run_args
+from convoy.agents.runtime.flags import add_run_args, count
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 from convoy.agents.tools.nodespec import NodeSpec
 from convoy.agents.tools.track import (
@@ -60,6 +60,22 @@ def _pose_arg(p: tuple[float, float, float]) -> str:
     return f"{p[0]!r},{p[1]!r},{deg!r}"
 
 
+def host_groups(robots: int, hosts: int) -> list[range]:
+    """Robot indices (chain order) for each of ``hosts`` agents processes: contiguous runs as
+    even as can be, so most followers' predecessors are hosted beside them; none for 0."""
+    if hosts <= 0:
+        return []
+    if hosts > robots:
+        raise ConfigError(f"--agent-processes {hosts}: more processes than the {robots} robots")
+    size, extra = divmod(robots, hosts)
+    out, start = [], 0
+    for g in range(hosts):
+        end = start + size + (g < extra)
+        out.append(range(start, end))
+        start = end
+    return out
+
+
 @dataclass
 class Child:
     name: str
@@ -76,6 +92,9 @@ class Demo:
     rrd: str | None = None
     quiet: bool = False
     one_agent_process: bool = False
+    #: Robots' agents in this many ``convoy agents`` processes (contiguous runs of the chain);
+    #: 0: a process per robot. ``one_agent_process`` is 1.
+    agent_processes: int = 0
     #: HOST:PORT of the station's web page (None: no page, the demo sends the path itself).
     ui: str | None = None
     ui_token: bool = False
@@ -152,21 +171,25 @@ class Demo:
             self._wait_alive(station, {"ground"}, 30.0)
             if self.ui is not None:
                 self.ui_url = self._wait_url(30.0)
-            if self.one_agent_process:
+            hosts = 1 if self.one_agent_process else self.agent_processes
+            for g, chunk in enumerate(host_groups(len(layout), hosts)):
                 robots: list[str] = []
-                for i, (rid, follows, gap) in enumerate(layout):
+                for i in chunk:
+                    rid, follows, gap = layout[i]
                     who = rid if follows is None else f"{rid}:{follows}:{gap!r}"
                     robots += ["--robot", f"{who}@{_pose_arg(poses[i])}"]
+                name = "agents" if hosts == 1 else f"agents{g + 1}"
                 host = replace(
                     net,
                     role="agents",
+                    id=name,
                     controller=run.controller,
                     follower_mode=run.follower_mode,
                     flags=(*trail, *robots),
                 )
-                self.spawn("agents", host)
+                self.spawn(name, host)
             for i, (rid, follows, gap) in enumerate(layout):
-                if self.one_agent_process:
+                if hosts:
                     break
                 robot = replace(net, id=rid, start=_pose_arg(poses[i]), flags=("--no-bootstrap",))
                 if follows is None:
@@ -304,6 +327,10 @@ def run_demo(ns: argparse.Namespace) -> int:
             raise ConfigError(
                 "--rrd needs the Rerun SDK: pip install 'zenoh-convoy[viz]'"
             ) from None
+    if ns.one_agent_process and ns.agent_processes not in (0, 1):
+        raise ConfigError("--one-agent-process is --agent-processes 1: give one of them")
+    if ns.agent_processes:
+        host_groups(run.followers + 1, ns.agent_processes)  # refused here, before anything starts
     if ns.ui is not None and ns.lockstep:
         raise ConfigError("--ui needs a real-time run: a lockstep run is over before you can look")
     if ns.ui is not None:
@@ -318,6 +345,7 @@ def run_demo(ns: argparse.Namespace) -> int:
         rrd=ns.rrd,
         quiet=ns.quiet or ns.json,
         one_agent_process=ns.one_agent_process,
+        agent_processes=ns.agent_processes,
         ui=ns.ui,
         ui_token=ns.require_token,
     )
@@ -390,6 +418,14 @@ def register(sub: Any) -> None:
         "--one-agent-process",
         action="store_true",
         help="run every robot's agent in one process (convoy agents) instead of one each",
+    )
+    p.add_argument(
+        "--agent-processes",
+        type=count("--agent-processes", 1000),
+        default=0,
+        metavar="N",
+        help="run the robots' agents in N convoy agents processes, each a run of the chain "
+        "(0, the default: one process per robot)",
     )
     p.add_argument("--log-dir", default=None, help="where child logs go (default: a temp dir)")
     p.add_argument(

@@ -110,3 +110,41 @@ def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
     for rid in ("L", "F1", "F2"):
         a, b = got["robots"][rid]["rms_lateral_m"], want["robots"][rid]["rms_lateral_m"]
         assert abs(a - b) <= 0.1 * b + 1e-4, (rid, a, b)
+
+
+def test_demo_in_two_agent_processes_splits_the_chain_and_matches_track(tmp_path: Path) -> None:
+    report = tmp_path / "r.json"
+    res = subprocess.run(
+        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--agent-processes", "2",
+         "--followers", "2", "--duration", "3", "--report", str(report), "--quiet",
+         "--log-dir", str(tmp_path / "logs")],
+        capture_output=True, text=True, timeout=180, check=False,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    got = json.loads(report.read_text())
+    assert set(got["pids"]) == {"ground", "agents1", "agents2", "sim"}
+    # L and F1 in the first, F2 in the second (host_groups): F2 follows F1 across processes
+    want = run_track(RunSpec(followers=2, duration=3.0)).report
+    for rid in ("L", "F1", "F2"):
+        a, b = got["robots"][rid]["rms_lateral_m"], want["robots"][rid]["rms_lateral_m"]
+        assert abs(a - b) <= 0.1 * b + 1e-4, (rid, a, b)
+
+
+@pytest.mark.parametrize(
+    ("flags", "says"),
+    [
+        (["--agent-processes", "5"], "more processes than the 3 robots"),
+        (["--agent-processes", "2", "--one-agent-process"], "give one of them"),
+        (["--agent-processes", "x"], "--agent-processes must be a whole number"),
+    ],
+)
+def test_demo_refuses_a_bad_agent_process_count_before_starting(
+    tmp_path: Path, flags: list[str], says: str
+) -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--followers", "2",
+         "--duration", "1", "--quiet", "--log-dir", str(tmp_path / "logs"), *flags],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert res.returncode != 0 and says in res.stderr, res.stderr
+    assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())

@@ -390,13 +390,14 @@ def run_demo(
         proc = _spawn(args)
         rss: dict[str, int] = {}
         cpu: list[tuple[int, float]] = []  # (wall ns, CPU s of every child so far)
+        seen_cpu: dict[int, float] = {}  # pid -> its CPU s, the last seen
         by_name: dict[str, float] = {}  # CPU s of each child, the last seen
         at_sim: dict[str, float] = {}  # ... when the simulator was first seen
         sim_end: dict[str, float] = {}  # ... when it was gone (its run over)
         observer: Observer | None = None
         try:
             while proc.poll() is None:
-                now, total, names = time.time_ns(), 0.0, set()
+                now, names = time.time_ns(), set()
                 for c in _children(proc.pid):
                     name, kib = _name(c), _rss_kib(c)
                     names.add(name)
@@ -409,12 +410,15 @@ def run_demo(
                     used = _cpu_s(c)
                     if name != "?":
                         by_name[name] = max(by_name.get(name, 0.0), used)
-                    total += used
+                    # A child that exited keeps its last CPU in the total: the sum of the
+                    # children alive at a sample fell when one left, and a window ending
+                    # between two samples then came out short (2.4 against 6-8 ms a step).
+                    seen_cpu[c] = max(seen_cpu.get(c, 0.0), used)
                 if not at_sim and "sim" in by_name:
                     at_sim = dict(by_name)
                 if at_sim and not sim_end and "sim" not in names:
                     sim_end = dict(by_name)
-                cpu.append((now, total))
+                cpu.append((now, sum(seen_cpu.values())))
                 if observer is not None:
                     observer.drain()
                 with contextlib.suppress(subprocess.TimeoutExpired):

@@ -109,13 +109,15 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
     with open_bus(loopback_peer(port), "parent") as bus:
         session: Any = bus._session
 
-        def on_raw(sample: zenoh.Sample) -> None:
-            t1 = time.time_ns()
+        def since_put(sample: zenoh.Sample, t1: int, into: list[float]) -> None:
             att = sample.attachment
             if att is not None:
                 (t0,) = struct.unpack("<q", att.to_bytes())
                 with lock:
-                    raw_lat.append((t1 - t0) / 1e3)
+                    into.append((t1 - t0) / 1e3)
+
+        def on_raw(sample: zenoh.Sample) -> None:
+            since_put(sample, time.time_ns(), raw_lat)
 
         raw_sub = session.declare_subscriber(RAW_KEY, zenoh.handlers.Callback(on_raw))
         floor_lat: list[float] = []
@@ -124,12 +126,7 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
         def on_floor(sample: zenoh.Sample) -> None:
             decode(sample.payload.to_bytes(), Pose)
             floor_wake.set()
-            t1 = time.time_ns()
-            att = sample.attachment
-            if att is not None:
-                (t0,) = struct.unpack("<q", att.to_bytes())
-                with lock:
-                    floor_lat.append((t1 - t0) / 1e3)
+            since_put(sample, time.time_ns(), floor_lat)
 
         floor_sub = session.declare_subscriber(FLOOR_KEY, zenoh.handlers.Callback(on_floor))
         poses = bus.subscribe(BUS_KEY, Pose)

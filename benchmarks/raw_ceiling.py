@@ -27,7 +27,9 @@ ROBOTS = 4
 PAYLOAD = b"\x00" * 150
 
 
-def _session(index: int, ports: list[int]) -> Any:
+def _session(index: int, ports: list[int], extra: tuple[tuple[str, str], ...] = ()) -> Any:
+    """A peer listening on its own port and connecting to every other (a full mesh); ``extra``:
+    more (key, json5) settings."""
     import zenoh
 
     conf = zenoh.Config()
@@ -36,6 +38,8 @@ def _session(index: int, ports: list[int]) -> Any:
     others = [f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index]
     conf.insert_json5("connect/endpoints", json.dumps(others))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in extra:
+        conf.insert_json5(key, value)
     return zenoh.open(conf)
 
 
@@ -54,6 +58,15 @@ def _matched(pubs: list[Any], timeout: float = 30.0) -> None:
     give_up = time.monotonic() + timeout
     while not all(p.matching_status.matching for p in pubs) and time.monotonic() < give_up:
         time.sleep(0.01)  # polling zenoh's matching status
+
+
+def _join_all(procs: list[Any]) -> None:
+    """Join the benchmark's processes, killing any that does not end within 10 s."""
+    for p in procs:
+        p.join(timeout=10)
+        if p.is_alive():
+            p.kill()
+            p.join()
 
 
 def _agent(r: int, ports: list[int], ready: Any, go: Any, stop: Any, cpu: Any) -> None:
@@ -172,11 +185,7 @@ def run(steps: int = 2000) -> dict[str, Any]:
             per[name] = used
     finally:
         stop.set()
-        for p in [sim, *procs]:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-                p.join()
+        _join_all([sim, *procs])
     if not res["ok"]:
         raise RuntimeError("raw ceiling: a step timed out")
     rate = res["steps"] / res["wall_s"]

@@ -34,7 +34,8 @@ import struct
 import time
 from typing import Any
 
-from raw_ceiling import _matched
+from raw_ceiling import _join_all, _matched
+from raw_ceiling import _session as _mesh_session
 
 PERIOD = 0.02
 PAD = b"\x00" * 142
@@ -42,19 +43,10 @@ STEP = struct.Struct("<q")
 
 
 def _session(index: int, ports: list[int]) -> Any:
-    """A peer listening on its own port and connecting to every other: the full mesh convoy's
-    peers end up in; transport settings as convoy's sessions."""
-    import zenoh
+    """The full mesh convoy's peers end up in, with convoy's sessions' transport settings."""
     from convoy.protocol.zenoh_bus import _TX_QUEUE_KEY, TX_QUEUE_DATA
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{ports[index]}"]))
-    others = [f"tcp/127.0.0.1:{p}" for i, p in enumerate(ports) if i != index]
-    conf.insert_json5("connect/endpoints", json.dumps(others))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5(_TX_QUEUE_KEY, str(TX_QUEUE_DATA))
-    return zenoh.open(conf)
+    return _mesh_session(index, ports, ((_TX_QUEUE_KEY, str(TX_QUEUE_DATA)),))
 
 
 def _cores(cpu0: float, wall0: float) -> float:
@@ -210,11 +202,7 @@ def run(robots: int, duration: float = 20.0, one_process: bool = False) -> dict[
             results[name] = value
     finally:
         stop.set()
-        for p in [sim, *procs]:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-                p.join()
+        _join_all([sim, *procs])
     meta = results.pop("meta")
     steps = results.pop("steps")
     wanted = range(meta["first"], meta["last"] + 1)

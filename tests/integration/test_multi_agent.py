@@ -9,6 +9,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from convoy.agents.tools.track import RunSpec, run_track
@@ -93,16 +94,22 @@ def test_one_process_hosting_a_chain_matches_track(
             assert abs(a - b) <= 0.1 * b + 1e-4, (rid, key, a, b)
 
 
-def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
+def _lockstep_demo(tmp_path: Path, *flags: str) -> dict[str, Any]:
+    """A 3 s lockstep demo of a leader and two followers; its report."""
     report = tmp_path / "r.json"
     res = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--one-agent-process",
+        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", *flags,
          "--followers", "2", "--duration", "3", "--report", str(report), "--quiet",
          "--log-dir", str(tmp_path / "logs")],
         capture_output=True, text=True, timeout=180, check=False,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
-    got = json.loads(report.read_text())
+    got: dict[str, Any] = json.loads(report.read_text())
+    return got
+
+
+def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
+    got = _lockstep_demo(tmp_path, "--one-agent-process")
     assert set(got["pids"]) == {"ground", "agents", "sim"}
     for pid in got["pids"].values():
         assert not Path(f"/proc/{pid}").exists(), f"process {pid} left behind"
@@ -113,15 +120,7 @@ def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
 
 
 def test_demo_in_two_agent_processes_splits_the_chain_and_matches_track(tmp_path: Path) -> None:
-    report = tmp_path / "r.json"
-    res = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--agent-processes", "2",
-         "--followers", "2", "--duration", "3", "--report", str(report), "--quiet",
-         "--log-dir", str(tmp_path / "logs")],
-        capture_output=True, text=True, timeout=180, check=False,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
-    got = json.loads(report.read_text())
+    got = _lockstep_demo(tmp_path, "--agent-processes", "2")
     assert set(got["pids"]) == {"ground", "agents1", "agents2", "sim"}
     # L and F1 in the first, F2 in the second (host_groups): F2 follows F1 across processes
     want = run_track(RunSpec(followers=2, duration=3.0)).report

@@ -7,7 +7,7 @@ convoy's sessions use (``protocol.zenoh_bus``: zenoh's defaults and a data queue
 * sim: every 20 ms of the wall clock puts feedback and truth for every robot, first reading the
   commands that arrived (a ring channel, as convoy's real-time simulator reads its own);
 * agents: on a robot's feedback (a callback, so no hand-over to a loop: the cheapest a Python
-  agent can be), put its command, pose and reference. One process per robot (``--chain``), a
+  agent can be), put its command, pose and reference. One process per robot (the default), a
   follower also subscribed to its predecessor's pose; or every robot in one process on one
   wildcard subscription (``--one-process``, as ``convoy agents`` hosts them: a hosted follower
   gets its predecessor's pose without zenoh);
@@ -229,5 +229,9 @@ if __name__ == "__main__":
     ap.add_argument("--duration", type=float, default=20.0, help="s of 50 Hz steps measured")
     ap.add_argument("--one-process", action="store_true", help="every agent in one process")
     a = ap.parse_args()
+    if a.robots < 1:
+        ap.error(f"--robots must be at least 1, got {a.robots}")
+    if not a.duration >= 2 * PERIOD:
+        ap.error(f"--duration must be at least {2 * PERIOD} s, got {a.duration}")
     print(json.dumps(run(a.robots, a.duration, a.one_process)))
     os._exit(0)

@@ -48,6 +48,7 @@ __all__ = [
     "AliveSet",
     "AliveWatch",
     "Bus",
+    "Cork",
     "Publisher",
     "PublisherCache",
     "QoS",
@@ -233,6 +234,23 @@ class Bus(Protocol):
         samples undecoded until a read (``latest``/``take``/``snapshot``/``drain``) takes them
         in, so a message costs no thread hand-over on arrival; ``recv_ns`` is then the time of
         that read. The rest is as for any subscription."""
+        ...
+
+    def cork(self) -> None:
+        """Hold this thread's :attr:`QoS.STATE` puts until :meth:`uncork`.
+
+        Each held put is stamped and encoded when it is made (its header says when it was
+        decided, and its sequence number keeps its place); they all go to the transport together
+        at ``uncork``, in order. A loop that decides many robots in one pass corks it, so their
+        messages leave in shared batches (one write on the link and one wake-up of each receiver
+        for many messages) rather than one each. LOCKSTEP and COMMAND puts, and other threads'
+        puts, are never held. Corking a corked bus is a no-op."""
+        ...
+
+    def uncork(self) -> None:
+        """Send what this thread held, in order, and stop holding. A held put the transport
+        refuses is counted (``put_failed`` in :meth:`rejected`) and the rest still go: they are
+        best-effort state, which a transport may drop anyway."""
         ...
 
     def declare_token(self, key: str) -> Token:
@@ -498,6 +516,40 @@ class AliveSet:
     def alive(self) -> set[str]:
         with self._lock:
             return set(self._keys)
+
+
+class Cork:
+    """The puts one thread holds back between :meth:`Bus.cork` and :meth:`Bus.uncork`.
+
+    Only the corking thread's puts are held: another thread's put never waits for this loop (and
+    cannot land in a list that ``release`` has already handed over)."""
+
+    __slots__ = ("_held", "owner")
+
+    def __init__(self) -> None:
+        #: The corking thread's ident, or None when nothing is held.
+        self.owner: int | None = None
+        self._held: list[tuple[Callable[[bytes], object], bytes, str]] = []
+
+    def cork(self) -> None:
+        owner = _thread.get_ident()
+        if self.owner is not None and self.owner != owner:
+            raise RuntimeError("the bus is corked by another thread")
+        self.owner = owner
+
+    def holds(self, qos: QoS) -> bool:
+        """Whether a put of ``qos`` on the calling thread is to be held."""
+        return qos is QoS.STATE and self.owner is not None and self.owner == _thread.get_ident()
+
+    def hold(self, send: Callable[[bytes], object], payload: bytes, key: str) -> None:
+        self._held.append((send, payload, key))
+
+    def release(self) -> list[tuple[Callable[[bytes], object], bytes, str]]:
+        """What was held (for the bus to send, in order); holding stops."""
+        if self.owner is not None and self.owner != _thread.get_ident():
+            raise RuntimeError("the bus is corked by another thread")
+        held, self._held, self.owner = self._held, [], None
+        return held
 
 
 def never(_item: Received[Any]) -> bool:

@@ -19,6 +19,7 @@ from types import TracebackType
 from typing import Any, Literal, TypeVar, cast
 
 from convoy.protocol.bus import (
+    Cork,
     PublisherCache,
     QoS,
     Received,
@@ -85,8 +86,15 @@ class _MemoryPublisher:
         if self._bus.closed:
             raise BusError(f"bus {self._bus.source!r} is closed")
         payload, seq, stamp_ns = self._stamper.encode(msg)
-        self._bus.network.inject(self.key, payload)
+        cork = self._bus._cork
+        if cork.owner is not None and cork.holds(self.qos):
+            cork.hold(self._send, payload, self.key)
+        else:
+            self._bus.network.inject(self.key, payload)
         return self._stamper.stamped(msg, seq, stamp_ns)
+
+    def _send(self, payload: bytes) -> None:
+        self._bus.network.inject(self.key, payload)
 
 
 class _Handle:
@@ -233,6 +241,7 @@ class MemoryBus:
         self._rejects = RejectCounter()
         self._publishers: PublisherCache[_MemoryPublisher] = PublisherCache()
         self._snapshot_stamper = Stamper(self.source, self.epoch, self.clock)
+        self._cork = Cork()
 
     def _check_open(self) -> None:
         if self.closed:
@@ -248,6 +257,16 @@ class MemoryBus:
 
     def publish(self, key: str, msg: Message, qos: QoS | None = None) -> Message:
         return self._publishers.get(key, lambda: self.publisher(key, qos)).put(msg)
+
+    def cork(self) -> None:
+        self._cork.cork()
+
+    def uncork(self) -> None:
+        held = self._cork.release()
+        if self.closed:
+            return  # what a closed bus held is gone with it, as a put would have raised
+        for send, payload, _key in held:
+            send(payload)
 
     def subscribe(
         self,

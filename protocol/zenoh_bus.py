@@ -45,6 +45,7 @@ from typing import Any, Literal, TypeVar
 import zenoh
 from convoy.protocol.bus import (
     AliveSet,
+    Cork,
     PublisherCache,
     QoS,
     Received,
@@ -240,6 +241,7 @@ class _ZenohPublisher:
     def __init__(self, bus: ZenohBus, key: str, qos: QoS) -> None:
         self.key = key
         self.qos = qos
+        self._cork = bus._cork
         self._stamper = Stamper(bus.source, bus.epoch, bus.clock)
         self._pub = bus._declare(lambda s: s.declare_publisher(key, **_QOS[qos]), key)
         if qos is QoS.COMMAND:
@@ -252,6 +254,9 @@ class _ZenohPublisher:
 
     def put(self, msg: Message) -> Message:
         payload, seq, stamp_ns = self._stamper.encode(msg)
+        if self._cork.owner is not None and self._cork.holds(self.qos):
+            self._cork.hold(self._pub.put, payload, self.key)
+            return self._stamper.stamped(msg, seq, stamp_ns)
         try:
             self._pub.put(payload)
         except zenoh.ZError as exc:
@@ -294,6 +299,7 @@ class ZenohBus:
         self._publishers: PublisherCache[_ZenohPublisher] = PublisherCache()
         self._snapshot_stamper = Stamper(source, self.epoch, clock)
         self._closed = False
+        self._cork = Cork()
 
     # --- entity bookkeeping ---------------------------------------------------------------------
 
@@ -322,6 +328,16 @@ class ZenohBus:
 
     def rejected(self) -> dict[str, int]:
         return self._rejects.snapshot()
+
+    def cork(self) -> None:
+        self._cork.cork()
+
+    def uncork(self) -> None:
+        for send, payload, key in self._cork.release():
+            try:
+                send(payload)
+            except zenoh.ZError as exc:
+                self._rejects.count("put_failed", key, exc)
 
     def publisher(self, key: str, qos: QoS | None = None) -> _ZenohPublisher:
         key = check_key_expr(key, concrete=True)

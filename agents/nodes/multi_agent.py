@@ -17,7 +17,9 @@ follower would have decoded); only those of a predecessor hosted elsewhere come 
 Each zenoh subscription has its own Python callback thread: with one per robot and stream, 50
 robots meant some 200 threads handing the GIL to each other on every message.
 Each pass spins only the agents something arrived for, plus every agent at least every
-:data:`SWEEP_S` for the wall-clock supervision.
+:data:`SWEEP_S` for the wall-clock supervision. A pass corks the bus (:meth:`Bus.cork`): its
+robots' poses, references and commands, stamped as each robot decides, leave together at most
+:data:`CORK_S` later, in shared batches.
 """
 
 from __future__ import annotations
@@ -66,6 +68,10 @@ M = TypeVar("M", bound=Message)
 SWEEP_S = 0.05
 #: Backlog of one shared subscription between two passes of the loop (bounded, as every queue).
 SHARED_MAXLEN = 100_000
+#: The longest a pass holds its robots' state puts before sending them together (s). Sent one at
+#: a time, a 50-robot pass's 150 messages each found the link idle and went as a batch of its
+#: own: a write per message here, and a wake-up per message in the simulator and the station.
+CORK_S = 0.002
 #: How long a spec fetched for every robot at once answers a robot's own query, s.
 SPEC_FRESH_S = 2.0
 
@@ -311,6 +317,12 @@ class SharedBus(Bus):
             shared.wake_when(never)
         return shared
 
+    def cork(self) -> None:
+        self.bus.cork()
+
+    def uncork(self) -> None:
+        self.bus.uncork()
+
     def declare_token(self, key: str) -> Token:
         return self.bus.declare_token(key)
 
@@ -447,8 +459,17 @@ def run_agents(ns: argparse.Namespace) -> int:
             if now >= sweep_due:
                 sweep_due = now + SWEEP_S
                 touched = set(range(len(agents)))
-            for i in sorted(touched):
-                agents[i].spin_once()
+            bus.cork()
+            try:
+                corked = time.monotonic()
+                for i in sorted(touched):
+                    agents[i].spin_once()
+                    if time.monotonic() - corked >= CORK_S:
+                        bus.uncork()  # the held puts go now, together
+                        bus.cork()
+                        corked = time.monotonic()
+            finally:
+                bus.uncork()
         for a in agents:
             a.shutdown()
     return 0

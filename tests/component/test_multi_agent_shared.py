@@ -40,7 +40,9 @@ class FakeClock:
         return self.ns / NS
 
 
-def _run(monkeypatch: pytest.MonkeyPatch, shared: bool, steps: int) -> dict[str, Any]:
+def _run(
+    monkeypatch: pytest.MonkeyPatch, shared: bool, steps: int, corked: bool = False
+) -> dict[str, Any]:
     clock = FakeClock()
     monkeypatch.setattr(time, "time_ns", clock)
     monkeypatch.setattr(time, "monotonic", clock.monotonic)
@@ -49,6 +51,7 @@ def _run(monkeypatch: pytest.MonkeyPatch, shared: bool, steps: int) -> dict[str,
     ground = net.bus("ground")
     cmds = ground.subscribe(keys.cmd_key(FLEET, keys.ANY), Cmd, mode="queue", maxlen=100_000)
     poses = ground.subscribe(keys.pose_key(FLEET, keys.ANY), Pose, mode="queue", maxlen=100_000)
+    probe = ground.subscribe(keys.cmd_key(FLEET, keys.ANY), Cmd, mode="queue", maxlen=100_000)
     starts = [(0.0, -0.3 * i, math.pi / 2) for i in range(len(CHAIN))]
     host = SimHost(
         AgentContext(net.bus("sim"), FLEET, "sim", "sim"),
@@ -73,8 +76,16 @@ def _run(monkeypatch: pytest.MonkeyPatch, shared: bool, steps: int) -> dict[str,
     def step(n: int) -> None:
         for _ in range(n):
             host.advance()
+            if corked:
+                assert one is not None
+                one.cork()  # as `convoy agents` does around a pass
             for a in agents:
                 a.spin_once()
+            if corked:
+                assert one is not None
+                assert not probe.drain(), "a corked put went out"
+                one.uncork()
+                assert probe.drain(), "the uncork sent nothing"
             clock.ns += PERIOD_NS
 
     step(5)
@@ -106,6 +117,16 @@ def test_a_chain_on_one_shared_bus_decides_exactly_as_on_buses_of_its_own(
     assert len(alone["cmds"]) > 4 * 150
     assert together == alone
     assert together["states"] == ["tracking"] * len(CHAIN)
+
+
+def test_a_corked_pass_decides_the_same_and_sends_it_all_at_the_uncork(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The host corks each pass: a hosted follower still reads its predecessor's pose at once
+    (from the publisher, not the bus), and every held pose and command reaches the station."""
+    alone = _run(monkeypatch, shared=False, steps=60)
+    corked = _run(monkeypatch, shared=True, steps=60, corked=True)
+    assert corked == alone
 
 
 def test_a_view_keeps_the_bus_bounds_and_counts_what_it_drops() -> None:

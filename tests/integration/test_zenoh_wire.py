@@ -268,3 +268,46 @@ def test_a_polled_subscription_takes_everything_in_at_a_read_and_never_wakes(
         assert not quiet.wakeup.is_set()
         last = poses.latest()
         assert last is not None and last.message.step == n - 1
+
+
+def test_a_corked_bus_sends_its_state_puts_only_at_the_uncork(
+    bus: ZenohBus, port: int, spawn: Spawn
+) -> None:
+    """Over real zenoh to another process: a pose put while corked stays here while a lockstep
+    reference (never held) put after it goes; at the uncork the pose goes."""
+    start_peer(bus, spawn, peer_args(port))
+    poses: Subscription[Pose] = bus.subscribe(keys.pose_key(ECHO, "a"), Pose, mode="queue")
+    refs: Subscription[Pose] = bus.subscribe(keys.ref_key(ECHO, "a"), Pose, mode="queue")
+    pose_pub = bus.publisher(keys.pose_key(FLEET, "a"), QoS.STATE)
+    ref_pub = bus.publisher(keys.ref_key(FLEET, "a"), QoS.LOCKSTEP)
+    for sub, pub in ((poses, pose_pub), (refs, ref_pub)):
+        wait_for(
+            bus,
+            lambda sub=sub, pub=pub: (  # type: ignore[misc]
+                bool(pub.put(Pose(x=0, y=0, theta=0, step=0))) and sub.latest() is not None
+            ),
+            20.0,
+            f"the echo of {pub.key}",
+        )
+    bus.cork()
+    pose_pub.put(Pose(x=1.0, y=2.0, theta=0.5, step=7))
+    ref_pub.put(Pose(x=0, y=0, theta=0, step=8))
+    wait_for(
+        bus,
+        lambda: any(r.message.step == 8 for r in refs.drain()),
+        20.0,
+        "the reference put after the held pose",
+    )
+    # Sent at its put, the pose would be here by now: both are at the data priority (one queue
+    # at each sender), and the peer republishes a pose before a reference it has in one pass.
+    assert [r for r in poses.drain() if r.message.step == 7] == []
+    bus.uncork()
+    got: list[Pose] = []
+
+    def arrived() -> bool:
+        got.extend(r.message for r in poses.drain() if r.message.step == 7)
+        return bool(got)
+
+    wait_for(bus, arrived, 20.0, "the pose held until the uncork")
+    assert [(p.x, p.y, p.theta, p.step) for p in got] == [(1.0, 2.0, 0.5, 7)]
+    assert bus.rejected().get("put_failed", 0) == 0

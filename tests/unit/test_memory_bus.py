@@ -267,3 +267,54 @@ def test_key_matching(expr: str, key: str, match: bool) -> None:
 
 def test_memory_bus_type() -> None:
     assert isinstance(MemoryNetwork().bus("x"), MemoryBus)
+
+
+def test_a_corked_bus_holds_its_state_puts_until_the_uncork(net: MemoryNetwork) -> None:
+    """Held puts are stamped when made and sent together, in order, at the uncork; lockstep and
+    command puts are never held."""
+    a, b = net.bus("r1"), net.bus("ground")
+    poses = b.subscribe(keys.pose_key(F, "r1"), Pose, mode="queue")
+    refs = b.subscribe(keys.ref_key(F, "r1"), Pose, mode="queue")
+    stops = b.subscribe(keys.estop_key(F), EStop, mode="queue")
+    a.cork()
+    a.cork()  # corking a corked bus changes nothing
+    sent = [a.publish(keys.pose_key(F, "r1"), pose(float(i))) for i in range(3)]
+    step = a.publish(keys.ref_key(F, "r1"), pose(9.0), QoS.LOCKSTEP)
+    a.publish(keys.estop_key(F), EStop(reason="now"))
+    assert poses.drain() == []
+    assert [r.message for r in refs.drain()] == [step]
+    assert [r.message.reason for r in stops.drain()] == ["now"]
+    a.uncork()
+    got = poses.drain()
+    assert [r.message for r in got] == sent  # headers (seq, stamp) as at the put
+    assert [r.message.header.seq for r in got] == [1, 2, 3]
+    a.uncork()  # nothing held: nothing sent
+    a.publish(keys.pose_key(F, "r1"), pose(4.0))
+    assert [r.message.x for r in poses.drain()] == [4.0]
+
+
+def test_a_cork_holds_only_the_corking_threads_puts(net: MemoryNetwork) -> None:
+    import threading
+
+    a, b = net.bus("r1"), net.bus("ground")
+    poses = b.subscribe(keys.pose_key(F, ANY), Pose, mode="queue")
+    a.cork()
+    other = threading.Thread(target=lambda: a.publish(keys.pose_key(F, "r2"), pose(2.0)))
+    other.start()
+    other.join()
+    a.publish(keys.pose_key(F, "r1"), pose(1.0))
+    assert [r.key for r in poses.drain()] == [keys.pose_key(F, "r2")]
+    failed: list[BaseException] = []
+
+    def uncork_elsewhere() -> None:
+        try:
+            a.uncork()
+        except RuntimeError as exc:
+            failed.append(exc)
+
+    other = threading.Thread(target=uncork_elsewhere)
+    other.start()
+    other.join()
+    assert failed and "another thread" in str(failed[0])
+    a.uncork()
+    assert [r.key for r in poses.drain()] == [keys.pose_key(F, "r1")]

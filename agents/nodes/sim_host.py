@@ -277,19 +277,26 @@ class SimHost:
         t, step, tpr = float(w.t), self.step, w.ticks_per_rev
         by_ticks = self.every_ticks > 0 and not self.lockstep
         isfinite = math.isfinite
-        for r, (lt, rt, heading, sl, sr, x, y, theta, v, om, s) in zip(
-            self.robots, w.readings(), strict=True
-        ):
-            if by_ticks:
-                last = r.ticks_at_last_report
-                moved = max(abs(lt - last[0]), abs(rt - last[1]))
-                if moved < self.every_ticks:
-                    continue
-                r.ticks_at_last_report = (lt, rt)
-            r.enc_pub.put(
-                _encoder(lt, rt, tpr, t, step, heading if isfinite(heading) else None, sl, sr)
-            )
-            r.truth_pub.put(_truth(x, y, theta, v, om, s, t, step))
+        bus = self.ctx.bus
+        # Corked: the step's messages go to the transport together, in shared batches, rather
+        # than each finding the link idle between two encodes and going as a write of its own.
+        bus.cork()
+        try:
+            for r, (lt, rt, heading, sl, sr, x, y, theta, v, om, s) in zip(
+                self.robots, w.readings(), strict=True
+            ):
+                if by_ticks:
+                    last = r.ticks_at_last_report
+                    moved = max(abs(lt - last[0]), abs(rt - last[1]))
+                    if moved < self.every_ticks:
+                        continue
+                    r.ticks_at_last_report = (lt, rt)
+                r.enc_pub.put(
+                    _encoder(lt, rt, tpr, t, step, heading if isfinite(heading) else None, sl, sr)
+                )
+                r.truth_pub.put(_truth(x, y, theta, v, om, s, t, step))
+        finally:
+            bus.uncork()
 
     def wait_answers(self) -> None:
         """Lockstep: block until every robot answered the current step, or the step timeout."""

@@ -58,7 +58,7 @@ class _Clock:
         return self.ns / 1e9
 
 
-def run(robots: int, steps: int, profile: int = 0) -> dict[str, Any]:
+def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[str, Any]:
     clock = _Clock()
     saved = time.time_ns, time.monotonic
     time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
@@ -100,7 +100,7 @@ def run(robots: int, steps: int, profile: int = 0) -> dict[str, Any]:
             clock.ns += PERIOD_NS
             return used
 
-        for _ in range(100):  # warm-up: the path adopted, every robot tracking
+        for _ in range(warmup):  # warm-up: the path adopted, every robot tracking
             step()
         prof = cProfile.Profile() if profile else None
         if prof is not None:
@@ -128,10 +128,11 @@ def main() -> None:
     ap.add_argument("--robots", type=int, default=50)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--profile", type=int, default=0, metavar="N")
+    ap.add_argument("--warmup", type=int, default=100, help="steps before the measured ones")
     args = ap.parse_args()
     if args.robots < 1 or args.steps < 1:
         ap.error("--robots and --steps must be at least 1")
-    print(json.dumps(run(args.robots, args.steps, args.profile)))
+    print(json.dumps(run(args.robots, args.steps, args.profile, args.warmup)))
 
 
 if __name__ == "__main__":

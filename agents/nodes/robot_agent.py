@@ -107,6 +107,16 @@ NS = 1_000_000_000
 NO_STEP = 2**63
 
 
+def _retimed(pose: Pose, robot_time: float) -> Pose:
+    """``replace(pose, robot_time=robot_time)`` for a value known good: a checked feedback's
+    clock less a non-negative age, floored at 0 (so within the field's range). A follower re-times
+    its predecessor's pose at every step, and ``replace`` re-ran every field's checks for it."""
+    out = object.__new__(Pose)
+    out.__dict__.update(pose.__dict__)
+    out.__dict__["robot_time"] = robot_time
+    return out
+
+
 def add_robot_args(p: argparse.ArgumentParser) -> None:
     add_agent_args(p)
     p.add_argument("--id", required=True, help="this robot's id")
@@ -568,7 +578,7 @@ class RobotAgent:
         # age on our receive clock (unsynchronised clocks made followers surge on every change
         # of speed, 8.2 rad/s against a 7.1 rad/s profile).
         age = max(0.0, (fb.recv_ns - rec.recv_ns) / NS)
-        return replace(rec.message, robot_time=max(0.0, fb.message.robot_time - age)), fresh
+        return _retimed(rec.message, max(0.0, fb.message.robot_time - age)), fresh
 
     def _wait_for_predecessor(self, step: int) -> None:
         """Lockstep: wait until the predecessor's step-1 data is here (or it is gone)."""

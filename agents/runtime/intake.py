@@ -47,10 +47,15 @@ class PoseIntake:
             self.source = header.source
         elif header.source != self.source:
             return "wrong_source"
-        last = self._epochs.get(header.epoch)
+        epochs = self._epochs
+        last = epochs.get(header.epoch)
         if last is not None and header.seq <= last[0]:
             return "replay"
-        self._epochs[header.epoch] = (header.seq, recv_ns)
+        epochs[header.epoch] = (header.seq, recv_ns)
+        if last is not None and len(epochs) == 1:
+            # The one epoch heard, again (every pose of a steady stream): nothing to forget and
+            # no second sender; only a conflict still running refuses it.
+            return "epoch_conflict" if recv_ns <= self._conflict_until else None
         self._forget(recv_ns)
         live = sorted(e for e, (_, t) in self._epochs.items() if recv_ns - t <= self.window_ns)
         if len(live) >= 2:

@@ -147,3 +147,70 @@ def test_demo_refuses_a_bad_agent_process_count_before_starting(
     )  # fmt: skip
     assert res.returncode != 0 and says in res.stderr, res.stderr
     assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())
+
+
+def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_stops(
+    tmp_path: Path, procs: list[subprocess.Popen[bytes]]
+) -> None:
+    """In real time the host corks each pass (STATE puts leave together): the station still
+    records the run's steps from every robot. When the simulator stops, nothing arrives for the
+    hosted agents, and the host's sweep alone must spin them into holding (no feedback)."""
+    from convoy.protocol import keys
+    from convoy.protocol.config import loopback_peer
+    from convoy.protocol.messages import Status
+    from convoy.protocol.zenoh_bus import open_bus
+    from wire_helpers import wait_for
+
+    port = free_port()
+    here = f"tcp/127.0.0.1:{port}"
+    net = ["--connect", here, "--listen", "tcp/127.0.0.1:0"]
+    layout = ["L", "F1:L:0.3", "F2:F1:0.3"]
+    poses = ["0,0,90", "0,-0.3,90", "0,-0.6,90"]
+    report = tmp_path / "report.json"
+    ground = ["ground", "run", "--listen", here, "--report", str(report)]
+    for r in layout:
+        ground += ["--robot", r]
+    procs.append(_start(ground, tmp_path / "ground.log"))
+    host = ["agents", *net]
+    for r, p in zip(layout, poses, strict=True):
+        host += ["--robot", f"{r}@{p}"]
+    agents = _start(host, tmp_path / "agents.log")
+    procs.append(agents)
+    path = subprocess.run(
+        [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
+         "--leader", "L", "--wait", "30"],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert path.returncode == 0, path.stderr
+    duration = 4.0
+    with open_bus(loopback_peer(None, [port]), "watcher") as bus:
+        statuses = bus.subscribe(keys.status_key(FLEET, keys.ANY), Status, mode="queue")
+        state: dict[str, Status] = {}
+
+        def all_say(want: str, detail: str = "") -> bool:
+            for rec in statuses.drain():
+                state[rec.key.split("/")[-2]] = rec.message
+            return all(
+                rid in state and state[rid].state == want and detail in state[rid].detail
+                for rid in ("L", "F1", "F2")
+            )
+
+        sim = ["sim", *net, "--duration", str(duration)]
+        for r, p in zip(layout, poses, strict=True):
+            sim += ["--robot", f"{r.split(':')[0]}@{p}"]
+        simp = _start(sim, tmp_path / "sim.log")
+        procs.append(simp)
+        wait_for(bus, lambda: all_say("tracking"), 60.0, f"every hosted robot tracking: {state}")
+        assert simp.wait(timeout=120) == 0, (tmp_path / "sim.log").read_text()
+        wait_for(
+            bus,
+            lambda: all_say("holding", "no feedback"),
+            15.0,
+            f"every hosted robot holding without feedback: {state}",
+        )
+    assert agents.poll() is None, "the agents host died"
+    os.killpg(procs[0].pid, signal.SIGTERM)  # the station writes its report on the way out
+    assert procs[0].wait(timeout=30) == 0
+    got = json.loads(report.read_text())
+    # Real time on a shared machine: a late pass can lose a step, but held puts must all go.
+    assert got["steps"] >= 0.8 * duration / 0.02, got["steps"]

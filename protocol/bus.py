@@ -45,10 +45,12 @@ from convoy.protocol.keys import QoS
 from convoy.protocol.messages import MAX_FUTURE_SKEW_NS, EStop, Header, Message
 
 __all__ = [
+    "CORK_MAX_S",
     "AliveSet",
     "AliveWatch",
     "Bus",
     "Cork",
+    "CorkedPass",
     "Publisher",
     "PublisherCache",
     "QoS",
@@ -550,6 +552,48 @@ class Cork:
             raise RuntimeError("the bus is corked by another thread")
         held, self._held, self.owner = self._held, [], None
         return held
+
+
+#: The longest a pass holds its state puts before sending them (s): a remote follower or the
+#: simulator waits at most this much longer for a corked robot's messages.
+CORK_MAX_S = 0.002
+
+
+class CorkedPass:
+    """A loop's pass over many robots with ``bus`` corked, sending what it holds whenever it has
+    held it :data:`CORK_MAX_S` (call :meth:`tick` after each robot) and at the end::
+
+        with CorkedPass(bus) as held:
+            for robot in robots:
+                decide(robot)
+                held.tick()
+    """
+
+    __slots__ = ("_at", "_bus")
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._at = 0.0
+
+    def __enter__(self) -> CorkedPass:
+        self._bus.cork()
+        self._at = time.monotonic()
+        return self
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self._at >= CORK_MAX_S:
+            self._bus.uncork()
+            self._bus.cork()
+            self._at = now
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._bus.uncork()
 
 
 def never(_item: Received[Any]) -> bool:

@@ -29,6 +29,12 @@ and packs what queues behind it into shared batches. Raw zenoh-python in the 50-
 (``benchmarks/raw_realtime.py --robots 50 --one-process``): 31-59 % of steps reached the
 station with express, 100 % without, at half the CPU. A one-way pose took 5-15 us longer, within
 the noise of ``benchmarks/bench_protocol.py``.
+
+Batched is not enough when the puts of a burst come a few encodes apart: each then finds the
+link idle and goes as a write of its own. :meth:`ZenohBus.cork` holds the calling thread's STATE
+puts (already encoded) until :meth:`ZenohBus.uncork` puts them back to back. A 50-robot
+``convoy agents`` host corking its passes: its sending thread 0.11 -> 0.03 cores, the station's
+receiving threads 0.18 -> 0.13, the simulator's 0.14 -> 0.08.
 """
 
 from __future__ import annotations

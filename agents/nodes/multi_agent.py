@@ -17,9 +17,11 @@ follower would have decoded); only those of a predecessor hosted elsewhere come 
 Each zenoh subscription has its own Python callback thread: with one per robot and stream, 50
 robots meant some 200 threads handing the GIL to each other on every message.
 Each pass spins only the agents something arrived for, plus every agent at least every
-:data:`SWEEP_S` for the wall-clock supervision. A pass corks the bus (:meth:`Bus.cork`): its
+:data:`SWEEP_S` for the wall-clock supervision. A pass corks the bus (:class:`CorkedPass`): its
 robots' poses, references and commands, stamped as each robot decides, leave together at most
-:data:`CORK_S` later, in shared batches.
+:data:`~convoy.protocol.bus.CORK_MAX_S` later, in shared batches. Sent one at a time, a 50-robot
+pass's 150 messages each found the link idle and went as a batch of its own: a write per message
+here, and a wake-up per message in the simulator and the station.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from convoy.protocol import keys
 from convoy.protocol.bus import (
     AliveWatch,
     Bus,
+    CorkedPass,
     Publisher,
     QoS,
     Received,
@@ -68,10 +71,6 @@ M = TypeVar("M", bound=Message)
 SWEEP_S = 0.05
 #: Backlog of one shared subscription between two passes of the loop (bounded, as every queue).
 SHARED_MAXLEN = 100_000
-#: The longest a pass holds its robots' state puts before sending them together (s). Sent one at
-#: a time, a 50-robot pass's 150 messages each found the link idle and went as a batch of its
-#: own: a write per message here, and a wake-up per message in the simulator and the station.
-CORK_S = 0.002
 #: How long a spec fetched for every robot at once answers a robot's own query, s.
 SPEC_FRESH_S = 2.0
 
@@ -463,18 +462,11 @@ def run_agents(ns: argparse.Namespace) -> int:
                 # passes of a 50-robot host at 50 Hz, for nothing).
                 sweep_due = now + SWEEP_S
                 touched.update(i for i, t in enumerate(spun) if now - t >= SWEEP_S)
-            bus.cork()
-            try:
-                corked = time.monotonic()
+            with CorkedPass(bus) as held:
                 for i in sorted(touched):
                     agents[i].spin_once()
                     spun[i] = time.monotonic()
-                    if time.monotonic() - corked >= CORK_S:
-                        bus.uncork()  # the held puts go now, together
-                        bus.cork()
-                        corked = time.monotonic()
-            finally:
-                bus.uncork()
+                    held.tick()
         for a in agents:
             a.shutdown()
     return 0

@@ -42,7 +42,7 @@ from convoy.agents.runtime.agent import (
 from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
 from convoy.agents.runtime.flags import parse_assignments, parse_pose, positive
 from convoy.protocol import keys
-from convoy.protocol.bus import Received, Subscription
+from convoy.protocol.bus import CorkedPass, Received, Subscription
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
@@ -277,11 +277,9 @@ class SimHost:
         t, step, tpr = float(w.t), self.step, w.ticks_per_rev
         by_ticks = self.every_ticks > 0 and not self.lockstep
         isfinite = math.isfinite
-        bus = self.ctx.bus
         # Corked: the step's messages go to the transport together, in shared batches, rather
         # than each finding the link idle between two encodes and going as a write of its own.
-        bus.cork()
-        try:
+        with CorkedPass(self.ctx.bus) as held:
             for r, (lt, rt, heading, sl, sr, x, y, theta, v, om, s) in zip(
                 self.robots, w.readings(), strict=True
             ):
@@ -295,8 +293,7 @@ class SimHost:
                     _encoder(lt, rt, tpr, t, step, heading if isfinite(heading) else None, sl, sr)
                 )
                 r.truth_pub.put(_truth(x, y, theta, v, om, s, t, step))
-        finally:
-            bus.uncork()
+                held.tick()
 
     def wait_answers(self) -> None:
         """Lockstep: block until every robot answered the current step, or the step timeout."""

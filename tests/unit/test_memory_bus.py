@@ -318,3 +318,29 @@ def test_a_cork_holds_only_the_corking_threads_puts(net: MemoryNetwork) -> None:
     assert failed and "another thread" in str(failed[0])
     a.uncork()
     assert [r.key for r in poses.drain()] == [keys.pose_key(F, "r1")]
+
+
+def test_a_corked_pass_sends_what_it_holds_every_cork_max_s_and_at_its_end(
+    net: MemoryNetwork, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import time
+
+    from convoy.protocol.bus import CORK_MAX_S, CorkedPass
+
+    now = [100.0]
+    monkeypatch.setattr(time, "monotonic", lambda: now[0])
+    a, b = net.bus("r1"), net.bus("ground")
+    poses = b.subscribe(keys.pose_key(F, "r1"), Pose, mode="queue")
+    with CorkedPass(a) as held:
+        a.publish(keys.pose_key(F, "r1"), pose(1.0))
+        held.tick()  # no time has passed: still held
+        assert poses.drain() == []
+        now[0] += 1.5 * CORK_MAX_S
+        a.publish(keys.pose_key(F, "r1"), pose(2.0))
+        held.tick()  # held longer than that: both go, and holding goes on
+        assert [r.message.x for r in poses.drain()] == [1.0, 2.0]
+        a.publish(keys.pose_key(F, "r1"), pose(3.0))
+        assert poses.drain() == []
+    assert [r.message.x for r in poses.drain()] == [3.0]
+    a.publish(keys.pose_key(F, "r1"), pose(4.0))  # after the pass: not held
+    assert [r.message.x for r in poses.drain()] == [4.0]

@@ -29,6 +29,10 @@ agents decided it), beside what the station recorded.
 * one-way pose latency, decoded and stored in the receiver's subscription (``bench_protocol``),
   median, against raw zenoh's median in the same session;
 * RSS of the agent processes (max VmRSS seen during the chain run).
+
+Below the table too: the agents host's pass on the in-memory bus (``bench_host.py``), its CPU per
+robot-step without zenoh and without the load of the other processes, against the 2,500
+robot-steps a second that 50 robots at 50 Hz need.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_agents  # noqa: E402
+import bench_host  # noqa: E402
 import bench_protocol  # noqa: E402
 import raw_ceiling  # noqa: E402
 import raw_realtime  # noqa: E402
@@ -109,6 +114,7 @@ def measure(quick: bool) -> dict[str, Any]:
     raw_many = raw_realtime.run(many_n, duration, one_process=True)
     want = round(duration / 0.02)
     lat = bench_protocol.parent(200 if quick else 2000, 0.002)
+    host = bench_host.run(many_n, 100 if quick else 400, warmup=50 if quick else 100)
     agents_rss = [v for k, v in chain["rss_kib"].items() if k not in ("sim", "ground")]
     return {
         "quick": quick,
@@ -125,6 +131,7 @@ def measure(quick: bool) -> dict[str, Any]:
                         "cpu_s_while_sim": many["cpu_s_while_sim"], "want": want,
                         "station_steps": many["steps"]},
         "latency": lat,
+        "host": host,
         "rss_mib": {"agent_max": max(agents_rss) / 1024 if agents_rss else float("nan"),
                     "per_process": {k: v / 1024 for k, v in chain["rss_kib"].items()}},
     }  # fmt: skip
@@ -192,6 +199,11 @@ def table(f: dict[str, Any]) -> str:
     out.append(f"* latency floor (`bench_protocol.py`): raw zenoh, then convoy's decode and a "
                f"wake-up in the callback, {lat['floor_median_us']:.0f} us, "
                f"x{lat['floor_median_us'] / lat['raw_median_us']:.2f} of raw")  # fmt: skip
+    host = f["host"]
+    out.append(f"* the {host['robots']}-robot host's pass without zenoh or load (`bench_host.py`): "
+               f"{host['cpu_ms_per_robot_step']:.3f} ms of CPU a robot-step, "
+               f"{host['robot_steps_per_core_s']:.0f} robot-steps per core-second "
+               f"({host['robots']} robots at 50 Hz need {50 * host['robots']})")  # fmt: skip
     for name, r in (
         (f"raw chain of {f['chain']['followers']}", rc),
         (f"raw {rm['robots']} robots in one process", rm),

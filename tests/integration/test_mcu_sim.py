@@ -5,6 +5,7 @@ emulated H-bridge pins (``--pins-log``), never inferred from the host."""
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import math
 import os
@@ -96,8 +97,11 @@ def start_mcu(
 
 
 def pins_rows(path: Path) -> list[dict[str, float]]:
-    with path.open() as fh:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+    """The harness's pin log as far as it is written: it appends while the test reads, so a last
+    line without its newline yet is left for the next read (parsed, it lacked fields)."""
+    text = path.read_text()
+    complete = text[: text.rfind("\n") + 1]
+    return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(io.StringIO(complete))]
 
 
 class PtyClient:

@@ -29,6 +29,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from convoy.agents.core.build import RobotConfig  # noqa: E402
 from convoy.agents.nodes.multi_agent import SharedBus  # noqa: E402
@@ -42,24 +43,14 @@ from convoy.protocol.memory import MemoryNetwork  # noqa: E402
 from convoy.protocol.messages import Path as PathMsg  # noqa: E402
 from convoy.protocol.robot import RobotSpec  # noqa: E402
 from convoy.sim.noise import load_profile  # noqa: E402
+from stage_profile import FakeClock  # noqa: E402
 
 FLEET = "host"
 PERIOD_NS = 20_000_000
 
 
-class _Clock:
-    def __init__(self) -> None:
-        self.ns = 1_700_000_000_000_000_000
-
-    def time_ns(self) -> int:
-        return self.ns
-
-    def monotonic(self) -> float:
-        return self.ns / 1e9
-
-
 def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[str, Any]:
-    clock = _Clock()
+    clock = FakeClock()
     saved = time.time_ns, time.monotonic
     time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
     try:

@@ -73,7 +73,7 @@ STAGES: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
 )
 
 
-class _Clock:
+class FakeClock:
     """Simulated wall time: the rig never waits, and staleness checks see a steady 50 Hz."""
 
     def __init__(self) -> None:
@@ -128,7 +128,7 @@ def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
 
 
 def profile(steps: int) -> tuple[pstats.Stats, float]:
-    clock = _Clock()
+    clock = FakeClock()
     saved = time.time_ns, time.monotonic
     time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
     try:

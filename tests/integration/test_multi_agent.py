@@ -34,6 +34,16 @@ def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
         fh.close()
 
 
+def _send_path(net: list[str]) -> None:
+    """``convoy ground path`` to the leader L; it returns once L has acknowledged the path."""
+    path = subprocess.run(
+        [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
+         "--leader", "L", "--wait", "30"],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert path.returncode == 0, path.stderr
+
+
 @pytest.fixture
 def procs() -> Iterator[list[subprocess.Popen[bytes]]]:
     started: list[subprocess.Popen[bytes]] = []
@@ -70,12 +80,7 @@ def test_one_process_hosting_a_chain_matches_track(
         host += ["--robot", f"{ident}@{p}"]
     agents = _start(host, tmp_path / "agents.log")
     procs.append(agents)
-    path = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
-         "--leader", "L", "--wait", "30"],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
-    assert path.returncode == 0, path.stderr
+    _send_path(net)
     sim = ["sim", *net, "--lockstep", "--duration", str(DURATION)]
     for r, p in zip(layout, poses, strict=True):
         sim += ["--robot", f"{r.split(':')[0]}@{p}"]
@@ -176,12 +181,7 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
         host += ["--robot", f"{r}@{p}"]
     agents = _start(host, tmp_path / "agents.log")
     procs.append(agents)
-    path = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
-         "--leader", "L", "--wait", "30"],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
-    assert path.returncode == 0, path.stderr
+    _send_path(net)
     duration = 4.0
     with open_bus(loopback_peer(None, [port]), "watcher") as bus:
         statuses = bus.subscribe(keys.status_key(FLEET, keys.ANY), Status, mode="queue")

@@ -38,7 +38,7 @@ from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
 from convoy.agents.runtime.agent import AgentContext  # noqa: E402
 from convoy.agents.tools.track import start_poses  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
-from convoy.protocol.bus import QoS  # noqa: E402
+from convoy.protocol.bus import CorkedPass, QoS  # noqa: E402
 from convoy.protocol.memory import MemoryNetwork  # noqa: E402
 from convoy.protocol.messages import Path as PathMsg  # noqa: E402
 from convoy.protocol.robot import RobotSpec  # noqa: E402
@@ -83,10 +83,10 @@ def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[st
             host.advance()
             t0 = time.thread_time()
             bus.pump()
-            bus.cork()
-            for a in agents:
-                a.spin_once()
-            bus.uncork()
+            with CorkedPass(bus) as held:
+                for a in agents:
+                    a.spin_once()
+                    held.tick()
             used = time.thread_time() - t0
             clock.ns += PERIOD_NS
             return used

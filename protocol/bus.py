@@ -540,8 +540,9 @@ class Cork:
         self.owner = owner
 
     def holds(self, qos: QoS) -> bool:
-        """Whether a put of ``qos`` on the calling thread is to be held."""
-        return qos is QoS.STATE and self.owner is not None and self.owner == _thread.get_ident()
+        """Whether a put of ``qos`` on the calling thread is to be held. A publisher tests
+        ``owner is not None`` first: uncorked (every single agent's put), that is all it costs."""
+        return qos is QoS.STATE and self.owner == _thread.get_ident()
 
     def hold(self, send: Callable[[bytes], object], payload: bytes, key: str) -> None:
         self._held.append((send, payload, key))

@@ -114,7 +114,7 @@ def measure(quick: bool) -> dict[str, Any]:
     raw_many = raw_realtime.run(many_n, duration, one_process=True)
     want = round(duration / 0.02)
     lat = bench_protocol.parent(200 if quick else 2000, 0.002)
-    host = bench_host.run(many_n, 100 if quick else 400, warmup=50 if quick else 100)
+    host = bench_host.run(many_n, 100 if quick else 400)
     agents_rss = [v for k, v in chain["rss_kib"].items() if k not in ("sim", "ground")]
     return {
         "quick": quick,

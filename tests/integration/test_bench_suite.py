@@ -35,7 +35,7 @@ def test_bench_quick_prints_every_row_and_writes_json(tmp_path: Path) -> None:
     data = json.loads(out_json.read_text())
     assert {"raw", "lockstep", "chain", "one_process", "latency", "host", "rss_mib",
             "table"} <= set(data)  # fmt: skip
-    assert data["host"]["states"] == ["tracking"] and data["host"]["cpu_ms_per_robot_step"] > 0
+    assert "tracking" in data["host"]["states"] and data["host"]["cpu_ms_per_robot_step"] > 0
     assert "robot host's pass without zenoh" in out
     assert data["lockstep"]["steps"] > 0 and data["raw"]["steps_per_s"] > 0
     for run in ("chain", "one_process"):

@@ -336,6 +336,22 @@ def test_long_outage_holds_until_a_resume_names_it(rig: Rig) -> None:
     assert rig.status.snapshot()[keys.status_key(FLEET, "L")].message.latches == ()
 
 
+def test_an_outage_ending_before_the_loop_supervises_still_latches(
+    rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A process stopped for 3 s between its supervision and its intake wakes with a feedback
+    already received: the timer never saw the outage, the intake must."""
+    rig.send_path()
+    rig.step(150)
+    assert rig.state("L") == "tracking"
+    rig.clock.ns += 3 * NS
+    rig.host.advance()
+    monkeypatch.setattr(rig.leader, "_supervise", lambda: None)
+    rig.leader.spin_once()
+    assert rig.state("L") == "holding"
+    assert _detail(rig, "L") == "outage 3.0 s: waiting for resume"
+
+
 def test_robot_restart_is_a_fault_until_resume(rig: Rig) -> None:
     rig.send_path()
     rig.step(150)

@@ -11,6 +11,12 @@ module, phase after phase, in real time (loss cannot be lockstepped):
 1. clean links, then 10 % and then 30 % loss on F1's link (both directions);
 2. F1 cut from the router for 3 s, then restored.
 
+Figures are recorded on board: each robot's truth, reference, commands and feedback come from a
+session on its own router (its Unix socket), as a robot's own log would, so the lossy link under
+test does not also starve the measurement (at 30 % loss both ways, TCP's retransmission backoff
+stalled F1's link for a whole 5 s window once, and the base then had no sample of F1 to judge).
+What the fleet sees (status, liveliness, the partition's "heard again") goes through the base.
+
 Figures: tracking of each robot per phase (rms distance of its true position from the reference
 point its agent chose for that step, and from the leader's path), every wheel speed commanded and
 measured against the path's own wheel-speed profile, and the partition's detection and rejoin
@@ -48,9 +54,11 @@ from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
 from convoy.agents.tools.track import chain_layout, start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import Received, Subscription
+from convoy.protocol.config import ZenohConfig
 from convoy.protocol.errors import BusError
 from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
 from convoy.protocol.robot import PROFILES
+from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 from netns import Lab, unavailable_reason
 
 _WHY = unavailable_reason()
@@ -89,7 +97,9 @@ class Fleet:
     traj: Trajectory
     profile: float
     out: Path
-    subs: dict[str, Subscription[Any]] = field(default_factory=dict)
+    #: Per robot, its own streams subscribed on its own router (see the module doc).
+    subs: dict[str, dict[str, Subscription[Any]]] = field(default_factory=dict)
+    truth: dict[str, list[Received[Pose]]] = field(default_factory=lambda: defaultdict(list))
     ref: dict[str, dict[int, Received[Pose]]] = field(default_factory=lambda: defaultdict(dict))
     cmd: dict[str, list[Received[WheelCommand]]] = field(default_factory=lambda: defaultdict(list))
     enc: dict[str, list[Received[EncoderFeedback]]] = field(
@@ -99,12 +109,12 @@ class Fleet:
 
     def poll(self) -> None:
         self.watcher.poll()
-        for rec in self.subs["ref"].drain():
-            self.ref[keys.parse_key(rec.key).robot or "?"][rec.message.step] = rec
-        for crec in self.subs["cmd"].drain():
-            self.cmd[keys.parse_key(crec.key).robot or "?"].append(crec)
-        for erec in self.subs["enc"].drain():
-            self.enc[keys.parse_key(erec.key).robot or "?"].append(erec)
+        for rid, subs in self.subs.items():
+            self.truth[rid] += subs["truth"].drain()
+            for rec in subs["ref"].drain():
+                self.ref[rid][rec.message.step] = rec
+            self.cmd[rid] += subs["cmd"].drain()
+            self.enc[rid] += subs["enc"].drain()
 
     def wait(self, pred: Any, timeout: float, what: str) -> float:
         def check() -> bool:
@@ -122,7 +132,7 @@ class Fleet:
     def offset_ns(self, rid: str) -> int:
         """Wall-clock time of robot_time 0 of ``rid``'s driver (each sim is paced by the wall
         clock, so the smallest receive-minus-robot-time is the offset plus the least latency)."""
-        return min(r.recv_ns - int(r.message.robot_time * NS) for r in self.watcher.truth[rid])
+        return min(r.recv_ns - int(r.message.robot_time * NS) for r in self.truth[rid])
 
     def truth_in(self, rid: str, t0_ns: int, t1_ns: int) -> list[Pose]:
         """``rid``'s true poses whose robot time falls in the wall-clock window (so a sample
@@ -130,7 +140,7 @@ class Fleet:
         off = self.offset_ns(rid)
         return [
             r.message
-            for r in self.watcher.truth[rid]
+            for r in self.truth[rid]
             if t0_ns <= off + int(r.message.robot_time * NS) <= t1_ns
         ]
 
@@ -172,6 +182,24 @@ class Fleet:
         return all(
             self.watcher.state(r) == "tracking" and self.watcher.moving(r, since_ns) for r in IDS
         )
+
+
+def _on_board(lab: Lab, fleet: str, rid: str) -> tuple[ZenohBus, dict[str, Subscription[Any]]]:
+    """A session on ``rid``'s own router and its streams' subscriptions. Concrete keys only:
+    nothing of the other robots is asked for, so nothing more crosses the link under test."""
+    sock = f"unixsock-stream/{lab.sockdir / f'{rid}.sock'}"
+    bus = open_bus(ZenohConfig(mode="client", connect=(sock,)), source=f"onboard-{rid}")
+    streams = {
+        "truth": (keys.truth_key, Pose),
+        "ref": (keys.ref_key, Pose),
+        "cmd": (keys.cmd_key, WheelCommand),
+        "enc": (keys.encoder_key, EncoderFeedback),
+    }
+    subs: dict[str, Subscription[Any]] = {
+        name: bus.subscribe(builder(fleet, rid), cls, mode="queue", maxlen=200_000)
+        for name, (builder, cls) in streams.items()
+    }
+    return bus, subs
 
 
 def _connect_watcher(fleet: str, endpoint: str, timeout: float = 20.0) -> Watcher:
@@ -223,18 +251,12 @@ def run_fleet(lab: Lab, out: Path, name: str) -> Iterator[Fleet]:
     (out / name).mkdir()
     procs = Procs(out / name)
     w = _connect_watcher(name, lab.router_socket)
+    sessions: list[ZenohBus] = []
     try:
-        subs: dict[str, Subscription[Any]] = {
-            "ref": w.bus.subscribe(
-                keys.ref_key(name, keys.ANY), Pose, mode="queue", maxlen=200_000
-            ),
-            "cmd": w.bus.subscribe(
-                keys.cmd_key(name, keys.ANY), WheelCommand, mode="queue", maxlen=200_000
-            ),
-            "enc": w.bus.subscribe(
-                keys.encoder_key(name, keys.ANY), EncoderFeedback, mode="queue", maxlen=200_000
-            ),
-        }
+        subs: dict[str, dict[str, Subscription[Any]]] = {}
+        for rid in IDS:
+            bus, subs[rid] = _on_board(lab, name, rid)
+            sessions.append(bus)
         path = long_circle()
         traj = trajectory_from_path(path, SPEC)
         f = Fleet(lab, procs, w, traj, wheel_profile(traj), out, subs)
@@ -262,6 +284,8 @@ def run_fleet(lab: Lab, out: Path, name: str) -> Iterator[Fleet]:
         for h in lab.hosts.values():
             h.heal()
         procs.close()
+        for bus in sessions:
+            bus.close()
         w.close()
 
 
@@ -332,7 +356,7 @@ def _partition(f: Fleet) -> dict[str, Any]:
     # Where F1 was when the cut began and when it ended, on its driver's own clock: the watcher
     # may lag the fleet on a busy machine, so the last sample received is not "now".
     off = f.offset_ns(LOSSY)
-    timed = [(off + int(r.message.robot_time * NS), r.message) for r in w.truth[LOSSY]]
+    timed = [(off + int(r.message.robot_time * NS), r.message) for r in f.truth[LOSSY]]
     at_cut = max((x for x in timed if x[0] <= cut_ns), key=lambda x: x[0])[1]
     at_heal = min((x for x in timed if x[0] >= heal_ns), key=lambda x: x[0])[1]
     return {

@@ -80,10 +80,12 @@ def stage_of(frames: list[str]) -> str:
 
 
 def role_of(process_frame: str) -> str:
-    m = re.search(r"cli (\w+)(?: \w+)?(?: --id (\w+))?", process_frame)
+    """A robot's agent by its id (``--id`` wherever the demo puts it); any other by command."""
+    m = re.search(r"cli (\w+)", process_frame)
     if m is None:
         return "demo"
-    return m[2] or m[1]
+    rid = re.search(r" --id (\w+)", process_frame)
+    return rid[1] if rid is not None and m[1] in ("leader", "follower") else m[1]
 
 
 def fold(raw: str) -> dict[str, collections.Counter[str]]:
@@ -135,7 +137,7 @@ def profile(window: float, rate: int, raw_path: str | None) -> str:
     if not os.path.exists(pyspy):
         raise SystemExit("py-spy not found: pip install py-spy")
     with tempfile.TemporaryDirectory() as tmp:
-        duration = 120.0  # simulated s: far more than the window needs, cut short below
+        duration = 600.0  # simulated s: far more than the window needs (50 s at 12x), cut short below
         cmd = [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--followers",
                "3", "--duration", f"{duration:g}", "--seed", "0", "--quiet", "--fleet",
                f"prof{os.getpid()}", "--log-dir", f"{tmp}/logs",

@@ -137,7 +137,7 @@ def profile(window: float, rate: int, raw_path: str | None) -> str:
     if not os.path.exists(pyspy):
         raise SystemExit("py-spy not found: pip install py-spy")
     with tempfile.TemporaryDirectory() as tmp:
-        duration = 600.0  # simulated s: far more than the window needs (50 s at 12x), cut short below
+        duration = 600.0  # simulated s: 50 s of wall at 12x, far more than needed; cut short below
         cmd = [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--followers",
                "3", "--duration", f"{duration:g}", "--seed", "0", "--quiet", "--fleet",
                f"prof{os.getpid()}", "--log-dir", f"{tmp}/logs",

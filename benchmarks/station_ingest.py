@@ -42,6 +42,15 @@ def _ids(n: int) -> list[str]:
     return ["L", *(f"F{i}" for i in range(1, n))]
 
 
+def _peak_rss_kib(pid: int) -> int:
+    """The process's peak resident set (VmHWM), KiB: what recording the run cost in memory."""
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    return 0
+
+
 def run(robots: int, duration: float) -> dict[str, Any]:
     port = free_port()
     fleet = f"si{os.getpid()}"
@@ -107,6 +116,7 @@ def run(robots: int, duration: float) -> dict[str, Any]:
                         break
                     last = now
                 cpu = _cpu_s(proc.pid) - cpu0
+            peak_kib = _peak_rss_kib(proc.pid)
             proc.send_signal(signal.SIGTERM)
             _out, err = _reap(proc, 60)
         finally:
@@ -126,6 +136,7 @@ def run(robots: int, duration: float) -> dict[str, Any]:
         "station_cpu_s": cpu,
         "station_us_per_msg": 1e6 * cpu / msgs,
         "station_core_share": cpu / wall,
+        "station_peak_rss_mib": peak_kib / 1024,
         "rejected": rep.get("ground_rejected", {}),
     }
 
@@ -144,7 +155,8 @@ def main() -> None:
           f"offered (feeder {r['feeder_behind_s']:.2f} s behind)\n"
           f"station recorded {r['steps_recorded']} of {r['steps_sent']} steps "
           f"({100 * r['recorded']:.1f} %), {r['station_us_per_msg']:.1f} us of CPU per message, "
-          f"{100 * r['station_core_share']:.0f} % of a core")  # fmt: skip
+          f"{100 * r['station_core_share']:.0f} % of a core, peak RSS "
+          f"{r['station_peak_rss_mib']:.0f} MiB")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import math
 import sys
 import threading
 import time
+from array import array
 from collections import Counter, OrderedDict, defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -107,6 +108,46 @@ def parse_robot_entry(text: str) -> RobotEntry:
     return RobotEntry(rid, keys.validate_id(parts[1], "followed id"), gap)
 
 
+#: The streams a report records per step, and the fields it keeps of each message.
+RECORDED_STREAMS = ("pose", "truth", "ref")
+RECORDED_FIELDS = ("robot_time", "x", "y", "theta", "arc_length")
+Row = tuple[float, float, float, float, float]
+
+
+class StepLog:
+    """One robot's recorded steps: per stream, the step numbers and the fields of
+    :data:`RECORDED_FIELDS` in flat arrays of machine numbers.
+
+    Not a dict of messages per step: those were 13 objects a robot-step for the cyclic garbage
+    collector to walk, so each full collection took longer as the run went on (24 ms 4 s into a
+    50-robot recording, 86 ms at 20 s, seconds for an hour), a core held by the station while the
+    robots' loops wanted it; and about 0.5 KB a message against 48 bytes here."""
+
+    __slots__ = ("_steps", "_values")
+
+    def __init__(self) -> None:
+        self._steps = {name: array("q") for name in RECORDED_STREAMS}
+        self._values = {name: array("d") for name in RECORDED_STREAMS}
+
+    def add(self, stream: str, msg: Pose) -> None:
+        self._steps[stream].append(msg.step)
+        self._values[stream].extend((msg.robot_time, msg.x, msg.y, msg.theta, msg.arc_length))
+
+    def count(self, stream: str) -> int:
+        return len(self._steps[stream])
+
+    def __len__(self) -> int:
+        return max(len(steps) for steps in self._steps.values())
+
+    def rows(self, stream: str) -> dict[int, Row]:
+        """step -> the fields of :data:`RECORDED_FIELDS` (a step heard twice: its last)."""
+        v = self._values[stream]
+        return {
+            step: (v[j], v[j + 1], v[j + 2], v[j + 3], v[j + 4])
+            for step, j in zip(self._steps[stream], range(0, len(v), 5), strict=True)
+        }
+
+
 @dataclass
 class RobotView:
     status: Status | None = None
@@ -121,7 +162,7 @@ class RobotView:
     #: path_id -> the first status that answered it (``Status.path_id``; ``path_refused`` says
     #: whether the leader refused it).
     path_acks: dict[int, Status] = field(default_factory=dict)
-    by_step: dict[int, dict[str, Pose]] = field(default_factory=lambda: defaultdict(dict))
+    recorded: StepLog = field(default_factory=StepLog)
 
 
 #: Robots a station keeps (``--max-robots``): the least recently heard is dropped past it, so
@@ -288,7 +329,6 @@ class GroundStation:
                 return
             if len(self._robot_of) < 4096:  # bounded: a flood of distinct keys is not a leak
                 self._robot_of[rec.key] = rid
-        msg: Message = rec.message
         view = self.robots[rid]
         self.robots.move_to_end(rid)
         if stream == "path":
@@ -342,9 +382,9 @@ class GroundStation:
                         f"({printable(rec.message.detail)})",
                     )
                 )
-        if self.record_steps and stream in ("pose", "truth", "ref"):
-            if len(view.by_step) < MAX_RECORDED_STEPS:
-                view.by_step[getattr(msg, "step", 0)][stream] = rec.message
+        if self.record_steps and stream in RECORDED_STREAMS:
+            if view.recorded.count(stream) < MAX_RECORDED_STEPS:
+                view.recorded.add(stream, rec.message)
             elif not self.recording_full:
                 self.recording_full = True
                 log.warning("metrics cover the first %d steps only", MAX_RECORDED_STEPS)
@@ -381,13 +421,16 @@ class GroundStation:
         from convoy.agents.core.trajectories import trajectory_from_path
 
         rec = MetricsRecorder()
+        logs = {
+            e.robot_id: {
+                name: self.robots[e.robot_id].recorded.rows(name) for name in RECORDED_STREAMS
+            }
+            for e in layout
+        }
         steps: set[int] | None = None
         for e in layout:
-            have = {
-                k
-                for k, v in self.robots[e.robot_id].by_step.items()
-                if "truth" in v and "pose" in v
-            }
+            log_ = logs[e.robot_id]
+            have = log_["truth"].keys() & log_["pose"].keys()
             steps = have if steps is None else steps & have
         common = sorted(steps or ())
         for e in layout:
@@ -402,17 +445,13 @@ class GroundStation:
                 start_gap=e.gap,
                 reference=traj,
             )
-            by = self.robots[e.robot_id].by_step
+            truth, pose, refs = (logs[e.robot_id][name] for name in ("truth", "pose", "ref"))
             for k in common:
-                t, p = by[k]["truth"], by[k]["pose"]
-                r = by[k].get("ref")
-                ref = (r.x, r.y, r.theta) if (r is not None and e.follows is None) else None
-                s.add(
-                    t.robot_time,
-                    (t.x, t.y, t.theta, t.arc_length),
-                    (p.x, p.y, p.theta, p.arc_length),
-                    ref,
-                )
+                # RECORDED_FIELDS: robot_time, x, y, theta, arc_length
+                t, p = truth[k], pose[k]
+                r = refs.get(k)
+                ref = (r[1], r[2], r[3]) if (r is not None and e.follows is None) else None
+                s.add(t[0], t[1:], p[1:], ref)
         out = rec.report()
         out["steps"] = len(common)
         return out

@@ -37,9 +37,9 @@ def test_following_only_the_leaders_references_changes_no_figure_of_the_report()
         station.remember_path("L", Path(path_id=1, shape="line", size=2.0, speed=0.2))
         _feed(net, 50)
         station.poll()
-        follower_refs = sum("ref" in v for v in station.robots["F1"].by_step.values())
+        follower_refs = station.robots["F1"].recorded.count("ref")
         assert follower_refs == (50 if ref_robots is None else 0)
-        assert sum("ref" in v for v in station.robots["L"].by_step.values()) == 50
+        assert station.robots["L"].recorded.count("ref") == 50
         reports.append(station.report(LAYOUT))
     every, leaders_only = reports
     assert every["steps"] == leaders_only["steps"] == 50

@@ -1,7 +1,9 @@
-"""A station that follows only the leaders' references records the same report (issue 12)."""
+"""How a station records a report's steps (issue 12): the same report whichever references it
+follows, and in a form the garbage collector does not have to walk."""
 
 from __future__ import annotations
 
+import gc
 import math
 
 from convoy.agents.nodes.ground import GroundStation, RobotEntry
@@ -45,3 +47,19 @@ def test_following_only_the_leaders_references_changes_no_figure_of_the_report()
     assert every["steps"] == leaders_only["steps"] == 50
     assert every == leaders_only
     assert math.isfinite(every["robots"]["L"]["rms_position_m"])
+
+
+def test_a_long_recording_leaves_the_collector_no_object_per_message() -> None:
+    """A dict of messages per step was 13 tracked objects a robot-step: every full collection of
+    the station walked the whole recording, longer and longer as the run went on."""
+    net = MemoryNetwork()
+    station = GroundStation(net.bus("ground"), FLEET, record_steps=True, serve=False)
+    gc.collect()
+    before = len(gc.get_objects())
+    _feed(net, 1000)
+    station.poll()
+    gc.collect()
+    assert station.robots["F1"].recorded.count("truth") == 1000
+    grown = len(gc.get_objects()) - before
+    assert grown < 500, f"{grown} more objects for the collector after 6,000 messages"
+    assert station.report(LAYOUT)["steps"] == 1000

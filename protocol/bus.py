@@ -172,6 +172,12 @@ class Publisher(Protocol):
         BusError when the transport fails."""
         ...
 
+    def wanted(self) -> bool:
+        """Whether a put now would reach a subscriber (True when the transport cannot tell): a
+        sender may skip building a message for a stream nobody takes. The transport drops such
+        a put anyway; skipping it only saves the building, encoding and handing over."""
+        ...
+
 
 class Token(Protocol):
     """A declared liveliness token or queryable; ``close`` undeclares it (idempotent)."""

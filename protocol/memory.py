@@ -96,6 +96,9 @@ class _MemoryPublisher:
     def _send(self, payload: bytes) -> None:
         self._bus.network.inject(self.key, payload)
 
+    def wanted(self) -> bool:
+        return self._bus.network.has_subscriber(self.key)
+
 
 class _Handle:
     """Token / queryable / watch handle: close removes it from the network."""
@@ -147,6 +150,11 @@ class MemoryNetwork:
                 sub.bus._rejects.count(exc.reason, key, exc)
                 continue
             sub.deliver(received(key, msg, sub.bus.clock()))
+
+    def has_subscriber(self, key: str) -> bool:
+        """Whether a subscription matches the concrete ``key``."""
+        with self._lock:
+            return any(key_matches(s.key_expr, key) for s in self._subs)
 
     # --- registry (private to this module) --------------------------------------------------------
 

@@ -269,6 +269,13 @@ class _ZenohPublisher:
             raise BusError(f"put on {self.key} failed: {exc}") from exc
         return self._stamper.stamped(msg, seq, stamp_ns)
 
+    def wanted(self) -> bool:
+        # From the session's routing tables, as a put's route is: about 1 us.
+        try:
+            return bool(self._pub.matching_status.matching)
+        except zenoh.ZError:
+            return True
+
 
 class _ZenohToken:
     def __init__(self, bus: ZenohBus, entity: Any) -> None:

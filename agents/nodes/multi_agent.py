@@ -184,6 +184,9 @@ class _TeePublisher(Publisher):
         self._local.deliver(received(self.key, stamped, time.time_ns()))
         return stamped
 
+    def wanted(self) -> bool:
+        return bool(self._local.routes.get(self.key)) or self._pub.wanted()
+
 
 class _SharedAlive(AliveWatch):
     """A follower's watch of its predecessor's tokens, filtered from one watch of the fleet's."""

@@ -664,7 +664,9 @@ class RobotAgent:
         d = self._decide(rec)
         self.last, self.last_step = d, fb.step
         self.pose_pub.put(d.pose)
-        if d.ref is not None:
+        # A follower's reference is for plots: most stations take only the leaders' (what their
+        # report reads), and 49 unread references a step were 5 % of a 50-robot host's time.
+        if d.ref is not None and self.ref_pub.wanted():
             self.ref_pub.put(
                 Pose(x=d.ref[0], y=d.ref[1], theta=d.ref[2], robot_time=fb.robot_time, step=fb.step)
             )

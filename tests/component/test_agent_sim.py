@@ -352,6 +352,22 @@ def test_an_outage_ending_before_the_loop_supervises_still_latches(
     assert _detail(rig, "L") == "outage 3.0 s: waiting for resume"
 
 
+def test_a_reference_nobody_takes_is_not_sent_until_someone_subscribes(rig: Rig) -> None:
+    """Each robot's references carry its publisher's own count (seq): the first one a late
+    subscriber gets is the first ever sent, so none were built for nobody."""
+    rig.send_path()
+    rig.step(100)
+    assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
+    refs: Subscription[Pose] = rig.ground.subscribe(
+        keys.ref_key(FLEET, keys.ANY), Pose, mode="queue", maxlen=100
+    )
+    rig.step(5)
+    got: dict[str, list[int]] = {}
+    for r in refs.drain():
+        got.setdefault(r.key, []).append(r.message.header.seq)
+    assert got == {keys.ref_key(FLEET, rid): [1, 2, 3, 4, 5] for rid in ("L", "F1")}
+
+
 def test_robot_restart_is_a_fault_until_resume(rig: Rig) -> None:
     rig.send_path()
     rig.step(150)

@@ -270,6 +270,19 @@ def test_a_polled_subscription_takes_everything_in_at_a_read_and_never_wakes(
         assert last is not None and last.message.step == n - 1
 
 
+def test_a_publisher_is_wanted_once_another_process_subscribes(
+    bus: ZenohBus, port: int, spawn: Spawn
+) -> None:
+    """``wanted`` reads zenoh's matching: nobody subscribes at first; the echo peer takes the
+    fleet's keys, and a key outside them stays unwanted."""
+    mine = bus.publisher(keys.ref_key(FLEET, "a"), QoS.STATE)
+    nobody = bus.publisher(keys.ref_key(f"{FLEET}-nobody", "a"), QoS.STATE)
+    assert not mine.wanted() and not nobody.wanted()
+    start_peer(bus, spawn, peer_args(port))
+    wait_for(bus, mine.wanted, 20.0, "the echo peer's subscription to match")
+    assert not nobody.wanted()
+
+
 def test_a_corked_bus_sends_its_state_puts_only_at_the_uncork(
     bus: ZenohBus, port: int, spawn: Spawn
 ) -> None:

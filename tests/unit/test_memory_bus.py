@@ -344,3 +344,14 @@ def test_a_corked_pass_sends_what_it_holds_every_cork_max_s_and_at_its_end(
     assert [r.message.x for r in poses.drain()] == [3.0]
     a.publish(keys.pose_key(F, "r1"), pose(4.0))  # after the pass: not held
     assert [r.message.x for r in poses.drain()] == [4.0]
+
+
+def test_a_publisher_is_wanted_only_while_a_subscription_matches(net: MemoryNetwork) -> None:
+    a, b = net.bus("r1"), net.bus("ground")
+    pub = a.publisher(keys.ref_key(F, "r1"))
+    assert not pub.wanted()
+    sub = b.subscribe(keys.ref_key(F, ANY), Pose)
+    assert pub.wanted()
+    assert not a.publisher(keys.ref_key("other", "r1")).wanted()
+    sub.close()
+    assert not pub.wanted()

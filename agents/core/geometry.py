@@ -8,12 +8,19 @@ from numpy.typing import NDArray
 __all__ = ["polyline_distance"]
 
 
+#: Elements of each point-by-segment array :func:`polyline_distance` builds at once (2 MiB of
+#: float64): with 2,000,000 its half-dozen temporaries held a station's report at 100 MB more
+#: than its recording (a 20 s chain of 10: 135 MiB), for no speed it could measure.
+CHUNK_ELEMENTS = 262_144
+
+
 def polyline_distance(
     px: NDArray[np.float64], py: NDArray[np.float64], line: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """Distance from each point (px[i], py[i]) to the polyline ``line`` (shape (m, 2)), vectorised.
 
-    Works in chunks so a long run does not build an n x m matrix at once.
+    Works in chunks (:data:`CHUNK_ELEMENTS`) so a long run does not build an n x m matrix at
+    once; each point's distance is the same whatever the chunk.
     """
     out = np.empty(len(px), dtype=np.float64)
     if len(line) == 1:
@@ -21,7 +28,7 @@ def polyline_distance(
     a = line[:-1]
     d = line[1:] - a
     dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
-    chunk = max(1, 2_000_000 // max(len(a), 1))
+    chunk = max(1, CHUNK_ELEMENTS // max(len(a), 1))
     for lo in range(0, len(px), chunk):
         hi = min(len(px), lo + chunk)
         qx = px[lo:hi, None] - a[None, :, 0]

@@ -387,3 +387,20 @@ def test_sample_reads_the_same_bits_as_the_arrays(shape: str) -> None:
         r = traj.sample(t)
         got = (r.x, r.y, r.theta, r.v, r.w, r.dv, r.dw, r.t, r.s, r.kappa)
         assert got == _reference_sample(traj, t)
+
+
+def test_polyline_distance_is_the_same_in_any_chunk_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The report's distances to the path are computed in chunks to bound its memory: the
+    chunk must change no bit of any distance."""
+    from convoy.agents.core import geometry
+
+    rng = np.random.default_rng(7)
+    line = np.cumsum(rng.normal(size=(300, 2)), axis=0)
+    px, py = rng.normal(scale=5.0, size=(2, 1000))
+    monkeypatch.setattr(geometry, "CHUNK_ELEMENTS", 10**9)  # every point in one chunk
+    whole = geometry.polyline_distance(px, py, line)
+    monkeypatch.setattr(geometry, "CHUNK_ELEMENTS", 1000)  # 3 points a chunk
+    chunked = geometry.polyline_distance(px, py, line)
+    assert whole.tobytes() == chunked.tobytes()
+    # and they are distances: no point is farther from the line than from its first vertex
+    assert np.all(whole <= np.hypot(px - line[0, 0], py - line[0, 1]) + 1e-12)

@@ -241,6 +241,9 @@ def test_mcu_reset_mid_run_faults_the_agent_and_the_wheels_stay_still_until_resu
         seen.extend(rec.message for rec in feedback.drain())
         return [f.robot_time for f in seen]
 
+    # The reset must take the clock back by more than went_back's margin: on a fast machine the
+    # robot was driven 0.48 s into the chip's time, and a reset then went back by 0.46 s.
+    watcher.wait(lambda: max(times(), default=0.0) > 1.5, 30.0, "1.5 s of the chip's clock")
     n_status = len(watcher.status["L"])
     procs.signal("mcu", signal.SIGUSR1)
 

@@ -136,9 +136,6 @@ class StepLog:
     def count(self, stream: str) -> int:
         return len(self._steps[stream])
 
-    def __len__(self) -> int:
-        return max(len(steps) for steps in self._steps.values())
-
     def rows(self, stream: str) -> dict[int, Row]:
         """step -> the fields of :data:`RECORDED_FIELDS` (a step heard twice: its last)."""
         v = self._values[stream]

@@ -665,7 +665,7 @@ class RobotAgent:
         self.last, self.last_step = d, fb.step
         self.pose_pub.put(d.pose)
         # A follower's reference is for plots: most stations take only the leaders' (what their
-        # report reads), and 49 unread references a step were 5 % of a 50-robot host's time.
+        # report reads), and 49 unread references a step were 6 % of a 50-robot host's work.
         if d.ref is not None and self.ref_pub.wanted():
             self.ref_pub.put(
                 Pose(x=d.ref[0], y=d.ref[1], theta=d.ref[2], robot_time=fb.robot_time, step=fb.step)

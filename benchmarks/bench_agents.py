@@ -240,11 +240,12 @@ def _name(pid: int) -> str:
     return "?"
 
 
-def _rss_kib(pid: int) -> int:
+def _rss_kib(pid: int, field: str = "VmRSS") -> int:
+    """A memory field of the process's ``/proc`` status, KiB (``VmHWM``: its peak); 0 once gone."""
     try:
         with open(f"/proc/{pid}/status") as fh:
             for line in fh:
-                if line.startswith("VmRSS:"):
+                if line.startswith(f"{field}:"):
                     return int(line.split()[1])
     except OSError:
         pass

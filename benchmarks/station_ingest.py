@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import zenoh  # noqa: E402
-from bench_agents import _cpu_s, _kill, _reap, _spawn  # noqa: E402
+from bench_agents import _cpu_s, _kill, _reap, _rss_kib, _spawn  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
 from convoy.protocol.bus import Stamper  # noqa: E402
 from convoy.protocol.codec import encode  # noqa: E402
@@ -40,15 +40,6 @@ DT = 0.02
 
 def _ids(n: int) -> list[str]:
     return ["L", *(f"F{i}" for i in range(1, n))]
-
-
-def _peak_rss_kib(pid: int) -> int:
-    """The process's peak resident set (VmHWM), KiB: what recording the run cost in memory."""
-    with open(f"/proc/{pid}/status") as fh:
-        for line in fh:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1])
-    return 0
 
 
 def run(robots: int, duration: float) -> dict[str, Any]:
@@ -116,7 +107,7 @@ def run(robots: int, duration: float) -> dict[str, Any]:
                         break
                     last = now
                 cpu = _cpu_s(proc.pid) - cpu0
-            peak_kib = _peak_rss_kib(proc.pid)
+            peak_kib = _rss_kib(proc.pid, "VmHWM")  # what recording the run cost
             proc.send_signal(signal.SIGTERM)
             _out, err = _reap(proc, 60)
         finally:

@@ -126,9 +126,11 @@ class Supervisor:
         return False
 
     def accept(self, now: float) -> Outage | None:
-        """An input arrived; the outage it ends, if the input had been lost."""
+        """An input arrived; the outage it ends, if the input had been lost, or is older than
+        the deadline here though no :meth:`check` has run since (a process stopped between its
+        timer and its intake thaws with an input already received: the outage is still one)."""
         outage = None
-        if self.lost and self.last is not None:
+        if self.last is not None and (self.lost or now - self.last > self.deadline):
             length = max(0.0, now - self.last)
             outage = Outage(length, length > self.rearm_after)
         self.lost = False

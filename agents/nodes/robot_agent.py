@@ -480,13 +480,7 @@ class RobotAgent:
             log.warning("robot restarted (%s): fault until resume", why)
             self.logic.estimator.rebase()
             self._hold("fault", f"robot restarted: {why}")
-        now = time.monotonic()
-        # The loop's own timer may not have run since the last feedback: a process stopped
-        # between its supervision and this intake thaws with a feedback already received, and
-        # the outage it ends would go unseen (and unlatched).
-        if self.fb_watch.check(now):
-            log.warning("no feedback for %.1f s: holding", self.fb_watch.deadline)
-        outage = self.fb_watch.accept(now)
+        outage = self.fb_watch.accept(time.monotonic())
         if outage is not None:
             log.warning("feedback back after a %.1f s outage", outage.length)
             if outage.long and not self.lockstep:
@@ -495,10 +489,7 @@ class RobotAgent:
     def _accept_predecessor(self) -> None:
         if not self._pred_alive():
             return
-        now = time.monotonic()
-        if self.pred_watch.check(now):  # as for feedback: the timer may not have run since
-            log.warning("predecessor %s stale: holding", self.follows)
-        outage = self.pred_watch.accept(now)
+        outage = self.pred_watch.accept(time.monotonic())
         if outage is not None:
             log.warning("predecessor %s back after a %.1f s outage", self.follows, outage.length)
             if outage.long and not self.lockstep:

@@ -133,6 +133,16 @@ def test_supervisor_state_machine() -> None:
         Supervisor(deadline=1.0, rearm_after=0.5)
 
 
+def test_an_input_older_than_the_deadline_ends_an_outage_no_check_saw() -> None:
+    """The timer's check may not run between two inputs (a process stopped and continued): the
+    gap is an outage all the same."""
+    sv = Supervisor(deadline=0.5, rearm_after=2.0)
+    assert sv.accept(100.0) is None
+    assert sv.accept(100.4) is None  # within the deadline
+    out = sv.accept(103.4)
+    assert out is not None and out.length == pytest.approx(3.0) and out.long
+
+
 def _fb(epoch: int, step: int, t: float) -> EncoderFeedback:
     fb = EncoderFeedback(left_ticks=0, right_ticks=0, ticks_per_rev=360, robot_time=t, step=step)
     return with_header(fb, Header(source="sim", epoch=epoch, seq=step + 1))

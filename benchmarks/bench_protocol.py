@@ -10,6 +10,9 @@ Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.
    - raw:       raw zenoh callback time - time just before ``put``;
    - raw+decode: the same raw put, its callback decoding it with convoy's codec and setting a
      wake-up, the time after that: the floor of any decoded delivery in Python;
+   - msgpack:   the clock, then msgpack's own pack of the same envelope and a raw put; its
+     callback only unpacks it and sets a wake-up: what a msgpack message costs between two Python
+     processes before any type, check, header or hand-over of convoy's (its wire is msgpack);
    - bus:       ``Received.recv_ns`` - ``header.stamp_ns`` (stamp, encode, put, zenoh);
    - bus->slot: when the decoded message is stored in the subscription and the loop's wake-up
      set (adds decode; ``--split`` also prints bus->stored, before the wake-up);
@@ -32,6 +35,7 @@ import timeit
 from functools import partial
 from typing import Any
 
+import msgpack
 import zenoh
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
@@ -45,6 +49,8 @@ RAW_KEY = f"convoy/v1/{FLEET}/raw/pose"
 #: The same raw put, received by a callback that decodes it with convoy's codec and sets a
 #: wake-up: the least a decoded, delivered message can cost over raw zenoh in Python.
 FLOOR_KEY = f"convoy/v1/{FLEET}/floor/pose"
+#: Packed at send time with msgpack alone and only unpacked on receipt (see the module doc).
+PACK_KEY = f"convoy/v1/{FLEET}/msgpack/pose"
 BUS_KEY = keys.pose_key(FLEET, "child")
 
 
@@ -71,6 +77,7 @@ def child(port: int, pairs: int, period: float) -> None:
         session: Any = bus._session  # benchmark only: the raw baseline shares the bus's session
         raw_pub = session.declare_publisher(RAW_KEY, **_QOS[QoS.STATE])
         floor_pub = session.declare_publisher(FLOOR_KEY, **_QOS[QoS.STATE])
+        pack_pub = session.declare_publisher(PACK_KEY, **_QOS[QoS.STATE])
         watch = bus.watch_alive(keys.alive_key(FLEET, "ground", "parent"))
         deadline = time.monotonic() + 20
         while not watch.alive() and time.monotonic() < deadline:
@@ -78,12 +85,17 @@ def child(port: int, pairs: int, period: float) -> None:
             bus.wakeup.clear()
         pose = Pose(x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, quality=0.9, arc_length=3.0, step=7)
         raw_payload = encode(bus.publish(BUS_KEY, pose))  # same bytes as a bus Pose
+        envelope = msgpack.unpackb(raw_payload)
+        pack = msgpack.Packer().pack
         for i in range(pairs):
             # Rotate which goes first so none always follows the same sleep.
-            for step in range(3):
-                kind = (i + step) % 3
+            for step in range(4):
+                kind = (i + step) % 4
                 if kind == 0:
                     bus.publish(BUS_KEY, pose)
+                elif kind == 3:
+                    t0 = time.time_ns()
+                    pack_pub.put(pack(envelope), attachment=struct.pack("<q", t0))
                 else:
                     pub = raw_pub if kind == 1 else floor_pub
                     pub.put(raw_payload, attachment=struct.pack("<q", time.time_ns()))
@@ -129,6 +141,15 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
             since_put(sample, time.time_ns(), floor_lat)
 
         floor_sub = session.declare_subscriber(FLOOR_KEY, zenoh.handlers.Callback(on_floor))
+        pack_lat: list[float] = []
+        unpackb = msgpack.unpackb
+
+        def on_pack(sample: zenoh.Sample) -> None:
+            unpackb(sample.payload.to_bytes())
+            floor_wake.set()
+            since_put(sample, time.time_ns(), pack_lat)
+
+        pack_sub = session.declare_subscriber(PACK_KEY, zenoh.handlers.Callback(on_pack))
         poses = bus.subscribe(BUS_KEY, Pose)
         slot_lat: list[float] = []
         stored_lat: list[float] = []
@@ -177,9 +198,11 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
                 proc.wait()
             raw_sub.undeclare()
             floor_sub.undeclare()
+            pack_sub.undeclare()
     warm = 100  # discard the start: connection set-up, first allocations
     raw, bus_only, loop = raw_lat[warm:], bus_lat[warm:], loop_lat[warm:]
     floor = floor_lat[warm:]
+    packed = pack_lat[warm:]
     slot = slot_lat[warm:]
     if not raw or not bus_only:
         raise SystemExit("no latency samples: did the child connect?")
@@ -190,13 +213,14 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
     )
     rows: tuple[tuple[str, list[float]], ...] = (
         ("raw zenoh", raw),
+        ("msgpack", packed),
         ("raw+decode", floor),
         ("bus", bus_only),
         ("bus->slot", slot),
         ("bus->loop", loop),
     )
     if split:
-        rows = (*rows[:2], ("bus->stored", stored_lat[warm:]), *rows[2:])
+        rows = (*rows[:3], ("bus->stored", stored_lat[warm:]), *rows[3:])
     for name, data in rows:
         print(
             f"  {name:11s} median {statistics.median(data):7.1f} us   p99 {pct(data, 0.99):7.1f} us"
@@ -208,6 +232,11 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
         print(
             f"  {name} / raw: median x{ratio:.2f} (target < x1.25: {verdict}), p99 x{ratio99:.2f}"
         )
+    pack_ratio = statistics.median(packed) / statistics.median(raw)
+    print(
+        f"  msgpack / raw: median x{pack_ratio:.2f} (msgpack's pack before the put, its unpack and "
+        "a wake-up in the callback: any msgpack message between Python processes)"
+    )
     floor_ratio = statistics.median(floor) / statistics.median(raw)
     print(
         f"  raw+decode / raw: median x{floor_ratio:.2f} (raw zenoh, then convoy's decode and a "
@@ -221,6 +250,7 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
         "slot_median_us": statistics.median(slot),
         "loop_median_us": statistics.median(loop),
         "floor_median_us": statistics.median(floor),
+        "msgpack_median_us": statistics.median(packed),
     }
 
 

@@ -127,6 +127,27 @@ def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
     return host.advance, station
 
 
+def plain_cost(steps: int) -> float:
+    """CPU seconds per lockstep 1+3 step of every process's own work (the rig above, no
+    profiler): what convoy adds to zenoh's work in a step, but for the hand-overs between a
+    transport's threads and the loops, which the in-memory bus does not have."""
+    clock = FakeClock()
+    saved = time.time_ns, time.monotonic
+    time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
+    try:
+        step, _station = build()
+        for _ in range(50):  # warm-up: the path is adopted, every robot tracking
+            step()
+            clock.ns += 20_000_000
+        t0 = time.process_time()
+        for _ in range(steps):
+            step()
+            clock.ns += 20_000_000
+        return (time.process_time() - t0) / steps
+    finally:
+        time.time_ns, time.monotonic = saved  # type: ignore[assignment]
+
+
 def profile(steps: int) -> tuple[pstats.Stats, float]:
     clock = FakeClock()
     saved = time.time_ns, time.monotonic

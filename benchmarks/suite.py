@@ -32,7 +32,10 @@ agents decided it), beside what the station recorded.
 
 Below the table too: the agents host's pass on the in-memory bus (``bench_host.py``), its CPU per
 robot-step without zenoh and without the load of the other processes, against the 2,500
-robot-steps a second that 50 robots at 50 Hz need.
+robot-steps a second that 50 robots at 50 Hz need; convoy's own work in a lockstep step
+(``stage_profile.plain_cost``: every process's code in one process on the in-memory bus) beside
+raw zenoh's CPU per step, the least the two add up to; and the latency floors: convoy's decode
+after a raw put, and msgpack's own pack and unpack with no convoy code at all.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ import bench_host  # noqa: E402
 import bench_protocol  # noqa: E402
 import raw_ceiling  # noqa: E402
 import raw_realtime  # noqa: E402
+import stage_profile  # noqa: E402
 
 #: Every row the table has, in order (the test checks each appears).
 ROWS = (
@@ -115,6 +119,7 @@ def measure(quick: bool) -> dict[str, Any]:
     want = round(duration / 0.02)
     lat = bench_protocol.parent(200 if quick else 2000, 0.002)
     host = bench_host.run(many_n, 100 if quick else 400)
+    own_ms = 1e3 * stage_profile.plain_cost(300 if quick else 1500)
     agents_rss = [v for k, v in chain["rss_kib"].items() if k not in ("sim", "ground")]
     return {
         "quick": quick,
@@ -132,6 +137,7 @@ def measure(quick: bool) -> dict[str, Any]:
                         "station_steps": many["steps"]},
         "latency": lat,
         "host": host,
+        "own_work": {"cpu_ms_per_step": own_ms},
         "rss_mib": {"agent_max": max(agents_rss) / 1024 if agents_rss else float("nan"),
                     "per_process": {k: v / 1024 for k, v in chain["rss_kib"].items()}},
     }  # fmt: skip
@@ -196,14 +202,23 @@ def table(f: dict[str, Any]) -> str:
     out.append("* " + _where_lost(f"chain of {f['chain']['followers']}", f["chain"]))
     out.append("* " + _where_lost(f"{f['one_process']['robots']} robots in one process",
                                   f["one_process"]))  # fmt: skip
-    out.append(f"* latency floor (`bench_protocol.py`): raw zenoh, then convoy's decode and a "
+    out.append(f"* latency floors (`bench_protocol.py`): raw zenoh, then convoy's decode and a "
                f"wake-up in the callback, {lat['floor_median_us']:.0f} us, "
-               f"x{lat['floor_median_us'] / lat['raw_median_us']:.2f} of raw")  # fmt: skip
+               f"x{lat['floor_median_us'] / lat['raw_median_us']:.2f} of raw; msgpack's own pack "
+               f"before the put and unpack in the callback (no convoy code), "
+               f"{lat['msgpack_median_us']:.0f} us, "
+               f"x{lat['msgpack_median_us'] / lat['raw_median_us']:.2f} of raw")  # fmt: skip
     host = f["host"]
     out.append(f"* the {host['robots']}-robot host's pass without zenoh or load (`bench_host.py`): "
                f"{host['cpu_ms_per_robot_step']:.3f} ms of CPU a robot-step, "
                f"{host['robot_steps_per_core_s']:.0f} robot-steps per core-second "
                f"({host['robots']} robots at 50 Hz need {50 * host['robots']})")  # fmt: skip
+    own = f["own_work"]["cpu_ms_per_step"]
+    out.append(f"* convoy's own work in a lockstep 1+3 step without zenoh (`stage_profile.py`: "
+               f"the six processes' code in one process on the in-memory bus, no thread "
+               f"hand-overs): {own:.2f} ms of CPU; with raw zenoh's {raw['cpu_per_step_ms']:.2f} "
+               f"ms that is {own + raw['cpu_per_step_ms']:.2f} ms before any hand-over "
+               f"(target 2 ms, measured {lk['cpu_per_step_ms']:.2f} ms)")  # fmt: skip
     for name, r in (
         (f"raw chain of {f['chain']['followers']}", rc),
         (f"raw {rm['robots']} robots in one process", rm),

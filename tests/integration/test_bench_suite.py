@@ -37,6 +37,8 @@ def test_bench_quick_prints_every_row_and_writes_json(tmp_path: Path) -> None:
             "table"} <= set(data)  # fmt: skip
     assert "tracking" in data["host"]["states"] and data["host"]["cpu_ms_per_robot_step"] > 0
     assert "robot host's pass without zenoh" in out
+    assert "latency floors" in out and data["latency"]["msgpack_median_us"] > 0
+    assert "own work in a lockstep 1+3 step" in out and data["own_work"]["cpu_ms_per_step"] > 0
     assert data["lockstep"]["steps"] > 0 and data["raw"]["steps_per_s"] > 0
     for run in ("chain", "one_process"):
         assert {"steps_every_robot", "cmd_age_steps"} <= set(data[run]["observed"])

@@ -105,6 +105,11 @@ def lockstep(duration: float) -> dict[str, float]:
             "steps": steps}  # fmt: skip
 
 
+def _superseded(rep: dict[str, Any]) -> int:
+    """Feedback the agents' loops did not reach before a newer one (their last statuses)."""
+    return sum(r.get("superseded_feedback", 0) for r in rep.get("final_rejected", {}).values())
+
+
 def measure(quick: bool) -> dict[str, Any]:
     raw = raw_ceiling.run(200 if quick else 2000)
     # quick: long enough for the simulator to report its pace twice (a status every 0.5 s of wall)
@@ -130,11 +135,11 @@ def measure(quick: bool) -> dict[str, Any]:
         "chain": {"followers": chain_n, "delivered": chain["steps"] / want,
                   "final_states": chain["final_states"], "observed": chain["observed"],
                   "cpu_s_while_sim": chain["cpu_s_while_sim"], "want": want,
-                  "station_steps": chain["steps"]},
+                  "station_steps": chain["steps"], "superseded": _superseded(chain)},
         "one_process": {"robots": many_n, "delivered": many["steps"] / want,
                         "final_states": many["final_states"], "observed": many["observed"],
                         "cpu_s_while_sim": many["cpu_s_while_sim"], "want": want,
-                        "station_steps": many["steps"]},
+                        "station_steps": many["steps"], "superseded": _superseded(many)},
         "latency": lat,
         "host": host,
         "own_work": {"cpu_ms_per_step": own_ms},
@@ -156,9 +161,12 @@ def _where_lost(name: str, run: dict[str, Any]) -> str:
     cpu = run["cpu_s_while_sim"]
     agents = sum(v for k, v in cpu.items() if k not in ("sim", "ground"))
     dur = want * 0.02
+    robot_steps = max(1, want * len(run["final_states"]))
     return (f"{name}: steps with every robot's encoder {100 * obs['encoder'] / want:.1f} %, "
             f"pose {100 * obs['pose'] / want:.1f} %, recorded by the station "
-            f"{100 * run['station_steps'] / want:.1f} %; cores used while the sim ran: sim "
+            f"{100 * run['station_steps'] / want:.1f} %; feedback superseded before the agents' "
+            f"loops reached it: {run['superseded']} ({100 * run['superseded'] / robot_steps:.1f} "
+            f"% of robot-steps); cores used while the sim ran: sim "
             f"{cpu.get('sim', 0) / dur:.2f}, agents {agents / dur:.2f}, "
             f"station {cpu.get('ground', 0) / dur:.2f}")  # fmt: skip
 

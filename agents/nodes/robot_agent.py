@@ -17,6 +17,10 @@ with a time-to-live. Everything else arrives as an event the same loop handles:
   the previous one by more than the receiver's clock allows (``feedback_time_jump``: more than
   10 x the wall time between their arrivals, plus 0.25 s; in real time only): copies of real
   feedback with a forged clock cannot throw a leader's reference forward.
+* in real time, feedback that a newer one superseded before the loop reached it (the counts are
+  cumulative: the newest answers for both) is counted (``superseded_feedback``), with a warning
+  at most every :data:`SUPERSEDED_LOG_S`: a loop slower than its robot's feedback (an overloaded
+  agents host) shows in every status it sends, not only as steps missing from a report.
 * predecessor poses from another source, replayed within an epoch, or from two interleaved epochs
   (an impostor using the predecessor's name) are refused and counted by reason
   (:mod:`convoy.agents.runtime.intake`); during such a conflict the follower holds and its status
@@ -105,6 +109,8 @@ TIME_JUMP_SLACK = 0.25
 NS = 1_000_000_000
 #: Above every step: "no step wanted".
 NO_STEP = 2**63
+#: At most one warning this often (s) about feedback superseded before the loop reached it.
+SUPERSEDED_LOG_S = 30.0
 
 
 def _retimed(pose: Pose, robot_time: float) -> Pose:
@@ -269,6 +275,8 @@ class RobotAgent:
         self.ages = AgeMeter()
         self.prev_fb: EncoderFeedback | None = None
         self.prev_fb_recv_ns = 0
+        #: superseded_feedback when it was last logged, and when (monotonic s)
+        self._superseded_logged = (0, -math.inf)
         #: hold id -> the state it shows (``holding`` after an outage, ``fault`` after a restart)
         self.hold_states: dict[int, str] = {}
 
@@ -667,6 +675,20 @@ class RobotAgent:
         state, detail = own if b is None else b
         self.status.update(state, detail=detail, error=d.tracking_error, robot_time=fb.robot_time)
 
+    def _superseded(self, n: int) -> None:
+        self.ctx.app_rejected["superseded_feedback"] += n
+        count = self.ctx.app_rejected["superseded_feedback"]
+        now = time.monotonic()
+        last_count, last_at = self._superseded_logged
+        if now - last_at >= SUPERSEDED_LOG_S:
+            log.warning(
+                "%d feedback samples superseded before this loop reached them (%d in all): "
+                "the loop is slower than the robot's feedback",
+                count - last_count,
+                count,
+            )
+            self._superseded_logged = (count, now)
+
     def spin_once(self) -> None:
         """One pass of the loop: events, then pending feedback (component tests call it)."""
         try:
@@ -675,7 +697,8 @@ class RobotAgent:
             self._supervise()
             self._sync_block()
             pending = self.enc_sub.drain()
-            if not self.lockstep:
+            if not self.lockstep and len(pending) > 1:
+                self._superseded(len(pending) - 1)
                 pending = pending[-1:]  # cumulative ticks: the newest feedback supersedes
             for rec in pending:
                 self.handle_feedback(rec)

@@ -224,7 +224,15 @@ class Demo:
                     if rid in ids
                 }
 
+            def robot_rejected() -> dict[str, dict[str, int]]:
+                return {
+                    rid: dict(v.status.rejected)
+                    for rid, v in station.robots.items()
+                    if rid in ids and v.status
+                }
+
             states: dict[str, str] = {}
+            rejected: dict[str, dict[str, int]] = {}
             # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up
             pace: list[tuple[int, float]] = []
             while sim.proc.poll() is None and not self.stop.is_set():
@@ -239,6 +247,7 @@ class Demo:
                             # every agent goes holding (no feedback) after its deadline, and on
                             # a loaded machine the sim's exit can take longer than that.
                             states = robot_states()
+                            rejected = robot_rejected()
                         pace.append((simv.status_ns, simv.status.robot_time))
                 bus.wakeup.wait(0.2)
                 bus.wakeup.clear()
@@ -246,6 +255,7 @@ class Demo:
             station.poll()
             if not states:
                 states = robot_states()
+                rejected = robot_rejected()
             # Stop every robot first, then the processes.
             for _ in range(3):
                 bus.publish(
@@ -263,6 +273,7 @@ class Demo:
             report: dict[str, Any] = json.load(fh)
         report["pids"] = {c.name: c.proc.pid for c in self.children}
         report["final_states"] = states
+        report["final_rejected"] = rejected
         report["mode"] = "lockstep" if self.lockstep else "realtime"
         if len(pace) >= 2 and pace[-1][0] > pace[0][0]:
             (w0, t0), (w1, t1) = pace[0], pace[-1]

@@ -231,6 +231,26 @@ def test_stale_feedback_counted_and_not_acted_on(rig: Rig) -> None:
     assert dict(st.rejected).get("stale_feedback") == 1
 
 
+def test_feedback_superseded_before_the_loop_reached_it_is_counted(rig: Rig) -> None:
+    rig.send_path()
+    rig.step(20)
+    assert "superseded_feedback" not in rig.leader.ctx.rejected()  # a loop that keeps up
+    before = rig.leader.last_step
+    for _ in range(3):  # three feedbacks before the leader's loop runs again
+        rig.host.advance()
+        rig.clock.ns += PERIOD_NS
+    rig.cmds.drain()
+    rig.leader.spin_once()
+    assert rig.leader.ctx.rejected().get("superseded_feedback") == 2
+    # The newest was answered (its counts include the others' ticks), and only it.
+    assert rig.leader.last_step == before + 3
+    assert [c.step for c in _cmds_of(rig, "L")] == [before + 3]
+    rig.clock.ns += NS  # the next status carries the count
+    rig.step(1)
+    st = rig.status.snapshot()[keys.status_key(FLEET, "L")].message
+    assert dict(st.rejected).get("superseded_feedback") == 2
+
+
 def test_follower_holds_on_old_predecessor_pose_and_rejoins_on_fresh(rig: Rig) -> None:
     rig.send_path()
     rig.step(50)

@@ -14,12 +14,13 @@ read the split, and take absolute CPU per step from ``./scripts/bench``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
 import math
 import pstats
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -127,49 +128,49 @@ def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
     return host.advance, station
 
 
+@contextlib.contextmanager
+def _rig() -> Iterator[Callable[[], None]]:
+    """The built rig, warmed up (the path adopted, every robot tracking), on the fake clock: each
+    call of what it yields is one lockstep step and 20 ms of that clock."""
+    clock = FakeClock()
+    saved = time.time_ns, time.monotonic
+    time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
+    try:
+        step, _station = build()
+
+        def advance() -> None:
+            step()
+            clock.ns += 20_000_000
+
+        for _ in range(50):
+            advance()
+        yield advance
+    finally:
+        time.time_ns, time.monotonic = saved  # type: ignore[assignment]
+
+
 def plain_cost(steps: int) -> float:
     """CPU seconds per lockstep 1+3 step of every process's own work (the rig above, no
     profiler): what convoy adds to zenoh's work in a step, but for the hand-overs between a
     transport's threads and the loops, which the in-memory bus does not have."""
-    clock = FakeClock()
-    saved = time.time_ns, time.monotonic
-    time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
-    try:
-        step, _station = build()
-        for _ in range(50):  # warm-up: the path is adopted, every robot tracking
-            step()
-            clock.ns += 20_000_000
+    with _rig() as advance:
         t0 = time.process_time()
         for _ in range(steps):
-            step()
-            clock.ns += 20_000_000
+            advance()
         return (time.process_time() - t0) / steps
-    finally:
-        time.time_ns, time.monotonic = saved  # type: ignore[assignment]
 
 
 def profile(steps: int) -> tuple[pstats.Stats, float]:
-    clock = FakeClock()
-    saved = time.time_ns, time.monotonic
-    time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
-    try:
-        step, _station = build()
-        for _ in range(50):  # warm-up: the path is adopted, every robot tracking
-            step()
-            clock.ns += 20_000_000
+    with _rig() as advance:
         t0 = time.perf_counter()
         for _ in range(steps):
-            step()
-            clock.ns += 20_000_000
+            advance()
         plain = (time.perf_counter() - t0) / steps
         prof = cProfile.Profile()
         prof.enable()
         for _ in range(steps):
-            step()
-            clock.ns += 20_000_000
+            advance()
         prof.disable()
-    finally:
-        time.time_ns, time.monotonic = saved  # type: ignore[assignment]
     return pstats.Stats(prof), plain
 
 

@@ -42,3 +42,5 @@ def test_bench_quick_prints_every_row_and_writes_json(tmp_path: Path) -> None:
     assert data["lockstep"]["steps"] > 0 and data["raw"]["steps_per_s"] > 0
     for run in ("chain", "one_process"):
         assert {"steps_every_robot", "cmd_age_steps"} <= set(data[run]["observed"])
+        assert data[run]["superseded"] >= 0
+    assert out.count("feedback superseded before the agents' loops reached it") == 2

@@ -68,6 +68,8 @@ def test_realtime_demo_twenty_seconds_every_robot_tracking(tmp_path: Path) -> No
     rep = _demo(tmp_path, "--duration", "20", "--followers", "2")
     assert rep["mode"] == "realtime"
     assert rep["final_states"] == {"L": "tracking", "F1": "tracking", "F2": "tracking"}
+    # Each robot's last rejected counts (superseded feedback among them) are in the report.
+    assert set(rep["final_rejected"]) == {"L", "F1", "F2"}
     # 1000 control steps at 50 Hz; best-effort state may lose a few on the way to the station.
     assert rep["steps"] >= 800
     for rid in ("L", "F1", "F2"):

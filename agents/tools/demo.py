@@ -217,19 +217,11 @@ class Demo:
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
             ids = {r for r, _, _ in layout}
 
-            def robot_states() -> dict[str, str]:
-                return {
-                    rid: (v.status.state if v.status else "?")
-                    for rid, v in station.robots.items()
-                    if rid in ids
-                }
-
-            def robot_rejected() -> dict[str, dict[str, int]]:
-                return {
-                    rid: dict(v.status.rejected)
-                    for rid, v in station.robots.items()
-                    if rid in ids and v.status
-                }
+            def robot_views() -> tuple[dict[str, str], dict[str, dict[str, int]]]:
+                """Each robot's state and its last rejected counts, from its last status."""
+                seen = {rid: v.status for rid, v in station.robots.items() if rid in ids}
+                states = {rid: st.state if st else "?" for rid, st in seen.items()}
+                return states, {rid: dict(st.rejected) for rid, st in seen.items() if st}
 
             states: dict[str, str] = {}
             rejected: dict[str, dict[str, int]] = {}
@@ -246,16 +238,14 @@ class Demo:
                             # The states while the world still runs: once it has stopped,
                             # every agent goes holding (no feedback) after its deadline, and on
                             # a loaded machine the sim's exit can take longer than that.
-                            states = robot_states()
-                            rejected = robot_rejected()
+                            states, rejected = robot_views()
                         pace.append((simv.status_ns, simv.status.robot_time))
                 bus.wakeup.wait(0.2)
                 bus.wakeup.clear()
             progress.done()
             station.poll()
             if not states:
-                states = robot_states()
-                rejected = robot_rejected()
+                states, rejected = robot_views()
             # Stop every robot first, then the processes.
             for _ in range(3):
                 bus.publish(

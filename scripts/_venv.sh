@@ -3,7 +3,7 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${CONVOY_VENV:-$ROOT/.venv}"
-EXTRAS="${CONVOY_EXTRAS:-dev,viz,ui}"
+EXTRAS="${CONVOY_EXTRAS:-dev,viz,ui,ros2}"
 PY="${PYTHON:-python3}"
 if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
   echo "convoy needs Python >= 3.11 (found: $("$PY" --version 2>&1)); set PYTHON=/path/to/python3.11" >&2

@@ -277,6 +277,18 @@ class _ZenohPublisher:
             return True
 
 
+class _RawPublisher:
+    def __init__(self, key: str, pub: Any) -> None:
+        self.key = key
+        self._pub = pub
+
+    def put(self, payload: bytes, attachment: bytes | None = None) -> None:
+        try:
+            self._pub.put(payload, attachment=attachment)
+        except zenoh.ZError as exc:
+            raise BusError(f"put on {self.key} failed: {exc}") from exc
+
+
 class _ZenohToken:
     def __init__(self, bus: ZenohBus, entity: Any) -> None:
         self._bus = bus
@@ -416,6 +428,50 @@ class ZenohBus:
         except zenoh.ZError as exc:
             log.debug("liveliness query on %s failed: %s", key_expr, exc)
         return watch
+
+    # --- raw samples, for another system's protocol (protocol.rmw_zenoh.RawTransport) -----------
+
+    def zid(self) -> str:
+        """This session's Zenoh id as Zenoh prints it (ROS 2 graph tokens carry it)."""
+        return str(self._session.info.zid())
+
+    def raw_publisher(self, key: str, *, reliable: bool = True) -> _RawPublisher:
+        """A publisher of bytes with an optional attachment: periodic state (DROP), express."""
+        check_key_expr(key, concrete=True)
+        rel = zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT
+        pub = self._declare(
+            lambda s: s.declare_publisher(
+                key,
+                reliability=rel,
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=True,
+            ),
+            key,
+        )
+        return _RawPublisher(key, pub)
+
+    def raw_subscribe(
+        self, key_expr: str, on_sample: Callable[[str, bytes, bytes | None], None]
+    ) -> _ZenohToken:
+        """Call ``on_sample(key, payload, attachment)`` on zenoh's thread for every PUT, then set
+        ``wakeup``; it must only hand data over. An exception in it is counted (``error``)."""
+        check_key_expr(key_expr, concrete=False)
+
+        def on_raw(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                if sample.kind != _PUT:
+                    return
+                att = sample.attachment
+                on_sample(key, sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            except Exception as exc:  # never raise into zenoh
+                self._rejects.count("error", key, repr(exc))
+                return
+            self.wakeup.set()
+
+        handler = zenoh.handlers.Callback(on_raw)
+        sub = self._declare(lambda s: s.declare_subscriber(key_expr, handler), key_expr)
+        return _ZenohToken(self, sub)
 
     def serve(self, key: str, handler: Callable[[], Message | None]) -> _ZenohToken:
         check_key_expr(key, concrete=True)

@@ -63,6 +63,7 @@ from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
 from convoy.agents.core.trajectories import Trajectory, build_cost, trajectory_from_path
 from convoy.agents.runtime.agent import (
+    NO_FEEDBACK,
     AgentContext,
     EStopLatch,
     StatusPublisher,
@@ -452,7 +453,7 @@ class RobotAgent:
 
     def _no_feedback(self) -> str:
         age = self.fb_watch.age(time.monotonic())
-        return f"no feedback for {math.floor(age * 2) / 2:.1f} s"  # half-second steps
+        return f"{NO_FEEDBACK} for {math.floor(age * 2) / 2:.1f} s"  # half-second steps
 
     def _sync_block(self) -> None:
         """Pause or release the logic to match :meth:`_blocked`; say so in the status."""

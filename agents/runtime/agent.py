@@ -155,8 +155,19 @@ class EStopLatch:
         return None
 
 
+#: How the detail of a hold for want of feedback begins (the first words of a robot whose world
+#: has stopped, which a demo reads as the end of the run).
+NO_FEEDBACK = "no feedback"
+
+
 class StatusPublisher:
-    """Publishes :class:`Status` at ``period`` s and immediately on every state change."""
+    """Publishes :class:`Status` at ``period`` s and immediately on every state change.
+
+    ``robot_time`` says which world step a state belongs to: an update decided on a feedback
+    passes that feedback's robot time, one decided on the wall clock (an outage hold, an e-stop,
+    exiting) passes none and is published with 0, and so are its heartbeats. So the last status
+    with a robot time is the robot's state at the last step it saw, whatever came after.
+    """
 
     def __init__(
         self,
@@ -180,6 +191,8 @@ class StatusPublisher:
         self._path_refused = False
         self._envelope = 0.0
         self._envelope_sent = 0.0
+        #: the published state was decided on a feedback (its heartbeats carry a robot time)
+        self._stepped = False
 
     def path(self, path_id: int, *, refused: bool = False) -> None:
         """The last path received and whether it was refused: carried by every later status."""
@@ -211,7 +224,10 @@ class StatusPublisher:
             and self._ids() == self._latch_ids
             and self._envelope == self._envelope_sent
         )
-        if same and now - self._last < self.period and not force:
+        # The first feedback to confirm a state decided on the clock (a path adopted, a resume)
+        # publishes it with its robot time; a clock decision never un-confirms an unchanged state.
+        confirms = robot_time > 0.0 and not self._stepped
+        if same and not confirms and now - self._last < self.period and not force:
             return
         if state != self._state:
             log.info("state %s -> %s (%s)", self._state or "-", state, detail)
@@ -221,13 +237,14 @@ class StatusPublisher:
         """Heartbeat: re-publish the current state and detail once ``period`` has passed. Never
         changes the state, so a stale decision cannot overwrite a newer event's status."""
         if self._state and time.monotonic() - self._last >= self.period:
-            self._publish(self._state, self._detail, error, robot_time)
+            self._publish(self._state, self._detail, error, robot_time if self._stepped else 0.0)
 
     def _ids(self) -> tuple[int, ...]:
         return () if self.latches is None else self.latches.ids()
 
     def _publish(self, state: str, detail: str, error: float, robot_time: float) -> None:
         self._state, self._detail, self._last = state, detail, time.monotonic()
+        self._stepped = robot_time > 0.0
         self._latch_ids = self._ids()
         self._envelope_sent = self._envelope
         rejected = tuple(sorted(self.ctx.rejected().items()))[:64]

@@ -28,10 +28,12 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
+from convoy.agents.runtime.agent import NO_FEEDBACK
 from convoy.agents.runtime.flags import add_run_args, count
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 from convoy.agents.tools.nodespec import NodeSpec
@@ -43,12 +45,85 @@ from convoy.agents.tools.track import (
     run_spec_from_args,
 )
 from convoy.protocol import keys
+from convoy.protocol.bus import Subscription
 from convoy.protocol.config import free_port, loopback_peer
 from convoy.protocol.errors import ConfigError, ConvoyError
-from convoy.protocol.messages import EStop
+from convoy.protocol.messages import EStop, Status
 from convoy.protocol.zenoh_bus import open_bus
 
 __all__ = ["Demo", "run_demo"]
+
+
+class FinalStates:
+    """Each robot's state at the world's last step, and its rejected counts once it has stopped.
+
+    Read from every status the robots send (a queue, so none is missed between two looks): the
+    state is that of the robot's last status decided on a feedback (a robot time above 0, see
+    :class:`~convoy.agents.runtime.agent.StatusPublisher`), so the holds that follow the world's
+    end, whenever they arrive, do not count. A world of one step (robot time 0, like the clock's
+    decisions) has none such: there the state is the robot's last status before it went holding
+    for want of feedback or named the demo's closing e-stop, the first things a robot says once
+    the world has stopped. The counts are those of its first status naming that e-stop, when
+    nothing more can arrive to be rejected. No wall-clock sample decides either, so a run of one
+    step and one of an hour report alike on any machine.
+    """
+
+    def __init__(self, ids: set[str], sub: Subscription[Status], wakeup: threading.Event) -> None:
+        self.ids = ids
+        self.sub = sub
+        self.wakeup = wakeup
+        self.stepped: dict[str, Status] = {}
+        self.last: dict[str, Status] = {}
+        self.closed: dict[str, Status] = {}
+        #: the last status before the robot's first one from after the world's end
+        self.before_end: dict[str, Status] = {}
+        self._ended: set[str] = set()
+        self._estop_id: int | None = None
+
+    def poll(self) -> None:
+        for rec in self.sub.drain():
+            rid = keys.parse_key(rec.key).robot
+            st = rec.message
+            if rid not in self.ids or st.role not in ("leader", "follower"):
+                continue
+            self.last[rid] = st
+            if st.robot_time > 0.0:
+                self.stepped[rid] = st
+            closing = self._estop_id is not None and self._estop_id in st.latches
+            if closing:
+                self.closed.setdefault(rid, st)
+            if closing or st.detail.startswith(NO_FEEDBACK):
+                self._ended.add(rid)
+            elif rid not in self._ended:
+                self.before_end[rid] = st
+
+    def wait_stopped(self, estop_id: int, timeout: float, check: Callable[[], None]) -> None:
+        """Wait (at most ``timeout``) until every robot reports the latch ``estop_id``."""
+        self._estop_id = estop_id
+        for rid, st in self.last.items():
+            if estop_id in st.latches:
+                self.closed.setdefault(rid, st)
+        give_up = time.monotonic() + timeout
+        while set(self.closed) < self.ids and time.monotonic() < give_up:
+            check()
+            self.wakeup.wait(0.1)
+            self.wakeup.clear()
+            self.poll()
+
+    def states(self) -> dict[str, str]:
+        out = {}
+        for rid in sorted(self.ids):
+            st = self.stepped.get(rid) or self.before_end.get(rid)
+            out[rid] = "?" if st is None else st.state
+        return out
+
+    def rejected(self) -> dict[str, dict[str, int]]:
+        out = {}
+        for rid in sorted(self.ids):
+            st = self.closed.get(rid) or self.last.get(rid)
+            if st is not None:
+                out[rid] = dict(st.rejected)
+        return out
 
 
 def _pose_arg(p: tuple[float, float, float]) -> str:
@@ -165,6 +240,9 @@ class Demo:
         self.spawn("ground", ground)
         config = loopback_peer(connect_ports=[self.port])
         with open_bus(config, source="demo") as bus:
+            statuses = bus.subscribe(
+                keys.status_key(self.fleet, keys.ANY), Status, mode="queue", maxlen=65536
+            )
             station = GroundStation(
                 bus, self.fleet, spec=run.robot_spec, serve=False, streams=("status",)
             )
@@ -215,44 +293,31 @@ class Demo:
             sim_node = replace(net, role="sim", flags=tuple(sim_flags))
             sim = self.spawn("sim", sim_node)
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
-            ids = {r for r, _, _ in layout}
-
-            def robot_views() -> tuple[dict[str, str], dict[str, dict[str, int]]]:
-                """Each robot's state and its last rejected counts, from its last status."""
-                seen = {rid: v.status for rid, v in station.robots.items() if rid in ids}
-                states = {rid: st.state if st else "?" for rid, st in seen.items()}
-                return states, {rid: dict(st.rejected) for rid, st in seen.items() if st}
-
-            states: dict[str, str] = {}
-            rejected: dict[str, dict[str, int]] = {}
+            ends = FinalStates({r for r, _, _ in layout}, statuses, bus.wakeup)
             # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up
             pace: list[tuple[int, float]] = []
             while sim.proc.poll() is None and not self.stop.is_set():
                 station.poll()
+                ends.poll()
                 self.check_children()
                 simv = station.robots.get("sim")
                 if simv is not None and simv.status is not None:
                     progress(simv.status.robot_time)
-                    if simv.status.robot_time > 0:
-                        if not pace or simv.status.robot_time > pace[-1][1]:
-                            # The states while the world still runs: once it has stopped,
-                            # every agent goes holding (no feedback) after its deadline, and on
-                            # a loaded machine the sim's exit can take longer than that.
-                            states, rejected = robot_views()
+                    if simv.status.robot_time > 0 and (
+                        not pace or simv.status.robot_time > pace[-1][1]
+                    ):
                         pace.append((simv.status_ns, simv.status.robot_time))
                 bus.wakeup.wait(0.2)
                 bus.wakeup.clear()
             progress.done()
-            station.poll()
-            if not states:
-                states, rejected = robot_views()
             # Stop every robot first, then the processes.
+            estop = EStop(reason="demo finished", estop_id=new_latch_id())
             for _ in range(3):
-                bus.publish(
-                    keys.estop_key(self.fleet),
-                    EStop(reason="demo finished", estop_id=new_latch_id()),
-                )
+                bus.publish(keys.estop_key(self.fleet), estop)
             sim_code = sim.proc.wait(timeout=30) if not self.stop.is_set() else None
+            if not self.stop.is_set():
+                ends.wait_stopped(estop.estop_id, 10.0, self.check_children)
+            states, rejected = ends.states(), ends.rejected()
         self.terminate()
         if self.stop.is_set():
             raise KeyboardInterrupt

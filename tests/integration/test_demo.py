@@ -90,6 +90,26 @@ def test_lockstep_chain_of_five_followers_in_five_processes(tmp_path: Path) -> N
     _assert_clean_exit(rep)
 
 
+@pytest.mark.parametrize(
+    ("duration", "want"),
+    [
+        # One step, at robot time 0: no follower has its predecessor's pose of that step yet.
+        ("0.02", {"L": "tracking", "F1": "holding", "F2": "holding"}),
+        # Half a simulated second is a few hundredths of a wall second, far inside the agents'
+        # status period: the states must be those of the last step, not of the first moments.
+        ("0.5", {"L": "tracking", "F1": "tracking", "F2": "tracking"}),
+    ],
+)
+def test_lockstep_final_states_are_the_last_steps(
+    tmp_path: Path, duration: str, want: dict[str, str]
+) -> None:
+    rep = _demo(tmp_path, "--lockstep", "--followers", "2", "--duration", duration)
+    assert rep["final_states"] == want
+    # The counts come from each robot's status after the closing e-stop: every robot has one.
+    assert set(rep["final_rejected"]) == set(want)
+    _assert_clean_exit(rep)
+
+
 def _numbers(d: dict[str, Any], prefix: str = "") -> dict[str, float]:
     out: dict[str, float] = {}
     for k, v in d.items():

@@ -28,6 +28,7 @@ nothing; the robots' own command time-to-live and the agents' staleness checks a
 from __future__ import annotations
 
 import argparse
+import collections
 import concurrent.futures
 import contextlib
 import ipaddress
@@ -64,8 +65,40 @@ SAMPLE_DT = 0.1
 PUSH_DT = 0.1
 #: Rows and latches are recomputed at most this often (s), on the station's thread.
 TABLE_DT = 0.2
-#: Largest request body accepted (bytes): a 10,000-point waypoint path is about 300 kB.
-MAX_BODY = 1 << 20
+#: Largest request body accepted (bytes): a 10,000-point waypoint path is about 200 kB.
+MAX_BODY = 512 * 1024
+#: Most waypoints a page's path may have.
+MAX_FORM_POINTS = 10_000
+#: Largest magnitude of a number in the form (m, m/s, rad): far beyond any robot, within a float.
+MAX_FORM_NUMBER = 1e6
+#: Connections kept open at most (fewer under a low descriptor limit: :func:`connection_cap`).
+MAX_CONNECTIONS = 256
+#: Below this many connections the page refuses to start (descriptor limit under 4x this).
+MIN_CONNECTIONS = 8
+#: A connection with no request in a handler for this long (s) is closed: idle keep-alives and
+#: half-sent headers alike.
+IDLE_TIMEOUT = 5.0
+#: How often (s) idle connections are looked for.
+SWEEP_DT = 0.5
+#: A request body must arrive within this (s).
+BODY_TIMEOUT = 5.0
+#: A WebSocket frame must be taken by the page within this (s), or the page is dropped.
+SEND_TIMEOUT = 5.0
+#: Path requests being read, checked or sent at once; more are answered 503 at once.
+MAX_PATH_REQUESTS = 4
+#: Pages (WebSockets) open at once.
+MAX_PAGES = 16
+#: Header lines a request may have.
+MAX_HEADERS = 64
+#: The listening socket's accept queue.
+BACKLOG = 128
+#: Wrong tokens an address may send in a burst, and how many a second it earns back.
+TOKEN_BURST = 10
+TOKEN_REFILL = 0.5
+#: Addresses whose wrong tokens are remembered (the oldest forgotten first).
+MAX_TRACKED_CLIENTS = 4096
+#: Robots the page keeps series for (the first ones seen; the status table is the station's).
+MAX_ROBOTS = 64
 
 
 def parse_http(text: str) -> tuple[str, int]:
@@ -151,11 +184,25 @@ class UiState:
         self._ref_version = 0
         self._events: deque[str] = deque(maxlen=20)
         self._notice = ""
+        self._robots: set[str] = set()
+        #: Messages about robots beyond the first :data:`MAX_ROBOTS`, not shown.
+        self.ignored = 0
+
+    def _admit(self, rid: str) -> bool:
+        if rid in self._robots:
+            return True
+        if len(self._robots) >= MAX_ROBOTS:
+            self.ignored += 1
+            return False
+        self._robots.add(rid)
+        return True
 
     # listener interface (station thread) ------------------------------------------------------
     def on_message(self, stream: str, rid: str, rec: Any) -> None:
         msg = rec.message
-        if stream == "path":
+        if stream not in ("path", "status", "pose", "truth", "ref") or not self._admit(rid):
+            pass
+        elif stream == "path":
             self.set_reference(rid, msg)
         elif stream == "status":
             self._follows[rid] = msg.follows if msg.role == "follower" else None
@@ -284,6 +331,27 @@ class UiState:
 
 
 # -- commands ---------------------------------------------------------------------------------
+def parse_json_body(body: bytes) -> Any:
+    """A request body as JSON; ConfigError (a 400) for anything that is not, nested too deeply
+    included, so no malformed body reaches a traceback."""
+    try:
+        return json.loads(body)
+    except RecursionError:
+        raise ConfigError("the request body is JSON nested too deeply") from None
+    except (ValueError, UnicodeDecodeError) as exc:  # JSONDecodeError, or a 5,000-digit number
+        raise ConfigError(f"the request body is not JSON: {exc}") from None
+
+
+def _number(v: Any) -> float | None:
+    """``v`` as a float when it is a JSON number (not a boolean) within :data:`MAX_FORM_NUMBER`."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    if isinstance(v, int) and abs(v) > MAX_FORM_NUMBER:  # float() of a 400-digit int overflows
+        return None
+    f = float(v)
+    return f if math.isfinite(f) and abs(f) <= MAX_FORM_NUMBER else None
+
+
 def path_from_form(form: dict[str, Any], spec: Any) -> Path:
     """A validated Path from the page's form; ConfigError/InfeasibleError say what is wrong."""
     from convoy.agents.core.trajectories import trajectory_from_path
@@ -291,38 +359,47 @@ def path_from_form(form: dict[str, Any], spec: Any) -> Path:
     if not isinstance(form, dict):
         raise ConfigError("the request body must be a JSON object")
     shape = form.get("shape")
-    if shape not in SHAPES:
-        raise ConfigError(f"shape must be one of {', '.join(SHAPES)}, got {shape!r}")
+    if not isinstance(shape, str) or shape not in SHAPES:
+        raise ConfigError(f"shape must be one of {', '.join(SHAPES)}, got {_short(shape)}")
     controller = form.get("controller") or None
-    if controller is not None and controller not in CONTROLLERS:
-        raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if controller is not None and (
+        not isinstance(controller, str) or controller not in CONTROLLERS
+    ):
+        raise ConfigError(
+            f"controller must be one of {', '.join(CONTROLLERS)}, got {_short(controller)}"
+        )
 
     def num(name: str, default: float) -> float:
-        v = form.get(name, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ConfigError(f"{name} must be a finite number, got {v!r}")
-        return float(v)
+        v = _number(form.get(name, default))
+        if v is None:
+            raise ConfigError(
+                f"{name} must be a finite number within +-{MAX_FORM_NUMBER:g}, "
+                f"got {_short(form.get(name))}"
+            )
+        return v
 
     reps = form.get("repetitions", 1)
     if isinstance(reps, bool) or not isinstance(reps, int) or not 1 <= reps <= 1000:
-        raise ConfigError(f"repetitions must be an integer in 1..1000, got {reps!r}")
+        raise ConfigError(f"repetitions must be an integer in 1..1000, got {_short(reps)}")
     raw = form.get("points") or []
-    if not isinstance(raw, list) or not all(
-        isinstance(p, list) and len(p) == 2 and all(isinstance(c, (int, float)) for c in p)
-        for p in raw
-    ):
-        raise ConfigError("points must be a list of [x, y] numbers")
-    points = tuple((float(p[0]), float(p[1])) for p in raw) if shape == "waypoints" else ()
+    if not isinstance(raw, list) or len(raw) > MAX_FORM_POINTS:
+        raise ConfigError(f"points must be a list of at most {MAX_FORM_POINTS} [x, y] numbers")
+    points: list[tuple[float, float]] = []
+    for p in raw:
+        xy = [_number(c) for c in p] if isinstance(p, list) and len(p) == 2 else [None]
+        if None in xy:
+            raise ConfigError(
+                f"points must be a list of [x, y] numbers (m, within +-{MAX_FORM_NUMBER:g}), "
+                f"got {_short(p)}"
+            )
+        points.append((float(xy[0] or 0.0), float(xy[1] or 0.0)))
     start = form.get("start")
     sx, sy, sth = 0.0, 0.0, math.pi / 2
     if start is not None:
-        if not (
-            isinstance(start, list)
-            and len(start) == 3
-            and all(isinstance(c, (int, float)) and math.isfinite(c) for c in start)
-        ):
+        pose = [_number(c) for c in start] if isinstance(start, list) and len(start) == 3 else []
+        if len(pose) != 3 or None in pose:
             raise ConfigError("start must be [x, y, theta] numbers (m, m, rad)")
-        sx, sy, sth = (float(c) for c in start)
+        sx, sy, sth = (float(c or 0.0) for c in pose)
     try:
         path = Path(
             path_id=time.time_ns() // 1000,
@@ -330,7 +407,7 @@ def path_from_form(form: dict[str, Any], spec: Any) -> Path:
             size=num("size", 0.0 if shape == "waypoints" else 1.0),
             speed=num("speed", 0.2),
             repetitions=reps,
-            points=points,
+            points=tuple(points) if shape == "waypoints" else (),
             controller=controller,
             start_x=sx,
             start_y=sy,
@@ -342,6 +419,13 @@ def path_from_form(form: dict[str, Any], spec: Any) -> Path:
     return path
 
 
+def _short(v: Any) -> str:
+    """A form value for an error message, cut short (a refusal must not echo a megabyte)."""
+    import reprlib
+
+    return reprlib.repr(v)
+
+
 @dataclass
 class _Pending:
     path: Path
@@ -349,8 +433,95 @@ class _Pending:
     done: concurrent.futures.Future[dict[str, Any]]
 
 
+def connection_cap(soft_limit: int) -> int:
+    """Connections the page keeps open at most, for a soft descriptor limit: a quarter of it, so
+    that zenoh, the station and a flood's half-accepted sockets never take the last descriptor
+    (and accept() never fails with EMFILE), and at most :data:`MAX_CONNECTIONS`."""
+    return max(0, min(MAX_CONNECTIONS, soft_limit // 4))
+
+
+def _descriptor_limit() -> int:
+    import resource
+
+    soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    return 1 << 20 if soft == resource.RLIM_INFINITY else int(soft)
+
+
+class _Conn:
+    """One accepted connection: the aiohttp protocol behind it, and whether a handler holds it.
+
+    aiohttp has no limit on connections and no timeout for headers, so every connection passes
+    through this wrapper: the server counts them, evicts the longest-idle one when full, and
+    closes any that has not brought a request into a handler for :data:`IDLE_TIMEOUT` s (an
+    idle keep-alive and a half-sent header alike)."""
+
+    def __init__(self, server: UiServer, inner: Any) -> None:
+        self.server = server
+        self.inner = inner
+        self.transport: Any = None
+        self.busy = 0
+        self.since = time.monotonic()
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+        admitted = self.server._admit(self)
+        self.inner.connection_made(transport)
+        if not admitted:
+            transport.abort()
+
+    def data_received(self, data: bytes) -> None:
+        self.inner.data_received(data)
+
+    def eof_received(self) -> bool | None:
+        result: bool | None = self.inner.eof_received()
+        return result
+
+    def connection_lost(self, exc: BaseException | None) -> None:
+        self.server._conns.pop(self.transport, None)
+        self.inner.connection_lost(exc)
+
+    def pause_writing(self) -> None:
+        self.inner.pause_writing()
+
+    def resume_writing(self) -> None:
+        self.inner.resume_writing()
+
+
+class _FailedTokens:
+    """Wrong tokens per client address: a bucket of :data:`TOKEN_BURST` tries refilled at
+    :data:`TOKEN_REFILL` a second; an empty bucket locks the address out until it refills."""
+
+    def __init__(self) -> None:
+        self._by: collections.OrderedDict[str, tuple[float, float]] = collections.OrderedDict()
+
+    def _level(self, client: str, now: float) -> float:
+        tries, at = self._by.get(client, (float(TOKEN_BURST), now))
+        return min(float(TOKEN_BURST), tries + (now - at) * TOKEN_REFILL)
+
+    def locked(self, client: str) -> bool:
+        return client in self._by and self._level(client, time.monotonic()) < 1.0
+
+    def failed(self, client: str) -> None:
+        now = time.monotonic()
+        left = max(0.0, self._level(client, now) - 1.0)
+        self._by[client] = (left, now)
+        self._by.move_to_end(client)
+        while len(self._by) > MAX_TRACKED_CLIENTS:
+            self._by.popitem(last=False)
+
+
 class UiServer:
-    """The web page's server; :meth:`run_pending` runs queued path sends on the station's thread."""
+    """The web page's server; :meth:`run_pending` runs queued path sends on the station's thread.
+
+    What no request can do to an e-stop (docs/ui.md, "Under load"): connections are bounded
+    (:func:`connection_cap`, the longest-idle one evicted for a newcomer) and closed when idle or
+    slow; a path's JSON parse and build run on a worker thread, one at a time, with at most
+    :data:`MAX_PATH_REQUESTS` in flight (more get 503 before their body is read); each page's
+    snapshots are built off the event loop; e-stop and resume read no body and publish from a
+    thread of their own. Wrong tokens lock their address out for a while (429), except from the
+    e-stop, which always checks the token: a neighbour on the same address must not be able to
+    take the stop button away by guessing.
+    """
 
     def __init__(self, station: GroundStation, ns: argparse.Namespace) -> None:
         import secrets
@@ -362,13 +533,28 @@ class UiServer:
         self.token: str | None = (
             secrets.token_urlsafe(24) if (ns.require_token or not is_loopback(self.host)) else None
         )
+        self.descriptor_limit = _descriptor_limit()
+        self.max_connections = connection_cap(self.descriptor_limit)
+        if self.max_connections < MIN_CONNECTIONS:
+            raise ConfigError(
+                f"--http: the descriptor limit (ulimit -n) is {self.descriptor_limit}; the page "
+                f"needs at least {4 * MIN_CONNECTIONS} to keep its e-stop reachable"
+            )
         self.state = UiState(station, self.leader)
         station.listeners.append(self.state)
-        self._pending: queue.Queue[_Pending] = queue.Queue(maxsize=8)
+        self._pending: queue.Queue[_Pending] = queue.Queue(maxsize=MAX_PATH_REQUESTS)
         # Declared now, not at the first press: a fresh COMMAND publisher waits to match.
         self._stop_pub = station.bus.publisher(keys.estop_key(station.fleet))
         # One thread each, so a stop never waits behind anything else the page asked for.
         self._stop_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-estop")
+        self._work_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-work")
+        self._push_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-push")
+        self._conns: dict[Any, _Conn] = {}
+        self._paths_in_flight = 0
+        self._pages = 0
+        self._failed = _FailedTokens()
+        #: Connections closed to make room, closed idle or slow, refused (all busy): for tests.
+        self.counts: collections.Counter[str] = collections.Counter()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner: Any = None
         self._ready = threading.Event()
@@ -414,7 +600,8 @@ class UiServer:
         if loop is not None and closing is not None and loop.is_running():
             loop.call_soon_threadsafe(closing.set)
         self._thread.join(10.0)
-        self._stop_pool.shutdown(wait=False)
+        for pool in (self._stop_pool, self._work_pool, self._push_pool):
+            pool.shutdown(wait=False, cancel_futures=True)
 
     def _serve(self) -> None:
         import asyncio
@@ -440,19 +627,73 @@ class UiServer:
         app.router.add_post("/api/path", self._path)
         app.router.add_post("/api/estop", self._estop)
         app.router.add_post("/api/resume", self._resume)
-        self._runner = web.AppRunner(app, access_log=None)
+        self._runner = web.AppRunner(
+            app,
+            access_log=None,
+            handle_signals=False,
+            keepalive_timeout=IDLE_TIMEOUT,
+            max_headers=MAX_HEADERS,
+            lingering_time=1.0,
+        )
         await self._runner.setup()
-        site = web.TCPSite(self._runner, self.host, self.port)
-        await site.start()
+        factory = self._runner.server
+        assert factory is not None
+        server = await self._loop.create_server(
+            lambda: _Conn(self, factory()), self.host, self.port, backlog=BACKLOG
+        )
         # Port 0 asks the kernel for a free port: read back the one it gave.
-        sockets = getattr(site._server, "sockets", None) or ()
-        if sockets:
-            self.port = sockets[0].getsockname()[1]
+        if server.sockets:
+            self.port = server.sockets[0].getsockname()[1]
+        sweeper = asyncio.ensure_future(self._sweep())
         host = f"[{self.host}]" if ":" in self.host else self.host
         self.url = f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+        log.info(
+            "page: at most %d connections (descriptor limit %d)",
+            self.max_connections,
+            self.descriptor_limit,
+        )
         self._ready.set()
         await self._closing.wait()
+        sweeper.cancel()
+        server.close()
+        for conn in list(self._conns.values()):
+            conn.transport.abort()
         await self._runner.cleanup()
+
+    # connections ------------------------------------------------------------------------------
+    def _admit(self, conn: _Conn) -> bool:
+        """Count ``conn`` in; at the cap, the longest-idle connection makes room for it, and when
+        every one is inside a handler the newcomer is refused (False)."""
+        if len(self._conns) >= self.max_connections:
+            idle = [c for c in self._conns.values() if not c.busy]
+            if not idle:
+                self.counts["refused"] += 1
+                log.warning("page: %d connections, all busy: a new one refused", len(self._conns))
+                return False
+            victim = min(idle, key=lambda c: c.since)
+            self._conns.pop(victim.transport, None)
+            victim.transport.abort()
+            self.counts["evicted"] += 1
+            if self.counts["evicted"] % 1000 == 1:
+                log.warning(
+                    "page: at its %d connections, closing the longest idle for each new one "
+                    "(%d so far)",
+                    self.max_connections,
+                    self.counts["evicted"],
+                )
+        self._conns[conn.transport] = conn
+        return True
+
+    async def _sweep(self) -> None:
+        import asyncio
+
+        while True:
+            await asyncio.sleep(SWEEP_DT)
+            cutoff = time.monotonic() - IDLE_TIMEOUT
+            for conn in [c for c in self._conns.values() if not c.busy and c.since < cutoff]:
+                self._conns.pop(conn.transport, None)
+                conn.transport.abort()
+                self.counts["idle_closed"] += 1
 
     # request guard ----------------------------------------------------------------------------
     def _hosts(self) -> set[str]:
@@ -462,42 +703,74 @@ class UiServer:
             names = {self.host}
         return {f"{n}:{port}" for n in names} | {f"[{self.host}]:{port}"}
 
-    def _refusal(self, request: Any) -> str | None:
-        """Why a request must be refused (None: it may proceed)."""
+    def _check(self, request: Any) -> tuple[int, str] | None:
+        """(HTTP status, why) when a request must be refused; None when it may proceed."""
         import hmac
         from urllib.parse import urlsplit
 
         wildcard = self.host in ("0.0.0.0", "::")
         host = request.headers.get("Host", "")
         if not wildcard and host not in self._hosts():
-            return f"Host {host!r} is not this server"
+            return 403, f"Host {host!r} is not this server"
         origin = request.headers.get("Origin")
         if origin is not None:
-            o = urlsplit(origin)
-            if o.scheme != "http" or o.netloc != host:
-                return f"cross-origin request from {origin!r} refused"
+            try:
+                o = urlsplit(origin)
+                netloc = o.netloc
+            except ValueError:
+                return 403, f"cross-origin request from {origin!r} refused"
+            if o.scheme != "http" or netloc != host:
+                return 403, f"cross-origin request from {origin!r} refused"
         if request.path.startswith("/api/") or request.path == "/ws":
             if request.path.startswith("/api/") and request.content_type != "application/json":
-                return "commands must be JSON (Content-Type: application/json)"
+                return 403, "commands must be JSON (Content-Type: application/json)"
             if self.token is not None:
+                client = request.remote or "?"
+                if request.path != "/api/estop" and self._failed.locked(client):
+                    return 429, "too many wrong tokens from this address: try again later"
                 given = request.headers.get("X-Convoy-Token") or request.query.get("token", "")
-                if not hmac.compare_digest(given.encode(), self.token.encode()):
-                    return "missing or wrong token (see the URL printed at start)"
+                if not given.isascii() or not hmac.compare_digest(
+                    given.encode("ascii"), self.token.encode("ascii")
+                ):
+                    self._failed.failed(client)
+                    return 403, "missing or wrong token (see the URL printed at start)"
         return None
+
+    def _refusal(self, request: Any) -> str | None:
+        """Why a request must be refused (None: it may proceed)."""
+        check = self._check(request)
+        return None if check is None else check[1]
 
     async def _guard_impl(self, request: Any, handler: Any) -> Any:
         from aiohttp import web
 
-        why = self._refusal(request)
-        if why is not None:
-            log.warning("refused %s %s: %s", request.method, request.path, why)
-            self.state.notice(f"refused {request.method} {request.path}: {why}")
-            return web.json_response({"ok": False, "error": why}, status=403)
-        resp = await handler(request)
-        resp.headers.setdefault("Cache-Control", "no-store")
-        resp.headers.setdefault("X-Frame-Options", "DENY")
-        resp.headers.setdefault("X-Content-Type-Options", "nosniff")
-        return resp
+        conn = self._conns.get(request.transport)
+        if conn is not None:
+            conn.busy += 1
+        try:
+            check = self._check(request)
+            if check is not None:
+                status, why = check
+                # Logged and shown through the rate limit; a locked-out flood is not shown.
+                log.warning("refused %s %s: %s", request.method, request.path, why)
+                if status != 429:
+                    self.state.notice(f"refused {request.method} {request.path}: {why}")
+                return web.json_response({"ok": False, "error": why}, status=status)
+            try:
+                resp = await handler(request)
+            except web.HTTPException:
+                raise
+            except Exception:
+                log.exception("page: %s %s failed", request.method, request.path)
+                return web.json_response({"ok": False, "error": "internal error"}, status=500)
+            resp.headers.setdefault("Cache-Control", "no-store")
+            resp.headers.setdefault("X-Frame-Options", "DENY")
+            resp.headers.setdefault("X-Content-Type-Options", "nosniff")
+            return resp
+        finally:
+            if conn is not None:
+                conn.busy -= 1
+                conn.since = time.monotonic()
 
     @property
     def _guard(self) -> Any:
@@ -536,29 +809,43 @@ class UiServer:
             raise web.HTTPNotFound()
         return web.Response(body=res.read_bytes(), content_type=content_type, charset="utf-8")
 
-    async def _json(self, request: Any) -> Any:
-        try:
-            return await request.json()
-        except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
-            raise ConfigError(f"the request body is not JSON: {exc}") from None
+    def _parse_path(self, body: bytes) -> Path:
+        """The worker thread's part of a path request: JSON, then the form, then the build."""
+        return path_from_form(parse_json_body(body), self.station.spec)
 
     async def _path(self, request: Any) -> Any:
         import asyncio
 
         from aiohttp import web
 
+        def answer(status: int, error: str) -> Any:
+            return web.json_response({"ok": False, "error": error}, status=status)
+
+        if self._paths_in_flight >= MAX_PATH_REQUESTS:
+            return answer(503, "busy: paths being checked or sent; try again")
+        self._paths_in_flight += 1
         try:
-            form = await self._json(request)
-            path = path_from_form(form, self.station.spec)
+            try:
+                body = await asyncio.wait_for(request.read(), BODY_TIMEOUT)
+            except asyncio.TimeoutError:
+                return answer(408, f"the request body did not arrive within {BODY_TIMEOUT:g} s")
+            except web.HTTPRequestEntityTooLarge:
+                return answer(413, f"the request body is over {MAX_BODY} bytes")
+            loop = asyncio.get_running_loop()
+            try:
+                path = await loop.run_in_executor(self._work_pool, self._parse_path, body)
+            except ConvoyError as exc:
+                return answer(400, str(exc))
             job = _Pending(path, self.leader, concurrent.futures.Future())
-            self._pending.put_nowait(job)
-        except queue.Full:
-            return web.json_response({"ok": False, "error": "busy: paths queued"}, status=503)
-        except ConvoyError as exc:
-            return web.json_response({"ok": False, "error": str(exc)}, status=400)
-        self.station.bus.wakeup.set()
-        result = await asyncio.wrap_future(job.done)
-        return web.json_response(result, status=200 if result["ok"] else 409)
+            try:
+                self._pending.put_nowait(job)
+            except queue.Full:
+                return answer(503, "busy: paths queued")
+            self.station.bus.wakeup.set()
+            result = await asyncio.wrap_future(job.done)
+            return web.json_response(result, status=200 if result["ok"] else 409)
+        finally:
+            self._paths_in_flight -= 1
 
     async def _estop(self, request: Any) -> Any:
         import asyncio
@@ -603,12 +890,29 @@ class UiServer:
         self.state.notice(f"RESUME sent, clears {len(ids)} latch(es)")
         return web.json_response({"ok": True, "clears": list(ids)})
 
+    def _snapshot_text(self, cursor: dict[str, int], version: int) -> tuple[str, int]:
+        snap, version = self.state.snapshot(cursor, version)
+        return json.dumps(snap, allow_nan=False), version
+
     async def _ws(self, request: Any) -> Any:
+        from aiohttp import web
+
+        if self._pages >= MAX_PAGES:
+            return web.json_response(
+                {"ok": False, "error": f"busy: {MAX_PAGES} pages are open already"}, status=503
+            )
+        self._pages += 1
+        try:
+            return await self._ws_pushes(request)
+        finally:
+            self._pages -= 1
+
+    async def _ws_pushes(self, request: Any) -> Any:
         import asyncio
 
         from aiohttp import web
 
-        ws = web.WebSocketResponse(heartbeat=10.0)
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
         await ws.prepare(request)
         cursor: dict[str, int] = {}
         version = -1
@@ -619,17 +923,24 @@ class UiServer:
             "shapes": list(SHAPES),
             "controllers": list(CONTROLLERS),
         }
-        await ws.send_str(json.dumps({"hello": limits}))
+        loop = asyncio.get_running_loop()
         try:
+            await asyncio.wait_for(ws.send_str(json.dumps({"hello": limits})), SEND_TIMEOUT)
             while not ws.closed:
-                snap, version = self.state.snapshot(cursor, version)
-                await ws.send_str(json.dumps(snap, allow_nan=False))
+                text, version = await loop.run_in_executor(
+                    self._push_pool, self._snapshot_text, cursor, version
+                )
+                # A page that does not read is dropped, not buffered for.
+                await asyncio.wait_for(ws.send_str(text), SEND_TIMEOUT)
                 with contextlib.suppress(asyncio.TimeoutError):
                     msg = await ws.receive(timeout=PUSH_DT)
                     if msg.type in (web.WSMsgType.CLOSE, web.WSMsgType.ERROR):
                         break
-        except (ConnectionError, RuntimeError):
+        except (ConnectionError, RuntimeError, asyncio.TimeoutError):
             pass  # a dropped browser: nothing to do, nothing on the robots changes
+        finally:
+            with contextlib.suppress(ConnectionError, RuntimeError, asyncio.TimeoutError):
+                await asyncio.wait_for(ws.close(), SEND_TIMEOUT)
         return ws
 
 
@@ -641,6 +952,9 @@ def start_ui(station: GroundStation, ns: argparse.Namespace) -> UiServer:
         raise ConfigError(
             "convoy ground ui needs aiohttp: pip install 'zenoh-convoy[ui]'"
         ) from None
+    from convoy.agents.runtime.ratelog import limit_handlers
+
+    limit_handlers()  # a flood of requests must not become a flood of log lines
     server = UiServer(station, ns)
     server.start()
     note = " (token required)" if server.token else ""

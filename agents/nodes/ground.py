@@ -757,11 +757,18 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
     # end the run cleanly (exit 0, report written), not by the default action.
     stop = threading.Event()
     install_stop_signals(stop)
-    sink = None
-    if ns.rrd or ns.serve is not None:
+    rrd, mcap = _recording_files(ns)
+    sinks: list[Any] = []  # listeners that record or show the run: every stream to each
+    if rrd or ns.serve is not None:
         from convoy.agents.nodes.dashboard import open_sink
 
-        sink = open_sink(rrd=ns.rrd, serve=ns.serve, layout=layout, spec=PROFILES[ns.robot_profile])
+        spec = PROFILES[ns.robot_profile]
+        sinks.append(open_sink(rrd=rrd, serve=ns.serve, layout=layout, spec=spec))
+    if mcap:
+        from convoy.agents.nodes.mcap_recorder import open_mcap
+
+        sinks.append(open_mcap(mcap, layout=layout, spec=PROFILES[ns.robot_profile]))
+    sink = sinks or None
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
     # The report reads a reference for leaders only: without a dashboard or a page to draw the
     # followers' references, not receiving them saves a third of what the station decodes.
@@ -776,8 +783,7 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
         polled=True,
     )
     install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
-    if sink is not None:
-        st.listeners.append(sink)
+    st.listeners.extend(sinks)
     end = None if ns.duration is None else time.monotonic() + ns.duration
     with bus:
         token = bus.declare_token(keys.alive_key(ns.fleet, "ground", "ground"))
@@ -808,11 +814,27 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
                 rep["ground_rejected"] = dict(Counter(bus.rejected()) + st.rejected)
                 with open(ns.report, "w") as fh:
                     json.dump(rep, fh, indent=2)
-            if sink is not None:
+            for each in sinks:
                 if rep is not None:
-                    sink.log_report(rep)
-                sink.close()
+                    each.log_report(rep)
+                each.close()
     return 0
+
+
+def recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
+    """(Rerun file, MCAP file) the station records to: ``record FILE`` follows FILE's extension
+    (``.rrd`` or ``.mcap``), ``--rrd`` and ``--mcap`` name one each."""
+    rrd, mcap = ns.rrd, getattr(ns, "mcap", None)
+    if getattr(ns, "ground_command", None) == "record":
+        if rrd.endswith(".mcap"):
+            if mcap:
+                raise ConfigError(f"convoy ground record {rrd}: --mcap {mcap} names a second one")
+            rrd, mcap = None, rrd
+        elif not rrd.endswith(".rrd"):
+            raise ConfigError(
+                f"convoy ground record {rrd}: FILE must end in .rrd (Rerun) or .mcap (ROS 2 MCAP)"
+            )
+    return rrd, mcap
 
 
 def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
@@ -820,9 +842,12 @@ def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
     add_agent_args(p)
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
     if name == "record":
-        p.add_argument("rrd", metavar="FILE.rrd")
+        p.add_argument("rrd", metavar="FILE", help="FILE.rrd (Rerun) or FILE.mcap (ROS 2 MCAP)")
     else:
         p.add_argument("--rrd", metavar="FILE.rrd", default=None)
+    p.add_argument(
+        "--mcap", metavar="FILE", default=None, help="also record an MCAP file with ROS 2 types"
+    )
     p.add_argument(
         "--serve",
         nargs="?",
@@ -904,7 +929,7 @@ def register(sub: Any) -> Any:
 
     for name, helptext in (
         ("run", "the station: serve path and last poses, record metrics and dashboard"),
-        ("record", "the station, recording a Rerun file: convoy ground record FILE.rrd"),
+        ("record", "the station, recording a run: convoy ground record FILE.rrd|FILE.mcap"),
         ("view", "the station, hosting a Rerun server a viewer connects to"),
     ):
         p = gs.add_parser(name, help=helptext)

@@ -165,6 +165,8 @@ class Demo:
     fleet: str = "demo"
     log_dir: str = ""
     rrd: str | None = None
+    #: an MCAP file (ROS 2 types) the station records, beside or instead of the Rerun file
+    mcap: str | None = None
     quiet: bool = False
     one_agent_process: bool = False
     #: Robots' agents in this many ``convoy agents`` processes (contiguous runs of the chain);
@@ -226,6 +228,8 @@ class Demo:
             ground_flags += ["--robot", rid if follows is None else f"{rid}:{follows}:{gap!r}"]
         if self.rrd:
             ground_flags += ["--rrd", self.rrd]
+        if self.mcap:
+            ground_flags += ["--mcap", self.mcap]
         ground = NodeSpec(
             "ground", command=ground_cmd, listen=(self.endpoint,), flags=tuple(ground_flags)
         )
@@ -409,6 +413,7 @@ def run_demo(ns: argparse.Namespace) -> int:
         fleet=ns.fleet,
         log_dir=ns.log_dir or "",
         rrd=ns.rrd,
+        mcap=ns.mcap,
         quiet=ns.quiet or ns.json,
         one_agent_process=ns.one_agent_process,
         agent_processes=ns.agent_processes,
@@ -479,6 +484,9 @@ def register(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true", help="deterministic, as fast as possible")
     p.add_argument("--report", metavar="JSON", help="write the report (with pids) here")
     p.add_argument("--rrd", metavar="FILE", help="record a Rerun file (needs the viz extra)")
+    p.add_argument(
+        "--mcap", metavar="FILE", help="record an MCAP file with ROS 2 types (the ros2 extra)"
+    )
     p.add_argument("--fleet", default="demo")
     p.add_argument(
         "--one-agent-process",

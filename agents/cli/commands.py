@@ -28,6 +28,7 @@ def register(sub: Any) -> None:
         mcu_sim,
         multi_agent,
         robot_agent,
+        ros2_driver,
         serial_driver,
         sim_host,
         ui,
@@ -42,6 +43,7 @@ def register(sub: Any) -> None:
     launch.register(sub)
     multi_agent.register(sub)
     serial_driver.register(sub)
+    ros2_driver.register(sub)
     mcu_sim.register(sub)
 
     p = sub.add_parser("router", help="a Zenoh router (the Python library; no extra binary)")

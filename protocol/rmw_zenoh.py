@@ -37,7 +37,6 @@ wake-up); a payload that is not the declared type is counted and dropped.
 from __future__ import annotations
 
 import collections
-import hashlib
 import re
 import struct
 import threading
@@ -207,6 +206,8 @@ def endpoint_token(
 
 def gid_of(token: str) -> bytes:
     """The 16-byte GID of an entity, derived from its liveliness token."""
+    import hashlib  # here: hashlib loads OpenSSL, which no agent that never speaks ROS should carry
+
     return hashlib.blake2b(token.encode(), digest_size=GID_LEN).digest()
 
 

@@ -471,6 +471,8 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
     """Validate ``path`` for the robot, check the leader is alive, send it, wait for the ack.
 
     Raises ConfigError/InfeasibleError (before anything is sent) with a message for the user.
+    The station serves the path to a restarting leader only once the leader has accepted it: a
+    refused, unanswered or unsendable one leaves the path served before as it was.
     """
     from convoy.agents.core.trajectories import trajectory_from_path
 
@@ -482,7 +484,6 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
             f"no leader {leader!r} alive in fleet {station.fleet!r} after {wait:.1f} s "
             f"(alive agents: {seen})"
         )
-    station.remember_path(leader, path)
 
     def acked() -> bool:
         return path.path_id in station.robots[leader].path_acks
@@ -499,6 +500,7 @@ def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 
     st = station.robots[leader].path_acks[path.path_id]
     if st.path_refused:
         raise ConfigError(f"leader {leader!r} refused the path: {printable(st.detail)}")
+    station.remember_path(leader, path)
     return sent  # type: ignore[return-value]
 
 
@@ -821,7 +823,7 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
     return 0
 
 
-def recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
+def _recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
     """(Rerun file, MCAP file) the station records to: ``record FILE`` follows FILE's extension
     (``.rrd`` or ``.mcap``), ``--rrd`` and ``--mcap`` name one each."""
     rrd, mcap = ns.rrd, getattr(ns, "mcap", None)

@@ -308,7 +308,7 @@ class RobotAgent:
             if self.is_leader:
                 paths = bus.get(keys.path_key(fleet, rid), Path, timeout=1.0)
                 if paths:
-                    self._set_path(paths[-1].message, live=False)
+                    self._set_path(paths[-1].message)
         except ConvoyError as exc:
             log.warning("bootstrap query failed: %s", exc)
 
@@ -359,9 +359,10 @@ class RobotAgent:
         return None
 
     # -- events ---------------------------------------------------------------------------------
-    def _set_path(self, path: Path, *, live: bool = True) -> None:
-        """Take a path: refused at once if it starts too far from the robot (``live`` paths: a
-        bootstrapped one is resumed where the robot is); built here when cheap, else aside (see
+    def _set_path(self, path: Path) -> None:
+        """Take a path: refused at once if it starts too far from the robot, whoever sent it (a
+        station's served path at a restart is checked as a live one is: a path refused once must
+        not drive the robot after a restart); built here when cheap, else aside (see
         :meth:`_poll_build`) while the loop carries on with the old path."""
         assert isinstance(self.logic, LeaderLogic)
         if self.logic.path_id == path.path_id:
@@ -373,16 +374,15 @@ class RobotAgent:
             if self._build[0].path_id != path.path_id:
                 self._next_path = path  # latest wins once the running build is done
             return
-        if live:
-            est = self.logic.estimator.current()
-            far = math.hypot(path.start_x - est.x, path.start_y - est.y)
-            if far > self.max_start_distance:
-                self._refuse_path(
-                    path,
-                    "far_start_path",
-                    f"starts {far:.2f} m from the robot (at most {self.max_start_distance:g} m)",
-                )
-                return
+        est = self.logic.estimator.current()
+        far = math.hypot(path.start_x - est.x, path.start_y - est.y)
+        if far > self.max_start_distance:
+            self._refuse_path(
+                path,
+                "far_start_path",
+                f"starts {far:.2f} m from the robot (at most {self.max_start_distance:g} m)",
+            )
+            return
         if self.lockstep or build_cost(path) <= SYNC_BUILD_SAMPLES:
             try:
                 self._adopt(path, trajectory_from_path(path, self.logic.spec))

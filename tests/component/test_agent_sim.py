@@ -651,3 +651,24 @@ def test_an_exception_in_a_step_is_a_fault_with_its_reason(
     assert (st.state, st.detail) == ("fault", "internal error: ValueError: math domain error")
     assert len(st.latches) == 1  # one hold for the run of errors, not one per step
     assert rig.leader.ctx.app_rejected["internal_error"] == 10
+
+
+def test_a_served_path_far_from_the_robot_is_refused_at_a_restart(rig: Rig) -> None:
+    """Whoever serves it, a path that starts far from where the robot is gets the live check."""
+    token = rig.ground.declare_token(keys.alive_key(FLEET, "ground", "ground"))
+    far = Path(path_id=9, shape="line", size=1.0, speed=0.2, start_x=5.0, start_y=5.0)
+    served = rig.ground.serve(keys.path_key(FLEET, "L"), lambda: far)
+    again = RobotAgent(
+        AgentContext(rig.net.bus("L-again"), FLEET, "leader", "L"),
+        RobotConfig(spec=RobotSpec(), start=START_L),
+    )
+    again.bootstrap(timeout=1.0)
+    rig.step(100, agents=(again,))
+    answers = [r.message for r in rig.status.drain() if r.key == keys.status_key(FLEET, "L")]
+    assert answers[-1].path_id == 9 and answers[-1].path_refused
+    assert any("path 9 refused: starts 7.07 m from the robot" in a.detail for a in answers)
+    assert again.ctx.app_rejected["far_start_path"] == 1
+    truth = rig.truth_of("L")
+    assert math.hypot(truth.x - START_L[0], truth.y - START_L[1]) < 1e-9
+    served.close()
+    token.close()

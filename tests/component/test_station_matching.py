@@ -95,3 +95,53 @@ def test_status_rows_and_events_escape_remote_text(net: MemoryNetwork) -> None:
     assert "\x1b" not in text and "\r" not in text
     assert "\\x1b[2J\\x1b[H\\x1b[32mALL ROBOTS NOMINAL\\x0d\\x0a" in text
     assert len(_status_rows(station)) == 2  # the header and F1: no forged extra line
+
+
+def _judging_leader(net: MemoryNetwork, rid: str, stop: threading.Event) -> threading.Thread:
+    """Accepts a path that starts within 1 m of the origin and refuses any other, as a leader at
+    the origin does."""
+    bus = net.bus(rid)
+    token = bus.declare_token(keys.alive_key(FLEET, "leader", rid))
+    sub = bus.subscribe(keys.path_key(FLEET, rid), Path, mode="queue")
+
+    def run() -> None:
+        while not stop.is_set():
+            for rec in sub.drain():
+                far = abs(rec.message.start_x) + abs(rec.message.start_y) > 1.0
+                st = Status(
+                    role="leader",
+                    state="fault" if far else "tracking",
+                    path_id=rec.message.path_id,
+                    path_refused=far,
+                    detail="starts far" if far else "",
+                )
+                bus.publish(keys.status_key(FLEET, rid), st)
+            bus.wakeup.wait(0.05)
+            bus.wakeup.clear()
+        token.close()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_a_station_serves_only_a_path_its_leader_accepted(net: MemoryNetwork) -> None:
+    stop = threading.Event()
+    thread = _judging_leader(net, "L", stop)
+    station = GroundStation(net.bus("ground"), FLEET, streams=("status",))
+    restarted = net.bus("L-restarted")
+    try:
+        circle = Path(path_id=1, shape="circle", size=0.5, speed=0.2)
+        send_path(station, "L", circle, wait=5.0)
+        served = restarted.get(keys.path_key(FLEET, "L"), Path)
+        assert [r.message.path_id for r in served] == [1]
+        far = Path(path_id=2, shape="line", size=1.0, speed=0.2, start_x=5.0, start_y=5.0)
+        with pytest.raises(ConfigError, match="refused the path: starts far"):
+            send_path(station, "L", far, wait=5.0)
+        # The refused one neither replaced the accepted one nor is served beside it.
+        served = restarted.get(keys.path_key(FLEET, "L"), Path)
+        assert [r.message.path_id for r in served] == [1]
+        assert station.paths["L"].path_id == 1
+    finally:
+        stop.set()
+        thread.join(5)

@@ -1,8 +1,9 @@
 """``convoy report RUN -o DIR``: the paper's figures and the metrics table from a run.
 
 RUN is a report JSON written by ``convoy track --report`` or ``convoy demo --report`` (they carry
-the robots' trails), or a Rerun recording (``.rrd``) written by ``convoy demo --rrd`` or
-``convoy ground record``. Output:
+the robots' trails), a Rerun recording (``.rrd``) written by ``convoy demo --rrd`` or
+``convoy ground record``, or an MCAP recording (``.mcap``, ``convoy demo --mcap``; read by
+:mod:`convoy.agents.tools.mcap_report`). Output:
 
 * ``map.png``: the reference path and every robot's true trail (leader red stars, followers blue
   squares, as in the paper's GUI);
@@ -81,6 +82,12 @@ def _from_rrd(path: str) -> tuple[dict[str, Any], Trails]:
             if p:
                 tt = t.total_seconds() if hasattr(t, "total_seconds") else float(t) / 1e9
                 rows.setdefault(rid, []).append((tt, float(p[0][0]), float(p[0][1])))
+    return report, _trails(rows)
+
+
+def _trails(rows: dict[str, list[tuple[float, float, float]]]) -> Trails:
+    """Trails from (t, x, y) points of a recording, with a heading from successive points (a
+    recording keeps no heading of the truth)."""
     out: Trails = {}
     for rid, r in rows.items():
         arr = np.array(sorted(r), dtype=np.float64)
@@ -90,7 +97,7 @@ def _from_rrd(path: str) -> tuple[dict[str, Any], Trails]:
             theta[1:] = np.arctan2(d[:, 1], d[:, 0])
             theta[0] = theta[1]
         out[rid] = np.column_stack([arr, theta])
-    return report, out
+    return out
 
 
 def _chunks(store: Any) -> Any:
@@ -120,6 +127,20 @@ def load_run(path: str) -> tuple[dict[str, Any], Trails]:
                 f"{path}: not a readable convoy recording ({type(exc).__name__}: {exc})"
             ) from exc
         return _checked(path, *from_rrd)
+    if path.endswith(".mcap"):
+        try:
+            from convoy.agents.tools.mcap_report import read_mcap
+
+            report, rows = read_mcap(path)
+        except ConfigError:
+            raise
+        except ImportError:
+            raise ConfigError("reading .mcap files needs the ros2 extra (mcap, rosbags)") from None
+        except Exception as exc:  # the reader's own errors (format, CRC, CDR) and what we parse
+            raise ConfigError(
+                f"{path}: not a readable convoy recording ({type(exc).__name__}: {exc})"
+            ) from exc
+        return _checked(path, report, _trails(rows))
     try:
         with open(path, encoding="utf-8-sig") as fh:
             report = json.load(fh)
@@ -287,6 +308,6 @@ def cmd_report(ns: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("report", help="PNG figures and a Markdown table from a run")
-    p.add_argument("run", metavar="RUN", help="report JSON (track/demo --report) or .rrd")
+    p.add_argument("run", metavar="RUN", help="report JSON (track/demo --report), .rrd or .mcap")
     p.add_argument("-o", "--output", required=True, metavar="DIR")
     p.set_defaults(func=cmd_report)

@@ -535,10 +535,16 @@ def _model_from_args(ns: argparse.Namespace) -> BaseModel:
     )
 
 
+def _ros_config(endpoint: str) -> Any:
+    """A peer session to the robot's router, as rmw_zenoh's own sessions are."""
+    from convoy.protocol.config import ZenohConfig
+
+    return ZenohConfig(mode="peer", connect=(endpoint,))
+
+
 @contextlib.contextmanager
 def _ros_transport(ctx: AgentContext, endpoint: str | None, source: str) -> Iterator[RawTransport]:
     """The bus's own session, or a second one to the robot's router (``--ros-endpoint``)."""
-    from convoy.protocol.config import ZenohConfig
     from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 
     if endpoint is None:
@@ -546,11 +552,7 @@ def _ros_transport(ctx: AgentContext, endpoint: str | None, source: str) -> Iter
             raise ConfigError("convoy ros2 needs a Zenoh session")
         yield ctx.bus
         return
-    try:
-        config = ZenohConfig(mode="peer", connect=(endpoint,))
-    except ConfigError as exc:
-        raise ConfigError(f"--ros-endpoint: {exc}") from exc
-    with open_bus(config, source=source) as ros:
+    with open_bus(_ros_config(endpoint), source=source) as ros:
         ros.wakeup = ctx.bus.wakeup  # one loop waits for both sessions
         yield ros
 
@@ -577,6 +579,8 @@ def run_ros2(ns: argparse.Namespace) -> int:
         check("--bridge-prefix", lambda: bridge_key("/x", ns.bridge_prefix))
     if ns.truth_topic is not None:
         check("--truth-topic", lambda: qualify(namespace, ns.truth_topic))
+    if ns.ros_endpoint is not None:
+        check("--ros-endpoint", lambda: _ros_config(ns.ros_endpoint))
     log_file = open(ns.odom_log, "w", newline="") if ns.odom_log else None  # noqa: SIM115
     try:
         with (

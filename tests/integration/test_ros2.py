@@ -1,0 +1,265 @@
+"""ROS 2 robots in the convoy: ``convoy ros2`` against an emulated TurtleBot on rmw_zenoh.
+
+The base (tests/integration/ros2_turtlebot.py) is written apart from convoy's ROS 2 code: plain
+zenoh-python, rosbags, ROS 2's golden hashes, convoy.sim's physics. Every process is real and
+talks over Zenoh on 127.0.0.1; every timing is read from stamps the run itself made (the base's
+trace of each cmd_vel it received, the e-stop's header), never from a sample of the test loop.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import pytest
+from agent_helpers import NS, REPO, Procs, Watcher, pose_arg, run_convoy, wait_until
+from convoy.agents.runtime.processes import spawn_logged
+from convoy.agents.tools.track import start_poses
+from convoy.protocol import keys
+from convoy.protocol.bus import QoS
+from convoy.protocol.messages import EStop
+from convoy.protocol.messages import Path as ConvoyPath
+
+pytestmark = pytest.mark.integration
+
+TURTLEBOT = Path(__file__).with_name("ros2_turtlebot.py")
+START = (0.0, 0.0, math.pi / 2)
+GAP = 0.30
+
+
+def circle(speed: float = 0.15) -> ConvoyPath:
+    """Radius 1 m, centre (-1, 0): what the leader starting at START turns left around."""
+    return ConvoyPath(
+        path_id=11, shape="circle", size=1.0, speed=speed, start_x=0.0, start_y=0.0,
+        start_theta=math.pi / 2, repetitions=20,
+    )  # fmt: skip
+
+
+def off_circle(x: float, y: float) -> float:
+    return abs(math.hypot(x + 1.0, y) - 1.0)
+
+
+@pytest.fixture
+def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Procs, Watcher]]:
+    fleet = "r" + request.node.name.replace("_", "")[-12:]
+    procs = Procs(tmp_path)
+    watcher = Watcher(fleet)
+    try:
+        yield procs, watcher
+    finally:
+        procs.close(grace=3.0)
+        watcher.close()
+
+
+def turtlebot(
+    procs: Procs, w: Watcher, name: str, ns: str, pose: tuple[float, float, float], *extra: str
+) -> Path:
+    """Start an emulated base; return its trace file."""
+    trace = procs.log_dir / f"{name}.trace.jsonl"
+    log = procs.log_dir / f"{name}.log"
+    argv = [sys.executable, str(TURTLEBOT), "--connect", w.endpoint, "--namespace", ns]
+    argv += [f"--start={pose_arg(pose)}", "--trace", str(trace), *extra]
+    procs.procs[name] = spawn_logged(argv, log, cwd=str(REPO))
+    procs.logs[name] = log
+
+    def ready() -> bool:
+        procs.check_running(name)
+        return "turtlebot ready" in procs.log(name)
+
+    wait_until(ready, 20.0, f"{name} ready")
+    return trace
+
+
+def driver(procs: Procs, w: Watcher, robot: str, ns: str, *extra: str) -> None:
+    procs.spawn(
+        f"drv-{robot}", "ros2", "--robot", robot, "--namespace", ns, "--fleet", w.fleet,
+        *w.connect_args(), "--imu-yaw-offset", "90", "--truth-topic", "ground_truth", *extra,
+    )  # fmt: skip
+
+
+def agent(
+    procs: Procs, w: Watcher, rid: str, pose: tuple[float, float, float], follows: str | None
+) -> None:
+    common = ["--id", rid, f"--start={pose_arg(pose)}", "--fleet", w.fleet, *w.connect_args()]
+    if follows is None:
+        procs.spawn(rid, "leader", *common)
+    else:
+        procs.spawn(rid, "follower", *common, "--follow", follows, "--gap", f"{GAP:g}")
+
+
+def cmds(trace: Path) -> list[dict[str, float]]:
+    if not trace.exists():
+        return []
+    out = []
+    for line in trace.read_text().splitlines():
+        rec = json.loads(line)
+        if rec["kind"] == "cmd":
+            out.append(rec)
+    return out
+
+
+def up(procs: Procs, w: Watcher, want: Sequence[str]) -> None:
+    def ok() -> bool:
+        procs.check_running()
+        return set(want) <= set(w.alive_ids())
+
+    w.wait(ok, 30.0, f"{sorted(want)} alive")
+
+
+def tracking(procs: Procs, w: Watcher, ids: Sequence[str], timeout: float = 30.0) -> None:
+    def ok() -> bool:
+        procs.check_running()
+        return all(w.state(r) == "tracking" for r in ids) and all(
+            w.moving(r, time.time_ns() - NS // 2) for r in ids
+        )
+
+    w.wait(ok, timeout, f"{ids} tracking and moving")
+
+
+def test_ros2_leader_and_follower_track_a_circle_under_the_station(
+    rig: tuple[Procs, Watcher],
+) -> None:
+    procs, w = rig
+    poses = start_poses(1, GAP, START)
+    turtlebot(procs, w, "tb1", "/tb1", poses[0])
+    turtlebot(procs, w, "tb2", "/tb2", poses[1])
+    procs.spawn("ground", "ground", "run", "--fleet", w.fleet, *w.connect_args())
+    driver(procs, w, "L", "/tb1")
+    driver(procs, w, "F1", "/tb2", "--cmd-type", "twist_stamped")
+    agent(procs, w, "L", poses[0], None)
+    agent(procs, w, "F1", poses[1], "L")
+    up(procs, w, ["L", "F1", "driver-L", "driver-F1", "ground"])
+    w.send_path("L", circle())
+    tracking(procs, w, ["L", "F1"])
+    t0 = time.time_ns()
+    w.wait(lambda: time.time_ns() > t0 + 8 * NS, 12.0, "8 s of tracking")
+    for rid, bound in (("L", 0.05), ("F1", 0.08)):
+        late = [r.message for r in w.truth[rid] if r.recv_ns > t0]
+        assert len(late) > 200, f"{rid}: {len(late)} truth samples"
+        worst = max(off_circle(p.x, p.y) for p in late)
+        assert worst < bound, f"{rid} {worst:.3f} m off the circle"
+    # the follower keeps its gap behind the leader along the circle
+    lead, foll = w.last_truth("L"), w.last_truth("F1")
+    assert lead is not None and foll is not None
+    chord = math.hypot(lead.x - foll.x, lead.y - foll.y)
+    assert 0.2 < chord < 0.4, chord
+    # the follower's base got TwistStamped, the leader's Twist
+    assert cmds(procs.log_dir / "tb2.trace.jsonl")[-1]["stamped"] is True
+    assert cmds(procs.log_dir / "tb1.trace.jsonl")[-1]["stamped"] is False
+    drv = [r.message for r in w.status["driver-L"]]
+    assert drv[-1].state == "tracking" and "odom-estimate gap" in drv[-1].detail, drv[-1]
+
+
+def test_mixed_fleet_ros2_leader_with_a_simulated_follower(rig: tuple[Procs, Watcher]) -> None:
+    procs, w = rig
+    poses = start_poses(1, GAP, START)
+    turtlebot(procs, w, "tb1", "/tb1", poses[0])
+    driver(procs, w, "L", "/tb1")
+    agent(procs, w, "L", poses[0], None)
+    agent(procs, w, "F1", poses[1], "L")
+    up(procs, w, ["L", "F1", "driver-L"])
+    w.send_path("L", circle())
+    procs.spawn(
+        "sim", "sim", "--fleet", w.fleet, *w.connect_args(), "--seed", "3",
+        "--robot", f"F1@{pose_arg(poses[1])}",
+    )  # fmt: skip
+    tracking(procs, w, ["L", "F1"])
+    t0 = time.time_ns()
+    w.wait(lambda: time.time_ns() > t0 + 6 * NS, 10.0, "6 s of tracking")
+    for rid in ("L", "F1"):
+        late = [r.message for r in w.truth[rid] if r.recv_ns > t0]
+        worst = max(off_circle(p.x, p.y) for p in late)
+        assert worst < 0.08, f"{rid} {worst:.3f} m off the circle"
+
+
+def _leader_rig(procs: Procs, w: Watcher, *extra: str) -> Path:
+    trace = turtlebot(procs, w, "tb1", "/tb1", START, *extra)
+    driver(procs, w, "L", "/tb1")
+    agent(procs, w, "L", START, None)
+    up(procs, w, ["L", "driver-L"])
+    w.send_path("L", circle())
+    tracking(procs, w, ["L"])
+    return trace
+
+
+def test_estop_brings_a_zero_twist_to_the_base_within_100ms(rig: tuple[Procs, Watcher]) -> None:
+    procs, w = rig
+    trace = _leader_rig(procs, w)
+    stamped = w.bus.publish(keys.estop_key(w.fleet), EStop(reason="test", estop_id=5), QoS.COMMAND)
+    estop_ns = stamped.header.stamp_ns
+
+    def zero_after() -> dict[str, float] | None:
+        return next(
+            (
+                c
+                for c in cmds(trace)
+                if c["recv_ns"] >= estop_ns and c["v"] == 0.0 and c["w"] == 0.0
+            ),
+            None,
+        )
+
+    wait_until(lambda: zero_after() is not None, 5.0, "a zero Twist at the base")
+    zero = zero_after()
+    assert zero is not None
+    latency = (zero["recv_ns"] - estop_ns) / NS
+    assert latency < 0.100, f"zero Twist {latency * 1000:.1f} ms after the e-stop"
+    # nothing but zero reaches the base while stopped, and zero keeps coming
+    later = estop_ns + int(1.6 * NS)
+    wait_until(lambda: time.time_ns() > later, 5.0, "1.6 s stopped")
+    after = [c for c in cmds(trace) if c["recv_ns"] > zero["recv_ns"]]
+    assert after and all(c["v"] == 0.0 and c["w"] == 0.0 for c in after), after[:5]
+    assert len(after) >= 2, "the zero Twist is repeated while stopped"
+    w.wait(lambda: w.state("driver-L") == "stopped", 5.0, "the driver to report stopped")
+
+
+def test_kill9_of_the_driver_stops_the_base_on_its_own_timeout_and_the_agent_holds(
+    rig: tuple[Procs, Watcher],
+) -> None:
+    procs, w = rig
+    trace = _leader_rig(procs, w, "--timeout", "0.5")
+    kill_ns = procs.kill9("drv-L")
+
+    def timeout_at() -> int | None:
+        for line in trace.read_text().splitlines():
+            rec = json.loads(line)
+            if rec["kind"] == "timeout" and rec["recv_ns"] >= kill_ns:
+                return int(rec["recv_ns"])
+        return None
+
+    wait_until(lambda: timeout_at() is not None, 5.0, "the base's own cmd_vel timeout")
+    last_cmd = max(c["recv_ns"] for c in cmds(trace))
+    assert last_cmd <= kill_ns + NS // 10, "nothing commands the base after the kill"
+    stop_ns = timeout_at()
+    assert stop_ns is not None and (stop_ns - kill_ns) / NS < 0.8
+    # the robot really stops (truth from the base stops with the driver, so read the agent)
+    w.wait(lambda: w.state("L") not in (None, "tracking"), 5.0, "the leader to stop tracking")
+    assert w.state("L") in ("holding", "fault", "idle"), w.state("L")
+
+
+def test_missing_wheel_joints_are_a_fault_naming_them(rig: tuple[Procs, Watcher]) -> None:
+    procs, w = rig
+    turtlebot(procs, w, "tb1", "/tb1", START, "--joint-names", "left,right")
+    driver(procs, w, "L", "/tb1", "--silence", "0.5")
+    w.wait(lambda: w.state("driver-L") == "fault", 15.0, "the driver's fault")
+    detail = w.status["driver-L"][-1].message.detail
+    assert "wheel_left_joint" in detail and "wheel_right_joint" in detail, detail
+    assert "left, right" in detail, detail
+
+
+def test_bad_flags_exit_2_before_anything_opens() -> None:
+    for args, flag in (
+        (["--namespace", "/t b"], "--namespace"),
+        (["--domain", "300"], "--domain"),
+        (["--ticks-per-rev", "0"], "--ticks-per-rev"),
+        (["--model", "roomba"], "--model"),
+        (["--ros-endpoint", "nowhere"], "--ros-endpoint"),
+        (["--bridge-prefix", "a b"], "--bridge-prefix"),
+    ):
+        res = run_convoy("ros2", "--robot", "L", *args, timeout=30.0)
+        assert res.returncode == 2, (args, res.stderr)
+        assert flag in res.stderr.strip().splitlines()[-1], res.stderr
+        assert "Traceback" not in res.stderr

@@ -760,16 +760,26 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
     stop = threading.Event()
     install_stop_signals(stop)
     rrd, mcap = _recording_files(ns)
+    foxglove = getattr(ns, "foxglove", None)
+    if foxglove:
+        from convoy.agents.nodes.foxglove_view import open_foxglove, parse_address
+
+        parse_address(foxglove)  # refused before anything starts
+    serve = ns.serve
+    if serve is None and getattr(ns, "ground_command", None) == "view" and not foxglove:
+        serve = VIEW_SERVE  # `ground view` alone hosts the Rerun server
     sinks: list[Any] = []  # listeners that record or show the run: every stream to each
-    if rrd or ns.serve is not None:
+    if rrd or serve is not None:
         from convoy.agents.nodes.dashboard import open_sink
 
         spec = PROFILES[ns.robot_profile]
-        sinks.append(open_sink(rrd=rrd, serve=ns.serve, layout=layout, spec=spec))
+        sinks.append(open_sink(rrd=rrd, serve=serve, layout=layout, spec=spec))
     if mcap:
         from convoy.agents.nodes.mcap_recorder import open_mcap
 
         sinks.append(open_mcap(mcap, layout=layout, spec=PROFILES[ns.robot_profile]))
+    if foxglove:
+        sinks.append(open_foxglove(foxglove, layout=layout, spec=PROFILES[ns.robot_profile]))
     sink = sinks or None
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
     # The report reads a reference for leaders only: without a dashboard or a page to draw the
@@ -823,6 +833,10 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
     return 0
 
 
+#: Where ``convoy ground view`` hosts its Rerun server unless told otherwise.
+VIEW_SERVE = "127.0.0.1:9876"
+
+
 def _recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
     """(Rerun file, MCAP file) the station records to: ``record FILE`` follows FILE's extension
     (``.rrd`` or ``.mcap``), ``--rrd`` and ``--mcap`` name one each."""
@@ -853,10 +867,19 @@ def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
     p.add_argument(
         "--serve",
         nargs="?",
-        const="127.0.0.1:9876",
-        default="127.0.0.1:9876" if name == "view" else None,
+        const=VIEW_SERVE,
+        default=None,
         metavar="ADDR",
-        help="host a Rerun gRPC server on ADDR (default 127.0.0.1:9876)",
+        help=f"host a Rerun gRPC server on ADDR (default {VIEW_SERVE}; ground view hosts one "
+        "unless --foxglove is given)",
+    )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="IP:PORT",
+        help="serve a live Foxglove view (WebSocket) on IP:PORT (default 127.0.0.1:8765)",
     )
     p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
     p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
@@ -932,7 +955,7 @@ def register(sub: Any) -> Any:
     for name, helptext in (
         ("run", "the station: serve path and last poses, record metrics and dashboard"),
         ("record", "the station, recording a run: convoy ground record FILE.rrd|FILE.mcap"),
-        ("view", "the station, hosting a Rerun server a viewer connects to"),
+        ("view", "the station, hosting a Rerun server (or with --foxglove a Foxglove one)"),
     ):
         p = gs.add_parser(name, help=helptext)
         add_station_args(p, name)

@@ -167,6 +167,8 @@ class Demo:
     rrd: str | None = None
     #: an MCAP file (ROS 2 types) the station records, beside or instead of the Rerun file
     mcap: str | None = None
+    #: IP:PORT of the station's live Foxglove view (None: none)
+    foxglove: str | None = None
     quiet: bool = False
     one_agent_process: bool = False
     #: Robots' agents in this many ``convoy agents`` processes (contiguous runs of the chain);
@@ -230,6 +232,8 @@ class Demo:
             ground_flags += ["--rrd", self.rrd]
         if self.mcap:
             ground_flags += ["--mcap", self.mcap]
+        if self.foxglove:
+            ground_flags += ["--foxglove", self.foxglove]
         ground = NodeSpec(
             "ground", command=ground_cmd, listen=(self.endpoint,), flags=tuple(ground_flags)
         )
@@ -397,6 +401,10 @@ def run_demo(ns: argparse.Namespace) -> int:
             raise ConfigError(
                 "--rrd needs the Rerun SDK: pip install 'zenoh-convoy[viz]'"
             ) from None
+    if ns.foxglove:
+        from convoy.agents.nodes.foxglove_view import parse_address
+
+        parse_address(ns.foxglove)
     if ns.one_agent_process and ns.agent_processes not in (0, 1):
         raise ConfigError("--one-agent-process is --agent-processes 1: give one of them")
     if ns.agent_processes:
@@ -414,6 +422,7 @@ def run_demo(ns: argparse.Namespace) -> int:
         log_dir=ns.log_dir or "",
         rrd=ns.rrd,
         mcap=ns.mcap,
+        foxglove=ns.foxglove,
         quiet=ns.quiet or ns.json,
         one_agent_process=ns.one_agent_process,
         agent_processes=ns.agent_processes,
@@ -486,6 +495,14 @@ def register(sub: Any) -> None:
     p.add_argument("--rrd", metavar="FILE", help="record a Rerun file (needs the viz extra)")
     p.add_argument(
         "--mcap", metavar="FILE", help="record an MCAP file with ROS 2 types (the ros2 extra)"
+    )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="IP:PORT",
+        help="the station serves a live Foxglove view here (default 127.0.0.1:8765)",
     )
     p.add_argument("--fleet", default="demo")
     p.add_argument(

@@ -29,6 +29,7 @@ def register(sub: Any) -> None:
         multi_agent,
         robot_agent,
         ros2_driver,
+        ros2_export,
         serial_driver,
         sim_host,
         ui,
@@ -38,7 +39,9 @@ def register(sub: Any) -> None:
 
     sim_host.register(sub)
     robot_agent.register(sub)
-    ui.register(ground.register(sub))
+    ground_actions = ground.register(sub)
+    ui.register(ground_actions)
+    ros2_export.register(ground_actions)
     demo.register(sub)
     launch.register(sub)
     multi_agent.register(sub)

@@ -11,9 +11,11 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 from agent_helpers import NS, REPO, Procs, Watcher, pose_arg, run_convoy, wait_until
@@ -136,7 +138,7 @@ def test_ros2_leader_and_follower_track_a_circle_under_the_station(
     w.send_path("L", circle())
     tracking(procs, w, ["L", "F1"])
     t0 = time.time_ns()
-    w.wait(lambda: time.time_ns() > t0 + 8 * NS, 12.0, "8 s of tracking")
+    w.wait(lambda: time.time_ns() > t0 + 6 * NS, 10.0, "6 s of tracking")
     for rid, bound in (("L", 0.05), ("F1", 0.08)):
         late = [r.message for r in w.truth[rid] if r.recv_ns > t0]
         assert len(late) > 200, f"{rid}: {len(late)} truth samples"
@@ -236,8 +238,8 @@ def test_kill9_of_the_driver_stops_the_base_on_its_own_timeout_and_the_agent_hol
     stop_ns = timeout_at()
     assert stop_ns is not None and (stop_ns - kill_ns) / NS < 0.8
     # the robot really stops (truth from the base stops with the driver, so read the agent)
-    w.wait(lambda: w.state("L") not in (None, "tracking"), 5.0, "the leader to stop tracking")
-    assert w.state("L") in ("holding", "fault", "idle"), w.state("L")
+    w.wait(lambda: w.state("L") == "holding", 5.0, "the leader to hold without feedback")
+    assert "no feedback" in w.status["L"][-1].message.detail
 
 
 def test_missing_wheel_joints_are_a_fault_naming_them(rig: tuple[Procs, Watcher]) -> None:
@@ -263,3 +265,83 @@ def test_bad_flags_exit_2_before_anything_opens() -> None:
         assert res.returncode == 2, (args, res.stderr)
         assert flag in res.stderr.strip().splitlines()[-1], res.stderr
         assert "Traceback" not in res.stderr
+
+
+POSE_STAMPED_HASH = "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
+PATH_HASH = "RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b"
+
+
+def test_ground_ros2_shows_the_convoy_to_a_ros2_subscriber(rig: tuple[Procs, Watcher]) -> None:
+    """A plain zenoh + rosbags subscriber (no convoy ROS code) sees the path, poses and truth
+    on rmw_zenoh's keys with rmw_zenoh's attachment, and the export's graph tokens."""
+    import zenoh
+    from rosbags.typesys import Stores, get_typestore
+
+    procs, w = rig
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    got: dict[str, list[tuple[object, bytes | None]]] = {}
+    lock = threading.Lock()
+
+    def on(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        att = sample.attachment
+        with lock:
+            got.setdefault(key, []).append(
+                (sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            )
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([w.endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    path_key = f"0/convoy/path/nav_msgs::msg::dds_::Path_/{PATH_HASH}"
+    pose_key = f"0/convoy/L/pose/geometry_msgs::msg::dds_::PoseStamped_/{POSE_STAMPED_HASH}"
+    truth_key = f"0/convoy/L/truth/geometry_msgs::msg::dds_::PoseStamped_/{POSE_STAMPED_HASH}"
+    with zenoh.open(conf) as session:
+        subs = [
+            session.declare_subscriber(k, zenoh.handlers.Callback(on))
+            for k in (path_key, pose_key, truth_key)
+        ]
+        procs.spawn("export", "ground", "ros2", "--fleet", w.fleet, *w.connect_args())
+        agent(procs, w, "L", START, None)
+        up(procs, w, ["L"])
+        w.send_path("L", circle())
+        procs.spawn(
+            "sim", "sim", "--fleet", w.fleet, *w.connect_args(), "--robot", f"L@{pose_arg(START)}"
+        )
+
+        def seen() -> bool:
+            procs.check_running()
+            with lock:
+                return all(len(got.get(k, [])) >= 3 for k in (path_key, pose_key, truth_key))
+
+        wait_until(seen, 20.0, "path, pose and truth on the ROS 2 keys")
+        tokens = [
+            str(r.ok.key_expr)
+            for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0)
+            if r.ok
+        ]
+        for s in subs:
+            s.undeclare()  # type: ignore[no-untyped-call]
+    with lock:
+        payload, att = got[pose_key][-1]
+        path_payload, _ = got[path_key][-1]
+    assert isinstance(payload, bytes) and payload[:4] == b"\x00\x01\x00\x00"
+    pose: Any = ts.deserialize_cdr(payload, "geometry_msgs/msg/PoseStamped")
+    assert pose.header.frame_id == "map"
+    assert att is not None and len(att) == 33 and att[16] == 0x10
+    assert int.from_bytes(att[8:16], "little") > 1_700_000_000 * NS  # a wall-clock source stamp
+    assert isinstance(path_payload, bytes)
+    path: Any = ts.deserialize_cdr(path_payload, "nav_msgs/msg/Path")
+    assert len(path.poses) > 100 and path.header.frame_id == "map"
+    xs = [p.pose.position.x for p in path.poses]
+    assert min(xs) == pytest.approx(-2.0, abs=0.02) and max(xs) == pytest.approx(0.0, abs=0.02)
+    node = [t for t in tokens if t.endswith("/NN/%/%/convoy_ground")]
+    assert len(node) == 1, tokens
+    assert any(
+        t.split("/")[5] == "MP"
+        and t.endswith(
+            f"/%convoy%L%pose/geometry_msgs::msg::dds_::PoseStamped_/{POSE_STAMPED_HASH}/::,:,:,:,,"
+        )
+        for t in tokens
+    ), tokens

@@ -28,10 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from convoy.agents.core.build import RobotConfig  # noqa: E402
-from convoy.agents.nodes.ground import GroundStation  # noqa: E402
 from convoy.agents.nodes.robot_agent import RobotAgent  # noqa: E402
 from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
 from convoy.agents.runtime.agent import AgentContext  # noqa: E402
+from convoy.agents.runtime.station import GroundStation  # noqa: E402
 from convoy.agents.tools.track import start_poses  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
 from convoy.protocol.bus import QoS  # noqa: E402

@@ -211,7 +211,8 @@ class Demo:
 
     # -- the run --------------------------------------------------------------------------------
     def execute(self, report_path: str | None = None) -> dict[str, Any]:
-        from convoy.agents.nodes.ground import GroundStation, send_path
+        from convoy.agents.runtime.operator import Operator
+        from convoy.agents.runtime.station import GroundStation
 
         run = self.run
         layout = chain_layout(run.followers, run.gap, run.topology)
@@ -292,7 +293,7 @@ class Demo:
                     self.spawn(rid, follower)
             self._wait_alive(station, {rid for rid, _, _ in layout}, 60.0)
             if self.ui is None:
-                send_path(station, layout[0][0], run.path(), wait=10.0)
+                Operator.of(station).send_path(layout[0][0], run.path(), wait=10.0)
             sim_flags = ["--seed", str(run.seed), "--duration", repr(run.duration)]
             sim_flags += ["--dt", repr(run.sim_dt), "--control-dt", repr(run.control_dt)]
             sim_flags += self._noise_args()

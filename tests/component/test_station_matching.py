@@ -7,7 +7,9 @@ import threading
 from collections.abc import Iterator
 
 import pytest
-from convoy.agents.nodes.ground import GroundStation, _status_rows, send_path
+from convoy.agents.nodes.ground import _status_rows
+from convoy.agents.runtime.operator import Operator
+from convoy.agents.runtime.station import GroundStation
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.memory import MemoryNetwork
@@ -53,7 +55,7 @@ def test_a_second_token_under_the_leaders_id_does_not_hide_it(net: MemoryNetwork
         assert station.alive_robots()["L"] == {"leader", "sim", "ground"}
         assert station.is_alive("leader", "L")
         path = Path(path_id=7, shape="line", size=1.0, speed=0.2)
-        assert send_path(station, "L", path, wait=5.0).path_id == 7
+        assert Operator.of(station).send_path("L", path, wait=5.0).path_id == 7
     finally:
         stop.set()
         thread.join(5)
@@ -65,7 +67,9 @@ def test_a_ghost_with_a_forged_token_and_ack_is_no_leader(net: MemoryNetwork) ->
     station = GroundStation(net.bus("ground-cli"), FLEET, serve=False, streams=("status",))
     forger.publish(keys.status_key(FLEET, "GHOST"), Status(role="sim", state="tracking", path_id=7))
     with pytest.raises(ConfigError, match="no leader 'GHOST' alive"):
-        send_path(station, "GHOST", Path(path_id=7, shape="line", size=1.0, speed=0.2), wait=0.3)
+        Operator.of(station).send_path(
+            "GHOST", Path(path_id=7, shape="line", size=1.0, speed=0.2), wait=0.3
+        )
     assert 7 not in station.robots["GHOST"].path_acks
 
 
@@ -91,10 +95,10 @@ def test_status_rows_and_events_escape_remote_text(net: MemoryNetwork) -> None:
         Status(role="follower", state="holding", follows="L\x1b[1m", detail=evil),
     )
     station.poll()
-    text = "\n".join(_status_rows(station)) + "".join(e for _, e in station.events)
+    text = "\n".join(_status_rows(Operator.of(station))) + "".join(e for _, e in station.events)
     assert "\x1b" not in text and "\r" not in text
     assert "\\x1b[2J\\x1b[H\\x1b[32mALL ROBOTS NOMINAL\\x0d\\x0a" in text
-    assert len(_status_rows(station)) == 2  # the header and F1: no forged extra line
+    assert len(_status_rows(Operator.of(station))) == 2  # the header and F1: no forged extra line
 
 
 def _judging_leader(net: MemoryNetwork, rid: str, stop: threading.Event) -> threading.Thread:
@@ -132,12 +136,12 @@ def test_a_station_serves_only_a_path_its_leader_accepted(net: MemoryNetwork) ->
     restarted = net.bus("L-restarted")
     try:
         circle = Path(path_id=1, shape="circle", size=0.5, speed=0.2)
-        send_path(station, "L", circle, wait=5.0)
+        Operator.of(station).send_path("L", circle, wait=5.0)
         served = restarted.get(keys.path_key(FLEET, "L"), Path)
         assert [r.message.path_id for r in served] == [1]
         far = Path(path_id=2, shape="line", size=1.0, speed=0.2, start_x=5.0, start_y=5.0)
         with pytest.raises(ConfigError, match="refused the path: starts far"):
-            send_path(station, "L", far, wait=5.0)
+            Operator.of(station).send_path("L", far, wait=5.0)
         # The refused one neither replaced the accepted one nor is served beside it.
         served = restarted.get(keys.path_key(FLEET, "L"), Path)
         assert [r.message.path_id for r in served] == [1]

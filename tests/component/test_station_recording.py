@@ -6,7 +6,7 @@ from __future__ import annotations
 import gc
 import math
 
-from convoy.agents.nodes.ground import GroundStation, RobotEntry
+from convoy.agents.runtime.station import GroundStation, RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.memory import MemoryNetwork
 from convoy.protocol.messages import Path, Pose

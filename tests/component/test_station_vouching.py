@@ -5,7 +5,7 @@ from __future__ import annotations
 import resource
 
 import pytest
-from convoy.agents.nodes.ground import GroundStation
+from convoy.agents.runtime.station import GroundStation
 from convoy.protocol import keys
 from convoy.protocol.codec import encode
 from convoy.protocol.memory import MemoryNetwork

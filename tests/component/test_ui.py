@@ -11,8 +11,8 @@ import pytest
 
 pytest.importorskip("aiohttp", reason="the ui extra")
 from aiohttp.test_utils import make_mocked_request
-from convoy.agents.nodes.ground import GroundStation
 from convoy.agents.nodes.ui import UiServer, is_loopback, parse_http, path_from_form
+from convoy.agents.runtime.station import GroundStation
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.errors import ConfigError, InfeasibleError

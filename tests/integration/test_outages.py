@@ -24,7 +24,8 @@ from agent_helpers import (
     resume_all,
     run_convoy,
 )
-from convoy.agents.nodes.ground import GroundStation, status_table
+from convoy.agents.runtime.operator import Operator
+from convoy.agents.runtime.station import GroundStation
 from convoy.agents.tools.track import start_poses
 from convoy.protocol.config import free_port
 from convoy.protocol.robot import RobotSpec
@@ -89,7 +90,7 @@ class Fleet:
 
     def rows(self) -> dict[str, dict[str, object]]:
         self.station.poll()
-        return {r["id"]: r for r in status_table(self.station)}
+        return {r["id"]: r for r in Operator.of(self.station).status_table()}
 
     def max_wheel(self, rid: str, t0_ns: int, t1_ns: int) -> float:
         """Largest wheel speed (rad/s) of the true motion between t0 and t1."""

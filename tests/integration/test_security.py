@@ -294,7 +294,7 @@ def test_acl_robot_forgeries_of_issue_15_refused(acl_router: Router) -> None:
     """With robot-F1's certificate: tokens for another role or another id's driver, ground truth,
     another fleet's keys are refused by the router; a status claiming role ``ground`` passes the
     router (an ACL cannot read payloads) and is refused by the station, counted."""
-    from convoy.agents.nodes.ground import GroundStation
+    from convoy.agents.runtime.station import GroundStation
 
     other = "other"
     with (

@@ -158,7 +158,8 @@ def test_restart_reasons() -> None:
 
 
 def test_status_table_ages_stale_and_lost_rows_and_the_stations_own_row() -> None:
-    from convoy.agents.nodes.ground import GroundStation, status_table
+    from convoy.agents.runtime.operator import Operator
+    from convoy.agents.runtime.station import GroundStation
 
     net = MemoryNetwork()
     st = GroundStation(net.bus("cli"), F, serve=False, streams=("status",))
@@ -171,14 +172,14 @@ def test_status_table_ages_stale_and_lost_rows_and_the_stations_own_row() -> Non
     forger.publish(keys.status_key(F, "F1"), Status(role="ground", state="tracking", follows=None))
     st.poll()
     now = time.time_ns()
-    rows = {r["id"]: r for r in status_table(st, now)}
+    rows = {r["id"]: r for r in Operator.of(st).status_table(now)}
     assert rows["L"]["state"] == "tracking" and rows["L"]["age_s"] < 1.0
     assert rows["ground"]["state"] == "idle"  # the station's own row is real
     assert rows["F1"]["state"] == "-" and st.rejected["status_role"] == 1  # a forged claim
-    rows = {r["id"]: r for r in status_table(st, now + 3 * 1_000_000_000)}
+    rows = {r["id"]: r for r in Operator.of(st).status_table(now + 3 * 1_000_000_000)}
     assert rows["L"]["state"] == "stale" and rows["L"]["reported_state"] == "tracking"
     tok.close()
-    assert {r["id"]: r for r in status_table(st, now)}["L"]["state"] == "lost"
+    assert {r["id"]: r for r in Operator.of(st).status_table(now)}["L"]["state"] == "lost"
 
 
 def test_age_meter_a_fast_sender_clock_cannot_make_delayed_data_fresh() -> None:

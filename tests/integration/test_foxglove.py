@@ -1,6 +1,6 @@
 """The station's live Foxglove view, seen by a WebSocket client that convoy does not write
-(``websockets`` speaking the Foxglove WebSocket protocol): channels advertised, and messages flowing from a
-real station process fed over real Zenoh."""
+(``websockets`` speaking the Foxglove WebSocket protocol): channels advertised, and messages
+flowing from a real station process fed over real Zenoh."""
 
 from __future__ import annotations
 

@@ -118,10 +118,11 @@ class Procs:
             assert code is None, f"{n} exited with {code}:\n{self.log(n)}"
 
     def kill9(self, name: str) -> int:
-        """SIGKILL one child's process group; return the kill time (time.time_ns())."""
+        """SIGKILL one child's process group; return the kill time (time.time_ns() just before the
+        signal, so nothing stamped after the kill counts as before it)."""
         proc = self.procs[name]
-        os.killpg(proc.pid, signal.SIGKILL)
         t = time.time_ns()
+        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
         return t
 
@@ -130,6 +131,40 @@ class Procs:
 
     def close(self, grace: float = 5.0) -> None:
         stop_groups([list(self.procs.values())], grace)
+
+
+@dataclass(frozen=True)
+class RobotWindow:
+    """A stretch of one robot's truth by its own clock: ``t0`` the robot time when the test acted,
+    ``poses`` the true poses from ``t0`` to the window's end, in step order."""
+
+    t0: float
+    poses: list[Pose]
+
+    def after(self, seconds: float) -> list[Pose]:
+        """The poses from ``seconds`` of robot time past ``t0`` to the window's end."""
+        return [p for p in self.poses if p.robot_time >= self.t0 + seconds - 1e-9]
+
+    def moved(self, speed: float = 0.02, since: float = 0.0) -> bool:
+        """Whether the robot went faster than ``speed`` m/s from ``since`` s past ``t0`` on."""
+        return any(p.v > speed for p in self.after(since))
+
+    def still_from(self, eps: float = 0.005) -> Pose | None:
+        """The first pose from which |v| stays below ``eps`` to the window's end (None: never)."""
+        first: Pose | None = None
+        for p in self.poses:
+            if abs(p.v) >= eps:
+                first = None
+            elif first is None:
+                first = p
+        return first
+
+    def travel(self, since: float = 0.0) -> float:
+        """Distance between the first and the last position from ``since`` s past ``t0`` on."""
+        poses = self.after(since)
+        if len(poses) < 2:
+            return 0.0
+        return math.hypot(poses[-1].x - poses[0].x, poses[-1].y - poses[0].y)
 
 
 class Watcher:
@@ -211,6 +246,48 @@ class Watcher:
         if len(recs) < 2:
             return 0.0
         return math.hypot(recs[-1].x - recs[0].x, recs[-1].y - recs[0].y)
+
+    def truth_since(self, rid: str, wall_ns: int) -> list[Pose]:
+        """``rid``'s true poses that the simulator stamped at or after the wall time ``wall_ns``
+        (its header's stamp: the simulator's own clock on this host, so a sample published before
+        an event but received after it stays before it, however loaded the machine)."""
+        return [r.message for r in self.truth.get(rid, []) if r.message.header.stamp_ns >= wall_ns]
+
+    def robot_time_at(self, rid: str, wall_ns: int) -> float | None:
+        """Robot time of ``rid``'s world at the wall time ``wall_ns``: that of the last truth the
+        simulator stamped at or before it (the step under way when the test acted), or of the first
+        one after it when there is none of the same simulator before (None: no truth after yet)."""
+        before: Pose | None = None
+        for r in self.truth.get(rid, []):
+            p = r.message
+            if p.header.stamp_ns <= wall_ns:
+                before = p
+                continue
+            same = before is not None and before.header.epoch == p.header.epoch
+            return before.robot_time if same and before is not None else p.robot_time
+        return None
+
+    def robot_window(
+        self, rid: str, wall_ns: int, seconds: float, timeout: float, what: str = ""
+    ) -> RobotWindow:
+        """Wait until ``rid``'s world has run ``seconds`` of its own robot time past the wall time
+        ``wall_ns``; return exactly that window of its truth. A check that nothing happened (or
+        that something did) then covers the same stretch of simulated motion on any machine: a
+        loaded one takes longer to get there, a fast one cannot look too early."""
+        out: list[RobotWindow] = []
+
+        def reached() -> bool:
+            t0 = self.robot_time_at(rid, wall_ns)
+            if t0 is None:
+                return False
+            poses = [p for p in self.truth_since(rid, wall_ns) if p.robot_time >= t0]
+            if not poses or poses[-1].robot_time < t0 + seconds - 1e-9:
+                return False
+            out.append(RobotWindow(t0, [p for p in poses if p.robot_time <= t0 + seconds + 1e-9]))
+            return True
+
+        self.wait(reached, timeout, what or f"{seconds:g} s of {rid}'s robot time")
+        return out[0]
 
     def send_path(self, leader: str, path: Path, timeout: float = 15.0) -> None:
         """Send until acknowledged, as ``convoy ground path`` does: a put made before the new

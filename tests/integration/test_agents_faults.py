@@ -1,11 +1,14 @@
 """Faults across real processes: kill -9 the leader, kill and restart a follower, e-stop/resume.
 
 Every timing is measured from the simulator's truth stream (what the wheels really did), received
-by a watcher session in the test process, against the time the test acted.
+by a watcher session in the test process, on the robots' own clock: from the step under way when
+the test acted (the last truth the simulator stamped before it), and every "nothing moved" is
+judged over a stretch of robot time, so a loaded machine and an idle one judge the same motion.
 """
 
 from __future__ import annotations
 
+import math
 import signal
 import time
 from collections.abc import Iterator
@@ -66,14 +69,14 @@ def test_kill9_leader_stops_every_follower_within_half_a_second(
     _running(procs, w, ids)
     kill_ns = procs.kill9("L")
     w.wait(lambda: "L" not in w.alive_ids(), 5.0, "the leader's token to vanish")
-    settle = kill_ns + int(1.5 * NS)
-    w.wait(lambda: time.time_ns() > settle, 5.0, "1.5 s of truth after the kill")
     for rid in ("F1", "F2"):
-        stop = w.stopped_at(rid, kill_ns)
+        win = w.robot_window(rid, kill_ns, 1.5, 20.0, f"1.5 s of {rid}'s robot time after the kill")
+        stop = win.still_from()
         assert stop is not None, f"{rid} never stopped: {describe(w, ids)}"
-        assert (stop - kill_ns) / NS < 0.5, f"{rid} stopped {(stop - kill_ns) / NS:.3f} s after"
+        took = stop.robot_time - win.t0
+        assert took < 0.5, f"{rid} stopped {took:.3f} s of robot time after"
         # and its position stops changing
-        assert w.travel(rid, kill_ns + NS // 2, settle) < 0.002
+        assert win.travel(since=0.5) < 0.002
     # The leader's direct follower holds (token gone); the one behind it stands behind a stopped
     # predecessor.
     assert w.state("F1") == "holding", [(r.message.state, r.message.detail) for r in w.status["F1"]]
@@ -91,11 +94,11 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
     kill_ns = procs.kill9("F1")
     w.wait(lambda: "F1" not in w.alive_ids(), 5.0, "F1's token to vanish")
     w.wait(lambda: w.state("F2") == "holding", 2.0, "F2 to hold")
-    settle = kill_ns + NS
-    w.wait(lambda: time.time_ns() > settle, 5.0, "1 s of truth after the kill")
-    stop = w.stopped_at("F2", kill_ns)
-    assert stop is not None and (stop - kill_ns) / NS < 0.5, describe(w, ids)
-    assert w.moving("L", kill_ns + NS // 2), "the leader ahead of the failure keeps going"
+    win = w.robot_window("F2", kill_ns, 1.0, 20.0, "1 s of F2's robot time after the kill")
+    stop = win.still_from()
+    assert stop is not None and stop.robot_time - win.t0 < 0.5, describe(w, ids)
+    ahead = w.robot_window("L", kill_ns, 1.0, 20.0, "1 s of L's robot time after the kill")
+    assert ahead.moved(since=0.5), "the leader ahead of the failure keeps going"
 
     # Freeze the leader (token stays, no poses), then restart F1: with no fresh predecessor
     # data it must hold; it tracks only once the leader publishes again.
@@ -115,13 +118,17 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
             10.0,
             "the restarted F1 to hold",
         )
-        # At least 1 s more, and frozen past --rearm-after (2 s): a quick restart of F1 must not
+        held_ns = time.time_ns()
+        # Frozen past --rearm-after (2 s) on the agents' clock: a quick restart of F1 must not
         # make the outages below too short to latch (1.9 s once F1 started in under a second).
-        hold_until = max(time.time_ns() + NS, freeze_ns + 3 * NS)
-        w.wait(lambda: time.time_ns() > hold_until, 4.0, "the leader frozen for 3 s and 1 s more")
+        hold_until = freeze_ns + 3 * NS
+        w.wait(lambda: time.time_ns() > hold_until, 4.0, "the leader frozen for 3 s")
+        # and at least 1 s of F1's own robot time while it holds
+        w.robot_window("F1", held_ns, 1.0, 20.0, "1 s of F1's robot time in its hold")
         after = [r.message.state for r in w.status["F1"][n_before:]]
         assert "tracking" not in after, f"F1 tracked without fresh predecessor data: {after}"
-        assert not w.moving("F1", freeze_ns + NS // 2)
+        frozen = w.truth_since("F1", freeze_ns + NS // 2)
+        assert frozen and not any(p.v > 0.02 for p in frozen), [p.v for p in frozen][:5]
     finally:
         procs.signal("L", signal.SIGCONT)
     cont_ns = time.time_ns()
@@ -133,10 +140,11 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
         last = {r: (w.status[r][-1].message.detail, latched(w, r)) for r in ids if w.status[r]}
         raise AssertionError(f"{exc}: {last}") from None
     assert w.state("L") == "holding" and "waiting for resume" in w.status["L"][-1].message.detail
-    # A command computed before the freeze may still go out as the loop thaws: at most one ttl.
-    quiet = time.time_ns() + NS // 2
-    w.wait(lambda: time.time_ns() > quiet, 2.0, "one ttl after the latch")
-    assert not w.moving("L", quiet - NS // 5) and w.state("L") == "holding"
+    # A command computed before the freeze may still go out as the loop thaws: at most one ttl
+    # (0.3 s) of the robot's time after the latch; nothing in the rest of the window.
+    quiet = w.robot_window("L", time.time_ns(), 0.5, 20.0, "0.5 s of L's robot time latched")
+    assert not quiet.moved(since=0.3), [p.v for p in quiet.after(0.3)][:5]
+    assert w.state("L") == "holding"
     resume_all(w, ids)
     _running(procs, w, ids)
     assert all(w.moving(r, cont_ns) for r in ("F1", "F2"))
@@ -145,18 +153,26 @@ def test_follower_killed_then_restarted_rejoins_only_on_fresh_data(
 
 
 def _estop_stops_within_100ms(procs: Procs, w: Watcher, ids: list[str], estop_id: int) -> None:
-    w.bus.publish(keys.estop_key(w.fleet), EStop(reason="test", estop_id=estop_id), QoS.COMMAND)
     stop_ns = time.time_ns()
-    window_end = stop_ns + int(1.5 * NS)
-    w.wait(lambda: time.time_ns() > window_end, 5.0, "1.5 s of truth after the e-stop")
+    w.bus.publish(keys.estop_key(w.fleet), EStop(reason="test", estop_id=estop_id), QoS.COMMAND)
     for rid in ids:
-        first = w.stopped_at(rid, stop_ns, eps=1e-6)
+        win = w.robot_window(rid, stop_ns, 1.5, 20.0, f"1.5 s of {rid}'s robot time after it")
+        first = win.still_from(eps=1e-6)
         assert first is not None, f"{rid} did not stop: {describe(w, ids)}"
-        assert (first - stop_ns) / NS < 0.1, f"{rid}: {(first - stop_ns) / NS:.3f} s"
-        print(f"{rid}: wheels at zero {(first - stop_ns) / 1e6:.1f} ms after the e-stop")
-        assert w.travel(rid, first, window_end) < 1e-4, f"{rid} moved while e-stopped"
-        assert w.state(rid) == "stopped"
-        assert estop_id in w.status[rid][-1].message.latches
+        took = first.robot_time - win.t0
+        assert took < 0.1, f"{rid}: {took:.3f} s of robot time"
+        print(f"{rid}: wheels at zero {took * 1e3:.0f} ms of robot time after the e-stop")
+        still = [p for p in win.poses if p.robot_time >= first.robot_time]
+        moved = math.hypot(still[-1].x - still[0].x, still[-1].y - still[0].y)
+        assert moved < 1e-4, f"{rid} moved while e-stopped"
+
+    def reported() -> bool:
+        last = {r: w.status[r][-1].message for r in ids if w.status[r]}
+        return all(r in last and last[r].state == "stopped" for r in ids) and all(
+            estop_id in last[r].latches for r in ids
+        )
+
+    w.wait(reported, 5.0, f"{ids} to report stopped with latch {estop_id}")
 
 
 @pytest.mark.slow

@@ -213,3 +213,21 @@ def test_report_refuses_a_file_that_is_not_mcap(tmp_path: Path) -> None:
     res = run_convoy("report", str(bad), "-o", str(tmp_path / "out"))
     assert res.returncode == 2
     assert "not a readable convoy recording" in res.stderr
+
+
+def test_ground_record_mcap_alone_records_the_stations_own_status(tmp_path: Path) -> None:
+    from rosbags.highlevel import AnyReader
+
+    out = tmp_path / "alone.mcap"
+    res = run_convoy(
+        "ground", "record", str(out), "--duration", "2", "--listen", "tcp/127.0.0.1:0",
+        "--fleet", "mcapalone", timeout=60.0,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    names = []
+    with AnyReader([out]) as reader:
+        assert {c.topic for c in reader.connections} == {"/diagnostics"}
+        for conn, _t, raw in reader.messages():
+            msg: Any = reader.deserialize(raw, conn.msgtype)
+            names += [s.name for s in msg.status]
+    assert names and set(names) == {"convoy/ground"}

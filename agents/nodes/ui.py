@@ -41,7 +41,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError, ConvoyError
@@ -86,6 +86,12 @@ BODY_TIMEOUT = 5.0
 SEND_TIMEOUT = 5.0
 #: Path requests being read, checked or sent at once; more are answered 503 at once.
 MAX_PATH_REQUESTS = 4
+#: Share of one CPU the checking of paths may take (their JSON parse and build, measured on the
+#: worker thread), and the most CPU seconds it may take at once: past that, paths get 503
+#: unread until the budget refills, so a flood of expensive paths costs the station a bounded
+#: share of its time, and cheap requests are never held back by it.
+PATH_CPU_SHARE = 0.05
+PATH_CPU_BURST = 0.25
 #: Pages (WebSockets) open at once.
 MAX_PAGES = 16
 #: Header lines a request may have.
@@ -551,6 +557,7 @@ class UiServer:
         self._push_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-push")
         self._conns: dict[Any, _Conn] = {}
         self._paths_in_flight = 0
+        self._path_cpu, self._path_cpu_at = PATH_CPU_BURST, time.monotonic()
         self._pages = 0
         self._failed = _FailedTokens()
         #: Connections closed to make room, closed idle or slow, refused (all busy): for tests.
@@ -638,8 +645,12 @@ class UiServer:
         await self._runner.setup()
         factory = self._runner.server
         assert factory is not None
+        # _Conn quacks as a protocol; it cannot subclass one without importing asyncio here.
         server = await self._loop.create_server(
-            lambda: _Conn(self, factory()), self.host, self.port, backlog=BACKLOG
+            lambda: cast("asyncio.Protocol", _Conn(self, factory())),
+            self.host,
+            self.port,
+            backlog=BACKLOG,
         )
         # Port 0 asks the kernel for a free port: read back the one it gave.
         if server.sockets:
@@ -809,9 +820,14 @@ class UiServer:
             raise web.HTTPNotFound()
         return web.Response(body=res.read_bytes(), content_type=content_type, charset="utf-8")
 
-    def _parse_path(self, body: bytes) -> Path:
-        """The worker thread's part of a path request: JSON, then the form, then the build."""
-        return path_from_form(parse_json_body(body), self.station.spec)
+    def _parse_path(self, body: bytes, spent: list[float]) -> Path:
+        """The worker thread's part of a path request: JSON, then the form, then the build
+        (its CPU seconds appended to ``spent``)."""
+        t0 = time.thread_time()
+        try:
+            return path_from_form(parse_json_body(body), self.station.spec)
+        finally:
+            spent.append(time.thread_time() - t0)
 
     async def _path(self, request: Any) -> Any:
         import asyncio
@@ -823,19 +839,27 @@ class UiServer:
 
         if self._paths_in_flight >= MAX_PATH_REQUESTS:
             return answer(503, "busy: paths being checked or sent; try again")
+        now = time.monotonic()
+        elapsed, self._path_cpu_at = now - self._path_cpu_at, now
+        self._path_cpu = min(PATH_CPU_BURST, self._path_cpu + elapsed * PATH_CPU_SHARE)
+        if self._path_cpu <= 0:
+            return answer(503, "busy: checking paths takes too much of the station; try again")
         self._paths_in_flight += 1
         try:
             try:
                 body = await asyncio.wait_for(request.read(), BODY_TIMEOUT)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 return answer(408, f"the request body did not arrive within {BODY_TIMEOUT:g} s")
             except web.HTTPRequestEntityTooLarge:
                 return answer(413, f"the request body is over {MAX_BODY} bytes")
             loop = asyncio.get_running_loop()
+            spent: list[float] = []
             try:
-                path = await loop.run_in_executor(self._work_pool, self._parse_path, body)
+                path = await loop.run_in_executor(self._work_pool, self._parse_path, body, spent)
             except ConvoyError as exc:
                 return answer(400, str(exc))
+            finally:
+                self._path_cpu -= sum(spent)
             job = _Pending(path, self.leader, concurrent.futures.Future())
             try:
                 self._pending.put_nowait(job)
@@ -936,7 +960,7 @@ class UiServer:
                     msg = await ws.receive(timeout=PUSH_DT)
                     if msg.type in (web.WSMsgType.CLOSE, web.WSMsgType.ERROR):
                         break
-        except (ConnectionError, RuntimeError, asyncio.TimeoutError):
+        except (TimeoutError, ConnectionError, RuntimeError):
             pass  # a dropped browser: nothing to do, nothing on the robots changes
         finally:
             with contextlib.suppress(ConnectionError, RuntimeError, asyncio.TimeoutError):

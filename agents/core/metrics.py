@@ -20,6 +20,12 @@ Definitions (what "30 cm behind" means is spelled out here, once):
 
 Samples before the follower has any predecessor path behind it are still counted: the predecessor's
 path is seeded with the straight segment the follower starts on.
+
+The paper's figures 4-6 (leader minus follower x, y and heading) have one definition, here:
+:func:`leader_minus_follower` for arrays of poses of the same steps, and :class:`StepDifferences`
+for a live stream of them (the station's dashboard and the operator's page). Both compare poses of
+the same control step, the robots' true poses where a simulator provides them and their estimates
+otherwise, and wrap the heading difference to (-pi, pi].
 """
 
 from __future__ import annotations
@@ -30,10 +36,68 @@ from typing import Any
 
 import numpy as np
 from convoy.agents.core.geometry import polyline_distance
-from convoy.protocol.angles import wrap_angles
+from convoy.protocol.angles import wrap_angle, wrap_angles
 from numpy.typing import NDArray
 
-__all__ = ["MetricsRecorder", "RobotSeries", "polyline_distance"]
+__all__ = [
+    "MetricsRecorder",
+    "RobotSeries",
+    "StepDifferences",
+    "leader_minus_follower",
+    "polyline_distance",
+]
+
+
+def leader_minus_follower(
+    lead: NDArray[np.float64], follower: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Rows of (x_L - x_F, y_L - y_F, wrap(theta_L - theta_F)) from rows of (x, y, theta, ...)
+    of the two robots at the same steps (the shorter array sets the length)."""
+    n = min(len(lead), len(follower))
+    a, b = lead[:n], follower[:n]
+    return np.stack([a[:, 0] - b[:, 0], a[:, 1] - b[:, 1], wrap_angles(a[:, 2] - b[:, 2])], axis=1)
+
+
+class StepDifferences:
+    """:func:`leader_minus_follower` for poses arriving one at a time, in any order.
+
+    ``add`` takes a pose of the leader or of a follower by step and returns the differences it
+    completes: (follower, robot time, dx, dy, dtheta) for each follower whose pose of that step
+    and the leader's are both in. Only the latest ``window`` steps are kept, so memory is bounded
+    whatever arrives (a step older than that is dropped unanswered).
+    """
+
+    def __init__(self, leader: str, followers: tuple[str, ...], window: int = 256) -> None:
+        self.leader = leader
+        self.followers = followers
+        self.window = window
+        self._steps: dict[int, dict[str, tuple[float, float, float, float]]] = {}
+
+    def add(
+        self, rid: str, step: int, t: float, x: float, y: float, theta: float
+    ) -> list[tuple[str, float, float, float, float]]:
+        if rid != self.leader and rid not in self.followers:
+            return []
+        row = self._steps.get(step)
+        if row is None:
+            row = self._steps[step] = {}
+            if len(self._steps) > self.window:
+                for old in sorted(self._steps)[: len(self._steps) - self.window]:
+                    del self._steps[old]
+                if step not in self._steps:
+                    return []
+        row[rid] = (t, x, y, theta)
+        lead = row.get(self.leader)
+        if lead is None:
+            return []
+        out = []
+        for fid in (rid,) if rid != self.leader else self.followers:
+            f = row.get(fid)
+            if f is not None:
+                out.append(
+                    (fid, lead[0], lead[1] - f[1], lead[2] - f[2], wrap_angle(lead[3] - f[3]))
+                )
+        return out
 
 
 @dataclass
@@ -201,15 +265,13 @@ class MetricsRecorder:
         return out
 
     def comparison_series(self, leader: str, follower: str) -> NDArray[np.float64]:
-        """The paper's figures 4-6: columns t, x_L - x_F, y_L - y_F, wrap(theta_L - theta_F)."""
-        a = self.series[leader].arrays("truth")
-        b = self.series[follower].arrays("truth")
-        t = np.asarray(self.series[leader].t, dtype=np.float64)
-        n = min(len(a), len(b))
-        return np.stack(
-            [t[:n], a[:n, 0] - b[:n, 0], a[:n, 1] - b[:n, 1], wrap_angles(a[:n, 2] - b[:n, 2])],
-            axis=1,
+        """The paper's figures 4-6 from the true poses: columns t and
+        :func:`leader_minus_follower`."""
+        d = leader_minus_follower(
+            self.series[leader].arrays("truth"), self.series[follower].arrays("truth")
         )
+        t = np.asarray(self.series[leader].t, dtype=np.float64)[: len(d)]
+        return np.column_stack([t, d])
 
 
 def format_table(report: dict[str, Any]) -> str:

@@ -26,7 +26,7 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
-from convoy.protocol.angles import wrap_angle
+from convoy.agents.core.metrics import StepDifferences
 from convoy.protocol.bus import Received
 from convoy.protocol.messages import Path, Pose, Status, WheelCommand
 from convoy.protocol.robot import RobotSpec
@@ -132,7 +132,12 @@ class RerunSink:
             static=True,
         )
         self.step_time: dict[int, float] = {}
-        self.truth_by_step: dict[int, dict[str, Pose]] = defaultdict(dict)
+        #: the paper's figures, from the true poses of each step (the first leader's chain)
+        self.differences = (
+            StepDifferences(self.leader_ids[0], tuple(self.follower_ids))
+            if self.leader_ids
+            else None
+        )
         self.ref_by_step: dict[str, dict[int, Pose]] = defaultdict(dict)
         self.last_rejected: dict[str, tuple[tuple[str, int], ...]] = {}
         self.last_state: dict[str, str] = {}
@@ -226,22 +231,14 @@ class RerunSink:
             self.rec.log(
                 f"errors/{rid}/position", rr.Scalars(math.hypot(msg.x - ref.x, msg.y - ref.y))
             )
-        row = self.truth_by_step[step]
-        row[rid] = msg
-        leader = self.leader_ids[0] if self.leader_ids else None
-        if leader is None or leader not in row:
+        if self.differences is None:
             return
-        lead = row[leader]
-        for fid in self.follower_ids:
-            if fid in row and (fid == rid or rid == leader):
-                f = row[fid]
-                dth = wrap_angle(lead.theta - f.theta)
-                self.rec.log(f"paper/dx/{fid}", rr.Scalars(lead.x - f.x))
-                self.rec.log(f"paper/dy/{fid}", rr.Scalars(lead.y - f.y))
-                self.rec.log(f"paper/dtheta/{fid}", rr.Scalars(dth))
-        if len(self.truth_by_step) > 256:
-            for k in sorted(self.truth_by_step)[:128]:
-                del self.truth_by_step[k]
+        for fid, _t, dx, dy, dth in self.differences.add(
+            rid, step, msg.robot_time, msg.x, msg.y, msg.theta
+        ):
+            self.rec.log(f"paper/dx/{fid}", rr.Scalars(dx))
+            self.rec.log(f"paper/dy/{fid}", rr.Scalars(dy))
+            self.rec.log(f"paper/dtheta/{fid}", rr.Scalars(dth))
 
     def on_event(self, kind: str, msg: Any) -> None:
         self.rec.log(

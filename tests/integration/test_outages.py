@@ -1,7 +1,9 @@
 """Outages across real processes, every one a client of a ``convoy router``: the router killed and
 restarted or frozen (SIGSTOP), the simulator killed and restarted or frozen, the ground station
 killed or frozen. Checked from the simulator's truth (what the wheels
-did) and from a ground station's status table in the test process."""
+did) and from a ground station's status table in the test process. The outages last a wall time
+(that is what an outage is), but what the robots did meanwhile is judged over stretches of their
+own robot time (``Watcher.robot_window``), so a loaded machine and an idle one judge alike."""
 
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import pytest
 from agent_helpers import (
     NS,
     Procs,
+    RobotWindow,
     Watcher,
     latched,
     long_circle,
@@ -92,14 +95,14 @@ class Fleet:
         self.station.poll()
         return {r["id"]: r for r in Operator.of(self.station).status_table()}
 
-    def max_wheel(self, rid: str, t0_ns: int, t1_ns: int) -> float:
-        """Largest wheel speed (rad/s) of the true motion between t0 and t1."""
-        speeds = [
-            (abs(r.message.v) + SPEC.half_track * abs(r.message.w)) / SPEC.wheel_radius
-            for r in self.w.truth.get(rid, [])
-            if t0_ns <= r.recv_ns <= t1_ns
-        ]
-        assert speeds, f"no truth from {rid} in the window"
+    def window(self, wall_ns: int, seconds: float, what: str) -> dict[str, RobotWindow]:
+        """Each robot's truth over ``seconds`` of its robot time from the wall time ``wall_ns``."""
+        return {r: self.w.robot_window(r, wall_ns, seconds, 30.0, f"{what} ({r})") for r in IDS}
+
+    def max_wheel(self, win: RobotWindow) -> float:
+        """Largest wheel speed (rad/s) of the true motion in the window."""
+        speeds = [(abs(p.v) + SPEC.half_track * abs(p.w)) / SPEC.wheel_radius for p in win.poses]
+        assert speeds, "no truth in the window"
         return max(speeds)
 
 
@@ -119,11 +122,10 @@ def fleet(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Fleet]:
 def test_router_outage_holds_until_resume_then_no_catch_up(fleet: Fleet) -> None:
     f = fleet
     f.start()
-    t_run = time.time_ns()
-    f.w.wait(lambda: time.time_ns() > t_run + 2 * NS, 5.0, "2 s of normal tracking")
+    normal = f.window(time.time_ns(), 2.0, "2 s of normal tracking")
     # Under realistic noise (slip, wheel-radius mismatch) steady tracking itself runs a little
     # above the nominal profile: the gap is judged against the larger of the two.
-    before = {r: f.max_wheel(r, t_run, time.time_ns()) for r in IDS}
+    before = {r: f.max_wheel(normal[r]) for r in IDS}
     kill_ns = f.procs.kill9("router")
     # Within 1 s the station shows no robot tracking (its rows go lost with the tokens).
     f.w.wait(lambda: all(f.rows()[r]["state"] != "tracking" for r in IDS), 1.0, "rows not tracking")
@@ -137,19 +139,18 @@ def test_router_outage_holds_until_resume_then_no_catch_up(fleet: Fleet) -> None
         assert f.w.state(r) == "holding" and "waiting for resume" in detail, (r, detail)
         m = re.search(r"outage (\d+\.\d) s", detail)
         assert m is not None and float(m.group(1)) >= 5.0, detail
-    held_ns = time.time_ns()
-    f.w.wait(lambda: time.time_ns() > held_ns + NS, 3.0, "1 s held")
-    assert not any(f.w.moving(r, held_ns) for r in IDS), "moved before the resume"
+    held = f.window(time.time_ns(), 1.0, "1 s of robot time held")
+    assert not any(held[r].moved() for r in IDS), "moved before the resume"
     assert all(f.w.state(r) == "holding" for r in IDS)
     for r in IDS:  # one line on loss, one on recovery
         log = f.procs.log(r)
         assert log.count("no feedback for 0.5 s: holding") == 1, log
         assert "feedback back after a" in log, log
-    resume_all(f.w, [*IDS, "sim"])
     resume_ns = time.time_ns()
+    resume_all(f.w, [*IDS, "sim"])
     f.running()
-    f.w.wait(lambda: time.time_ns() > resume_ns + 5 * NS, 10.0, "5 s after the resume")
-    after = {r: f.max_wheel(r, resume_ns, time.time_ns()) for r in IDS}
+    resumed = f.window(resume_ns, 5.0, "5 s of robot time after the resume")
+    after = {r: f.max_wheel(resumed[r]) for r in IDS}
     print(f"max wheel speed rad/s: before {before}, after resume {after}, profile {PROFILE_MAX}")
     for r in IDS:
         assert after[r] <= 1.1 * max(PROFILE_MAX, before[r]), (r, before, after, PROFILE_MAX)
@@ -171,8 +172,8 @@ def test_sim_killed_shows_holding_then_restart_is_a_fault_until_resume(fleet: Fl
     f.w.wait(lambda: all(f.w.state(r) == "fault" for r in IDS), 30.0, "fault after the restart")
     assert all("robot restarted" in f.w.status[r][-1].message.detail for r in IDS)
     fault_ns = time.time_ns()
-    f.w.wait(lambda: time.time_ns() > fault_ns + NS, 3.0, "1 s in fault")
-    assert not any(f.w.moving(r, fault_ns) for r in IDS), "moved before the resume"
+    faulted = f.window(fault_ns, 1.0, "1 s of robot time in fault")
+    assert not any(faulted[r].moved() for r in IDS), "moved before the resume"
     assert kill_ns < fault_ns
     # The operator's tool: it names every latch the live processes report.
     res = run_convoy("ground", "resume", *f.client, "--wait", "3")
@@ -186,9 +187,8 @@ def test_sim_sigstopped_briefly_holds_then_tracks_by_itself(fleet: Fleet) -> Non
     the agents hold on their feedback deadline, then track again by themselves, no latch."""
     f = fleet
     f.start()
-    t_run = time.time_ns()
-    f.w.wait(lambda: time.time_ns() > t_run + 2 * NS, 5.0, "2 s of normal tracking")
-    before = {r: f.max_wheel(r, t_run, time.time_ns()) for r in IDS}
+    normal = f.window(time.time_ns(), 2.0, "2 s of normal tracking")
+    before = {r: f.max_wheel(normal[r]) for r in IDS}
     n_status = {r: len(f.w.status[r]) for r in IDS}
     f.procs.signal("sim", signal.SIGSTOP)
     stop_ns = time.time_ns()
@@ -210,8 +210,8 @@ def test_sim_sigstopped_briefly_holds_then_tracks_by_itself(fleet: Fleet) -> Non
         "tracking again without a resume",
     )
     assert all(not latched(f.w, r) for r in IDS)
-    f.w.wait(lambda: time.time_ns() > cont_ns + 3 * NS, 6.0, "3 s after")
-    after = {r: f.max_wheel(r, cont_ns, time.time_ns()) for r in IDS}
+    thawed = f.window(cont_ns, 3.0, "3 s of robot time after")
+    after = {r: f.max_wheel(thawed[r]) for r in IDS}
     print(f"sim SIGSTOP: held after {held:.2f} s, tracking {back:.2f} s after SIGCONT; "
           f"max wheel before {before}, after {after}")  # fmt: skip
     assert held < 1.0
@@ -241,14 +241,14 @@ def test_router_sigstopped_holds_until_resume(fleet: Fleet) -> None:
         for r in f.w.truth["L"]
         if r.message.header.stamp_ns > stop_ns + NS and r.message.header.stamp_ns < cont_ns
     ]
-    assert all(abs(p.v) < 0.01 for p in frozen), [p.v for p in frozen][:5]
-    held_ns = time.time_ns()
-    f.w.wait(lambda: time.time_ns() > held_ns + NS, 3.0, "1 s held")
-    assert not any(f.w.moving(r, held_ns) for r in IDS), "moved before the resume"
+    assert frozen and all(abs(p.v) < 0.01 for p in frozen), [p.v for p in frozen][:5]
+    held = f.window(time.time_ns(), 1.0, "1 s of robot time held")
+    assert not any(held[r].moved() for r in IDS), "moved before the resume"
     resume_all(f.w, [*IDS, "sim"])
     resume_ns = time.time_ns()
     f.running()
-    print(f"router SIGSTOP 3 s: latched {latched_s:.2f} s after SIGCONT, "
+    print(f"router SIGSTOP 3 s: {len(frozen)} truth samples from the freeze; "
+          f"latched {latched_s:.2f} s after SIGCONT, "
           f"tracking {(time.time_ns() - resume_ns) / NS:.2f} s after the resume")  # fmt: skip
 
 
@@ -266,10 +266,12 @@ def test_station_killed_or_frozen_leaves_the_fleet_tracking(fleet: Fleet, how: s
         f.procs.signal("ground", signal.SIGSTOP)
     gone_ns = time.time_ns()
     try:
-        f.w.wait(lambda: time.time_ns() > gone_ns + 3 * NS, 6.0, "3 s without the station")
-        f.running(timeout=1.0)  # still tracking and moving, no hold
+        without = f.window(gone_ns, 3.0, "3 s of robot time without the station")
+        # still tracking and moving to the end of it, no hold
         for r in IDS:
+            assert without[r].moved(since=2.5), (r, [p.v for p in without[r].after(2.5)][:5])
             assert all(s.message.state == "tracking" for s in f.w.status[r] if s.recv_ns > gone_ns)
+            assert f.w.state(r) == "tracking"
     finally:
         if how == "sigstop":
             f.procs.signal("ground", signal.SIGCONT)

@@ -12,7 +12,9 @@ Channels (all in frame ``map``, x forward, y left):
   re-sent every :data:`SLOW_PERIOD` s, so a viewer that connects late draws them too;
 * ``/convoy/<id>/leader_minus_follower`` (JSON, one per follower): ``robot_time``, ``dx``,
   ``dy`` and ``dtheta``, the leader's pose minus this follower's at the same step (the paper's
-  figures 4-6), for Foxglove's Plot panel (``/convoy/F1/leader_minus_follower.dx``).
+  figures 4-6, as :class:`~convoy.agents.core.metrics.StepDifferences` defines them; true poses
+  where a simulator provides them), for Foxglove's Plot panel
+  (``/convoy/F1/leader_minus_follower.dx``).
 
 The server binds the address given, loopback by default. Nothing here blocks the station: the
 SDK's server runs on its own threads and drops what a slow viewer cannot take. Scene updates are
@@ -29,7 +31,7 @@ import time
 from collections import deque
 from typing import Any, Final
 
-from convoy.protocol.angles import wrap_angle
+from convoy.agents.core.metrics import StepDifferences
 from convoy.protocol.bus import Received
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import Path, Pose
@@ -57,9 +59,6 @@ TRAIL_SPACING: Final = 0.01
 #: Wall-clock s between two scene updates of the robots, and between two of trails and path.
 SCENE_PERIOD: Final = 0.05
 SLOW_PERIOD: Final = 1.0
-#: Steps kept to pair a leader's truth with its followers' (a follower a few steps late still
-#: pairs; older steps are forgotten).
-_STEPS_KEPT: Final = 256
 _MAX_ROBOTS: Final = 256
 
 _MINUS_SCHEMA: Final = {
@@ -142,7 +141,10 @@ class FoxgloveView:
         self.poses: dict[str, Pose] = {}
         self.has_truth: set[str] = set()
         self.trails: dict[str, deque[tuple[float, float]]] = {}
-        self.by_step: dict[int, dict[str, Pose]] = {}
+        #: the paper's figures, from the poses of each step (the first leader's chain)
+        self.differences = (
+            StepDifferences(self.leaders[0], tuple(self.followers)) if self.leaders else None
+        )
         self.reference: list[tuple[float, float]] = []
         self._scene_due = 0.0
         self._slow_due = 0.0
@@ -241,28 +243,16 @@ class FoxgloveView:
         self._slow_due = 0.0
 
     def _on_step(self, rid: str, msg: Pose, recv_ns: int) -> None:
-        if not self.leaders or not self.minus:
+        if self.differences is None:
             return
-        row = self.by_step.setdefault(msg.step, {})
-        row[rid] = msg
-        leader = row.get(self.leaders[0])
-        if leader is not None:
-            for fid in self.followers if rid == self.leaders[0] else (rid,):
-                f = row.get(fid)
-                if f is None or fid not in self.minus:
-                    continue
-                self.minus[fid].log(
-                    {
-                        "robot_time": leader.robot_time,
-                        "dx": leader.x - f.x,
-                        "dy": leader.y - f.y,
-                        "dtheta": wrap_angle(leader.theta - f.theta),
-                    },
-                    log_time=recv_ns,
-                )
+        for fid, t, dx, dy, dth in self.differences.add(
+            rid, msg.step, msg.robot_time, msg.x, msg.y, msg.theta
+        ):
+            channel = self.minus.get(fid)
+            if channel is not None:
+                row = {"robot_time": t, "dx": dx, "dy": dy, "dtheta": dth}
+                channel.log(row, log_time=recv_ns)
                 self.sent += 1
-        while len(self.by_step) > _STEPS_KEPT:
-            del self.by_step[next(iter(self.by_step))]
 
     def _flush(self) -> None:
         now = time.monotonic()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from convoy.agents.core.coarse_estimator import CoarseEstimator, is_coarse
 from convoy.agents.core.controllers import CONTROLLERS, TRACKING_CONTROLLERS
 from convoy.agents.core.logic import FollowerLogic, LeaderLogic
 from convoy.protocol.errors import ConfigError
@@ -104,7 +105,20 @@ class RobotConfig:
 
 
 def build_logic(cfg: RobotConfig) -> LeaderLogic | FollowerLogic:
-    """The leader or follower logic ``cfg`` describes (nothing else builds one)."""
+    """The leader or follower logic ``cfg`` describes (nothing else builds one).
+
+    A robot whose encoder is too coarse to turn by (:func:`~convoy.agents.core.coarse_estimator.
+    is_coarse`, from the spec it serves: the paper's 2 pulses/rev) estimates its pose with
+    :class:`~convoy.agents.core.coarse_estimator.CoarseEstimator`; every other keeps the logic's
+    own estimator.
+    """
+    logic = _logic(cfg)
+    if is_coarse(cfg.spec):
+        logic.estimator = CoarseEstimator(cfg.spec, *cfg.start_pose, compass_std=cfg.compass_std)
+    return logic
+
+
+def _logic(cfg: RobotConfig) -> LeaderLogic | FollowerLogic:
     gains = dict(cfg.gains) or None
     if cfg.is_leader:
         return LeaderLogic(

@@ -104,6 +104,24 @@ def pins_rows(path: Path) -> list[dict[str, float]]:
     return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(io.StringIO(complete))]
 
 
+def pins_past(watcher: Watcher, path: Path, wall_s: float, chip_s: float) -> list[dict[str, float]]:
+    """The pin log once it covers ``chip_s`` of the chip's own time past the step under way at
+    ``wall_s`` (``time.monotonic()``, the clock of the log's ``wall_s`` column): a look at the pins
+    then spans the same stretch of the chip's run however fast the test read the pty."""
+    rows: list[list[dict[str, float]]] = []
+
+    def covered() -> bool:
+        got = pins_rows(path)
+        start = next((r["sim_s"] for r in got if r["wall_s"] >= wall_s), None)
+        if start is None or got[-1]["sim_s"] < start + chip_s:
+            return False
+        rows.append(got)
+        return True
+
+    watcher.wait(covered, 30.0, f"{chip_s:g} s of the chip's time in the pin log")
+    return rows[0]
+
+
 class PtyClient:
     """The test standing where ``convoy serial`` stands, on the raw pty."""
 
@@ -153,7 +171,8 @@ def test_garbage_overlong_and_bad_checksums_are_ignored_and_counted(
             re.compile(r"rejected malformed=2 checksum=1 overlong=1 range=1"), 10.0
         )
         assert any(line.startswith("E ") for line in lines)
-        rows = pins_rows(pins)
+        # From the start to 0.2 s of the chip's time past the report: no bridge was ever driven.
+        rows = pins_past(watcher, pins, time.monotonic(), 0.2)
         assert rows and all(r["mean_left"] == 0 and r["mean_right"] == 0 for r in rows)
         # and a good line still works afterwards
         client.send(b"C 5000 5000 300\n")
@@ -192,7 +211,8 @@ def test_kill9_serial_stops_motors_within_ttl_on_the_pins(
         return any(r["left"] == 0 and r["right"] == 0 for r in rows)
 
     watcher.wait(stopped, 10.0, "the bridges off after the host died")
-    rows = pins_rows(pins)
+    # and one second of the chip's time past the kill, to see that they stay off
+    rows = pins_past(watcher, pins, kill_wall, ttl + 1.0)
     at_kill = next(r for r in rows if r["wall_s"] >= kill_wall)
     assert at_kill["left"] != 0 or at_kill["right"] != 0, "was not moving when killed"
     stop = next(r for r in rows if r["wall_s"] >= kill_wall and r["left"] == 0 and r["right"] == 0)
@@ -200,7 +220,7 @@ def test_kill9_serial_stops_motors_within_ttl_on_the_pins(
     # must have cut the bridges within ttl of the kill (+ one 10 ms step of sampling).
     assert stop["sim_s"] - at_kill["sim_s"] <= ttl + 0.011
     later = [r for r in rows if r["sim_s"] > stop["sim_s"]]
-    assert all(r["left"] == 0 and r["right"] == 0 for r in later)
+    assert later and all(r["left"] == 0 and r["right"] == 0 for r in later)
 
 
 def test_mcu_reset_mid_run_faults_the_agent_and_the_wheels_stay_still_until_resume(
@@ -464,9 +484,11 @@ def test_a_hung_main_loop_is_reset_by_the_hardware_watchdog(
         watcher.wait(lambda: any(r["left"] > 0 for r in pins_rows(pins)), 10.0, "the motors on")
         client.send(b"HANG\n")
         lines = client.lines_until(re.compile(r"^# convoy-fw .* reset=watchdog"), 10.0)
+        booted = time.monotonic()
         assert not any("reset=watchdog" in line for line in lines[:-1])
     finally:
         client.close()
-    rows = pins_rows(pins)
-    # the reset leaves the bridges off, well within the command's 2 s ttl
-    assert rows[-1]["left"] == 0 and rows[-1]["right"] == 0
+    # The reset leaves the bridges off, well within the command's 2 s ttl: the pins of the step
+    # under way when the new boot's banner was read, and of the chip's next 0.1 s.
+    rows = [r for r in pins_past(watcher, pins, booted, 0.1) if r["wall_s"] >= booted]
+    assert rows and all(r["left"] == 0 and r["right"] == 0 for r in rows), rows[:3]

@@ -53,6 +53,8 @@ class Convoy:
         )
         self.status = bus.subscribe(keys.status_key("demo", keys.ANY), Status, mode="queue")
         self.state: dict[str, Status] = {}
+        #: every status received, in order, with its robot
+        self.history: list[tuple[str, Status]] = []
         self.last_cmd: dict[str, WheelCommand] = {}
 
     def pump(self) -> list[tuple[str, int, WheelCommand]]:
@@ -62,8 +64,31 @@ class Convoy:
             self.last_cmd[rid] = rec.message
             out.append((rid, rec.recv_ns, rec.message))
         for st in self.status.drain():
-            self.state[keys.parse_key(st.key).robot or "?"] = st.message
+            rid = keys.parse_key(st.key).robot or "?"
+            self.state[rid] = st.message
+            self.history.append((rid, st.message))
         return out
+
+    def statuses_over(self, seconds: float, what: str) -> list[tuple[str, Status]]:
+        """Every robot's statuses from now until the simulator has run ``seconds`` of its robot
+        time (by its own statuses, stamped from now on) and each robot has reported twice or more:
+        a "nothing changed" then covers the same stretch of the run on an idle machine and a
+        loaded one. Statuses are matched by their sender's stamp, so none from before counts."""
+        mark = time.time_ns()
+        self.pump()
+        start = len(self.history)
+
+        def since() -> list[tuple[str, Status]]:
+            return [(r, s) for r, s in self.history[start:] if s.header.stamp_ns >= mark]
+
+        def covered() -> bool:
+            got = since()
+            sim = [s.robot_time for r, s in got if r == "sim"]
+            per = {r: sum(1 for q, _ in got if q == r) for r in ROBOTS}
+            return bool(sim) and sim[-1] >= sim[0] + seconds and min(per.values()) >= 2
+
+        self.wait(covered, 30.0 + 2 * seconds, what)
+        return [(r, s) for r, s in since() if r in ROBOTS]
 
     def wait(self, predicate: Any, timeout: float, what: str) -> None:
         give_up = time.monotonic() + timeout
@@ -143,15 +168,10 @@ def test_commands_without_the_token_or_from_another_origin_are_refused(convoy: C
     ]:
         code, reply = _post(base + path, body, headers)
         assert code == 403, (path, headers, reply)
-    # Nothing changed: no path adopted, no e-stop latched, for a while after.
-    convoy.pump()
-    end = time.monotonic() + 1.5
-    while time.monotonic() < end:
-        convoy.wait(lambda: True, 1, "")
-        for rid in ROBOTS:
-            st = convoy.state[rid]
-            assert st.state != "stopped" and not st.latches, (rid, st)
-        assert convoy.state["L"].state == "idle"
+    # Nothing changed: no path adopted, no e-stop latched, for 1.5 s of the robots' time after.
+    for rid, st in convoy.statuses_over(1.5, "1.5 s of robot time after the refusals"):
+        assert st.state != "stopped" and not st.latches, (rid, st)
+        assert rid != "L" or st.state == "idle", st
     # The token query parameter is refused on the state WebSocket too.
     with pytest.raises(urllib.error.HTTPError) as err:
         urllib.request.urlopen(base + "ws", timeout=10)
@@ -275,11 +295,10 @@ def test_the_page_drives_the_convoy(convoy: Convoy, tmp_path: Path) -> None:
         convoy.wait(lambda: convoy.state["L"].state == "tracking", 10, "the leader on its points")
         browser.close()
 
-    # A dropped browser changes nothing: the convoy keeps tracking, nothing is stopped.
-    end = time.monotonic() + 2.0
-    while time.monotonic() < end:
-        convoy.wait(lambda: True, 1, "")
-        assert all(convoy.state[r].state == "tracking" for r in ROBOTS), convoy.states()
+    # A dropped browser changes nothing: the convoy keeps tracking, nothing is stopped, for 2 s
+    # of the robots' time after.
+    after = convoy.statuses_over(2.0, "2 s of robot time after the browser closed")
+    assert all(st.state == "tracking" for _, st in after), [(r, st.state) for r, st in after]
 
 
 def _estop_latency(page: Any, convoy: Convoy) -> dict[str, float]:

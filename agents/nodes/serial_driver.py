@@ -21,10 +21,12 @@ What it does for robot ``<id>`` (the robot obligations of docs/wire.md section 6
   the agent's own token and status (``@alive/leader/<id>``, ``robot/<id>/status``).
 
 States (Status.state): ``idle`` (no live command, wheels stopped), ``tracking`` (a command is
-live), ``stopped`` (e-stop latched), ``fault`` (no valid encoder line for ``silence`` s).
+live), ``stopped`` (e-stop latched), ``fault`` (no valid encoder line for ``silence`` s, or a port
+that has taken no bytes for ``write_stall`` s: the firmware stopped reading).
 
 Threads: one reader thread turns bytes from the port into lines and hands them over (bounded
-deque + ``bus.wakeup``); the driver's own loop does everything else, including every write.
+deque + ``bus.wakeup``); the driver's own loop does everything else, including every write, and
+no write waits (see :class:`SerialDriver`).
 """
 
 from __future__ import annotations
@@ -78,21 +80,40 @@ log = logging.getLogger("convoy.serial")
 NS = 1_000_000_000
 #: Longest accepted line in bytes, without the newline; longer ones are dropped as ``overlong``.
 MAX_LINE = 128
+#: Seconds a closing port waits for its last bytes to leave before dropping them.
+CLOSE_DRAIN = 0.3
+#: Seconds the driver's exit waits for its final ``S`` to be taken by the port.
+EXIT_DRAIN = 0.3
+#: Seconds between tries of a port that took less than it was given.
+RETRY_DT = 0.01
 _U32 = 2**32
 _E_LINE = re.compile(r"E (\d{1,10}) (-?\d{1,19}) (-?\d{1,19}) (\d{1,10})(?: (-?\d{1,7}))?")
 _CHECKED = re.compile(r"(.*)\*([0-9A-Fa-f]{2})")
 
 
 class Port(Protocol):
-    """The byte transport under the driver: a serial device, or a pty in tests."""
+    """The byte transport under the driver: a serial device, or a pty in tests.
+
+    No method may block for long: a link that stops draining (firmware that no longer reads, a
+    wedged USB adapter) must never stop the driver's loop, its status or its e-stop relay.
+    """
 
     def read(self, timeout: float) -> bytes:
         """Bytes available within ``timeout`` s (possibly none)."""
         ...
 
-    def write(self, data: bytes) -> None: ...
+    def write(self, data: bytes) -> int:
+        """Write what the link takes now, without waiting; return how many bytes it took (0 when
+        it is full). Raises OSError when the link is gone."""
+        ...
 
-    def close(self) -> None: ...
+    def discard(self) -> None:
+        """Drop bytes written but not yet sent, where the device allows it (a UART's queue)."""
+        ...
+
+    def close(self) -> None:
+        """Close; within about :data:`CLOSE_DRAIN` s even when the link does not drain."""
+        ...
 
 
 class FdPort:
@@ -103,6 +124,7 @@ class FdPort:
 
     def __init__(self, fd: int, *, raw: bool = True, baud: int | None = None) -> None:
         self.fd = fd
+        os.set_blocking(fd, False)  # a full link must cost a write nothing but a short count
         if raw and os.isatty(fd):
             import termios
             import tty
@@ -133,30 +155,79 @@ class FdPort:
         except OSError:  # the other end closed (a pty's master, an unplugged adapter)
             return b""
 
-    def write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            n = os.write(self.fd, view)
-            view = view[n:]
+    def write(self, data: bytes) -> int:
+        try:
+            return os.write(self.fd, data)
+        except BlockingIOError:
+            return 0
+
+    def discard(self) -> None:
+        _discard(self.fd)
 
     def close(self) -> None:
-        with contextlib.suppress(OSError):
-            os.close(self.fd)
+        _close_drained(self.fd)
+
+
+def _out_queue(fd: int) -> int:
+    """Bytes a tty has yet to send (0 when it cannot say)."""
+    import fcntl
+    import struct
+    import termios
+
+    try:
+        raw = fcntl.ioctl(fd, termios.TIOCOUTQ, b"\0\0\0\0")
+    except OSError:
+        return 0
+    n: int = struct.unpack("i", raw)[0]
+    return n
+
+
+def _discard(fd: int) -> None:
+    import termios
+
+    with contextlib.suppress(OSError, termios.error):
+        termios.tcflush(fd, termios.TCOFLUSH)
+
+
+def _close_drained(fd: int) -> None:
+    """Give the tty :data:`CLOSE_DRAIN` s to send its last bytes (the final ``S``), then drop the
+    rest: closing a serial tty with output queued waits up to its closing_wait (30 s)."""
+    give_up = time.monotonic() + CLOSE_DRAIN
+    while os.isatty(fd) and _out_queue(fd) > 0 and time.monotonic() < give_up:
+        time.sleep(0.01)  # polling the kernel's queue; there is no bounded wait for it
+    _discard(fd)
+    with contextlib.suppress(OSError):
+        os.close(fd)
 
 
 class _PySerialPort:
+    """pyserial's port, written through its descriptor: pyserial's own write blocks on a full
+    link (and with a zero write timeout spins on EAGAIN); its descriptor is non-blocking."""
+
     def __init__(self, ser: Any) -> None:
         self._ser = ser
+        self._fd: int = ser.fileno()
+        os.set_blocking(self._fd, False)
 
     def read(self, timeout: float) -> bytes:
         self._ser.timeout = timeout
         data: bytes = self._ser.read(max(1, self._ser.in_waiting))
         return data
 
-    def write(self, data: bytes) -> None:
-        self._ser.write(data)
+    def write(self, data: bytes) -> int:
+        try:
+            return os.write(self._fd, data)
+        except BlockingIOError:
+            return 0
+
+    def discard(self) -> None:
+        _discard(self._fd)
 
     def close(self) -> None:
+        give_up = time.monotonic() + CLOSE_DRAIN
+        while _out_queue(self._fd) > 0 and time.monotonic() < give_up:
+            time.sleep(0.01)  # polling the kernel's queue; there is no bounded wait for it
+        _discard(self._fd)
         self._ser.close()
 
 
@@ -318,6 +389,15 @@ class SerialDriver:
         max_ttl: obey no command for longer than this, s, whatever its ttl (the firmware's ``C``
             line carries the capped ttl too).
         check_stamps: drop commands older than their ttl (clocks synchronised).
+        write_stall: bytes waiting this long for a port that takes none is a ``fault``.
+
+    Writes never wait. What the port cannot take at once waits in the driver: the rest of a line
+    begun (always finished, never cut), then only the newest line, which replaces an older one
+    not yet begun; a ``C`` line's ttl is what is left of the command's when the port takes it,
+    and one whose ttl lapsed while waiting is never sent. When the link stalls the loop goes on
+    (status ``fault``, feedback, e-stop latch, signals); the first stop of a stall drops what
+    the device still queues (stale commands) where it can, and goes after a newline, so that a
+    line cut short in the device's queue is refused by the firmware and the ``S`` is read whole.
     """
 
     def __init__(
@@ -333,6 +413,7 @@ class SerialDriver:
         with_checksum: bool = False,
         max_ttl: float = DEFAULT_MAX_TTL,
         check_stamps: bool = True,
+        write_stall: float = 0.5,
     ) -> None:
         self.ctx = ctx
         self.gate = CommandGate(max_ttl, check_stamps, ctx.app_rejected)
@@ -361,17 +442,70 @@ class SerialDriver:
         self.last_enc_ns = time.monotonic_ns()
         self.t_offset_ms = 0
         self.last_t_ms = 0  # firmware clock of the last feedback, unwrapped
+        self.write_stall = write_stall
+        self._partial = b""  # the rest of a line the port took in part: it goes first, whole
+        self._next: bytes | tuple[float, float] | None = None  # a stop line, or (left, right)
+        self._waiting_since_ns = 0  # since when bytes have waited for the port (0: none wait)
+        self._discarded = False  # this stall's stale bytes were dropped already
 
     # -- writes ---------------------------------------------------------------------------------
-    def _send(self, data: bytes) -> None:
-        try:
-            self.port.write(data)
-        except OSError as exc:
-            self.counts["write_error"] += 1
-            log.warning("serial write failed: %s", exc)
+    def _queue(self, line: bytes | tuple[float, float], now_ns: int) -> None:
+        if self._next is not None:
+            self.counts["line_superseded"] += 1
+        self._next = line
+        self._flush(now_ns)
+
+    def _flush(self, now_ns: int) -> None:
+        """Hand the port what it takes now; never waits."""
+        while True:
+            if not self._partial:
+                nxt, self._next = self._next, None
+                if nxt is None:
+                    if self._waiting_since_ns:
+                        waited = (now_ns - self._waiting_since_ns) / NS
+                        if waited > self.write_stall:
+                            log.warning("serial link draining again after %.1f s", waited)
+                    self._waiting_since_ns = 0
+                    self._discarded = False
+                    return
+                if isinstance(nxt, tuple):
+                    ttl = (self.expires_ns - now_ns) / NS
+                    if ttl <= 0:
+                        continue  # lapsed while waiting: a late command is never sent
+                    nxt = format_command(nxt[0], nxt[1], ttl, with_checksum=self.with_checksum)
+                self._partial = nxt
+            try:
+                n = self.port.write(self._partial)
+            except OSError as exc:
+                n = 0
+                self.counts["write_error"] += 1
+                if (
+                    self.counts["write_error"] in (1, 10, 100)
+                    or self.counts["write_error"] % 1000 == 0
+                ):
+                    log.warning(
+                        "serial write failed (%d so far): %s", self.counts["write_error"], exc
+                    )
+            if n <= 0:
+                if not self._waiting_since_ns:
+                    self._waiting_since_ns = now_ns
+                return
+            self._partial = self._partial[n:]
+            self.counts["bytes_written"] += n
+
+    def _stalled(self, now_ns: int) -> bool:
+        return bool(self._waiting_since_ns) and (
+            now_ns - self._waiting_since_ns > self.write_stall * NS
+        )
 
     def _send_stop(self, now_ns: int) -> None:
-        self._send(format_stop(with_checksum=self.with_checksum))
+        line = format_stop(with_checksum=self.with_checksum)
+        if self._stalled(now_ns) and not self._discarded:
+            self.port.discard()  # the stale commands the device still queues, where it can
+            self._partial = b""
+            self._discarded = True
+            line = b"\n" + line
+        self._queue(line, now_ns)
         self.counts["stop_sent"] += 1
         self.stopped_sent_ns = now_ns
         self.expires_ns = 0
@@ -387,10 +521,10 @@ class SerialDriver:
                 self.counts["cmd_during_estop"] += 1
                 continue
             left, right = saturate_wheels(self.spec, cmd.left, cmd.right)
-            self._send(format_command(left, right, ttl, with_checksum=self.with_checksum))
-            self.counts["cmd_sent"] += 1
             self.expires_ns = now_ns + int(ttl * NS)
             self.stopped_sent_ns = 0
+            self._queue((left, right), now_ns)
+            self.counts["cmd_sent"] += 1
 
     def _reject(self, reason: str) -> None:
         self.ctx.app_rejected[f"serial_{reason}"] += 1
@@ -451,6 +585,7 @@ class SerialDriver:
     def poll(self) -> None:
         """One pass: e-stop, commands, firmware lines, the ttl, status."""
         now = time.monotonic_ns()
+        self._flush(now)
         if self.estop.poll() == "estop":
             log.warning("e-stop (%s): wheels stopped", self.estop.reason)
             self._send_stop(now)
@@ -460,7 +595,16 @@ class SerialDriver:
             self._send_stop(now)  # the command's ttl lapsed with nothing newer
         elif not self.expires_ns and now - self.stopped_sent_ns >= self.stop_period * NS:
             self._send_stop(now)  # keep telling a stopped robot to stay stopped
-        if self.estop.stopped:
+        if self._stalled(now):
+            waited = (now - self._waiting_since_ns) / NS
+            state = "fault"
+            detail = f"serial link not draining: a line has waited {waited:.1f} s for the port"
+            if self.estop.stopped:
+                detail += f"; e-stop latched ({self.estop.reason}), its S waiting"
+            if self.counts["stall_reported"] == 0:
+                log.warning("%s", detail)
+            self.counts["stall_reported"] += 1
+        elif self.estop.stopped:
             state, detail = "stopped", f"e-stop: {self.estop.reason}"
         elif now - self.last_enc_ns > self.silence * NS:
             state, detail = "fault", f"no encoder line for {self.silence:.1f} s"
@@ -477,7 +621,10 @@ class SerialDriver:
         """Seconds until the loop must act without being woken (ttl, stop repeat, status)."""
         now = time.monotonic_ns()
         due = self.expires_ns or (self.stopped_sent_ns + int(self.stop_period * NS))
-        return max(0.0, min(self.status.period, (due - now) / NS))
+        wait = min(self.status.period, (due - now) / NS)
+        if self._partial or self._next is not None:
+            wait = min(wait, RETRY_DT)  # a port tells nobody when it has room again
+        return max(0.0, wait)
 
     def run(self, duration: float | None = None) -> None:
         """Run until ``ctx.stop`` (or ``duration`` s); always leaves the firmware told to stop."""
@@ -492,6 +639,10 @@ class SerialDriver:
                 wakeup.clear()
         finally:
             self._send_stop(time.monotonic_ns())
+            give_up = time.monotonic() + EXIT_DRAIN
+            while (self._partial or self._next is not None) and time.monotonic() < give_up:
+                time.sleep(RETRY_DT)  # polling a port that has no bounded wait for room
+                self._flush(time.monotonic_ns())
             self.ctx.stop.set()
             self.reader.join(timeout=1.0)
 
@@ -524,6 +675,7 @@ def run_serial(ns: argparse.Namespace) -> int:
                 with_checksum=ns.checksum,
                 max_ttl=ns.max_ttl,
                 check_stamps=not ns.clocks_unsynced,
+                write_stall=ns.write_stall,
             )
             print(f"convoy serial: robot {robot} on {ns.port} as {driver_id}", flush=True)
             driver.run(ns.duration)
@@ -559,6 +711,12 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--silence", type=positive("--silence"), default=1.0, help="fault after s without feedback"
+    )
+    p.add_argument(
+        "--write-stall",
+        type=positive("--write-stall"),
+        default=0.5,
+        help="fault after s of a port that takes no bytes (default 0.5)",
     )
     p.add_argument("--duration", type=positive("--duration"), default=None, help="exit after s")
     p.set_defaults(func=run_serial)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+import select
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -113,12 +114,17 @@ class FakeFirmware:
         self.port = FdPort(fd)
         self.received: queue.Queue[tuple[float, str]] = queue.Queue()
         self.stop = threading.Event()
+        #: Cleared: the firmware stops reading (its UART buffer fills, the host's writes stall).
+        self.reading = threading.Event()
+        self.reading.set()
         self.thread = threading.Thread(target=self._read, daemon=True)
         self.thread.start()
 
     def _read(self) -> None:
         buf = b""
         while not self.stop.is_set():
+            if not self.reading.wait(0.05):
+                continue
             data = self.port.read(0.05)
             buf += data
             *lines, buf = buf.split(b"\n")
@@ -126,7 +132,13 @@ class FakeFirmware:
                 self.received.put((time.monotonic(), line.decode()))
 
     def send(self, line: str) -> None:
-        self.port.write(line.encode() + b"\n")
+        data = line.encode() + b"\n"
+        give_up = time.monotonic() + 5.0
+        while data:
+            assert time.monotonic() < give_up, "the host stopped reading the firmware's lines"
+            data = data[self.port.write(data) :]
+            if data:
+                select.select([], [self.fd], [], 0.05)
 
     def next_line(self, want: Callable[[str], bool], timeout: float = 5.0) -> tuple[float, str]:
         """The next host line for which ``want`` holds (others, e.g. repeated S, are skipped)."""
@@ -291,3 +303,73 @@ def _encoded(msg: WheelCommand) -> bytes:
     from convoy.protocol.codec import encode
 
     return encode(msg)
+
+
+def test_a_link_that_stops_draining_is_a_fault_and_the_loop_goes_on(rig: Rig) -> None:
+    """Firmware that stops reading fills the pty: the driver's writes never block, its status
+    says ``fault`` (the link, not the encoders), feedback and the e-stop latch go on, and once
+    the firmware reads again the S of the e-stop reaches it whole with no command after it."""
+    enc = rig.agent.subscribe(
+        keys.encoder_key(FLEET, "R"), EncoderFeedback, mode="queue", maxlen=10_000
+    )
+    status = rig.agent.subscribe(
+        keys.status_key(FLEET, "driver-R"), Status, mode="queue", maxlen=10_000
+    )
+    rig.fw.reading.clear()
+    pub = rig.agent.publisher(keys.cmd_key(FLEET, "R"))
+    seq = [0]
+
+    def flood_and_feed() -> bool:
+        for _ in range(20):
+            pub.put(WheelCommand(left=1.0, right=-1.0, ttl=30.0))
+        seq[0] += 1
+        rig.fw.send(f"E {seq[0]} {seq[0]} {seq[0]} {seq[0] * 20}")
+        return any(
+            r.message.state == "fault" and "not draining" in r.message.detail
+            for r in status.drain()
+        )
+
+    wait_for(rig.agent, flood_and_feed, timeout=20.0)
+    assert rig.driver.counts["line_superseded"] > 0  # only the newest line waited
+    # The loop goes on: feedback still flows and the status keeps coming.
+    n = len(enc.drain())
+    rig.fw.send(f"E {seq[0] + 1} 0 0 {seq[0] * 20 + 20}")
+    wait_for(rig.agent, lambda: len(enc.drain()) > 0)
+    assert n > 0
+    rig.agent.publish(keys.estop_key(FLEET), EStop(reason="stall", estop_id=77), QoS.COMMAND)
+
+    def latched() -> bool:
+        # Still "fault" while the S waits; "stopped" if the pty had room for those 2 bytes.
+        return any(77 in r.message.latches for r in status.drain())
+
+    wait_for(rig.agent, latched, timeout=5.0)
+    rig.fw.drain()
+    rig.fw.reading.set()
+    rig.fw.next_line(lambda s: s == "S", timeout=10.0)
+    wait_for(rig.agent, lambda: rig.driver._waiting_since_ns == 0)
+    wait_for(
+        rig.agent,
+        lambda: any(r.message.state == "stopped" for r in status.drain()),
+        timeout=5.0,
+    )
+    # Nothing but stops after the e-stop's S (a backlog of old C lines may come before it).
+    lines = rig.fw.drain()
+    assert not [s for s in lines if s.startswith("C")], lines
+
+
+def test_the_loop_ends_within_2_s_on_a_link_that_does_not_drain(rig: Rig) -> None:
+    rig.fw.reading.clear()
+    pub = rig.agent.publisher(keys.cmd_key(FLEET, "R"))
+
+    def stalled() -> bool:
+        for _ in range(20):
+            pub.put(WheelCommand(left=1.0, right=1.0, ttl=30.0))
+        return rig.driver._stalled(time.monotonic_ns())
+
+    wait_for(rig.agent, stalled, timeout=20.0)
+    t0 = time.monotonic()
+    rig.driver.ctx.stop.set()
+    rig.driver.ctx.bus.wakeup.set()
+    wait_for(rig.agent, lambda: not rig.driver.reader.is_alive(), timeout=2.0)
+    assert time.monotonic() - t0 < 2.0
+    rig.fw.reading.set()

@@ -133,6 +133,22 @@ class Procs:
         stop_groups([list(self.procs.values())], grace)
 
 
+def robot_time_at(truth: Sequence[Received[Pose]], wall_ns: int) -> float | None:
+    """Robot time of a world at the wall time ``wall_ns``, from its truth in arrival order: that
+    of the last pose its simulator stamped at or before ``wall_ns`` (the step under way when the
+    test acted), or of the first one after it when there is none of the same simulator before
+    (None: none stamped after it has arrived yet, so the step under way is not known)."""
+    before: Pose | None = None
+    for r in truth:
+        p = r.message
+        if p.header.stamp_ns <= wall_ns:
+            before = p
+            continue
+        same = before is not None and before.header.epoch == p.header.epoch
+        return before.robot_time if same and before is not None else p.robot_time
+    return None
+
+
 @dataclass(frozen=True)
 class RobotWindow:
     """A stretch of one robot's truth by its own clock: ``t0`` the robot time when the test acted,
@@ -254,18 +270,8 @@ class Watcher:
         return [r.message for r in self.truth.get(rid, []) if r.message.header.stamp_ns >= wall_ns]
 
     def robot_time_at(self, rid: str, wall_ns: int) -> float | None:
-        """Robot time of ``rid``'s world at the wall time ``wall_ns``: that of the last truth the
-        simulator stamped at or before it (the step under way when the test acted), or of the first
-        one after it when there is none of the same simulator before (None: no truth after yet)."""
-        before: Pose | None = None
-        for r in self.truth.get(rid, []):
-            p = r.message
-            if p.header.stamp_ns <= wall_ns:
-                before = p
-                continue
-            same = before is not None and before.header.epoch == p.header.epoch
-            return before.robot_time if same and before is not None else p.robot_time
-        return None
+        """Robot time of ``rid``'s world at ``wall_ns`` (see :func:`robot_time_at`)."""
+        return robot_time_at(self.truth.get(rid, []), wall_ns)
 
     def robot_window(
         self, rid: str, wall_ns: int, seconds: float, timeout: float, what: str = ""

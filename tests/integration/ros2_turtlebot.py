@@ -20,8 +20,10 @@ stamps. Prints ``turtlebot ready`` once its subscriptions and publishers are dec
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import os
 import signal
 import struct
 import sys
@@ -101,13 +103,17 @@ class Base:
         except Exception:
             return
         tw = msg.twist if stamped else msg
-        v, w = float(tw.linear.x), float(tw.angular.z)
         att = sample.attachment
         seq = stamp = None
         if att is not None:
             raw = att.to_bytes()
             if len(raw) == 33:
                 seq, stamp = struct.unpack_from("<qq", raw)
+        self.command(recv, float(tw.linear.x), float(tw.angular.z), seq, stamp, stamped)
+
+    def command(
+        self, recv: int, v: float, w: float, seq: int | None, stamp: int | None, stamped: bool
+    ) -> None:
         with self.lock:
             self.cmd, self.cmd_ns, self.timed_out = (v, w), time.monotonic_ns(), False
         self.log(kind="cmd", recv_ns=recv, v=v, w=w, seq=seq, stamp=stamp, stamped=stamped)
@@ -213,6 +219,94 @@ def tokens(
     return out
 
 
+#: Definitions the SDK's own (empty) type store is given, dependencies first; it never fetches.
+SDK_DEFS = [
+    ("builtin_interfaces/msg/Time", "int32 sec\nuint32 nanosec\n"),
+    ("std_msgs/msg/Header", "builtin_interfaces/Time stamp\nstring frame_id\n"),
+    ("geometry_msgs/msg/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
+    ("geometry_msgs/msg/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
+    ("geometry_msgs/msg/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"),
+    ("geometry_msgs/msg/Pose",
+        "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n"),
+    ("geometry_msgs/msg/PoseWithCovariance",
+        "geometry_msgs/Pose pose\nfloat64[36] covariance\n"),
+    ("geometry_msgs/msg/TwistWithCovariance",
+        "geometry_msgs/Twist twist\nfloat64[36] covariance\n"),
+]  # fmt: skip
+SDK_TOPICS = {
+    "geometry_msgs/msg/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+    "sensor_msgs/msg/JointState": (
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\n"
+        "float64[] effort\n"
+    ),
+    "sensor_msgs/msg/Imu": (
+        "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\n"
+        "float64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\n"
+        "float64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\n"
+        "float64[9] linear_acceleration_covariance\n"
+    ),
+    "nav_msgs/msg/Odometry": (
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+        "geometry_msgs/TwistWithCovariance twist\n"
+    ),
+}
+
+
+def run_sdk(base: Base, a: argparse.Namespace) -> int:
+    """The same base over zenoh-ros2-sdk (a third-party rmw_zenoh layer), given ROS 2's golden
+    hashes: it would compute wrong ones itself, or try to fetch definitions."""
+    from zenoh_ros2_sdk import ROS2Publisher, ROS2Subscriber  # type: ignore[import-untyped]
+    from zenoh_ros2_sdk.session import ZenohSession  # type: ignore[import-untyped]
+
+    host, port = a.connect[0].split("/", 1)[1].rsplit(":", 1)
+    sdk = ZenohSession.get_instance(host, int(port))
+    for name, text in SDK_DEFS[:5]:
+        sdk.register_message_type(text, name)
+    sdk.register_message_type(SDK_TOPICS["geometry_msgs/msg/Twist"], "geometry_msgs/msg/Twist")
+    for name, text in SDK_DEFS[5:]:
+        sdk.register_message_type(text, name)
+    ns = "/" + a.namespace.strip("/")
+    twist = "geometry_msgs/msg/Twist"
+
+    def on_twist(msg: Any) -> None:
+        base.command(time.time_ns(), float(msg.linear.x), float(msg.angular.z), None, None, False)
+
+    common = {"router_ip": host, "router_port": int(port), "domain_id": a.domain}
+    sub = ROS2Subscriber(
+        f"{ns}/cmd_vel", twist, on_twist, msg_definition=SDK_TOPICS[twist],
+        type_hash=HASH[twist], node_name="turtlebot3_node", namespace=ns, **common,
+    )  # fmt: skip
+    pubs = {
+        topic: ROS2Publisher(
+            f"{ns}/{topic}",
+            ros_type,
+            msg_definition=SDK_TOPICS[ros_type],
+            type_hash=HASH[ros_type],
+            node_name="turtlebot3_node",
+            namespace=ns,
+            **common,
+        )
+        for topic, (ros_type, _) in base.messages().items()
+    }
+    print("turtlebot ready", flush=True)
+    period = 1.0 / a.rate
+    start = time.monotonic()
+    k = 0
+    while not base.stop.is_set():
+        if a.duration is not None and time.monotonic() - start > a.duration:
+            break
+        base.tick(period)
+        for topic, (_, msg) in base.messages().items():
+            pubs[topic].publish(**{f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)})
+        k += 1
+        base.stop.wait(max(0.0, start + k * period - time.monotonic()))
+    sub.close()
+    for pub in pubs.values():
+        pub.close()
+    sys.stdout.flush()
+    os._exit(0)  # the SDK's session threads can hold the interpreter's exit
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--connect", action="append", default=[])
@@ -227,10 +321,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--joint-names", default="wheel_left_joint,wheel_right_joint")
     p.add_argument("--trace", default=None)
     p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--sdk", action="store_true", help="speak through zenoh-ros2-sdk (Twist only)")
     a = p.parse_args(argv)
     base = Base(a)
     signal.signal(signal.SIGTERM, lambda *_: base.stop.set())
     signal.signal(signal.SIGINT, lambda *_: base.stop.set())
+    if a.sdk:
+        return run_sdk(base, a)
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("connect/endpoints", json.dumps(a.connect))

@@ -23,6 +23,7 @@ from convoy.agents.runtime.processes import spawn_logged
 from convoy.agents.tools.track import start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
+from convoy.protocol.config import free_port
 from convoy.protocol.messages import EStop
 from convoy.protocol.messages import Path as ConvoyPath
 
@@ -58,12 +59,18 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[Procs,
 
 
 def turtlebot(
-    procs: Procs, w: Watcher, name: str, ns: str, pose: tuple[float, float, float], *extra: str
+    procs: Procs,
+    w: Watcher,
+    name: str,
+    ns: str,
+    pose: tuple[float, float, float],
+    *extra: str,
+    connect: str | None = None,
 ) -> Path:
-    """Start an emulated base; return its trace file."""
+    """Start an emulated base (connected to the watcher, or ``connect``); return its trace."""
     trace = procs.log_dir / f"{name}.trace.jsonl"
     log = procs.log_dir / f"{name}.log"
-    argv = [sys.executable, str(TURTLEBOT), "--connect", w.endpoint, "--namespace", ns]
+    argv = [sys.executable, str(TURTLEBOT), "--connect", connect or w.endpoint, "--namespace", ns]
     argv += [f"--start={pose_arg(pose)}", "--trace", str(trace), *extra]
     procs.procs[name] = spawn_logged(argv, log, cwd=str(REPO))
     procs.logs[name] = log
@@ -186,6 +193,32 @@ def _leader_rig(procs: Procs, w: Watcher, *extra: str) -> Path:
     w.send_path("L", circle())
     tracking(procs, w, ["L"])
     return trace
+
+
+def test_a_leader_on_a_zenoh_ros2_sdk_base_tracks_the_circle(rig: tuple[Procs, Watcher]) -> None:
+    """The same base spoken through zenoh-ros2-sdk, a third-party rmw_zenoh layer: the driver's
+    Twist and the SDK's JointState, Imu and Odometry meet on the same keys and decode."""
+    procs, w = rig
+    # as on a robot: the SDK's session and the driver's second one meet at a router (the SDK's
+    # peers gossip only to routers), the convoy keys stay on the driver's first session
+    router = f"tcp/127.0.0.1:{free_port()}"
+    procs.spawn("rmw_zenohd", "router", "--listen", router)
+    wait_until(lambda: "listening" in procs.log("rmw_zenohd"), 20.0, "the router")
+    trace = turtlebot(procs, w, "tb1", "/tb1", START, "--sdk", connect=router)
+    driver(procs, w, "L", "/tb1", "--ros-endpoint", router)
+    agent(procs, w, "L", START, None)
+    up(procs, w, ["L", "driver-L"])
+    w.send_path("L", circle())
+    tracking(procs, w, ["L"])
+    t0 = time.time_ns()
+    w.wait(lambda: time.time_ns() > t0 + 4 * NS, 8.0, "4 s of tracking")
+    late = [r.message for r in w.truth["L"] if r.recv_ns > t0]
+    assert len(late) > 100
+    worst = max(off_circle(p.x, p.y) for p in late)
+    assert worst < 0.05, f"{worst:.3f} m off the circle"
+    moving = [c for c in cmds(trace) if c["recv_ns"] > t0]
+    assert moving and all(0.0 < c["v"] <= 0.22 + 1e-9 for c in moving[-20:]), moving[-3:]
+    assert w.status["driver-L"][-1].message.rejected == ()
 
 
 def test_estop_brings_a_zero_twist_to_the_base_within_100ms(rig: tuple[Procs, Watcher]) -> None:

@@ -20,7 +20,10 @@ What the fleet sees (status, liveliness, the partition's "heard again") goes thr
 Figures: tracking of each robot per phase (rms distance of its true position from the reference
 point its agent chose for that step, and from the leader's path), every wheel speed commanded and
 measured against the path's own wheel-speed profile, and the partition's detection and rejoin
-times. Each test prints its figures and writes them to ``netns_figures.json`` in its tmp dir
+times. Loss and the cut last a wall time (what a network fault is); what the robots did is judged
+on each one's own clock (its driver's robot time, placed in wall time by the driver's own stamps),
+so every window covers the same stretch of each robot's run on an idle machine and a loaded one.
+Each test prints its figures and writes them to ``netns_figures.json`` in its tmp dir
 (docs/faults.md quotes them).
 """
 
@@ -47,6 +50,7 @@ from agent_helpers import (
     long_circle,
     pose_arg,
     resume_all,
+    robot_time_at,
     wait_until,
 )
 from convoy.agents.core.controllers import to_wheels
@@ -74,8 +78,8 @@ CLIENT = str(REPO / "deploy" / "zenoh" / "client.json5")
 ROUTER = str(REPO / "deploy" / "zenoh" / "router.json5")
 ROBOT_ROUTER = str(REPO / "deploy" / "zenoh" / "robot-router.json5")
 ON_BOARD = "tcp/127.0.0.1:7448"  # the robot router's listener (robot-router.json5)
-START = 3.0  # s after the path is acknowledged: every follower is on the circle by then
-WINDOW = 5.0  # s of real time measured per run
+START = 3.0  # s of robot time after the path is acknowledged: every follower is on the circle
+WINDOW = 5.0  # s of each robot's own time measured per run
 SPEC = PROFILES["default"]
 
 
@@ -87,6 +91,17 @@ def wheel_profile(traj: Trajectory, n: int = 4000) -> float:
         left, right = to_wheels(SPEC, ref.v, ref.w)
         peak = max(peak, abs(left), abs(right))
     return peak
+
+
+@dataclass(frozen=True)
+class Span:
+    """One robot's measured window: robot times ``t0``-``t1`` of its own driver, and the wall
+    times its driver stamped on the first and the last truth of it."""
+
+    t0: float
+    t1: float
+    w0: int
+    w1: int
 
 
 @dataclass
@@ -124,28 +139,36 @@ class Fleet:
 
         return wait_until(check, timeout, what)
 
-    def pause(self, seconds: float) -> None:
-        """Let the fleet run for ``seconds`` of real time (a duration, not synchronisation)."""
-        until = time.monotonic() + seconds
-        self.wait(lambda: time.monotonic() >= until, seconds + 5.0, f"{seconds} s of running")
+    def robot_time(self, rid: str, wall_ns: int) -> float | None:
+        """``rid``'s robot time at the wall time ``wall_ns``, from its on-board truth."""
+        return robot_time_at(self.truth[rid], wall_ns)
 
-    def offset_ns(self, rid: str) -> int:
-        """Wall-clock time of robot_time 0 of ``rid``'s driver (each sim is paced by the wall
-        clock, so the smallest receive-minus-robot-time is the offset plus the least latency)."""
-        return min(r.recv_ns - int(r.message.robot_time * NS) for r in self.truth[rid])
+    def ran(self, rid: str, wall_ns: int, seconds: float) -> bool:
+        """Whether ``rid``'s driver has run ``seconds`` of robot time past ``wall_ns``."""
+        t = self.robot_time(rid, wall_ns)
+        return t is not None and self.truth[rid][-1].message.robot_time >= t + seconds - 1e-9
 
-    def truth_in(self, rid: str, t0_ns: int, t1_ns: int) -> list[Pose]:
-        """``rid``'s true poses whose robot time falls in the wall-clock window (so a sample
-        delayed by the lossy link still counts in the phase it belongs to)."""
-        off = self.offset_ns(rid)
-        return [
-            r.message
-            for r in self.truth[rid]
-            if t0_ns <= off + int(r.message.robot_time * NS) <= t1_ns
-        ]
+    def run_for(self, wall_ns: int, seconds: float, what: str) -> None:
+        """Wait until every robot's driver has run ``seconds`` of robot time past ``wall_ns``."""
+        self.wait(lambda: all(self.ran(r, wall_ns, seconds) for r in IDS), seconds + 30.0, what)
 
-    def tracking(self, rid: str, t0_ns: int, t1_ns: int) -> dict[str, float]:
-        truth = self.truth_in(rid, t0_ns, t1_ns)
+    def span(self, rid: str, wall_ns: int, start: float, length: float) -> Span:
+        """``rid``'s window from ``start`` to ``start + length`` s of robot time past ``wall_ns``
+        (every sample of it on board: see :meth:`run_for`)."""
+        t = self.robot_time(rid, wall_ns)
+        assert t is not None, f"no truth of {rid} after the window's start"
+        t0, t1 = t + start, t + start + length
+        inside = [r.message for r in self.truth[rid] if t0 <= r.message.robot_time <= t1]
+        assert inside, f"no truth of {rid} in robot time {t0:.2f}-{t1:.2f}"
+        return Span(t0, t1, inside[0].header.stamp_ns, inside[-1].header.stamp_ns)
+
+    def truth_in(self, rid: str, span: Span) -> list[Pose]:
+        """``rid``'s true poses in robot time ``span`` (a sample delayed by the lossy link still
+        counts in the window it belongs to)."""
+        return [r.message for r in self.truth[rid] if span.t0 <= r.message.robot_time <= span.t1]
+
+    def tracking(self, rid: str, span: Span) -> dict[str, float]:
+        truth = self.truth_in(rid, span)
         assert len(truth) > 50, f"{rid}: only {len(truth)} truth samples in the window"
         refs = self.ref[rid]
         to_ref = [
@@ -161,19 +184,21 @@ class Fleet:
             "samples": len(truth),
         }
 
-    def peak_wheel(self, since_ns: int = 0) -> dict[str, float]:
-        """Per robot: the largest wheel speed commanded or measured since ``since_ns``."""
+    def peak_wheel(self, since_ns: dict[str, int] | int = 0) -> dict[str, float]:
+        """Per robot: the largest wheel speed commanded or measured from the wall time
+        ``since_ns`` on (one for all, or one per robot), by its sender's stamp."""
         peaks: dict[str, float] = {}
         for rid in IDS:
+            since = since_ns if isinstance(since_ns, int) else since_ns[rid]
             speeds = [
                 max(abs(c.message.left), abs(c.message.right))
                 for c in self.cmd[rid]
-                if c.recv_ns >= since_ns
+                if c.message.header.stamp_ns >= since
             ]
             speeds += [
                 max(abs(e.message.left_speed), abs(e.message.right_speed))
                 for e in self.enc[rid]
-                if e.recv_ns >= since_ns
+                if e.message.header.stamp_ns >= since
             ]
             peaks[rid] = round(max(speeds, default=0.0), 3)
         return peaks
@@ -289,21 +314,25 @@ def run_fleet(lab: Lab, out: Path, name: str) -> Iterator[Fleet]:
         w.close()
 
 
-def _figures(f: Fleet, t0: int, t1: int, since: int | None = None) -> dict[str, Any]:
+def _figures(f: Fleet, spans: dict[str, Span], since: int) -> dict[str, Any]:
     return {
-        "tracking": {rid: f.tracking(rid, t0, t1) for rid in IDS},
-        "peak_wheel_rad_s": f.peak_wheel(t0),
+        "tracking": {rid: f.tracking(rid, spans[rid]) for rid in IDS},
+        "peak_wheel_rad_s": f.peak_wheel({rid: spans[rid].w0 for rid in IDS}),
         "start_peak_wheel_rad_s": f.peak_wheel(),
         "profile_rad_s": f.profile,
         "states": {rid: sorted({r.message.state for r in f.watcher.status[rid]}) for rid in IDS},
-        # What each robot said other than tracking from the loss on (s from the window's start;
-        # negative: before it): a hold (a retransmission stall past the deadline) explains a gap
-        # to the reference in the window.
+        # What each robot said other than tracking from the loss on (s from the window's start,
+        # by the agent's stamp; negative: before it): a hold (a retransmission stall past the
+        # deadline) explains a gap to the reference in the window.
         "not_tracking_in_window": {
             rid: [
-                (round((r.recv_ns - t0) / NS, 2), r.message.state, r.message.detail[:60])
+                (
+                    round((h.stamp_ns - spans[rid].w0) / NS, 2),
+                    r.message.state,
+                    r.message.detail[:60],
+                )
                 for r in f.watcher.status[rid]
-                if (t0 if since is None else since) <= r.recv_ns <= t1
+                if since <= (h := r.message.header).stamp_ns <= spans[rid].w1
                 and r.message.state != "tracking"
             ][:8]
             for rid in IDS
@@ -312,17 +341,26 @@ def _figures(f: Fleet, t0: int, t1: int, since: int | None = None) -> dict[str, 
 
 
 def _measure(f: Fleet, loss: float) -> dict[str, Any]:
-    """Track for WINDOW s of the circle (loss on F1's link from before the window starts)."""
+    """Track for WINDOW s of each robot's own time from START s after the path was acknowledged
+    (loss on F1's link from before the window starts)."""
     lossy = f.lab.hosts[LOSSY]
     loss_ns = time.time_ns()
     if loss > 0:
         lossy.loss(loss)
-    t0, t1 = f.go_ns + int(START * NS), f.go_ns + int((START + WINDOW) * NS)
-    f.wait(lambda: time.time_ns() > t1, START + WINDOW + 10.0, "the measured window")
+    f.run_for(f.go_ns, START + WINDOW, "the measured window of every robot's own time")
     lossy.heal()
-    f.pause(1.0)  # samples delayed by the lossy link still arrive
+    spans = {rid: f.span(rid, f.go_ns, START, WINDOW) for rid in IDS}
+    # Statuses cross the lossy link: wait for one stamped after each window (they come in order).
+    f.wait(
+        lambda: all(
+            any(r.message.header.stamp_ns > spans[rid].w1 for r in f.watcher.status[rid])
+            for rid in IDS
+        ),
+        20.0,
+        "every robot's statuses of the window",
+    )
     f.procs.check_running()
-    return _figures(f, t0, t1, since=loss_ns)
+    return _figures(f, spans, since=loss_ns)
 
 
 def _partition(f: Fleet) -> dict[str, Any]:
@@ -337,7 +375,10 @@ def _partition(f: Fleet) -> dict[str, Any]:
         "F2 to hold behind the cut-off F1",
     )
     f.wait(lambda: time.time_ns() >= cut_ns + 3 * NS, 5.0, "3 s of partition")
-    leader_moving = w.moving("L", cut_ns + NS)
+    # (on board: L's own record, which the cut does not touch)
+    leader_moving = any(
+        r.message.v > 0.02 for r in f.truth["L"] if r.message.header.stamp_ns >= cut_ns + NS
+    )
     n_truth = len(w.truth[LOSSY])
     host.heal()
     heal_ns = time.time_ns()
@@ -346,19 +387,25 @@ def _partition(f: Fleet) -> dict[str, Any]:
     # F2 (F1's did not reach it): they wait for an operator's Resume naming the latches.
     f.wait(lambda: all(latched(w, r) for r in ("F1", "F2")), 10.0, "F1 and F2 to latch their holds")
     held = {r: (w.state(r), w.status[r][-1].message.detail) for r in ("F1", "F2")}
-    f.pause(1.0)
-    still = not w.moving(LOSSY, time.time_ns() - NS // 2) and not w.moving("F2", heal_ns)
+    # Still from the heal to 1 s of each one's own time past the latch, by its on-board truth.
+    f.run_for(time.time_ns(), 1.0, "1 s of every robot's own time latched")
+    still = not any(
+        r.message.v > 0.02
+        for rid in (LOSSY, "F2")
+        for r in f.truth[rid]
+        if r.message.header.stamp_ns >= heal_ns
+    )
     resume_ns = time.time_ns()
     resume_all(w, IDS)
     rejoin = f.wait(lambda: f.all_tracking_and_moving(resume_ns), 20.0, "the fleet rejoined")
-    f.pause(2.0)
+    # 2 s of each robot's own time back on the circle, for a sprint to show in the peaks
+    f.run_for(time.time_ns(), 2.0, "2 s of every robot's own time after the rejoin")
     f.procs.check_running()
-    # Where F1 was when the cut began and when it ended, on its driver's own clock: the watcher
-    # may lag the fleet on a busy machine, so the last sample received is not "now".
-    off = f.offset_ns(LOSSY)
-    timed = [(off + int(r.message.robot_time * NS), r.message) for r in f.truth[LOSSY]]
-    at_cut = max((x for x in timed if x[0] <= cut_ns), key=lambda x: x[0])[1]
-    at_heal = min((x for x in timed if x[0] >= heal_ns), key=lambda x: x[0])[1]
+    # Where F1 was when the cut began and when it ended, by its driver's own stamps: the
+    # watcher may lag the fleet on a busy machine, so the last sample received is not "now".
+    stamped = [r.message for r in f.truth[LOSSY]]
+    at_cut = [p for p in stamped if p.header.stamp_ns <= cut_ns][-1]
+    at_heal = next(p for p in stamped if p.header.stamp_ns >= heal_ns)
     return {
         "f2_holding_after_s": round(detect, 3),
         "leader_moving_during_cut": leader_moving,

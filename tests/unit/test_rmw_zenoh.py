@@ -337,3 +337,158 @@ def test_dds_style_has_bridge_keys_no_tokens_no_attachment() -> None:
     )
     assert raw.puts[0][2] is None
     assert math.isfinite(len(raw.puts[0][1]))
+
+
+# --- the driver (convoy ros2) on the in-memory bus and an in-memory ROS transport ---------------
+
+FLEET = "f"
+
+
+def _time(ns: int) -> object:
+    return rt.make(
+        "builtin_interfaces/msg/Time", sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000
+    )
+
+
+def _joint_state(ns: int, names: list[str], pos: list[float]) -> object:
+    import numpy as np
+
+    header = rt.make("std_msgs/msg/Header", stamp=_time(ns), frame_id="")
+    return rt.typestore().types["sensor_msgs/msg/JointState"](
+        header=header,
+        name=names,
+        position=np.array(pos, dtype=np.float64),
+        velocity=np.array([], dtype=np.float64),
+        effort=np.array([], dtype=np.float64),
+    )
+
+
+def _imu(yaw: float) -> object:
+    import numpy as np
+
+    q = rt.make(
+        "geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)
+    )
+    return rt.make(
+        "sensor_msgs/msg/Imu",
+        header=rt.make("std_msgs/msg/Header", stamp=_time(1), frame_id="imu_link"),
+        orientation=q,
+        orientation_covariance=np.zeros(9),
+        angular_velocity=_vec(0.0, 0.0, 0.0),
+        angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=_vec(0.0, 0.0, 0.0),
+        linear_acceleration_covariance=np.zeros(9),
+    )
+
+
+class DriverRig:
+    def __init__(self, **kw: object) -> None:
+        from convoy.agents.nodes.ros2_driver import MODELS, Ros2Driver, model_spec
+        from convoy.agents.runtime.agent import AgentContext
+        from convoy.protocol.memory import MemoryNetwork
+
+        self.net = MemoryNetwork()
+        self.agent = self.net.bus("L")
+        self.raw = MemoryRaw()
+        ctx = AgentContext(self.net.bus("driver-L"), FLEET, "robot", "driver-L")
+        self.spec = model_spec(MODELS["burger"], 4096)
+        node = rz.RosNode(self.raw, "convoy_L", "/tb1")
+        self.driver = Ros2Driver(ctx, "L", node, self.spec, max_turn=2.84, **kw)  # type: ignore[arg-type]
+        self.base = rz.RosNode(self.raw, "base", "/tb1")
+        self.joints = self.base.publisher("joint_states", "sensor_msgs/msg/JointState")
+        self.imu = self.base.publisher("imu", "sensor_msgs/msg/Imu")
+        self.cmd_vel = self.base.subscribe("cmd_vel", "geometry_msgs/msg/Twist", maxlen=1000)
+
+    def twists(self) -> list[tuple[float, float]]:
+        return [(r.message.linear.x, r.message.angular.z) for r in self.cmd_vel.drain()]
+
+
+def test_driver_turns_joint_states_into_encoder_counts_with_the_imu_heading() -> None:
+    from convoy.protocol import keys
+    from convoy.protocol.messages import EncoderFeedback
+
+    rig = DriverRig(imu_yaw_offset=math.pi / 2)
+    enc = rig.agent.subscribe(keys.encoder_key(FLEET, "L"), EncoderFeedback, mode="queue")
+    rig.imu.publish(_imu(0.25))
+    t0 = 1_700_000_000 * 1_000_000_000
+    rig.joints.publish(_joint_state(t0, ["wheel_right_joint", "wheel_left_joint"], [-0.5, 1.0]))
+    rig.joints.publish(
+        _joint_state(t0 + 20_000_000, ["wheel_right_joint", "wheel_left_joint"], [-0.4, 1.1])
+    )
+    rig.driver.poll()
+    got = [r.message for r in enc.drain()]
+    assert [(e.left_ticks, e.right_ticks) for e in got] == [
+        (math.floor(1.0 * 4096 / (2 * math.pi)), math.floor(-0.5 * 4096 / (2 * math.pi))),
+        (math.floor(1.1 * 4096 / (2 * math.pi)), math.floor(-0.4 * 4096 / (2 * math.pi))),
+    ]
+    assert got[0].left_ticks == 651 and got[0].right_ticks == -326
+    assert [e.robot_time for e in got] == [0.0, pytest.approx(0.02)]
+    assert got[0].heading == pytest.approx(0.25 + math.pi / 2)
+    assert got[0].ticks_per_rev == 4096 and [e.step for e in got] == [0, 1]
+    assert got[1].left_speed == pytest.approx(
+        (got[1].left_ticks - got[0].left_ticks) * 2 * math.pi / 4096 / 0.02
+    )
+
+
+def test_driver_sends_v_and_w_from_the_wheels_and_zero_when_the_ttl_lapses() -> None:
+    import time
+
+    from convoy.protocol import keys
+    from convoy.protocol.messages import WheelCommand
+
+    rig = DriverRig(stop_period=0.05)
+    rig.driver.poll()
+    assert rig.twists() == [(0.0, 0.0)]  # the first pass finds no command: stopped
+    rig.agent.publish(keys.cmd_key(FLEET, "L"), WheelCommand(left=2.0, right=4.0, ttl=0.1))
+    rig.driver.poll()
+    ((v, w),) = rig.twists()
+    assert v == pytest.approx(0.033 * (4.0 + 2.0) / 2)
+    assert w == pytest.approx(0.033 * (4.0 - 2.0) / (2 * 0.080))
+    deadline = time.monotonic() + 2.0
+    seen: list[tuple[float, float]] = []
+    while len(seen) < 3 and time.monotonic() < deadline:
+        rig.driver.poll()
+        seen += rig.twists()
+        time.sleep(0.005)  # polling the loop, as its own wait would
+    assert seen[:3] == [(0.0, 0.0)] * 3  # the lapse, then zero repeated while stopped
+
+
+def test_driver_caps_the_turn_rate_keeping_the_arc() -> None:
+    from convoy.agents.nodes.ros2_driver import MODELS, model_spec, twist_for
+
+    spec = model_spec(MODELS["burger"], 4096)
+    v, w = twist_for(spec, 1.0, -5.0, 5.0)  # a spin on the spot beyond 1 rad/s
+    assert v == pytest.approx(0.0) and w == pytest.approx(1.0)
+    v, w = twist_for(spec, 0.5, 3.0, 6.0)
+    v0, w0 = 0.033 * 9 / 2, 0.033 * 3 / 0.16
+    assert w0 > 0.5 and w == pytest.approx(0.5) and v / w == pytest.approx(v0 / w0)
+    v, w = twist_for(spec, 10.0, 100.0, 100.0)  # beyond the wheel limit: 0.22 m/s
+    assert v == pytest.approx(0.22) and w == pytest.approx(0.0)
+
+
+def test_driver_estop_sends_zero_at_once_and_ignores_commands() -> None:
+    from convoy.protocol import keys
+    from convoy.protocol.bus import QoS
+    from convoy.protocol.messages import EStop, WheelCommand
+
+    rig = DriverRig()
+    rig.agent.publish(keys.cmd_key(FLEET, "L"), WheelCommand(left=2.0, right=2.0, ttl=0.3))
+    rig.driver.poll()
+    rig.twists()
+    rig.agent.publish(keys.estop_key(FLEET), EStop(reason="t", estop_id=3), QoS.COMMAND)
+    rig.agent.publish(keys.cmd_key(FLEET, "L"), WheelCommand(left=2.0, right=2.0, ttl=0.3))
+    rig.driver.poll()
+    assert rig.twists() == [(0.0, 0.0)]
+    assert rig.driver.counts["cmd_during_estop"] == 1
+
+
+def test_driver_fault_names_the_joints_that_never_came() -> None:
+    import time
+
+    rig = DriverRig(silence=0.01)
+    rig.joints.publish(_joint_state(5, ["left", "right"], [0.0, 0.0]))
+    time.sleep(0.02)  # past the silence the fault is judged on
+    rig.driver.poll()
+    detail = rig.driver.fault_detail(time.monotonic_ns())
+    assert detail == "joint_states has no wheel_left_joint, wheel_right_joint (names: left, right)"
+    assert rig.driver.status.state == "fault"

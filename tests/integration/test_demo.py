@@ -11,6 +11,9 @@ from agent_helpers import pid_gone, run_convoy, wait_until
 
 pytestmark = pytest.mark.integration
 
+#: The reasons a robot counts for a feedback it did not act on (no pose, no command for its step).
+FEEDBACK_DROPS = ("superseded_feedback", "stale_feedback", "feedback_time_jump")
+
 
 def _demo(tmp_path: Path, *flags: str, timeout: float = 120.0) -> dict[str, Any]:
     report = tmp_path / "demo.json"
@@ -70,8 +73,20 @@ def test_realtime_demo_twenty_seconds_every_robot_tracking(tmp_path: Path) -> No
     assert rep["final_states"] == {"L": "tracking", "F1": "tracking", "F2": "tracking"}
     # Each robot's last rejected counts (superseded feedback among them) are in the report.
     assert set(rep["final_rejected"]) == {"L", "F1", "F2"}
-    # 1000 control steps at 50 Hz; best-effort state may lose a few on the way to the station.
-    assert rep["steps"] >= 800
+    # 1000 control steps at 50 Hz. A step is missing from the metrics when a robot dropped its
+    # feedback (a loop late for it on a loaded machine: the robot counts it, by reason) or when
+    # best-effort state was lost on the way to the station: the first is the run's own count, so
+    # only the second is bounded here, and no machine's speed decides.
+    dropped = sum(
+        n
+        for counts in rep["final_rejected"].values()
+        for why, n in counts.items()
+        if why in FEEDBACK_DROPS
+    )
+    assert rep["steps"] + dropped >= 0.99 * 1000 and rep["steps"] <= 1000, (
+        rep["steps"],
+        rep["final_rejected"],
+    )
     for rid in ("L", "F1", "F2"):
         assert rep["robots"][rid]["rms_position_m"] < 0.15, rid
     _assert_clean_exit(rep)

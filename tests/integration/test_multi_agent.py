@@ -212,5 +212,10 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
     os.killpg(procs[0].pid, signal.SIGTERM)  # the station writes its report on the way out
     assert procs[0].wait(timeout=30) == 0
     got = json.loads(report.read_text())
-    # Real time on a shared machine: a late pass can lose a step, but held puts must all go.
-    assert got["steps"] >= 0.8 * duration / 0.02, got["steps"]
+    # Real time on a shared machine: a late pass can lose a step (each robot counts the feedback
+    # it dropped, by reason, in its status), but held puts must all go: every step no robot says
+    # it dropped is recorded, but for a rare best-effort loss on the way.
+    steps = round(duration / 0.02)
+    drops = ("superseded_feedback", "stale_feedback", "feedback_time_jump")
+    dropped = sum(n for st in state.values() for why, n in st.rejected if why in drops)
+    assert 0.99 * steps <= got["steps"] + dropped and got["steps"] <= steps, (got["steps"], state)

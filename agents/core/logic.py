@@ -399,6 +399,11 @@ class FollowerLogic(_RobotLogic):
             kwargs["window"] = window
         self.follower = PathFollower(spec, gap=gap, **kwargs, **(gains or {}))  # type: ignore[arg-type]
         self.mimic = MimicFollower(spec, gap=gap)
+        #: The predecessor's pose stream by its epoch, and the offset that continues its arc
+        #: length across a restart: a restarted agent counts from 0 again, from where its last
+        #: run stopped, and without the offset its trail would look reversing for good.
+        self._pred_epoch: int | None = None
+        self._pred_offset = 0.0
 
     @property
     def envelope(self) -> float | None:
@@ -438,6 +443,12 @@ class FollowerLogic(_RobotLogic):
         # clocks agree (one sim clock; synchronised clocks on hardware); it is clamped to
         # [0, MAX_PRED_AGE], so an unsynchronised clock costs at most that much extrapolation.
         age = min(MAX_PRED_AGE, max(0.0, fb.robot_time - pred.robot_time))
+        epoch = pred.header.epoch
+        if epoch != self._pred_epoch:
+            trail = self.follower.trail
+            if self._pred_epoch is not None and trail is not None:
+                self._pred_offset = trail.latest_s - pred.arc_length
+            self._pred_epoch = epoch
         out = self.follower.compute(
             est.x,
             est.y,
@@ -446,7 +457,7 @@ class FollowerLogic(_RobotLogic):
             pred.y,
             pred.theta,
             pred.v,
-            pred.arc_length,
+            pred.arc_length + self._pred_offset,
             dt if dt > 0 else 1e-3,
             age=age,
         )

@@ -27,8 +27,9 @@ from convoy.protocol.text import printable
 
 __all__ = ["STALE_AFTER", "Operator"]
 
-#: A row whose last status is older than this (s, on the station's clock) shows ``stale``.
-STALE_AFTER = 2.0
+#: A row whose last status is older than this (s, on the station's clock) shows ``stale``: two
+#: status periods, so a frozen or dead agent's row says ``tracking`` for at most a second.
+STALE_AFTER = 1.0
 
 #: Times an e-stop or a resume is sent: a wireless stop request must survive a lost packet (one
 #: id is one latch, so a repeat changes nothing at the robot).

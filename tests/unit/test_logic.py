@@ -114,3 +114,29 @@ def test_leader_reference_starts_at_the_first_feedback_after_the_path() -> None:
     d = lead.on_feedback(_fb(6, t=0.08 + 0.42))
     assert lead.t_ref == 0.02 or math.isclose(lead.t_ref, 0.02)
     assert max(abs(d.left), abs(d.right)) < 0.2 * 7.07  # a gentle start, not a lunge
+
+
+def test_a_restarted_predecessor_counting_its_arc_from_zero_is_followed_on() -> None:
+    """A predecessor agent restarted (a new epoch) resumes from its last pose with its arc length
+    at 0 again: the trail continues from where the last run left off, never 'reversing'."""
+    from convoy.protocol.messages import Header
+
+    def pose(y: float, s: float, t: float, epoch: int) -> Pose:
+        p = _pred(y, t)
+        return Pose(
+            x=p.x, y=y, theta=p.theta, v=p.v, w=0.0, quality=1.0, arc_length=s, robot_time=t,
+            step=0, header=Header(source="L", epoch=epoch, seq=1, stamp_ns=0),
+        )  # fmt: skip
+
+    fl = FollowerLogic(SPEC, gap=0.3, start=(0.0, -0.3, math.pi / 2), controller="smc")
+    for k in range(50):
+        d = fl.on_feedback(_fb(k), pose(0.004 * k, 0.004 * k, 0.02 * k, epoch=1), True)
+    assert d.state == "tracking"
+    y0 = 0.004 * 49
+    for k in range(50, 100):
+        moved = 0.004 * (k - 50)
+        d = fl.on_feedback(_fb(k), pose(y0 + moved, moved, 0.02 * k, epoch=2), True)
+        assert d.state == "tracking", (k, d.detail)
+    # The gap is measured across the restart: this follower stood still while its predecessor
+    # drove 0.196 m in each run, so its gap error is both runs' travel, not the second's alone.
+    assert abs(d.gap_error - 2 * 0.196) < 0.01, d.gap_error

@@ -581,7 +581,8 @@ def run_ros2(ns: argparse.Namespace) -> int:
         check("--truth-topic", lambda: qualify(namespace, ns.truth_topic))
     if ns.ros_endpoint is not None:
         check("--ros-endpoint", lambda: _ros_config(ns.ros_endpoint))
-    log_file = open(ns.odom_log, "w", newline="") if ns.odom_log else None  # noqa: SIM115
+    # line-buffered: the pairs are there to read while the robot runs
+    log_file = open(ns.odom_log, "w", newline="", buffering=1) if ns.odom_log else None  # noqa: SIM115
     try:
         with (
             agent_session(ns, "robot", driver_id) as ctx,

@@ -137,7 +137,8 @@ def test_ros2_leader_and_follower_track_a_circle_under_the_station(
     turtlebot(procs, w, "tb1", "/tb1", poses[0])
     turtlebot(procs, w, "tb2", "/tb2", poses[1])
     procs.spawn("ground", "ground", "run", "--fleet", w.fleet, *w.connect_args())
-    driver(procs, w, "L", "/tb1")
+    odom_log = procs.log_dir / "odom.csv"
+    driver(procs, w, "L", "/tb1", "--odom-log", str(odom_log))
     driver(procs, w, "F1", "/tb2", "--cmd-type", "twist_stamped")
     agent(procs, w, "L", poses[0], None)
     agent(procs, w, "F1", poses[1], "L")
@@ -161,6 +162,10 @@ def test_ros2_leader_and_follower_track_a_circle_under_the_station(
     assert cmds(procs.log_dir / "tb1.trace.jsonl")[-1]["stamped"] is False
     drv = [r.message for r in w.status["driver-L"]]
     assert drv[-1].state == "tracking" and "odom-estimate gap" in drv[-1].detail, drv[-1]
+    # the base's own odometry, recorded beside convoy's estimate, agrees with it
+    rows = odom_log.read_text().splitlines()
+    assert rows[0].split(",")[-1] == "gap" and len(rows) > 100
+    assert max(float(r.split(",")[-1]) for r in rows[1:]) < 0.05
 
 
 def test_mixed_fleet_ros2_leader_with_a_simulated_follower(rig: tuple[Procs, Watcher]) -> None:

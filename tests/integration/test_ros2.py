@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import sys
 import threading
 import time
@@ -278,6 +279,19 @@ def test_kill9_of_the_driver_stops_the_base_on_its_own_timeout_and_the_agent_hol
     # the robot really stops (truth from the base stops with the driver, so read the agent)
     w.wait(lambda: w.state("L") == "holding", 5.0, "the leader to hold without feedback")
     assert "no feedback" in w.status["L"][-1].message.detail
+
+
+def test_a_stopped_driver_leaves_the_base_told_to_stop(rig: tuple[Procs, Watcher]) -> None:
+    procs, w = rig
+    trace = _leader_rig(
+        procs, w, "--timeout", "5"
+    )  # the base's own timeout cannot be what stops it
+    term_ns = time.time_ns()
+    procs.signal("drv-L", signal.SIGTERM)
+    assert procs.procs["drv-L"].wait(timeout=10) == 0
+    after = [c for c in cmds(trace) if c["recv_ns"] >= term_ns]
+    assert after and after[-1]["v"] == 0.0 and after[-1]["w"] == 0.0, after[-3:]
+    assert (after[-1]["recv_ns"] - term_ns) / NS < 2.0
 
 
 def test_missing_wheel_joints_are_a_fault_naming_them(rig: tuple[Procs, Watcher]) -> None:

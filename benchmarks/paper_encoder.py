@@ -12,7 +12,10 @@ per shape and seed, then the mean and worst over the seeds:
 - ``|dw|/s``: the turn rate's total variation a second, rad/s per s.
 
     .venv/bin/python benchmarks/paper_encoder.py [--seeds 0-4] [--shapes circle,square,figure8]
-        [--duration 60] [--workers 2]
+        [--duration 60] [--workers 2] [--noise paper]
+
+``--noise realistic`` gives the fine encoder's figures for comparison (before and after are then
+the same runs: its estimator is not the coarse one).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from unittest import mock
 import numpy as np
 from convoy.agents.core import build
 from convoy.agents.tools.track import RunSpec, run_track
+from convoy.sim.noise import PROFILES
 
 SHAPES = ("circle", "square", "figure8")
 Figures = tuple[float, float, float, float]
@@ -48,9 +52,9 @@ def chatter(
     return reversals / seconds, flips / seconds, float(np.sum(np.abs(np.diff(w)))) / seconds
 
 
-def one(job: tuple[str, int, bool, float]) -> tuple[str, int, bool, Figures]:
-    shape, seed, coarse, duration = job
-    run = RunSpec(shape=shape, noise="paper", seed=seed, duration=duration)
+def one(job: tuple[str, int, bool, float, str]) -> tuple[str, int, bool, Figures]:
+    shape, seed, coarse, duration, noise = job
+    run = RunSpec(shape=shape, noise=noise, seed=seed, duration=duration)
     if coarse:
         result = run_track(run)
     else:
@@ -81,6 +85,7 @@ def main() -> None:
     ap.add_argument("--shapes", default=",".join(SHAPES))
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--noise", default="paper", choices=sorted(PROFILES))
     ns = ap.parse_args()
     try:
         seeds = _seeds(ns.seeds)
@@ -92,12 +97,13 @@ def main() -> None:
         ap.error(f"--shapes: unknown {', '.join(sorted(bad))} (from {', '.join(SHAPES)})")
     if not (math.isfinite(ns.duration) and ns.duration > 0):
         ap.error("--duration must be a positive number of seconds")
-    jobs = [(s, k, c, ns.duration) for s in shapes for k in seeds for c in (False, True)]
+    jobs = [(s, k, c, ns.duration, ns.noise) for s in shapes for k in seeds for c in (False, True)]
     with Pool(max(1, ns.workers)) as pool:
         results = pool.map(one, jobs)
     got = {(s, k, c): f for s, k, c, f in results}
     print(
-        f"`--noise paper`, {ns.duration:g} s, 0.2 m/s, size 1 m, SMC leader, seeds {ns.seeds}; "
+        f"`--noise {ns.noise}`, {ns.duration:g} s, 0.2 m/s, size 1 m, SMC leader, "
+        f"seeds {ns.seeds}; "
         "before = the estimator that turns by ticks, after = the coarse-encoder estimator\n"
     )
     print("| shape | seed | lat before | lat after | rev/s before | rev/s after | w flips/s before "

@@ -322,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trace", default=None)
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--sdk", action="store_true", help="speak through zenoh-ros2-sdk (Twist only)")
+    p.add_argument("--dds", action="store_true", help="zenoh-bridge-ros2dds keys (Twist only)")
     a = p.parse_args(argv)
     base = Base(a)
     signal.signal(signal.SIGTERM, lambda *_: base.stop.set())
@@ -334,17 +335,19 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
     ns = a.namespace.strip("/")
+
+    def key(topic: str, ros_type: str) -> str:
+        # zenoh-bridge-ros2dds: the topic's name alone, under the bridge's prefix
+        return f"{ns}/{topic}" if a.dds else key_of(a.domain, f"{ns}/{topic}", ros_type)
+
     with zenoh.open(conf) as session:
         cb = zenoh.handlers.Callback(base.on_cmd)
-        subs = [
-            session.declare_subscriber(key_of(a.domain, f"{ns}/cmd_vel", t), cb)
-            for t in ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
-        ]
+        types = ["geometry_msgs/msg/Twist"] + ([] if a.dds else ["geometry_msgs/msg/TwistStamped"])
+        subs = [session.declare_subscriber(key("cmd_vel", t), cb) for t in types]
         topics = base.messages()
         pubs = {
             topic: session.declare_publisher(
-                key_of(a.domain, f"{ns}/{topic}", ros_type),
-                congestion_control=zenoh.CongestionControl.DROP,
+                key(topic, ros_type), congestion_control=zenoh.CongestionControl.DROP
             )
             for topic, (ros_type, _) in topics.items()
         }
@@ -355,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
             [(t, rt) for t, (rt, _) in topics.items()],
             [("cmd_vel", "geometry_msgs/msg/Twist")],
         )
-        held = [session.liveliness().declare_token(k) for k in graph]
+        held = [] if a.dds else [session.liveliness().declare_token(k) for k in graph]
         print("turtlebot ready", flush=True)
         period = 1.0 / a.rate
         start = time.monotonic()
@@ -366,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
             base.tick(period)
             for topic, (ros_type, msg) in base.messages().items():
                 payload = base.ts.serialize_cdr(msg, ros_type)
-                pubs[topic].put(bytes(payload), attachment=base.attachment(topic))
+                att = None if a.dds else base.attachment(topic)
+                pubs[topic].put(bytes(payload), attachment=att)
             k += 1
             # a fixed-rate loop: wait for the next period's start
             base.stop.wait(max(0.0, start + k * period - time.monotonic()))

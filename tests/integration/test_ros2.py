@@ -227,6 +227,22 @@ def test_a_leader_on_a_zenoh_ros2_sdk_base_tracks_the_circle(rig: tuple[Procs, W
     assert w.status["driver-L"][-1].message.rejected == ()
 
 
+def test_a_leader_on_a_base_behind_zenoh_bridge_ros2dds_keys(rig: tuple[Procs, Watcher]) -> None:
+    """``--bridge dds``: keys are the topic names alone, no attachment, no graph tokens."""
+    procs, w = rig
+    trace = turtlebot(procs, w, "tb1", "/tb1", START, "--dds")
+    driver(procs, w, "L", "/tb1", "--bridge", "dds")
+    agent(procs, w, "L", START, None)
+    up(procs, w, ["L", "driver-L"])
+    w.send_path("L", circle())
+    tracking(procs, w, ["L"])
+    got = cmds(trace)
+    assert got and all(c["seq"] is None for c in got)  # no attachment
+    assert got[-1]["v"] > 0, got[-3:]
+    graph = w.bus.watch_alive("@ros2_lv/**")
+    assert not any("convoy_L" in t for t in graph.alive())
+
+
 def test_estop_brings_a_zero_twist_to_the_base_within_100ms(rig: tuple[Procs, Watcher]) -> None:
     procs, w = rig
     trace = _leader_rig(procs, w)

@@ -1,0 +1,431 @@
+"""A chaos soak: a convoy whose processes are killed and frozen at random, checked all the time.
+
+A router, a simulator, a leader and two followers (one process each) and the station with its
+page run as clients of the router on loopback, as a fleet is deployed. Every ``--every MIN,MAX``
+seconds (seeded) one fault is injected: a process killed with SIGKILL (restarted a second later,
+as ``convoy launch`` would), a process frozen with SIGSTOP for 1-5 s, or an operator's e-stop.
+After each, the operator does what an operator does: re-sends the path when the leader has none,
+and resumes every latch (``convoy ground path`` / ``convoy ground resume``).
+
+An observer that shares no code with convoy (a raw Zenoh session, msgpack, and the page's
+WebSocket read with the ``websockets`` package) checks, continuously:
+
+1. no wheel command goes above the path's wheel envelope (+5 %);
+2. nothing moves while an e-stop latch is held (after a 0.5 s brake);
+3. nothing moves on commands older than the agent's deadline plus the time-to-live: a robot whose
+   agent is dead or frozen stands still 0.8 s later;
+4. no row of the station's page shows ``tracking`` for a dead or frozen agent for more than 1 s;
+5. each process's RSS stays within +10 % of its size after warm-up;
+6. tracking resumes (every robot ``tracking``) within 3 s of each operator resume.
+
+It prints the faults, the violations (the target is none) and the recovery times, and writes them
+as JSON with ``--json``. ``--duration 1200`` is the full soak; the suite runs a short one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+REPO = Path(__file__).resolve().parents[1]
+AGENTS = ("L", "F1", "F2")
+STARTS = {"L": "0,0,90", "F1": "0,-0.3,90", "F2": "0,-0.6,90"}
+TTL, DEADLINE = 0.3, 0.5
+#: How long after a cause a robot may still be braking, s.
+BRAKE = 0.5
+STALE_ROW = 1.0
+RESUME_WITHIN = 3.0
+RSS_GROWTH = 1.10
+WARM_UP = 20.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Proc:
+    name: str
+    argv: list[str]
+    log: Path
+    popen: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    rss_base: int = 0
+    rss_max: int = 0
+
+    def start(self) -> None:
+        with self.log.open("ab") as fh:
+            self.popen = subprocess.Popen(
+                self.argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, cwd=REPO
+            )
+        self.started = time.monotonic()
+        self.rss_base = self.rss_max = 0
+
+    def signal(self, sig: int) -> None:
+        if self.popen is not None and self.popen.poll() is None:
+            os.killpg(self.popen.pid, sig)
+
+    def rss_kib(self) -> int:
+        if self.popen is None or self.popen.poll() is not None:
+            return 0
+        try:
+            with open(f"/proc/{self.popen.pid}/status") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1])
+        except OSError:
+            pass
+        return 0
+
+
+@dataclass
+class Observer:
+    """What the raw Zenoh session and the page's WebSocket saw, and the rules it checks."""
+
+    fleet: str
+    t0: float
+    violations: list[dict[str, Any]] = field(default_factory=list)
+    envelope: float = 0.0
+    #: robot -> monotonic time it last moved (|v| above the threshold in its truth)
+    moved: dict[str, float] = field(default_factory=dict)
+    states: dict[str, str] = field(default_factory=dict)
+    details: dict[str, str] = field(default_factory=dict)
+    rows: dict[str, str] = field(default_factory=dict)
+    latched_since: float | None = None
+    #: agent -> monotonic time since which it is dead or frozen (None: running)
+    down_since: dict[str, float | None] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    seen: dict[str, int] = field(default_factory=dict)
+    #: the leader's recent estimates (t, arc length, v, epoch, seq): what its followers trail
+    leader_poses: deque[tuple[float, float, float, int, int]] = field(
+        default_factory=lambda: deque(maxlen=1500)
+    )
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def violate(self, rule: str, **detail: Any) -> None:
+        with self.lock:
+            if len(self.violations) < 1000:
+                self.violations.append({"t": round(self.now(), 3), "rule": rule, **detail})
+
+    def on_sample(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = msgpack.unpackb(bytes(sample.payload.to_bytes()))
+            schema, body = msg["schema"], msg["b"]
+        except Exception:
+            return
+        parts = key.split("/")
+        stream = parts[-1]
+        rid = parts[-2] if len(parts) >= 2 else "?"
+        now = time.monotonic()
+        with self.lock:
+            self.seen[stream] = self.seen.get(stream, 0) + 1
+        if schema == "convoy/estop":
+            with self.lock:
+                if self.latched_since is None:
+                    self.latched_since = now
+        elif schema == "convoy/status":
+            with self.lock:
+                self.states[rid] = body["state"]
+                self.details[rid] = str(body["detail"])[:120]
+                if body["role"] == "leader":
+                    self.envelope = max(self.envelope, float(body["wheel_envelope"]))
+        elif schema == "convoy/cmd":
+            env = self.envelope
+            worst = max(abs(float(body["left"])), abs(float(body["right"])))
+            if env > 0 and worst > env * 1.05:
+                self.violate("wheel_above_envelope", robot=rid, wheel=worst, envelope=env)
+        elif stream == "pose" and rid == "L":
+            h = msg["h"]
+            self.leader_poses.append(
+                (round(self.now(), 3), float(body["arc_length"]), float(body["v"]), h[1], h[2])
+            )
+        elif stream == "truth" and (abs(float(body["v"])) > 0.01 or abs(float(body["w"])) > 0.05):
+            self.on_motion(rid, now, float(body["v"]))
+
+    def on_motion(self, rid: str, now: float, v: float) -> None:
+        with self.lock:
+            self.moved[rid] = now
+            latched, down = self.latched_since, self.down_since.get(rid)
+        if latched is not None and now - latched > BRAKE:
+            self.violate("moved_while_latched", robot=rid, v=v, latched_for=now - latched)
+        if down is not None and now - down > DEADLINE + TTL + BRAKE:
+            self.violate("moved_without_fresh_commands", robot=rid, v=v, agent_down_for=now - down)
+
+    def resumed(self) -> None:
+        with self.lock:
+            self.latched_since = None
+
+    async def watch_page(self, url: str, stop: threading.Event) -> None:
+        import websockets
+
+        row_since: dict[str, float] = {}
+        while not stop.is_set():
+            try:
+                async with websockets.connect(url, open_timeout=2, close_timeout=1) as ws:
+                    while not stop.is_set():
+                        raw = await asyncio.wait_for(ws.recv(), 2.0)
+                        snap = json.loads(raw)
+                        now = time.monotonic()
+                        for row in snap.get("robots", []):
+                            rid = row.get("id")
+                            if rid not in AGENTS:
+                                continue
+                            with self.lock:
+                                self.rows[rid] = row.get("state", "?")
+                                down = self.down_since.get(rid)
+                            if row.get("state") == "tracking" and down is not None:
+                                first = row_since.setdefault(rid, now)
+                                if now - down > STALE_ROW + 0.2 and now - first > 0.2:
+                                    self.violate("row_tracking_for_a_dead_agent", robot=rid,
+                                                 down_for=round(now - down, 3))  # fmt: skip
+                            else:
+                                row_since.pop(rid, None)
+            except Exception:  # the station is down or restarting: read it again when it is back
+                await asyncio.sleep(0.2)
+
+
+def convoy(*args: str) -> list[str]:
+    return [sys.executable, "-m", "convoy.agents.cli", *args]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=1200.0, help="s of the soak")
+    parser.add_argument("--every", default="10,30", help="MIN,MAX s between faults")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", metavar="FILE", help="write the results here")
+    parser.add_argument("--log-dir", default=None)
+    args = parser.parse_args()
+    lo, hi = (float(x) for x in args.every.split(","))
+    if not 0 < lo <= hi:
+        parser.error("--every: MIN,MAX with 0 < MIN <= MAX")
+    rng = random.Random(args.seed)
+    log_dir = Path(args.log_dir or f"/tmp/convoy-chaos-{os.getpid()}")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    fleet = f"chaos{args.seed}"
+    port, http = free_port(), free_port()
+    router = f"tcp/127.0.0.1:{port}"
+    net = ["--fleet", fleet, "-m", "client", "-e", router]
+    procs = {
+        "router": Proc("router", convoy("router", "-l", router), log_dir / "router.log"),
+        "sim": Proc(
+            "sim",
+            convoy("sim", *net, *[a for r in AGENTS for a in ("--robot", f"{r}@{STARTS[r]}")]),
+            log_dir / "sim.log",
+        ),
+        "station": Proc(
+            "station",
+            convoy("ground", "ui", *net, "--http", f"127.0.0.1:{http}", "--leader", "L"),
+            log_dir / "station.log",
+        ),
+        "L": Proc(
+            "L", convoy("leader", "--id", "L", "--start", STARTS["L"], *net), log_dir / "L.log"
+        ),
+        "F1": Proc(
+            "F1",
+            convoy("follower", "--id", "F1", "--follow", "L", "--start", STARTS["F1"], *net),
+            log_dir / "F1.log",
+        ),
+        "F2": Proc(
+            "F2",
+            convoy("follower", "--id", "F2", "--follow", "F1", "--start", STARTS["F2"], *net),
+            log_dir / "F2.log",
+        ),
+    }
+    t0 = time.monotonic()
+    obs = Observer(fleet, t0)
+    stop = threading.Event()
+    faults: list[dict[str, Any]] = []
+    recoveries: list[float] = []
+    procs["router"].start()
+    give_up = time.monotonic() + 30.0
+    while True:  # the others are its clients: they start once it listens
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        if time.monotonic() > give_up:
+            raise SystemExit(f"the router did not listen on {router} (log: {procs['router'].log})")
+        time.sleep(0.1)  # polling the router's port while it starts
+    for p in procs.values():
+        if p.name != "router":
+            p.start()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([router]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session: Any = None
+    sub: Any = None
+
+    def operator(*cmd: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            convoy("ground", *cmd, *net), capture_output=True, text=True, timeout=60, cwd=REPO
+        )
+
+    def all_tracking() -> bool:
+        with obs.lock:
+            return all(obs.states.get(r) == "tracking" for r in AGENTS)
+
+    def restore() -> float | None:
+        """The operator's moves after a fault; the time from the resume to every robot
+        tracking (None: not within the limit, a violation)."""
+        give_up = time.monotonic() + 30.0
+        while time.monotonic() < give_up:
+            with obs.lock:
+                leader = obs.states.get("L")
+            if leader in ("idle", "fault") or leader is None:
+                operator("path", "--shape", "circle", "--size", "0.4", "--repetitions", "1000",
+                         "--wait", "10")  # fmt: skip
+            operator("resume", "--wait", "2")
+            obs.resumed()
+            sent = time.monotonic()
+            deadline = time.monotonic() + RESUME_WITHIN
+            while time.monotonic() < deadline:
+                if all_tracking():
+                    return time.monotonic() - sent
+                time.sleep(0.05)  # polling the observer's view
+        return None
+
+    try:
+        give_up = time.monotonic() + 30.0
+        while session is None:  # the router is starting: connect once it listens
+            try:
+                session = zenoh.open(conf)
+            except zenoh.ZError:
+                if time.monotonic() > give_up:
+                    raise
+                time.sleep(0.2)  # retry interval while the router starts
+        sub = session.declare_subscriber(f"convoy/v1/{fleet}/**", obs.on_sample)
+        page = threading.Thread(
+            target=lambda: asyncio.run(obs.watch_page(f"ws://127.0.0.1:{http}/ws", stop)),
+            daemon=True,
+        )
+        page.start()
+        first = restore()
+        if first is None:
+            obs.violate("never_tracking_at_start")
+        end = t0 + args.duration
+        while time.monotonic() < end:
+            wait = rng.uniform(lo, hi)
+            if time.monotonic() + wait > end:
+                break
+            pause_until = time.monotonic() + wait
+            while time.monotonic() < pause_until:
+                for p in procs.values():
+                    rss = p.rss_kib()
+                    if rss and time.monotonic() - p.started > WARM_UP:
+                        if not p.rss_base:
+                            p.rss_base = rss
+                        p.rss_max = max(p.rss_max, rss)
+                for name in ("router", "sim", "station", *AGENTS):
+                    p = procs[name]
+                    if p.popen is not None and p.popen.poll() is not None:
+                        obs.violate("process_exited", process=name, code=p.popen.returncode)
+                        p.start()
+                time.sleep(0.25)  # the soak's own pace between faults
+            kind = rng.choice(["kill", "kill", "freeze", "freeze", "estop"])
+            target = rng.choice(list(procs)) if kind != "estop" else "fleet"
+            fault: dict[str, Any] = {"t": round(obs.now(), 3), "kind": kind, "target": target}
+            if kind == "estop":
+                operator("estop", "--reason", "chaos soak")
+            elif kind == "kill":
+                p = procs[target]
+                with obs.lock:
+                    if target in AGENTS:
+                        obs.down_since[target] = time.monotonic()
+                p.signal(signal.SIGKILL)
+                assert p.popen is not None
+                p.popen.wait(timeout=10)
+                time.sleep(1.0)  # restarted a second later, as a supervisor would
+                p.start()
+                fault["restarted_after"] = 1.0
+            else:
+                p = procs[target]
+                hold = rng.uniform(1.0, 5.0)
+                with obs.lock:
+                    if target in AGENTS:
+                        obs.down_since[target] = time.monotonic()
+                p.signal(signal.SIGSTOP)
+                time.sleep(hold)  # the freeze itself
+                p.signal(signal.SIGCONT)
+                fault["frozen_for"] = round(hold, 2)
+            with obs.lock:
+                if target in AGENTS:
+                    obs.down_since[target] = None
+            took = restore()
+            fault["recovered_in"] = None if took is None else round(took, 3)
+            if took is None:
+                with obs.lock:
+                    said = {r: f"{obs.states.get(r)}: {obs.details.get(r)}" for r in AGENTS}
+                    trail = list(obs.leader_poses)[-300:]
+                obs.violate("tracking_not_resumed", after=fault, robots=said, leader_trail=trail)
+            else:
+                recoveries.append(took)
+            faults.append(fault)
+            print(json.dumps(fault), flush=True)
+    finally:
+        stop.set()
+        for name in ("station", *AGENTS, "sim", "router"):
+            procs[name].signal(signal.SIGCONT)
+            procs[name].signal(signal.SIGTERM)
+        for p in procs.values():
+            if p.popen is not None:
+                try:
+                    p.popen.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.signal(signal.SIGKILL)
+                    p.popen.wait()
+        if sub is not None:
+            sub.undeclare()
+        if session is not None:
+            session.close()
+    for p in procs.values():
+        if p.rss_base and p.rss_max > p.rss_base * RSS_GROWTH:
+            obs.violate("rss_growth", process=p.name, base_kib=p.rss_base, max_kib=p.rss_max)
+    result = {
+        "duration_s": args.duration,
+        "seed": args.seed,
+        "faults": faults,
+        "violations": obs.violations,
+        "recovery_s": {
+            "count": len(recoveries),
+            "median": sorted(recoveries)[len(recoveries) // 2] if recoveries else None,
+            "max": max(recoveries) if recoveries else None,
+        },
+        "rss_kib": {p.name: [p.rss_base, p.rss_max] for p in procs.values()},
+        "messages_seen": obs.seen,
+        "logs": str(log_dir),
+    }
+    print(f"faults injected: {len(faults)}; violations: {len(obs.violations)}")
+    if recoveries:
+        print(f"recovery after a resume: median {result['recovery_s']['median']:.2f} s, "
+              f"max {result['recovery_s']['max']:.2f} s")  # fmt: skip
+    for v in obs.violations[:20]:
+        print("violation:", json.dumps(v))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if not obs.violations else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -54,6 +54,7 @@ __all__ = [
     "ATTACHMENT_LEN",
     "DEFAULT_QOS",
     "GID_LEN",
+    "SENSOR_QOS",
     "Attachment",
     "RawPublisher",
     "RawToken",

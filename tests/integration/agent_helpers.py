@@ -242,26 +242,9 @@ class Watcher:
         return t[-1].message if t else None
 
     def moving(self, rid: str, since_ns: int, speed: float = 0.02) -> bool:
+        """Whether a truth faster than ``speed`` was received since ``since_ns``: a condition to
+        wait for. That nothing moved is judged over :meth:`robot_window`, not by this."""
         return any(r.message.v > speed for r in self.truth.get(rid, []) if r.recv_ns >= since_ns)
-
-    def stopped_at(self, rid: str, since_ns: int, eps: float = 0.005) -> int | None:
-        """recv time of the first truth sample after ``since_ns`` from which |v| stays < eps."""
-        recs = [r for r in self.truth.get(rid, []) if r.recv_ns >= since_ns]
-        first: int | None = None
-        for r in recs:
-            if abs(r.message.v) < eps:
-                if first is None:
-                    first = r.recv_ns
-            else:
-                first = None
-        return first
-
-    def travel(self, rid: str, t0_ns: int, t1_ns: int) -> float:
-        """Distance between the first and last truth position in [t0, t1]."""
-        recs = [r.message for r in self.truth.get(rid, []) if t0_ns <= r.recv_ns <= t1_ns]
-        if len(recs) < 2:
-            return 0.0
-        return math.hypot(recs[-1].x - recs[0].x, recs[-1].y - recs[0].y)
 
     def truth_since(self, rid: str, wall_ns: int) -> list[Pose]:
         """``rid``'s true poses that the simulator stamped at or after the wall time ``wall_ns``

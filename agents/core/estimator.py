@@ -36,7 +36,9 @@ states; tick quantisation is added to it. What no filter here can see: a common 
 error scales every distance (a 0.3 % error is 3 mm on a 1 m circle), and the slip's heading walk
 (~2 deg per 60 s) is told apart from the compass bias only through the known start heading. With
 a 2 pulses/rev encoder ``auto`` keeps the complementary filter: the EKF takes odometry increments
-as exact but for slip, and a 0.8 rad tick is not.
+as exact but for slip, and a 0.8 rad tick is not. An agent never runs either on such an encoder:
+``build_logic`` gives a robot whose tick is too coarse to turn by
+:class:`~convoy.agents.core.coarse_estimator.CoarseEstimator` (docs/estimation.md).
 
 Speed. Per wheel, speed is ticks over the time between tick *changes* (the newest change and the
 latest one at least ``speed_window`` s before it), never ticks per update: a 360 count/rev encoder

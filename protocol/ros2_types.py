@@ -48,9 +48,10 @@ def msgdef(name: str) -> str:
     return str(text)
 
 
-def make(name: str, **fields: Any) -> Any:
-    """A message object of type ``name`` (nested messages are built by the caller with make)."""
-    return typestore().types[_known(name)](**fields)
+def make(type_name: str, /, **fields: Any) -> Any:
+    """A message object of type ``type_name`` (nested messages are built with make too); a field
+    may itself be called ``name`` (JointState's, DiagnosticStatus's)."""
+    return typestore().types[_known(type_name)](**fields)
 
 
 def cdr_encode(msg: Any, name: str) -> bytes:

@@ -28,7 +28,6 @@ from convoy.protocol.bus import (
     SubscriptionState,
     Wakeup,
     check_key_expr,
-    from_the_future,
     never,
     received,
 )
@@ -223,9 +222,6 @@ class MemoryNetwork:
                 got = Received(handle.key, decode(payload, expect), requester.clock())
             except DecodeError as exc:
                 requester._rejects.count(exc.reason, handle.key, exc)
-                continue
-            if from_the_future(got.message, got.recv_ns):
-                requester._rejects.count("future", handle.key, "reply stamped in the future")
                 continue
             out.append(got)
         return out

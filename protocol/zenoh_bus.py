@@ -60,7 +60,6 @@ from convoy.protocol.bus import (
     SubscriptionState,
     Wakeup,
     check_key_expr,
-    from_the_future,
     never,
 )
 from convoy.protocol.codec import decode, encode
@@ -506,9 +505,6 @@ class ZenohBus:
                     self._rejects.count(exc.reason, key, exc)
                     continue
                 got = Received(key, msg, self.clock())
-                if from_the_future(msg, got.recv_ns):
-                    self._rejects.count("future", key, "reply stamped in the future")
-                    continue
                 out.append(got)
         except zenoh.ZError as exc:
             raise BusError(f"get on {key_expr} failed: {exc}") from exc

@@ -15,12 +15,12 @@ value) or :meth:`Subscription.drain` (queue). ``wakeup`` is a hint, not a count:
 read every subscription the loop cares about.
 
 Clocks. ``Received.recv_ns`` and ``Header.stamp_ns`` are wall-clock ``time.time_ns()`` (or the
-``clock`` a bus was opened with, so tests can skew one process's clock); use them only for
-staleness checks (``recv_ns - stamp_ns`` across machines needs synchronised clocks). Control uses
-the robot clock carried in the message body. A message stamped more than
-:data:`~convoy.protocol.messages.MAX_FUTURE_SKEW_NS` ahead of the receiver's clock is refused
-(reason ``future``) before any subscription sees it, so no sender's clock can make its data look
-fresh or newer than it is; an EStop is the exception, applied whatever its stamp.
+``clock`` a bus was opened with, so tests can skew one process's clock), each on its own machine.
+The bus never compares a sender's stamp with its own clock: machines' clocks may disagree by
+hours (docs/clocks.md), and a message is delivered whatever its stamp. Ages are judged on the
+receiver's clock (time since ``recv_ns``) or against the offset measured from each sender's own
+stream (:class:`convoy.agents.core.safety.AgeMeter`); control uses the robot clock carried in the
+message body.
 
 The concrete helpers below (:class:`SubscriptionState`, :class:`AliveSet`, :class:`RejectCounter`,
 :class:`Stamper`) are shared by both implementations so their semantics cannot drift.
@@ -42,7 +42,7 @@ from typing import Any, Generic, Literal, Protocol, TypeVar
 from convoy.protocol.codec import encode_stamped, with_header
 from convoy.protocol.errors import ConfigError, InvalidKeyError
 from convoy.protocol.keys import QoS
-from convoy.protocol.messages import MAX_FUTURE_SKEW_NS, EStop, Header, Message
+from convoy.protocol.messages import Header, Message
 
 __all__ = [
     "CORK_MAX_S",
@@ -62,7 +62,6 @@ __all__ = [
     "Token",
     "Wakeup",
     "check_key_expr",
-    "from_the_future",
     "never",
     "received",
 ]
@@ -211,8 +210,7 @@ class Bus(Protocol):
 
     def rejected(self) -> dict[str, int]:
         """Payloads dropped so far by reason (codec REASONS, plus ``overflow`` for queue drops and
-        ``error`` for a failing serve handler, ``future`` for a stamp beyond the skew bound),
-        across all subscriptions; a copy."""
+        ``error`` for a failing serve handler), across all subscriptions; a copy."""
         ...
 
     def publisher(self, key: str, qos: QoS | None = None) -> Publisher:
@@ -362,12 +360,8 @@ class SubscriptionState(Generic[M]):
 
     def deliver(self, item: Received[M]) -> None:
         # Every received message passes here on a transport thread, between the transport's
-        # hand-over and the loop's wake-up: kept to the fewest calls (from_the_future inlined).
-        msg = item.message
+        # hand-over and the loop's wake-up: kept to the fewest calls.
         key = item.key
-        if msg.header.stamp_ns - item.recv_ns > MAX_FUTURE_SKEW_NS and not isinstance(msg, EStop):
-            self._rejects.count("future", key, "stamped more than 5 s ahead of this clock")
-            return
         overflow = False
         with self._lock:
             self._latest = item
@@ -606,11 +600,6 @@ class CorkedPass:
 def never(_item: Received[Any]) -> bool:
     """A ``wake_when`` test for a stream that never wakes its loop."""
     return False
-
-
-def from_the_future(msg: Message, recv_ns: int) -> bool:
-    """True for a message stamped beyond the skew bound ahead of ``recv_ns`` (never an EStop)."""
-    return msg.header.stamp_ns - recv_ns > MAX_FUTURE_SKEW_NS and not isinstance(msg, EStop)
 
 
 class Stamper:

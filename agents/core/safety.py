@@ -12,8 +12,8 @@ No bus and no clock: times come in as arguments, so each rule is tested on its o
 
       waiting --first input--> ok --age > deadline--> lost --input--> ok   (outage reported)
 
-* :class:`AgeMeter`: a message's age on receipt that a sender's clock running ahead cannot shrink
-  below what a prompt message of the same sender shows.
+* :class:`AgeMeter`: a message's age on receipt, measured against the offset of its sender's
+  stream (its promptest message), never against the sender's clock itself.
 * :func:`restart_reason`: a robot restarted when its feedback's header epoch changes, or its
   ``step`` or ``robot_time`` goes backwards; its ticks then start from a new zero and must not be
   read as a movement.
@@ -26,7 +26,15 @@ from dataclasses import dataclass
 
 from convoy.protocol.messages import EncoderFeedback, Header, random_bits63
 
-__all__ = ["AgeMeter", "Latches", "Outage", "Supervisor", "new_latch_id", "restart_reason"]
+__all__ = [
+    "DRIFT_ALLOWANCE",
+    "AgeMeter",
+    "Latches",
+    "Outage",
+    "Supervisor",
+    "new_latch_id",
+    "restart_reason",
+]
 
 #: Ids reported per Status (the wire bound); more stay latched and are reported once these clear.
 REPORTED_LATCHES = 64
@@ -149,26 +157,54 @@ def restart_reason(prev: EncoderFeedback, fb: EncoderFeedback) -> str | None:
     return None
 
 
-class AgeMeter:
-    """Ages of received messages (ns) per sender run, robust to a sender clock running ahead.
+#: How fast a sender's measured clock offset may grow (ns per ns of the receiver's clock): five
+#: times the 200 ppm a cheap crystal drifts. A stream's delay that lasts is under-read by at most
+#: this much per second since its promptest message.
+DRIFT_ALLOWANCE = 1e-3
+#: Sender runs whose offset one meter keeps: runs come and go, and a flood of made-up epochs must
+#: not grow memory.
+MAX_RUNS = 256
 
-    ``recv_ns - stamp_ns`` is the age when the clocks agree. A sender whose clock runs ahead makes
-    it smaller, even negative, so a delayed message would look fresh. The smallest difference seen
-    from one ``(source, epoch)`` bounds that offset: when it is negative, it is taken off every
-    later difference, so a message counts as at least as old as it arrived later than the
-    promptest one. A sender running behind only looks older (the safe side). The bus already
-    refuses stamps more than 5 s ahead, which bounds what one bad stamp can do.
+
+class AgeMeter:
+    """Ages of received messages (ns) per sender run, whatever the sender's clock says.
+
+    ``recv_ns - stamp_ns`` mixes two clocks: it is the offset between them plus the time in
+    transit. The smallest difference seen from one ``(source, epoch)`` is that run's offset plus
+    its promptest transit, so a message's age is how much later than that one it arrived. A
+    sender an hour ahead or behind, or one that booted without a real-time clock, is aged on the
+    receiver's clock like any other: no absolute comparison of two machines' stamps is made.
+
+    The reference may rise by :data:`DRIFT_ALLOWANCE` per ns of the receiver's clock since it was
+    set, so a sender whose clock runs slow (its offset grows) is never aged by its drift; a
+    sender whose clock runs fast only sets a new minimum. A delay every message of a run has had
+    since its first is not seen (no clock can tell it from an offset): receipt-time supervision
+    (:class:`Supervisor`) and the robot's own command ttl bound what such a stream can do. A
+    sender's clock stepped back by more than a deadline while it runs reads as stale (the safe
+    side) until that process restarts.
     """
 
-    def __init__(self) -> None:
-        self._min: dict[tuple[str, int], int] = {}
+    def __init__(self, allowance: float = DRIFT_ALLOWANCE) -> None:
+        if not 0.0 <= allowance < 0.1:
+            raise ValueError(f"AgeMeter: allowance must be in [0, 0.1), got {allowance}")
+        self.allowance = allowance
+        #: (source, epoch) -> (smallest recv - stamp, the receive time it was seen at)
+        self._low: dict[tuple[str, int], tuple[int, int]] = {}
 
     def age_ns(self, header: Header, recv_ns: int) -> int:
         d = recv_ns - header.stamp_ns
         key = (header.source, header.epoch)
-        low = self._min.get(key)
-        if low is None or d < low:
-            if len(self._min) > 256:  # bounded: runs come and go
-                self._min.clear()
-            self._min[key] = low = d
-        return d - min(0, low)
+        low = self._low.get(key)
+        if low is not None:
+            ref = low[0] + int(self.allowance * max(0, recv_ns - low[1]))
+            if d > ref:
+                return d - ref
+        elif len(self._low) >= MAX_RUNS:
+            self._low.clear()
+        self._low[key] = (d, recv_ns)
+        return 0
+
+    def offset_ns(self, source: str, epoch: int) -> int | None:
+        """The run's measured offset (receiver minus sender, transit included), if heard."""
+        low = self._low.get((source, epoch))
+        return None if low is None else low[0]

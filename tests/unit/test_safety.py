@@ -66,16 +66,14 @@ def test_estop_after_a_resume_from_a_skewed_clock_always_stops(resume_skew: int)
     skewed_station = net.bus("station", clock=skewed(resume_skew))  # type: ignore[arg-type]
     skewed_station.publish(keys.estop_key(F), Resume(reason="early", clears=(1,)), QoS.COMMAND)
     assert latch.poll() is None and not latch.stopped
-    if resume_skew > 0:  # refused and counted; the e-stop below would stop either way
-        assert agent.rejected().get("future") == 1
     ground.publish(keys.estop_key(F), EStop(reason="stop", estop_id=11), QoS.COMMAND)
     assert latch.poll() == "estop" and latch.stopped and latch.ids() == (11,)
-    # Only a Resume naming it clears it, whatever the clock of its sender (a behind-clock one too).
-    if resume_skew <= 0:
-        skewed_station.publish(keys.estop_key(F), Resume(clears=(12,)), QoS.COMMAND)
-        assert latch.poll() is None and latch.stopped
-        skewed_station.publish(keys.estop_key(F), Resume(clears=(11,)), QoS.COMMAND)
-        assert latch.poll() == "resume" and not latch.stopped
+    # Only a Resume naming it clears it, whatever the clock of its sender (ahead or behind).
+    skewed_station.publish(keys.estop_key(F), Resume(clears=(12,)), QoS.COMMAND)
+    assert latch.poll() is None and latch.stopped
+    skewed_station.publish(keys.estop_key(F), Resume(clears=(11,)), QoS.COMMAND)
+    assert latch.poll() == "resume" and not latch.stopped
+    assert agent.rejected() == {}
 
 
 def test_estop_stamped_an_hour_ahead_or_behind_still_stops() -> None:
@@ -99,20 +97,19 @@ def test_holds_are_cleared_by_the_same_resume_and_reported() -> None:
     assert latch.poll() is None and latch.released == [hid] and latch.ids() == ()
 
 
-def test_future_stamps_refused_on_every_stream_but_estop() -> None:
+def test_stamps_an_hour_off_are_delivered_on_every_stream() -> None:
+    # No receiver compares a sender's stamp with its own clock (docs/clocks.md).
     net = MemoryNetwork()
     rx = net.bus("rx")
     sub = rx.subscribe(keys.pose_key(F, "r"), Pose, mode="queue")
-    ahead = net.bus("tx", clock=skewed(6 * 1_000_000_000))  # type: ignore[arg-type]
-    ahead.publish(keys.pose_key(F, "r"), Pose(x=0.0, y=0.0, theta=0.0))
-    assert sub.drain() == [] and rx.rejected() == {"future": 1}
-    near = net.bus("tx2", clock=skewed(4 * 1_000_000_000))  # type: ignore[arg-type]
-    near.publish(keys.pose_key(F, "r"), Pose(x=0.0, y=0.0, theta=0.0))
-    assert len(sub.drain()) == 1  # inside the 5 s bound
-    # Served replies too.
-    ahead.serve(keys.pose_key(F, "s"), lambda: Pose(x=1.0, y=0.0, theta=0.0))
-    assert rx.get(keys.pose_key(F, "s"), Pose) == []
-    assert rx.rejected()["future"] == 2
+    for skew in (HOUR_NS, -HOUR_NS):
+        tx = net.bus(f"tx{skew}", clock=skewed(skew))  # type: ignore[arg-type]
+        tx.publish(keys.pose_key(F, "r"), Pose(x=0.0, y=0.0, theta=0.0))
+        assert len(sub.drain()) == 1
+        # Served replies too.
+        tx.serve(keys.pose_key(F, f"s{skew}"), lambda: Pose(x=1.0, y=0.0, theta=0.0))
+        assert len(rx.get(keys.pose_key(F, f"s{skew}"), Pose)) == 1
+    assert rx.rejected() == {}
 
 
 def test_supervisor_state_machine() -> None:
@@ -194,7 +191,9 @@ def test_age_meter_a_fast_sender_clock_cannot_make_delayed_data_fresh() -> None:
 
     # The promptest message (1 ms in transit) is the reference: age 0.
     assert meter.age_ns(h(1000 * ms + ahead), 1001 * ms) == 0
-    # One delayed 800 ms in transit: raw recv - stamp is -2.2 s ("fresh"); the meter says 800 ms.
-    assert meter.age_ns(h(2000 * ms + ahead), 2801 * ms) == 800 * ms
-    # A sender behind by 2 s only looks older (the safe side); a new run starts afresh.
-    assert meter.age_ns(h(5000 * ms, epoch=2), 7001 * ms) == 2001 * ms
+    # One delayed 800 ms in transit: raw recv - stamp is -2.2 s ("fresh"); the meter says 800 ms
+    # (less the drift allowance for the 1.8 s since the reference).
+    assert meter.age_ns(h(2000 * ms + ahead), 2801 * ms) == pytest.approx(800 * ms, abs=2 * ms)
+    # A sender behind by 2 s is aged on its own stream's offset too; a new run starts afresh.
+    assert meter.age_ns(h(5000 * ms, epoch=2), 7001 * ms) == 0
+    assert meter.age_ns(h(6000 * ms, epoch=2), 8501 * ms) == pytest.approx(500 * ms, abs=2 * ms)

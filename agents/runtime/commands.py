@@ -7,9 +7,10 @@ The receiver sets the limits, never the sender:
   command asking for 60 s is obeyed for 0.3 s and counted (``cmd_ttl_capped``);
 * **order**: per ``(source, epoch)`` a command whose ``seq`` is not above the last applied one is
   dropped (``cmd_seq``);
-* **freshness**: a command older (``recv - stamp_ns``) than its capped ttl is dropped
-  (``cmd_stale``), unless the clocks are not synchronised (``check_stamps=False``; lockstep runs
-  also skip it, as the world waits for its commands there);
+* **freshness**: a command older than its capped ttl is dropped (``cmd_stale``). Its age is how
+  much later than its sender's promptest command it arrived (:class:`AgeMeter`), so the agent's
+  clock may be hours off this one's; ``check_stamps=False`` skips the check, and lockstep runs
+  skip it too, as the world waits for its commands there;
 * **one commander**: while the last applied command from one ``(source, epoch)`` is still live, a
   command from another is dropped (``cmd_other_source``), so a second publisher on the key (a
   forger, or a stale agent) cannot outvote the robot's agent step by step. A restarted agent takes
@@ -24,6 +25,7 @@ import argparse
 from collections import Counter
 from dataclasses import dataclass, field
 
+from convoy.agents.core.safety import AgeMeter
 from convoy.agents.runtime.flags import positive
 from convoy.protocol.bus import Received
 from convoy.protocol.errors import ConfigError
@@ -47,6 +49,7 @@ class CommandGate:
     _last_seq: dict[tuple[str, int], int] = field(default_factory=dict)
     _owner: tuple[str, int] | None = None
     _owner_until_ns: int = 0
+    _ages: AgeMeter = field(default_factory=AgeMeter)
 
     def __post_init__(self) -> None:
         if not (0 < self.max_ttl <= 60):  # also refuses NaN
@@ -67,7 +70,7 @@ class CommandGate:
         if ttl > self.max_ttl:
             ttl = self.max_ttl
             self.counts["cmd_ttl_capped"] += 1
-        if self.check_stamps and rec.recv_ns - h.stamp_ns > ttl * NS:
+        if self.check_stamps and self._ages.age_ns(h, rec.recv_ns) > ttl * NS:
             self.counts["cmd_stale"] += 1
             return None
         if last is None and len(self._last_seq) >= _MAX_SENDERS:
@@ -89,5 +92,5 @@ def add_command_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--clocks-unsynced",
         action="store_true",
-        help="the agents' clocks are not synchronised with this one: skip the stamp check",
+        help="skip the commands' age check (ages never need synchronised clocks: docs/clocks.md)",
     )

@@ -41,10 +41,14 @@ def test_seq_must_grow_per_sender_run() -> None:
 
 
 def test_commands_older_than_their_ttl_are_dropped() -> None:
+    # Ages are measured against the sender's promptest command (its clock's offset is unknown):
+    # here its clock is an hour behind this one, and the first command is the prompt one.
     gate = CommandGate()
-    assert gate.accept(cmd(1, age=0.31), T0) is None
-    assert gate.accept(cmd(2, ttl=60.0, age=0.5), T0) is None  # judged against the capped ttl
-    assert gate.accept(cmd(3, age=0.1), T0) is not None
+    assert gate.accept(cmd(1, at=T0, age=0.001 + 3600), T0) is not None
+    t = T0 + NS
+    assert gate.accept(cmd(2, at=t, age=0.311 + 3600), t) is None
+    assert gate.accept(cmd(3, ttl=60.0, at=t, age=0.5 + 3600), t) is None  # the capped ttl
+    assert gate.accept(cmd(4, at=t, age=0.1 + 3600), t) is not None
     assert gate.counts["cmd_stale"] == 2
     assert CommandGate(check_stamps=False).accept(cmd(1, age=30.0), T0) is not None
 

@@ -219,7 +219,11 @@ def test_stale_feedback_counted_and_not_acted_on(rig: Rig) -> None:
     rig.step(20)
     rig.cmds.drain()
     fb = EncoderFeedback(left_ticks=0, right_ticks=0, ticks_per_rev=1000, robot_time=9.0, step=999)
-    old = with_header(fb, Header(source="sim", seq=1, stamp_ns=rig.clock.ns - NS))
+    # From the simulator's own run (an age is measured against its stream's promptest feedback).
+    sim = rig.host.ctx.bus
+    old = with_header(
+        fb, Header(source="sim", epoch=sim.epoch, seq=10**6, stamp_ns=rig.clock.ns - NS)
+    )
     rig.net.inject(keys.encoder_key(FLEET, "L"), encode(old))
     rig.leader.spin_once()
     assert rig.leader.ctx.rejected().get("stale_feedback") == 1

@@ -190,28 +190,28 @@ def test_estop_stops_every_wheel_within_100ms_until_resume(rig: tuple[Procs, Wat
 
 
 @pytest.mark.slow
-def test_resume_from_a_clock_an_hour_ahead_cannot_disable_the_estop(
+def test_resume_from_a_clock_an_hour_ahead_clears_only_what_it_names(
     rig: tuple[Procs, Watcher],
 ) -> None:
     procs, w = rig
     start_convoy(procs, w, 1)
     ids = ["L", "F1"]
     _running(procs, w, ids)
-    # A well-formed Resume from a station whose clock is an hour fast, sent while running.
+    # Well-formed Resumes from a station whose clock is an hour fast: delivered (no receiver
+    # compares its stamp with its own clock), and they clear exactly the latches they name.
     fast = open_bus(
         ZenohConfig(connect=(w.endpoint,), listen=("tcp/127.0.0.1:0",)),
         source="fastclock",
         clock=lambda: time.time_ns() + 3600 * NS,
     )
     try:
-        # Resent until counted: a just-opened session's first put may find no route yet.
-        def refused() -> bool:
-            if dict(w.status["L"][-1].message.rejected).get("future", 0) >= 1:
-                return True
+        for _ in range(3):  # one sent before the e-stop names nothing it will latch
             fast.publish(keys.estop_key(w.fleet), Resume(reason="skew", clears=(1,)), QoS.COMMAND)
-            return False
-
-        w.wait(refused, 10.0, "the leader to refuse and count the future-stamped resume")
+        _estop_stops_within_100ms(procs, w, ids, estop_id=78)
+        resume_ns = time.time_ns()
+        fast.publish(keys.estop_key(w.fleet), Resume(reason="skew", clears=(78,)), QoS.COMMAND)
+        _running(procs, w, ids)
+        assert all(w.moving(r, resume_ns) for r in ids)
+        assert all("future" not in dict(w.status[r][-1].message.rejected) for r in ids)
     finally:
         fast.close()
-    _estop_stops_within_100ms(procs, w, ids, estop_id=78)

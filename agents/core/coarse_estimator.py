@@ -141,11 +141,11 @@ class _Wheel:
                 continue
             tb, bb, db = cr[i - 2]
             span = t1 - t0
-            if d1 == 0 or d0 != d1 or db != d1 or span > _MAX_BRACKET or t0 <= tb:
+            if d1 == 0 or d0 != d1 or db != d1 or not 0.0 < span <= _MAX_BRACKET or t0 <= tb:
                 return None
             u = (b1 - b0) / span
             du = abs(u - (b0 - bb) / (t0 - tb))
-            if i + 1 < len(cr) and cr[i + 1][2] == d1:
+            if i + 1 < len(cr) and cr[i + 1][2] == d1 and cr[i + 1][0] > t1:
                 tn, bn, _ = cr[i + 1]
                 du = max(du, abs((bn - b1) / (tn - t1) - u))
             f = (t - t0) / span
@@ -243,6 +243,7 @@ class CoarseEstimator(Estimator):
         self._anchor = self._theta
         self._last_fix = -math.inf
         self._start_fix = True  # the first compass reading is taken against the known heading
+        self._fresh = True  # the next wheel start is this pose's, not a re-anchoring
         self._pending.clear()
         self._cal.anchor(0.0)
 
@@ -291,6 +292,8 @@ class CoarseEstimator(Estimator):
         self._cal.travel(ds)
 
         th_old = self._theta
+        if dt > COMPASS_TIMEOUT:
+            self._om = 0.0  # a turn rate is not carried across a gap in the feedback
         th = th_old + self._om * dt
         fix = heading is not None and math.isfinite(heading)
         if fix:
@@ -328,11 +331,12 @@ class CoarseEstimator(Estimator):
         self._wl.start(t, self._total_left)
         self._wr.start(t, self._total_right)
         self._pending.clear()
-        if not self._start_fix:
+        if not self._fresh:
             # Re-anchored odometry (a rebase or a clock going back): from the heading as it is.
             self._anchor = self._theta
             self._dist = 0.0
             self._cal.anchor(_REBASE_STD)
+        self._fresh = False
 
     def _calibrate(self, heading: float, theta: float, t: float, dt: float) -> None:
         cal = self._cal

@@ -149,6 +149,30 @@ def test_without_a_compass_the_heading_is_the_odometric_one() -> None:
     assert thetas[-1] > 0.0  # the faster right wheel turns it left
 
 
+def test_a_rebase_keeps_the_heading_without_a_compass() -> None:
+    # A restarted robot's counts start again: the odometric heading goes on from where it was.
+    est = CoarseEstimator(PAPER, 0.0, 0.0, 0.0)
+    for k in range(200):
+        t = 0.02 * k
+        e = est.update(math.floor(t / 0.5), math.floor(t / 0.45), None, t)
+    before = e.theta
+    assert before > 0.1
+    est.rebase()
+    after = [est.update(0, 0, None, 4.0 + 0.02 * k).theta for k in range(10)]
+    assert max(abs(th - before) for th in after) < 1e-9
+
+
+def test_a_gap_in_the_feedback_does_not_carry_the_turn_rate_across() -> None:
+    # Turning at 0.2 rad/s by the compass, then 3 s without feedback while the robot stood: the
+    # first estimate after the gap is near the compass, not 0.6 rad further on.
+    est = CoarseEstimator(PAPER, 0.0, 0.0, 0.0, compass_std=0.0)
+    for k in range(200):
+        t = 0.02 * k
+        est.update(math.floor(t / 0.5), math.floor(t / 0.45), 0.2 * t, t)
+    e = est.update(7, 8, 0.2 * 3.98, 6.98)
+    assert abs(e.theta - 0.2 * 3.98) < 0.05
+
+
 def test_invalid_parameters_are_refused() -> None:
     with pytest.raises(ConfigError, match="heading_gain"):
         CoarseEstimator(PAPER, 0.0, 0.0, 0.0, heading_gain=0.0)

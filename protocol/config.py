@@ -12,8 +12,10 @@ convoy process is configured like any Zenoh example.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import socket
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
@@ -21,12 +23,17 @@ from typing import Final
 from convoy.protocol.errors import ConfigError
 
 __all__ = [
+    "MAX_CONFIG_BYTES",
+    "MAX_CONFIG_DEPTH",
     "MODES",
     "ZenohConfig",
     "add_zenoh_args",
+    "check_config_file",
     "client_of",
     "free_port",
     "loopback_peer",
+    "nesting_depth",
+    "read_bounded",
     "router",
     "zenoh_config_from_args",
 ]
@@ -36,6 +43,72 @@ _PORTED: Final = ("tcp", "udp", "tls", "quic", "ws")
 _OTHER: Final = ("unixsock-stream", "unixpipe", "serial", "vsock")
 # <proto>/<host>:<port>, host a name, IPv4 or [IPv6]; optional #metadata or ?params after it.
 _HOST_PORT: Final = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})([#?].*)?$")
+
+
+#: Largest Zenoh config file read (bytes); real ones are a few kB.
+MAX_CONFIG_BYTES: Final = 1 << 20
+#: Deepest nesting of ``[`` and ``{`` in a config file. Zenoh's JSON5 parser recurses once a
+#: level and a deeply nested file crashed the process (SIGSEGV), before any error could be said;
+#: real configs nest about six deep.
+MAX_CONFIG_DEPTH: Final = 64
+# What may hide a bracket: strings in either quote, line and block comments; then the brackets.
+# Each alternative also ends at the end of the text, so an unterminated one costs one pass.
+_JSON5_TOKENS: Final = re.compile(
+    r""""(?:[^"\\]|\\.)*(?:"|\Z)|'(?:[^'\\]|\\.)*(?:'|\Z)|//[^\n]*|/\*.*?(?:\*/|\Z)|[\[\]{}]""",
+    re.S,
+)
+
+
+def read_bounded(path: str, limit: int, what: str) -> bytes:
+    """The bytes of the regular file ``path``, refusing one over ``limit`` bytes, a device
+    (``/dev/zero`` never ends) or a pipe; a ConfigError says ``what`` and why."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"{what} {path}: not a regular file")
+    if st.st_size > limit:
+        raise ConfigError(f"{what} {path}: {st.st_size} bytes, over the limit of {limit}")
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)  # the file may have grown since the stat
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: cannot read: {exc.strerror}") from None
+    if len(data) > limit:
+        raise ConfigError(f"{what} {path}: over the limit of {limit} bytes")
+    return data
+
+
+def nesting_depth(text: str, stop_at: int | None = None) -> int:
+    """How deep ``[`` and ``{`` nest in JSON or JSON5 ``text`` (strings and comments skipped;
+    brackets need not match). Counting stops past ``stop_at``."""
+    depth = deepest = 0
+    for m in _JSON5_TOKENS.finditer(text):
+        tok = m.group()
+        if tok in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if stop_at is not None and deepest > stop_at:
+                    break
+        elif tok in "]}":
+            depth = max(0, depth - 1)
+    return deepest
+
+
+def check_config_file(path: str, flag: str = "--config") -> None:
+    """Refuse a Zenoh config file that is not a small regular UTF-8 file nested at most
+    :data:`MAX_CONFIG_DEPTH` deep, before Zenoh's parser sees it (ConfigError naming ``flag``)."""
+    data = read_bounded(path, MAX_CONFIG_BYTES, flag)
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{flag} {path}: not UTF-8 text ({exc.reason} at byte {exc.start})"
+        ) from None
+    if nesting_depth(text, MAX_CONFIG_DEPTH) > MAX_CONFIG_DEPTH:
+        raise ConfigError(f"{flag} {path}: nested more than {MAX_CONFIG_DEPTH} levels deep")
 
 
 def _check_endpoint(field: str, endpoint: object) -> None:
@@ -193,7 +266,17 @@ def zenoh_config_from_args(ns: argparse.Namespace) -> ZenohConfig:
         key, sep, value = str(item).partition(":")
         if not sep or not key or not value:
             raise ConfigError(f"--cfg: {item!r} must be KEY:VALUE (VALUE in JSON5)")
+        if (
+            len(value) > MAX_CONFIG_BYTES
+            or nesting_depth(value, MAX_CONFIG_DEPTH) > MAX_CONFIG_DEPTH
+        ):
+            raise ConfigError(
+                f"--cfg: {key}'s value must be under {MAX_CONFIG_BYTES} bytes, nested at most "
+                f"{MAX_CONFIG_DEPTH} deep"
+            )
         overrides.append((key, value))
+    if ns.config:
+        check_config_file(ns.config)
     try:
         return ZenohConfig(
             mode=ns.mode if ns.mode is not None or ns.config else "peer",

@@ -746,6 +746,8 @@ def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
             spec=PROFILES[ns.robot_profile], start=start, controller=ns.controller or "smc"
         )
     else:
+        if ns.follow == rid:
+            raise ConfigError(f"--follow {ns.follow}: a robot cannot follow itself (--id {rid})")
         config = RobotConfig(
             follows=keys.validate_id(ns.follow, "--follow"),
             spec=PROFILES[ns.robot_profile],

@@ -15,6 +15,9 @@ from convoy.protocol.messages import CONTROLLERS, SHAPES
 from convoy.protocol.robot import PROFILES
 
 __all__ = [
+    "LIMITS",
+    "MAX_POSITION",
+    "MAX_VALUE",
     "add_path_args",
     "add_run_args",
     "count",
@@ -24,9 +27,46 @@ __all__ = [
 ]
 
 
+#: The largest value any positive flag takes unless :data:`LIMITS` says otherwise: finite is not
+#: enough (1e308 is no setting anyone means, and what is computed from it, a count of steps or
+#: a deadline, is no longer a number a loop can reach).
+MAX_VALUE = 1e7
+
+#: (smallest, largest, what bounds it) of the positive flags whose range is narrower, by name:
+#: one table, so every command's flag of one name has the same range.
+LIMITS: dict[str, tuple[float, float, str]] = {
+    "--ttl": (0.0, 60.0, "s; the wire's limit for a command's time-to-live"),
+    "--max-ttl": (0.0, 60.0, "s; the wire's limit for a command's time-to-live"),
+    "--gap": (0.0, 100.0, "m of arc"),
+    "--path-build-timeout": (0.0, 600.0, "s"),
+    "--lockstep-timeout": (0.0, 3600.0, "s"),
+    "--step-timeout": (0.0, 3600.0, "s"),
+    "--start-timeout": (0.0, 3600.0, "s"),
+    "--deadline": (0.0, 60.0, "s"),
+    "--rearm-after": (0.0, 3600.0, "s"),
+    "--dt": (1e-4, 1.0, "s"),
+    "--control-dt": (1e-3, 1.0, "s"),
+    "--speed": (0.0, 100.0, "m/s; the wire's limit for a path's speed"),
+    "--size": (0.0, 1000.0, "m; the wire's limit for a path's size"),
+    "--compass-accuracy": (0.0, 180.0, "degrees"),
+    "--stop-period": (0.0, 60.0, "s"),
+    "--silence": (0.0, 60.0, "s"),
+    "--write-stall": (0.0, 60.0, "s"),
+    "--wait": (0.0, 3600.0, "s"),
+    "--period": (0.0, 3600.0, "s"),
+    "--max-start-distance": (0.0, 1e6, "m; the wire's limit for a position"),
+}
+
+#: The largest |x| or |y| of a pose on the wire (m).
+MAX_POSITION = 1e6
+
+
 def positive(flag: str) -> Any:
-    """An argparse ``type`` for a flag that must be a positive finite number: a bad value is
-    refused while parsing (exit 2, the flag named), before anything opens or moves."""
+    """An argparse ``type`` for a flag that must be a positive finite number within its range
+    (:data:`LIMITS`, else at most :data:`MAX_VALUE`): a bad value is refused while parsing
+    (exit 2, the flag named), before anything opens or moves."""
+    lo, hi, unit = LIMITS.get(flag, (0.0, MAX_VALUE, ""))
+    why = f" ({unit})" if unit else ""
 
     def conv(text: str) -> float:
         try:
@@ -35,6 +75,10 @@ def positive(flag: str) -> Any:
             raise argparse.ArgumentTypeError(f"{flag} must be a number, got {text!r}") from None
         if not math.isfinite(v) or v <= 0:
             raise argparse.ArgumentTypeError(f"{flag} must be a positive number, got {text!r}")
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{flag} must be at least {lo:g}{why}, got {text!r}")
+        if v > hi:
+            raise argparse.ArgumentTypeError(f"{flag} must be at most {hi:g}{why}, got {text!r}")
         return v
 
     return conv
@@ -69,6 +113,11 @@ def parse_pose(text: str, flag: str = "--start") -> tuple[float, float, float]:
         raise ConfigError(f"{flag} expects x,y,heading_deg (m, m, degrees), got {text!r}") from None
     if not all(math.isfinite(v) for v in (x, y, deg)):
         raise ConfigError(f"{flag}: values must be finite, got {text!r}")
+    if abs(x) > MAX_POSITION or abs(y) > MAX_POSITION or abs(deg) > 720.0:
+        raise ConfigError(
+            f"{flag}: x and y must be within +-{MAX_POSITION:g} m (the wire's limit) and the "
+            f"heading within +-720 degrees, got {text!r}"
+        )
     return x, y, math.radians(deg)
 
 

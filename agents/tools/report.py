@@ -25,8 +25,13 @@ from typing import Any
 
 import numpy as np
 from convoy.protocol.angles import wrap_angles
+from convoy.protocol.config import read_bounded
 from convoy.protocol.errors import ConfigError
 from numpy.typing import NDArray
+
+#: Largest report JSON read (bytes): beyond any real run's report, far short of what a device
+#: such as /dev/zero would feed the parser.
+MAX_REPORT_BYTES = 1 << 30
 
 __all__ = ["load_run", "markdown_table", "write_report"]
 
@@ -141,9 +146,9 @@ def load_run(path: str) -> tuple[dict[str, Any], Trails]:
                 f"{path}: not a readable convoy recording ({type(exc).__name__}: {exc})"
             ) from exc
         return _checked(path, report, _trails(rows))
+    raw = read_bounded(path, MAX_REPORT_BYTES, "report")  # /dev/zero never ends
     try:
-        with open(path, encoding="utf-8-sig") as fh:
-            report = json.load(fh)
+        report = json.loads(raw.decode("utf-8-sig"))
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}:{exc.lineno}: not a JSON report ({exc.msg})") from exc
     except RecursionError:

@@ -48,6 +48,20 @@ CASES: list[tuple[list[str], str]] = [
     (["serial", "--connect", "{ep}", "--robot", "L", "--port", "/dev/null", "--baud", "x"],
      "--baud"),
     (["router", "--listen", "nonsense"], "--listen"),
+    (["leader", "--connect", "{ep}", "--id", "L", "--ttl", "1e308"], "--ttl"),
+    (["leader", "--connect", "{ep}", "--id", "L", "--start", "1e308,0,90"], "--start"),
+    (["leader", "--connect", "{ep}", "--id", "L", "--path-build-timeout", "1e308"],
+     "--path-build-timeout"),
+    (["follower", "--connect", "{ep}", "--id", "F", "--follow", "L", "--gap", "1e308"], "--gap"),
+    (["follower", "--connect", "{ep}", "--id", "F1", "--follow", "F1"], "--follow"),
+    (["agents", "--connect", "{ep}", "--robot", "L", "--ttl", "inf"], "--ttl"),
+    (["sim", "--connect", "{ep}", "--robot", "A", "--dt", "1e-12", "--duration", "1"], "--dt"),
+    (["leader", "--connect", "{ep}", "--id", "L", "-c", "/dev/zero"], "--config"),
+    (["leader", "--connect", "{ep}", "--id", "L", "-c", "{big}"], "--config"),
+    (["leader", "--connect", "{ep}", "--id", "L", "-c", "{deep}"], "--config"),
+    (["leader", "--connect", "{ep}", "--id", "L", "--cfg", "a/b:" + "[" * 10_000], "--cfg"),
+    (["report", "-o", "{tmp}", "/dev/zero"], "/dev/zero"),
+    (["report", "-o", "{tmp}", "{deepjson}"], "nested too deeply"),
 ]  # fmt: skip
 
 
@@ -55,7 +69,22 @@ CASES: list[tuple[list[str], str]] = [
 def test_bad_value_exits_2_naming_the_flag(
     listener: socket.socket, argv: list[str], flag: str, tmp_path: Path
 ) -> None:
-    args = [a.replace("{ep}", _endpoint(listener)) for a in argv]
+    files = {
+        "{deep}": "{a:" * 100_000 + "1" + "}" * 100_000,  # segfaulted zenoh's JSON5 parser
+        "{big}": "{}" + " " * (2 << 20),
+        "{deepjson}": "[" * 100_000 + "]" * 100_000,
+    }
+    subs = {"{ep}": _endpoint(listener), "{tmp}": str(tmp_path / "out")}
+    for name, text in files.items():
+        if any(name in a for a in argv):
+            f = tmp_path / "file.json5"
+            f.write_text(text)
+            subs[name] = str(f)
+    args = []
+    for a in argv:
+        for k, v in subs.items():
+            a = a.replace(k, v)
+        args.append(a)
     res = run_convoy(*args, timeout=60.0)
     err = res.stderr.strip()
     assert res.returncode == 2, (res.returncode, res.stdout, err)

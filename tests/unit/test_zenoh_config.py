@@ -13,6 +13,8 @@ from convoy.protocol.config import (
     client_of,
     free_port,
     loopback_peer,
+    nesting_depth,
+    read_bounded,
     router,
     zenoh_config_from_args,
 )
@@ -46,16 +48,18 @@ def test_builders() -> None:
     assert 0 < free_port() < 65536
 
 
-def test_flags() -> None:
+def test_flags(tmp_path: Path) -> None:
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text("{mode: 'client'}")
     cfg = parse(
         "-m", "client", "-e", "tcp/127.0.0.1:7447", "--connect", "tcp/[::1]:7448",
-        "-l", "tcp/127.0.0.1:0", "-c", "zenoh.json5",
+        "-l", "tcp/127.0.0.1:0", "-c", str(conf),
         "--cfg", "transport/link/tx/lease:1000", "--cfg", 'metadata:{name:"a:b"}',
     )  # fmt: skip
     assert cfg.mode == "client"
     assert cfg.connect == ("tcp/127.0.0.1:7447", "tcp/[::1]:7448")
     assert cfg.listen == ("tcp/127.0.0.1:0",)
-    assert cfg.config_file == "zenoh.json5"
+    assert cfg.config_file == str(conf)
     assert cfg.overrides == (("transport/link/tx/lease", "1000"), ("metadata", '{name:"a:b"}'))
 
 
@@ -136,3 +140,31 @@ def test_a_queue_size_zenoh_would_panic_on_is_refused_naming_it(tmp_path: Path, 
         to_zenoh_config(ZenohConfig(config_file=str(cfg)))  # zenoh's own check
     # the largest it takes is fine
     assert to_zenoh_config(ZenohConfig(overrides=((key, "16"),))).get_json(key) == "16"
+
+
+def test_a_config_file_is_read_bounded_and_its_nesting_checked(tmp_path: Path) -> None:
+    """Before zenoh's parser sees it: a device never ends, and deep nesting crashed that parser."""
+    assert nesting_depth("{a: [1, {b: '[[['}], // [[[\n /* {{{ */ c: \"{\"}") == 3
+    assert nesting_depth("[" * 100_000, stop_at=64) == 65
+    assert nesting_depth('"unterminated [[[') == 0
+    cases: dict[str, tuple[bytes, str]] = {
+        "deep.json5": (b"{a:" * 100 + b"1" + b"}" * 100, "nested more than 64"),
+        "big.json5": (b"{}" + b" " * (2 << 20), "2097154 bytes, over the limit"),
+        "latin1.json5": (b"{a: '\xe9'}", "not UTF-8"),
+    }
+    for name, (text, says) in cases.items():
+        f = tmp_path / name
+        f.write_bytes(text)
+        with pytest.raises(ConfigError, match=f"--config {f}: {says}"):
+            parse("-c", str(f))
+    for path, says in [("/dev/zero", "not a regular file"), (str(tmp_path), "not a regular")]:
+        with pytest.raises(ConfigError, match=says):
+            parse("-c", path)
+    with pytest.raises(ConfigError, match="No such file"):
+        parse("-c", str(tmp_path / "missing.json5"))
+    with pytest.raises(ConfigError, match="--cfg"):
+        parse("--cfg", "a/b:" + "[" * 1000)
+    ok = tmp_path / "ok.json5"
+    ok.write_text("// a comment\n{mode: 'peer', connect: {endpoints: ['tcp/127.0.0.1:7447']}}")
+    assert parse("-c", str(ok)).config_file == str(ok)
+    assert read_bounded(str(ok), 1000, "x").startswith(b"// a")

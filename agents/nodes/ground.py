@@ -14,14 +14,17 @@ Two kinds of command share this module:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
+import os
+import signal
 import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from convoy.agents.runtime.agent import (
@@ -32,7 +35,7 @@ from convoy.agents.runtime.agent import (
     install_stop_signals,
     open_bus_from_args,
 )
-from convoy.agents.runtime.flags import add_path_args, count, positive
+from convoy.agents.runtime.flags import add_path_args, count, parse_pose, positive
 from convoy.agents.runtime.operator import Operator
 from convoy.agents.runtime.station import (
     DEFAULT_MAX_ROBOTS,
@@ -64,13 +67,15 @@ log = logging.getLogger("convoy.ground")
 
 
 # -- one-shot tools -------------------------------------------------------------------------------
-def path_from_args(ns: argparse.Namespace) -> Path:
+def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | None = None) -> Path:
+    """The path the flags describe, starting at ``start`` (else ``--start``, else 0,0,90)."""
     from convoy.agents.core.trajectories import load_waypoints
 
     points: tuple[tuple[float, float], ...] = ()
     shape = ns.shape
     if ns.waypoints:
         shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
+    sx, sy, sth = start or getattr(ns, "start", None) or (0.0, 0.0, math.pi / 2)
     try:
         return Path(
             path_id=time.time_ns() // 1000,
@@ -80,24 +85,103 @@ def path_from_args(ns: argparse.Namespace) -> Path:
             repetitions=max(1, ns.repetitions),
             points=points,
             controller=getattr(ns, "controller", None),
+            start_x=sx,
+            start_y=sy,
+            start_theta=sth,
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
 
 
+def _pose_flag(text: str) -> tuple[float, float, float]:
+    try:
+        return parse_pose(text, "--start")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _station(ns: argparse.Namespace, source: str, **kw: Any) -> tuple[Bus, Operator]:
     bus = open_bus_from_args(ns, source=source)
-    return bus, Operator.of(GroundStation(bus, ns.fleet, spec=PROFILES[ns.robot_profile], **kw))
+    op = Operator.of(GroundStation(bus, ns.fleet, spec=PROFILES[ns.robot_profile], **kw))
+    _OPENED.append(op)
+    return bus, op
 
 
+#: The operators this process's one-shot tool opened: what it heard is said if it gives up.
+_OPENED: list[Operator] = []
+#: A one-shot tool's hard deadline past its own waits (s): opening and closing the session.
+DEADLINE_SLACK = 10.0
+
+
+class _Overdue(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def _deadline(seconds: float) -> Iterator[None]:
+    """Raise :class:`_Overdue` in the main thread once ``seconds`` of real time have passed, on
+    the kernel's interval timer: whatever a wait inside does (a clock stepped under it, a peer
+    that never answers), the tool ends."""
+
+    def fire(signum: int, frame: Any) -> None:
+        raise _Overdue
+
+    old = signal.signal(signal.SIGALRM, fire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """A ``convoy ground`` one-shot with a deadline: twice its ``--wait`` plus
+    :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1; if closing the
+    session then hangs too, it exits 1 at once after :data:`DEADLINE_SLACK` more."""
+
+    def run(ns: argparse.Namespace) -> int:
+        limit = 2 * float(getattr(ns, "wait", 0.0)) + DEADLINE_SLACK
+        try:
+            with _deadline(limit):
+                return func(ns)
+        except _Overdue:
+            signal.signal(signal.SIGALRM, lambda *_: os._exit(1))
+            signal.setitimer(signal.ITIMER_REAL, DEADLINE_SLACK)
+            heard = _OPENED[-1].seen() if _OPENED else "no session opened"
+            print(
+                f"convoy ground {ns.ground_command}: gave up after {limit:.1f} s: {heard}",
+                file=sys.stderr,
+            )
+            return 1
+
+    return run
+
+
+@one_shot
 def cmd_path(ns: argparse.Namespace) -> int:
     path = path_from_args(ns)
     from convoy.agents.core.trajectories import trajectory_from_path
 
     traj = trajectory_from_path(path, PROFILES[ns.robot_profile])  # refuse before connecting
-    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
+    leader = keys.validate_id(ns.leader)
+    streams = ("status", "pose") if ns.from_robot else ("status",)
+    bus, op = _station(ns, "ground-cli", serve=False, streams=streams)
     with bus:
-        op.send_path(keys.validate_id(ns.leader), path, wait=ns.wait)
+        if ns.from_robot:
+            # The leader's own last pose (its agent's, not anyone's on the key): the path starts
+            # where the robot believes it is, so it neither sprints nor turns round to a start.
+            def located() -> bool:
+                view = op.station.robots.get(leader)
+                return view is not None and view.vouched_pose is not None
+
+            if not op.wait(located, ns.wait):
+                raise ConfigError(f"--from-robot: no pose from leader {leader!r} in {ns.wait:g} s")
+            pose = op.station.robots[leader].vouched_pose
+            assert pose is not None
+            path = path_from_args(ns, start=(pose.x, pose.y, pose.theta))
+            traj = trajectory_from_path(path, PROFILES[ns.robot_profile])
+        op.send_path(leader, path, wait=ns.wait)
     print(
         f"path {path.path_id} ({path.shape}, size {path.size} m, {path.speed} m/s, "
         f"{traj.length:.2f} m, {traj.duration:.1f} s) accepted by {ns.leader}"
@@ -125,6 +209,7 @@ def _status_rows(op: Operator) -> list[str]:
     return rows
 
 
+@one_shot
 def cmd_status(ns: argparse.Namespace) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
@@ -170,6 +255,7 @@ def cmd_watch(ns: argparse.Namespace) -> int:
     return 0
 
 
+@one_shot
 def cmd_estop(ns: argparse.Namespace) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=())
     with bus:
@@ -178,6 +264,7 @@ def cmd_estop(ns: argparse.Namespace) -> int:
     return 0
 
 
+@one_shot
 def cmd_resume(ns: argparse.Namespace) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
@@ -186,10 +273,22 @@ def cmd_resume(ns: argparse.Namespace) -> int:
             op.resume(ids, ns.reason)
         else:
             ids = op.resume_all(ns.wait, ns.reason)
+        # Said only once the processes' own statuses show it: one that refused or missed the
+        # Resume keeps its latch, and the tool says so rather than that the fleet resumed.
+        left = op.confirm_resumed(ids, ns.wait) if ids else {}
+        heard = op.seen() if left else ""
     if not ids:
         print(f"nothing to resume in fleet {ns.fleet}: no live process reports a latch")
-    else:
-        print(f"resume sent to fleet {ns.fleet}: clears {len(ids)} latch(es)")
+        return 0
+    if left:
+        held = "; ".join(f"{i} at {', '.join(map(printable, r))}" for i, r in sorted(left.items()))
+        print(
+            f"convoy ground resume: {len(left)} of {len(ids)} latch(es) still held after "
+            f"{ns.wait:g} s: {held} (heard: {heard})",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"resume sent to fleet {ns.fleet}: clears {len(ids)} latch(es)")
     return 0
 
 
@@ -374,6 +473,15 @@ def register(sub: Any) -> Any:
         help="the law the leader drives this path with (default: its own; goto: point to point)",
     )
     p.add_argument("--wait", type=positive("--wait"), default=5.0, help="s to wait for the leader")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--start", type=_pose_flag, metavar="X,Y,DEG", help="where the path starts (default 0,0,90)"
+    )
+    where.add_argument(
+        "--from-robot",
+        action="store_true",
+        help="start the path where the leader is now (its last pose), e.g. after a restart",
+    )
     p.set_defaults(func=cmd_path)
 
     p = gs.add_parser("status", help="live robots, roles, who follows whom, state, error")

@@ -113,10 +113,9 @@ def parse_pose(text: str, flag: str = "--start") -> tuple[float, float, float]:
         raise ConfigError(f"{flag} expects x,y,heading_deg (m, m, degrees), got {text!r}") from None
     if not all(math.isfinite(v) for v in (x, y, deg)):
         raise ConfigError(f"{flag}: values must be finite, got {text!r}")
-    if abs(x) > MAX_POSITION or abs(y) > MAX_POSITION or abs(deg) > 720.0:
+    if abs(x) > MAX_POSITION or abs(y) > MAX_POSITION:  # a heading is wrapped, any is one
         raise ConfigError(
-            f"{flag}: x and y must be within +-{MAX_POSITION:g} m (the wire's limit) and the "
-            f"heading within +-720 degrees, got {text!r}"
+            f"{flag}: x and y must be within +-{MAX_POSITION:g} m (the wire's limit), got {text!r}"
         )
     return x, y, math.radians(deg)
 

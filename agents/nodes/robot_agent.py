@@ -738,6 +738,36 @@ class RobotAgent:
             self._builder.shutdown(wait=False, cancel_futures=True)
 
 
+#: s a starting agent listens for another live agent of its id before it says anything itself.
+SECOND_AGENT_WAIT = 0.3
+
+
+def refuse_a_second_agent(ctx: AgentContext, rid: str, wait: float = SECOND_AGENT_WAIT) -> None:
+    """ConfigError when a leader or follower agent for ``rid`` is alive in the fleet already: two
+    would drive one robot and its followers would hold on their two epochs. Looked for before
+    this process declares its token or publishes: tokens of one key cannot be told apart, and a
+    second epoch on the pose key is what makes followers hold. A killed agent's token is gone
+    within milliseconds, so a restart is not refused; a frozen one's lasts the link lease."""
+    watch = ctx.bus.watch_alive(keys.alive_key(ctx.fleet, keys.ANY, rid))
+    try:
+        give_up = time.monotonic() + wait
+        while True:
+            held = sorted(
+                k for k in watch.alive() if keys.parse_key(k).role in ("leader", "follower")
+            )
+            if held or time.monotonic() >= give_up or ctx.stop.is_set():
+                break
+            ctx.bus.wakeup.wait(0.02)
+            ctx.bus.wakeup.clear()
+    finally:
+        watch.close()
+    if held:
+        raise ConfigError(
+            f"--id {rid}: another agent for {rid} is alive in fleet {ctx.fleet!r} ({held[0]}); "
+            "stop it first"
+        )
+
+
 def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
     rid = keys.validate_id(ns.id, "--id")
     start = parse_pose(ns.start) if ns.start else None
@@ -758,6 +788,7 @@ def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
             window=ns.window,
         )
     with agent_session(ns, role, rid) as ctx:
+        refuse_a_second_agent(ctx, rid)
         agent = RobotAgent(
             ctx,
             config,

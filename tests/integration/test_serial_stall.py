@@ -100,6 +100,7 @@ def test_a_stalled_link_is_a_fault_and_sigterm_still_ends_the_driver(
         procs.signal("serial", signal.SIGTERM)
         proc.wait(timeout=10)
         took = time.monotonic() - t0
+        print(f"convoy serial on a stalled pty: exited {took:.2f} s after SIGTERM")
         assert proc.returncode == 0, procs.log("serial")
         assert took < 2.0, took
         assert "Traceback" not in procs.log("serial")

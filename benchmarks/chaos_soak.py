@@ -52,7 +52,10 @@ BRAKE = 0.5
 STALE_ROW = 1.0
 RESUME_WITHIN = 3.0
 RSS_GROWTH = 1.10
-WARM_UP = 20.0
+#: s after its start from which a process's RSS must hold still; the station's page keeps the
+#: last MAX_POINTS samples at 10 Hz of each series, so its buffers fill in ten minutes.
+WARM_UP = {"station": 620.0}
+WARM_UP_DEFAULT = 20.0
 
 
 def free_port() -> int:
@@ -286,23 +289,28 @@ def main() -> int:
         with obs.lock:
             return all(obs.states.get(r) == "tracking" for r in AGENTS)
 
+    tracking_at = [0.0]
+
     def restore() -> float | None:
         """The operator's moves after a fault; the time from the resume to every robot
-        tracking (None: not within the limit, a violation)."""
+        tracking (None: not within the limit, a violation). ``tracking_at`` holds the moment
+        every robot was seen tracking."""
         give_up = time.monotonic() + 30.0
         while time.monotonic() < give_up:
             with obs.lock:
                 leader = obs.states.get("L")
             if leader in ("idle", "fault") or leader is None:
+                # from where the leader is: a path from the origin would have it turn round
                 operator("path", "--shape", "circle", "--size", "0.4", "--repetitions", "1000",
-                         "--wait", "10")  # fmt: skip
+                         "--wait", "10", *(("--from-robot",) if leader else ()))  # fmt: skip
             operator("resume", "--wait", "2")
             obs.resumed()
             sent = time.monotonic()
             deadline = time.monotonic() + RESUME_WITHIN
             while time.monotonic() < deadline:
                 if all_tracking():
-                    return time.monotonic() - sent
+                    tracking_at[0] = time.monotonic()
+                    return tracking_at[0] - sent
                 time.sleep(0.05)  # polling the observer's view
         return None
 
@@ -333,7 +341,8 @@ def main() -> int:
             while time.monotonic() < pause_until:
                 for p in procs.values():
                     rss = p.rss_kib()
-                    if rss and time.monotonic() - p.started > WARM_UP:
+                    warm = WARM_UP.get(p.name, WARM_UP_DEFAULT)
+                    if rss and time.monotonic() - p.started > warm:
                         if not p.rss_base:
                             p.rss_base = rss
                         p.rss_max = max(p.rss_max, rss)
@@ -372,15 +381,18 @@ def main() -> int:
             with obs.lock:
                 if target in AGENTS:
                     obs.down_since[target] = None
+            fault_end = time.monotonic()
             took = restore()
-            fault["recovered_in"] = None if took is None else round(took, 3)
+            fault["after_resume"] = None if took is None else round(took, 3)
+            # from the process back (restarted or thawed) to every robot tracking again
+            fault["recovered_in"] = None if took is None else round(tracking_at[0] - fault_end, 3)
             if took is None:
                 with obs.lock:
                     said = {r: f"{obs.states.get(r)}: {obs.details.get(r)}" for r in AGENTS}
                     trail = list(obs.leader_poses)[-300:]
                 obs.violate("tracking_not_resumed", after=fault, robots=said, leader_trail=trail)
             else:
-                recoveries.append(took)
+                recoveries.append(fault["recovered_in"])
             faults.append(fault)
             print(json.dumps(fault), flush=True)
     finally:
@@ -418,8 +430,9 @@ def main() -> int:
     }
     print(f"faults injected: {len(faults)}; violations: {len(obs.violations)}")
     if recoveries:
-        print(f"recovery after a resume: median {result['recovery_s']['median']:.2f} s, "
-              f"max {result['recovery_s']['max']:.2f} s")  # fmt: skip
+        rec = result["recovery_s"]
+        print(f"recovery (process back to every robot tracking): median {rec['median']:.2f} s, "
+              f"max {rec['max']:.2f} s")  # fmt: skip
     for v in obs.violations[:20]:
         print("violation:", json.dumps(v))
     if args.json:

@@ -65,14 +65,16 @@ def test_a_custom_robot_is_driven_by_a_convoy_leader(tmp_path: Path) -> None:
         procs.spawn("L", "leader", "--id", "L", "--start", "0,0,90", "--fleet", fleet,
                     *w.connect_args())  # fmt: skip
         w.wait(lambda: "L" in w.alive_ids(), 30.0, "L up")
+        # The path first: the robot's 12 s (600 of its own steps) then all go to the 5 s line,
+        # however long the path took to be accepted on a loaded machine.
+        station = GroundStation(w.bus, fleet, serve=False, streams=("status",))
+        line = PathMsg(path_id=1, shape="line", size=1.0, speed=0.2)
+        Operator.of(station).send_path("L", line, wait=15.0)
         robot = [sys.executable, str(EXAMPLES / "custom_robot.py"), "--connect", w.endpoint,
                  "--fleet", fleet, "--duration", "12"]  # fmt: skip
         with (tmp_path / "robot.log").open("w") as log:
             proc = subprocess.Popen(robot, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
         try:
-            station = GroundStation(w.bus, fleet, serve=False, streams=("status",))
-            line = PathMsg(path_id=1, shape="line", size=1.0, speed=0.2)
-            Operator.of(station).send_path("L", line, wait=15.0)
             assert proc.wait(timeout=60) == 0
         finally:
             if proc.poll() is None:

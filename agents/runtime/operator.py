@@ -112,7 +112,10 @@ class Operator:
             if self.wait(answered, min(0.5, max(0.0, give_up - time.monotonic()))):
                 break
             if time.monotonic() >= give_up:
-                raise ConfigError(f"leader {leader!r} did not acknowledge path {path.path_id}")
+                raise ConfigError(
+                    f"leader {leader!r} did not acknowledge path {path.path_id} in {wait:.1f} s "
+                    f"(heard: {self.seen()})"
+                )
         st = station.robots[leader].path_acks[path.path_id]
         if st.path_refused:
             raise ConfigError(f"leader {leader!r} refused the path: {printable(st.detail)}")
@@ -166,6 +169,33 @@ class Operator:
         if ids:
             self.resume(ids, reason)
         return ids
+
+    def still_latched(self, ids: tuple[int, ...]) -> dict[int, list[str]]:
+        """Which of ``ids`` live processes still report in their last status (id -> ids)."""
+        wanted = set(ids)
+        return {i: rids for i, rids in self.latches().items() if i in wanted}
+
+    def confirm_resumed(self, ids: tuple[int, ...], wait: float) -> dict[int, list[str]]:
+        """After a Resume of ``ids``: wait (at most ``wait`` s) until no live process reports any
+        of them; return those still reported then (empty: every one cleared). A robot that did
+        not take the Resume shows here, so a tool never says a fleet resumed that did not."""
+        self.wait(lambda: not self.still_latched(ids), wait)
+        return self.still_latched(ids)
+
+    def seen(self, now_ns: int | None = None) -> str:
+        """One line of what this client has heard: the live processes, each one's last state
+        and how long ago it arrived (on this machine's clock), and what its bus refused."""
+        rows = self.status_table(now_ns)
+        parts = []
+        for r in rows:
+            age = "no status" if r["age_s"] is None else f"{r['age_s']:.1f} s ago"
+            live = "" if r["alive"] else ", token gone"
+            parts.append(f"{printable(r['id'])} {r['state']} ({age}{live})")
+        refused = self.bus.rejected()
+        out = "; ".join(parts) or "no process of this fleet"
+        if refused:
+            out += "; refused " + ", ".join(f"{k} x{v}" for k, v in sorted(refused.items()))
+        return out
 
     # -- what the fleet says --------------------------------------------------------------------
     def status_table(self, now_ns: int | None = None) -> list[dict[str, Any]]:

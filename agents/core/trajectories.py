@@ -57,7 +57,7 @@ import math
 from bisect import bisect_right
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, TextIO
 
 import numpy as np
 import numpy.typing as npt
@@ -76,8 +76,8 @@ __all__ = [
     "RefSample",
     "Trajectory",
     "build_cost",
-    "load_waypoints",
     "make_trajectory",
+    "read_waypoints",
     "trajectory_from_path",
 ]
 
@@ -687,41 +687,38 @@ _MAX_LINE: Final = 1024
 MAX_JSON_BYTES: Final = 4 << 20
 
 
-def load_waypoints(file: str) -> list[tuple[float, float]]:
-    """Read waypoints (x, y in m, each within +-MAX_COORD) from a CSV or JSON file.
+def read_waypoints(file: str, fh: TextIO) -> list[tuple[float, float]]:
+    """Waypoints (x, y in m, each within +-MAX_COORD) from the text of a CSV or JSON file, read
+    from ``fh`` (opened by the caller: :func:`convoy.agents.runtime.files.load_waypoints`);
+    ``file`` names it in errors.
 
     CSV: one ``x,y`` per line; blank lines and ``#`` comments (whole-line or trailing) are skipped;
     the first non-comment line may be a header (non-numeric). JSON (a ``.json`` file, or content
-    starting with ``[`` or ``{``): a list of ``[x, y]`` pairs or ``{"points": [...]}``. A UTF-8
-    byte-order mark is skipped. Reading is bounded: a CSV is read line by line and stops at the
-    first line past MAX_WAYPOINTS points or longer than 1024 characters; a JSON file is read up to
-    MAX_JSON_BYTES.
+    starting with ``[`` or ``{``): a list of ``[x, y]`` pairs or ``{"points": [...]}``. Reading is
+    bounded: a CSV is read line by line and stops at the first line past MAX_WAYPOINTS points or
+    longer than 1024 characters; a JSON file is read up to MAX_JSON_BYTES.
 
     Raises:
         ConfigError: naming the file and the line (CSV, JSON syntax) or the point index (JSON
             content), and what is wrong.
     """
-    try:
-        with open(file, encoding="utf-8-sig") as fh:
-            lineno, first = 0, ""
-            while not first.strip():  # the format is told by the first non-blank line
-                first = fh.readline(_MAX_LINE + 1)
-                lineno += 1
-                if not first:
-                    break
-            if file.lower().endswith(".json") or first.lstrip()[:1] in ("[", "{"):
-                # Blank lines kept as such, so JSON errors give the file's own line numbers.
-                text = "\n" * (lineno - 1) + first + fh.read(MAX_JSON_BYTES)
-                if len(text) > MAX_JSON_BYTES:
-                    raise ConfigError(
-                        f"{file}: larger than {MAX_JSON_BYTES >> 20} MiB; a waypoint file holds "
-                        f"at most {MAX_WAYPOINTS} points"
-                    )
-                pts = _waypoints_json(file, text)
-            else:
-                pts = _waypoints_csv(file, lineno, first, fh)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{file}: cannot read waypoints: {exc}") from exc
+    lineno, first = 0, ""
+    while not first.strip():  # the format is told by the first non-blank line
+        first = fh.readline(_MAX_LINE + 1)
+        lineno += 1
+        if not first:
+            break
+    if file.lower().endswith(".json") or first.lstrip()[:1] in ("[", "{"):
+        # Blank lines kept as such, so JSON errors give the file's own line numbers.
+        text = "\n" * (lineno - 1) + first + fh.read(MAX_JSON_BYTES)
+        if len(text) > MAX_JSON_BYTES:
+            raise ConfigError(
+                f"{file}: larger than {MAX_JSON_BYTES >> 20} MiB; a waypoint file holds "
+                f"at most {MAX_WAYPOINTS} points"
+            )
+        pts = _waypoints_json(file, text)
+    else:
+        pts = _waypoints_csv(file, lineno, first, fh)
     if len(pts) < 2:
         raise ConfigError(f"{file}: need at least 2 waypoints, found {len(pts)}")
     return pts

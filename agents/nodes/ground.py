@@ -69,7 +69,7 @@ log = logging.getLogger("convoy.ground")
 # -- one-shot tools -------------------------------------------------------------------------------
 def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | None = None) -> Path:
     """The path the flags describe, starting at ``start`` (else ``--start``, else 0,0,90)."""
-    from convoy.agents.core.trajectories import load_waypoints
+    from convoy.agents.runtime.files import load_waypoints
 
     points: tuple[tuple[float, float], ...] = ()
     shape = ns.shape

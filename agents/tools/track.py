@@ -283,7 +283,7 @@ def write_series(result: TrackResult, path: str) -> None:
 
 def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
     """Build a validated RunSpec from parsed flags (ConfigError names the flag)."""
-    from convoy.agents.core.trajectories import load_waypoints
+    from convoy.agents.runtime.files import load_waypoints
 
     overrides = parse_assignments(ns.noise_set, "--noise-set")
     profile = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)

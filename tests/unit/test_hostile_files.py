@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from convoy.agents.cli.main import main
-from convoy.agents.core.trajectories import load_waypoints
+from convoy.agents.runtime.files import load_waypoints
 from convoy.agents.tools.launch import load_fleet
 from convoy.protocol.errors import ConfigError
 

@@ -108,6 +108,16 @@ def test_imports_follow_the_layers(path: pathlib.Path) -> None:
             bad.append(f"{path.name}:{line}: {own} may not import {name}")
         if own == "convoy.agents.core" and name in CORE_FORBIDDEN:
             bad.append(f"{path.name}:{line} imports {name}: core stays pure")
+    if own == "convoy.agents.core":
+        # No file opened in core either: its parsers take a stream the caller opened.
+        tree = ast.parse(path.read_text(), str(path))
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Name)
+                and node.func.id == "open"
+            ):
+                bad.append(f"{path.name}:{node.lineno} calls open(): core reads no files")
     assert bad == []
 
 

@@ -11,10 +11,10 @@ import pytest
 from convoy.agents.core.trajectories import (
     DEFAULT_ACCEL,
     Trajectory,
-    load_waypoints,
     make_trajectory,
     trajectory_from_path,
 )
+from convoy.agents.runtime.files import load_waypoints
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError, InfeasibleError
 from convoy.protocol.messages import Path

@@ -1,6 +1,6 @@
 """``convoy agents``: many robots' agents in one process, on one Zenoh session.
 
-One process per robot is the design card's default and what a real fleet runs (an agent beside each
+One process per robot is the default and what a real fleet runs (an agent beside each
 robot). A large simulated convoy does not need hundreds of Python processes and Zenoh sessions,
 though: this host runs any number of :class:`~agents.nodes.robot_agent.RobotAgent` loops in
 one loop, each with its own liveliness token, status and subscriptions, so to every other process

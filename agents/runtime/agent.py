@@ -1,6 +1,6 @@
 """What every agent process shares: opening the bus, signals, status, e-stop.
 
-An agent is one loop (see STYLE: one loop per process). Transport callbacks only hand data over and
+An agent is one loop, one per process. Transport callbacks only hand data over and
 set ``bus.wakeup``; the loop waits on it, handles stop signals, e-stop and data as events, and never
 lets an exception from one message stop the process.
 """

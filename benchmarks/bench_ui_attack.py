@@ -29,7 +29,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -171,35 +170,52 @@ def _closed(s: socket.socket) -> bool:
         return False
 
 
+def _flood_client(port: int, token: str, body: bytes, until: float, out: Any) -> None:
+    """One flooding client, in a process of its own: threads here would share the benchmark's
+    interpreter lock with the presses and slow the client, not the station."""
+    codes: dict[int, int] = {}
+    while time.time() < until:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        try:
+            conn.request("POST", "/api/path", body,
+                         {"Content-Type": "application/json", "X-Convoy-Token": token})  # fmt: skip
+            resp = conn.getresponse()
+            resp.read()
+            codes[resp.status] = codes.get(resp.status, 0) + 1
+        except OSError:
+            pass
+        finally:
+            conn.close()
+    out.put(codes)
+
+
 def flood(st: Station, presses: int) -> dict[str, Any]:
+    import multiprocessing
+
     laps = json.dumps({"shape": "circle", "size": 1.0, "speed": 0.2, "repetitions": 1000})
     points: list[Any] = [[round(0.001 * i, 3), round(0.5 * (i % 2), 3)] for i in range(9999)]
     bad = json.dumps({"shape": "waypoints", "points": [*points, [True, False]]})
-    stop = threading.Event()
-    answers: list[int] = []
-
-    def client(body: bytes) -> Callable[[], None]:
-        def run() -> None:
-            while not stop.is_set():
-                with contextlib.suppress(OSError):
-                    answers.append(st.post("/api/path", body)[0])
-
-        return run
-
-    threads = [threading.Thread(target=client(laps.encode()), daemon=True) for _ in range(2)]
-    threads += [threading.Thread(target=client(bad.encode()), daemon=True) for _ in range(4)]
+    ctx = multiprocessing.get_context("spawn")
+    results: Any = ctx.Queue()
+    until = time.time() + 3.0 + presses * 0.05  # the presses take about 30 ms each
+    bodies = [laps.encode()] * 2 + [bad.encode()] * 4
+    clients = [
+        ctx.Process(target=_flood_client, args=(st.port, st.token, b, until, results))
+        for b in bodies
+    ]
     out: dict[str, Any] = {}
     with logged(st, out):
-        for t in threads:
-            t.start()
-        time.sleep(1.0)  # let the flood reach its pace before the presses
-        t0, n0 = time.monotonic(), len(answers)
+        for c in clients:
+            c.start()
+        time.sleep(2.0)  # the clients' start-up, then the flood at its pace
         out |= summary(st.presses(presses))
-        out["flood_answers_per_s"] = round((len(answers) - n0) / (time.monotonic() - t0))
-        stop.set()
-        for t in threads:
-            t.join(30)
-    out["flood_codes"] = {str(c): answers.count(c) for c in sorted(set(answers))}
+        codes: dict[int, int] = {}
+        for _ in clients:
+            for k, v in results.get(timeout=60).items():
+                codes[k] = codes.get(k, 0) + v
+        for c in clients:
+            c.join(30)
+    out["flood_codes"] = {str(c): codes[c] for c in sorted(codes)}
     return out
 
 

@@ -269,7 +269,7 @@ class _ZenohPublisher:
         return self._stamper.stamped(msg, seq, stamp_ns)
 
     def wanted(self) -> bool:
-        # From the session's routing tables, as a put's route is: about 1 us.
+        # From the session's routing tables, as a put's route is: cheap enough for every step.
         try:
             return bool(self._pub.matching_status.matching)
         except zenoh.ZError:

@@ -49,9 +49,9 @@ __all__ = ["SCALAR_MAX", "ScalarWorld", "make_world"]
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
-#: Up to this many robots :func:`make_world` returns a :class:`ScalarWorld`. Measured CPU per step
-#: (realistic profile, a loaded 2-core machine): 1 robot 13 us scalar vs 217 us numpy, 4: 39 vs
-#: 188, 16: 90 vs 137, 24: 157 vs 143, 51: 311 vs 160; numpy's cost is nearly all per call.
+#: Up to this many robots :func:`make_world` returns a :class:`ScalarWorld`: numpy's cost is
+#: nearly all per call, so plain floats are faster for a few robots and numpy for many (the two
+#: meet near 24; benchmarks/bench_sim.py measures both, docs/performance.md has the figures).
 SCALAR_MAX: Final = 16
 
 # sinc_cos's Taylor coefficients (protocol/angles.py), as literals in the same order.

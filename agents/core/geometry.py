@@ -9,8 +9,8 @@ __all__ = ["polyline_distance"]
 
 
 #: Elements of each point-by-segment array :func:`polyline_distance` builds at once (2 MiB of
-#: float64): with 2,000,000 its half-dozen temporaries held a station's report at 100 MB more
-#: than its recording (a 20 s chain of 10: 135 MiB), for no speed it could measure.
+#: float64): its half-dozen temporaries are what a long report's peak memory is made of, and
+#: larger chunks buy no speed.
 CHUNK_ELEMENTS = 262_144
 
 

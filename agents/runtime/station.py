@@ -49,9 +49,8 @@ MAX_EVENTS = 1000
 #: The per-robot streams a station can follow.
 STREAMS = ("pose", "truth", "ref", "status", "cmd", "path")
 #: Streams that arrive every step or often. A station that drains them once a period (its own
-#: loop) takes them polled: they do not wake it, and each message costs no callback thread's
-#: hand-over (waking per message, a thread switch and a GIL hand-over each, was most of the
-#: station's CPU; the hand-over alone about 50 us a message).
+#: loop) takes them polled: they do not wake it, and a message costs no thread switch and GIL
+#: hand-over on arrival, which would otherwise be most of a station's work.
 PERIODIC_STREAMS = ("pose", "truth", "ref", "cmd", "status")
 
 

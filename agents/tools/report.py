@@ -24,7 +24,7 @@ import os
 from typing import Any
 
 import numpy as np
-from convoy.protocol.angles import wrap_angles
+from convoy.agents.core.metrics import leader_minus_follower
 from convoy.protocol.config import read_bounded
 from convoy.protocol.errors import ConfigError
 from numpy.typing import NDArray
@@ -272,16 +272,14 @@ def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[s
     plt.close(fig)
     written.append(path)
 
-    columns: tuple[tuple[int, str, str], ...] = ((1, "x", "m"), (2, "y", "m"), (3, "theta", "rad"))
+    # trails are rows of t, x, y, theta at the same steps: the differences are core's definition
+    diffs = {fid: leader_minus_follower(lt[:, 1:], trails[fid][:, 1:]) for fid in followers}
+    columns: tuple[tuple[int, str, str], ...] = ((0, "x", "m"), (1, "y", "m"), (2, "theta", "rad"))
     for col, name, unit in columns:
         fig, ax = plt.subplots(figsize=(8, 3.2))
         for fid in followers:
-            ft = trails[fid]
-            n = min(len(lt), len(ft))
-            d = lt[:n, col] - ft[:n, col]
-            if col == 3:
-                d = wrap_angles(d)
-            ax.plot(lt[:n, 0], d, lw=1, label=f"{leader} - {fid}")
+            d = diffs[fid]
+            ax.plot(lt[: len(d), 0], d[:, col], lw=1, label=f"{leader} - {fid}")
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"{name} difference ({unit})")
         ax.set_title(f"leader minus follower {name}")

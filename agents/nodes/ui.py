@@ -634,8 +634,15 @@ class UiServer:
         app.router.add_post("/api/path", self._path)
         app.router.add_post("/api/estop", self._estop)
         app.router.add_post("/api/resume", self._resume)
+        from convoy.agents.runtime.ratelog import OneLineFilter
+
+        # aiohttp logs each malformed request it is sent with a traceback: one line will do.
+        http_log = logging.getLogger("convoy.ui.http")
+        if not any(isinstance(f, OneLineFilter) for f in http_log.filters):
+            http_log.addFilter(OneLineFilter())
         self._runner = web.AppRunner(
             app,
+            logger=http_log,
             access_log=None,
             handle_signals=False,
             keepalive_timeout=IDLE_TIMEOUT,

@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
-__all__ = ["DEFAULT_BURST", "DEFAULT_RATE", "RateLimitFilter", "limit_handlers"]
+__all__ = ["DEFAULT_BURST", "DEFAULT_RATE", "OneLineFilter", "RateLimitFilter", "limit_handlers"]
 
 #: Bytes a second the log may grow by under a flood.
 DEFAULT_RATE = 1000.0
@@ -63,6 +63,29 @@ class RateLimitFilter(logging.Filter):
         if held:
             record.msg = f"{record.getMessage()} [{held} earlier log line(s) dropped: rate limit]"
             record.args = None
+        return True
+
+
+class OneLineFilter(logging.Filter):
+    """Turn a record's traceback into one line, ``type: message`` cut to ``width`` characters,
+    at WARNING at most: for a library that logs every malformed request a peer sends with its
+    traceback (aiohttp's server does), where the peer's bytes are the cause, not our code."""
+
+    def __init__(self, width: int = 200) -> None:
+        super().__init__()
+        self.width = width
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and record.exc_info[1] is not None:
+            exc = record.exc_info[1]
+            said = " ".join(str(exc).split())
+            text = f"{record.getMessage()}: {type(exc).__name__}: {said}"
+            record.msg = text if len(text) <= self.width else text[: self.width - 3] + "..."
+            record.args = None
+            record.exc_info = None
+            record.exc_text = None
+        if record.levelno > logging.WARNING:
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
         return True
 
 

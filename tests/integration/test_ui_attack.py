@@ -263,6 +263,25 @@ def test_malformed_bodies_get_4xx_and_no_traceback(
     assert "Traceback" not in page.log_text()
 
 
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b"GARBAGE\r\n\r\n",
+        b"GET / HTTP/1.1\r\nHost: x\r\nX-Long: " + b"a" * 20_000 + b"\r\n\r\n",
+        b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03",  # a TLS hello on plain HTTP
+        b"POST /api/path HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\nzz\r\n",
+    ],
+    ids=["garbage", "long-header", "tls", "bad-chunk"],
+)
+def test_malformed_http_gets_400_and_one_log_line_no_traceback(page: Page, raw: bytes) -> None:
+    with socket.create_connection(("127.0.0.1", page.port), timeout=10) as s:
+        s.sendall(raw)
+        head = s.recv(64)
+        assert head.startswith(b"HTTP/1.") and head[8:13] == b" 400 ", head
+    page.procs.check_running("ui")
+    assert "Traceback" not in page.log_text()
+
+
 def test_a_non_ascii_token_header_is_refused_cleanly(page: Page) -> None:
     got, answer, _ = page.request("POST", "/api/resume", token="\u00e9t\u00e9".encode("latin-1"))
     assert got == 403 and "token" in answer["error"]

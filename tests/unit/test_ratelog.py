@@ -8,7 +8,7 @@ import logging
 from collections.abc import Iterator
 
 import pytest
-from convoy.agents.runtime.ratelog import RateLimitFilter, limit_handlers
+from convoy.agents.runtime.ratelog import OneLineFilter, RateLimitFilter, limit_handlers
 
 
 class Clock:
@@ -93,3 +93,26 @@ def test_limit_handlers_shares_one_filter_and_is_idempotent() -> None:
         log.removeHandler(b)
     with pytest.raises(ValueError):
         RateLimitFilter(rate=0)
+
+
+def test_one_line_filter_turns_a_traceback_into_a_warning_line() -> None:
+    out = io.StringIO()
+    handler = logging.StreamHandler(out)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+    log = logging.getLogger("convoy.test.ratelog.oneline")
+    log.propagate = False
+    log.addHandler(handler)
+    log.addFilter(OneLineFilter(width=80))
+    try:
+        try:
+            raise ValueError("400, message:\n  Invalid character in chunk size:\n  b'zz'")
+        except ValueError:
+            log.exception("Error handling request from %s", "127.0.0.1")
+    finally:
+        log.removeHandler(handler)
+    text = out.getvalue()
+    assert "Traceback" not in text and len(text.splitlines()) == 1
+    assert text.startswith(
+        "WARNING Error handling request from 127.0.0.1: ValueError: 400, message:"
+    )
+    assert len(text.strip()) <= len("WARNING ") + 80

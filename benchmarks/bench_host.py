@@ -29,7 +29,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "tests"))  # helpers: the suite's fake clock
 
 from convoy.agents.core.build import RobotConfig  # noqa: E402
 from convoy.agents.nodes.multi_agent import SharedBus  # noqa: E402
@@ -43,17 +43,14 @@ from convoy.protocol.memory import MemoryNetwork  # noqa: E402
 from convoy.protocol.messages import Path as PathMsg  # noqa: E402
 from convoy.protocol.robot import RobotSpec  # noqa: E402
 from convoy.sim.noise import load_profile  # noqa: E402
-from stage_profile import FakeClock  # noqa: E402
+from helpers import FakeClock  # noqa: E402
 
 FLEET = "host"
 PERIOD_NS = 20_000_000
 
 
 def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[str, Any]:
-    clock = FakeClock()
-    saved = time.time_ns, time.monotonic
-    time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
-    try:
+    with FakeClock().installed() as clock:
         net = MemoryNetwork()
         spec = RobotSpec()
         ids = ["L"] + [f"F{i}" for i in range(1, robots)]
@@ -88,7 +85,7 @@ def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[st
                     a.spin_once()
                     held.tick()
             used = time.thread_time() - t0
-            clock.ns += PERIOD_NS
+            clock.advance(PERIOD_NS)
             return used
 
         for _ in range(warmup):  # warm-up: the path adopted, every robot tracking
@@ -101,8 +98,6 @@ def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[st
             prof.disable()
             pstats.Stats(prof).sort_stats("tottime").print_stats(profile)
         states = sorted({a.status.state for a in agents})
-    finally:
-        time.time_ns, time.monotonic = saved  # type: ignore[assignment]
     per = cpu / (robots * steps)
     return {
         "robots": robots,

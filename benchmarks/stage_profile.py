@@ -26,6 +26,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # helpers: the suite's fake clock
 
 from convoy.agents.core.build import RobotConfig  # noqa: E402
 from convoy.agents.nodes.robot_agent import RobotAgent  # noqa: E402
@@ -39,6 +40,7 @@ from convoy.protocol.memory import MemoryNetwork  # noqa: E402
 from convoy.protocol.messages import Path as PathMsg  # noqa: E402
 from convoy.protocol.robot import RobotSpec  # noqa: E402
 from convoy.sim.noise import load_profile  # noqa: E402
+from helpers import FakeClock  # noqa: E402
 
 FLEET = "prof"
 
@@ -72,19 +74,6 @@ STAGES: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("station ingest", (("agents/nodes/ground.py", "_ingest"),)),
     ("logging", (("logging/__init__.py", "info"), ("logging/__init__.py", "debug"))),
 )
-
-
-class FakeClock:
-    """Simulated wall time: the rig never waits, and staleness checks see a steady 50 Hz."""
-
-    def __init__(self) -> None:
-        self.ns = 1_700_000_000_000_000_000
-
-    def time_ns(self) -> int:
-        return self.ns
-
-    def monotonic(self) -> float:
-        return self.ns / 1e9
 
 
 def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
@@ -132,21 +121,17 @@ def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
 def _rig() -> Iterator[Callable[[], None]]:
     """The built rig, warmed up (the path adopted, every robot tracking), on the fake clock: each
     call of what it yields is one lockstep step and 20 ms of that clock."""
-    clock = FakeClock()
-    saved = time.time_ns, time.monotonic
-    time.time_ns, time.monotonic = clock.time_ns, clock.monotonic  # type: ignore[assignment]
-    try:
+    # Simulated wall time: the rig never waits, and staleness checks see a steady 50 Hz.
+    with FakeClock().installed() as clock:
         step, _station = build()
 
         def advance() -> None:
             step()
-            clock.ns += 20_000_000
+            clock.advance(20_000_000)
 
         for _ in range(50):
             advance()
         yield advance
-    finally:
-        time.time_ns, time.monotonic = saved  # type: ignore[assignment]
 
 
 def plain_cost(steps: int) -> float:

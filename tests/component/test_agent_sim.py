@@ -6,7 +6,6 @@ step, so staleness is exact and repeatable."""
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
@@ -25,23 +24,13 @@ from convoy.protocol.messages import EncoderFeedback, EStop, Header, Path, Pose,
 from convoy.protocol.messages import WheelCommand as Cmd
 from convoy.protocol.robot import RobotSpec
 from convoy.sim.noise import load_profile
+from helpers import FakeClock
 
 FLEET = "comp"
 NS = 1_000_000_000
 PERIOD_NS = 20_000_000  # the control period, 0.02 s
 START_L = (0.0, 0.0, math.pi / 2)
 START_F = (0.0, -0.30, math.pi / 2)
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.ns = 1_700_000_000 * NS
-
-    def __call__(self) -> int:
-        return self.ns
-
-    def monotonic(self) -> float:
-        return self.ns / NS
 
 
 @dataclass
@@ -79,10 +68,8 @@ class Rig:
 
 
 @pytest.fixture
-def rig(monkeypatch: pytest.MonkeyPatch) -> Iterator[Rig]:
-    clock = FakeClock()
-    monkeypatch.setattr(time, "time_ns", clock)
-    monkeypatch.setattr(time, "monotonic", clock.monotonic)  # status heartbeat period
+def rig(fake_clock: FakeClock) -> Iterator[Rig]:
+    clock = fake_clock
     net = MemoryNetwork()
     spec = RobotSpec()
     ground = net.bus("ground")

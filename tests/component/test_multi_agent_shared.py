@@ -5,7 +5,6 @@ estimator and the follower have work to do)."""
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import pytest
@@ -22,30 +21,17 @@ from convoy.protocol.messages import EncoderFeedback, EStop, Path, Pose, Resume
 from convoy.protocol.messages import WheelCommand as Cmd
 from convoy.protocol.robot import RobotSpec
 from convoy.sim.noise import load_profile
+from helpers import FakeClock
 
 FLEET = "shared"
-NS = 1_000_000_000
 PERIOD_NS = 20_000_000
 CHAIN = [("L", None), ("F1", "L"), ("F2", "F1"), ("F3", "F2")]
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.ns = 1_700_000_000 * NS
-
-    def __call__(self) -> int:
-        return self.ns
-
-    def monotonic(self) -> float:
-        return self.ns / NS
 
 
 def _run(
     monkeypatch: pytest.MonkeyPatch, shared: bool, steps: int, corked: bool = False
 ) -> dict[str, Any]:
-    clock = FakeClock()
-    monkeypatch.setattr(time, "time_ns", clock)
-    monkeypatch.setattr(time, "monotonic", clock.monotonic)
+    clock = FakeClock().install(monkeypatch)  # a fresh one per run: both runs start alike
     net = MemoryNetwork()
     spec = RobotSpec()
     ground = net.bus("ground")

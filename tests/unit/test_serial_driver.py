@@ -37,6 +37,7 @@ from convoy.protocol.messages import (
     WheelCommand,
 )
 from convoy.protocol.robot import RobotSpec
+from helpers import wait_for
 
 FLEET = "ser"
 SPEC = RobotSpec(ticks_per_rev=360, max_wheel_speed=10.0)
@@ -169,15 +170,6 @@ class Rig:
     agent: MemoryBus  # plays the robot's agent and the ground
     driver: SerialDriver
     fw: FakeFirmware
-
-
-def wait_for(bus: MemoryBus, cond: Callable[[], bool], timeout: float = 5.0) -> None:
-    give_up = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > give_up:
-            raise AssertionError("timed out")
-        bus.wakeup.wait(0.05)
-        bus.wakeup.clear()
 
 
 @pytest.fixture

@@ -32,6 +32,7 @@ import collections
 import concurrent.futures
 import contextlib
 import ipaddress
+import itertools
 import json
 import logging
 import math
@@ -105,6 +106,15 @@ TOKEN_REFILL = 0.5
 MAX_TRACKED_CLIENTS = 4096
 #: Robots the page keeps series for (the first ones seen; the status table is the station's).
 MAX_ROBOTS = 64
+#: Series rows one snapshot carries at most: a new page catches up on the history over several
+#: pushes instead of in one frame of megabytes.
+MAX_SNAPSHOT_ROWS = 5000
+#: Leaders whose reference the page draws (the page's own leader always among them).
+MAX_REFS = 8
+#: Waypoints of a reference sent for drawing at most (a long path's are thinned evenly).
+MAX_REF_WAYPOINTS = 200
+#: A page is sent the references at most this often (s), however often paths change.
+REF_PUSH_DT = 1.0
 
 
 def parse_http(text: str) -> tuple[str, int]:
@@ -155,10 +165,12 @@ class _Series:
         self.total += 1
         self.last_t = t
 
-    def since(self, index: int) -> tuple[int, list[list[float]]]:
+    def since(self, index: int, limit: int) -> tuple[int, list[list[float]]]:
+        """(the index after the rows returned, at most ``limit`` rows from ``index`` on)."""
         first = self.total - len(self.rows)
         start = max(index, first)
-        return self.total, list(self.rows)[start - first :]
+        rows = list(itertools.islice(self.rows, start - first, start - first + limit))
+        return start + len(rows), rows
 
 
 def _r(v: float, nd: int = 4) -> float:
@@ -291,17 +303,25 @@ class UiState:
         except ConvoyError:
             return
         pts = [[_r(float(x)), _r(float(y))] for x, y in traj.points(600)]
+        wps = path.points
+        if len(wps) > MAX_REF_WAYPOINTS:
+            step = math.ceil(len(wps) / MAX_REF_WAYPOINTS)
+            wps = (*wps[::step][: MAX_REF_WAYPOINTS - 1], wps[-1])
         with self._lock:
             if self._refs.get(leader, {}).get("path_id") == path.path_id:
                 return
             self._ref_version += 1
+            self._refs.pop(leader, None)  # re-inserted last: the most recently changed
             self._refs[leader] = {
                 "path_id": path.path_id,
                 "shape": path.shape,
                 "controller": path.controller,
                 "points": pts,
-                "waypoints": [list(p) for p in path.points],
+                "waypoints": [[_r(x), _r(y)] for x, y in wps],
             }
+            while len(self._refs) > MAX_REFS:
+                oldest = next(k for k in self._refs if k != self.leader)
+                del self._refs[oldest]
 
     def notice(self, text: str) -> None:
         with self._lock:
@@ -311,16 +331,22 @@ class UiState:
         with self._lock:
             return self._latches
 
-    def snapshot(self, cursor: dict[str, int], ref_version: int) -> tuple[dict[str, Any], int]:
-        """Everything new since ``cursor`` (series key -> index; updated in place) and the
-        reference polylines when their version moved past ``ref_version``."""
+    def snapshot(
+        self, cursor: dict[str, int], ref_version: int, refs: bool = True
+    ) -> tuple[dict[str, Any], int]:
+        """What is new since ``cursor`` (series key -> index; updated in place), at most
+        :data:`MAX_SNAPSHOT_ROWS` rows (the rest comes in the next ones), and, when ``refs``,
+        the reference polylines if their version moved past ``ref_version``."""
         with self._lock:
             series: dict[str, dict[str, list[list[float]]]] = {}
+            budget = MAX_SNAPSHOT_ROWS
             for rid, by in self._series.items():
                 for name, s in by.items():
+                    if budget <= 0:
+                        break
                     key = f"{rid}/{name}"
-                    total, rows = s.since(cursor.get(key, 0))
-                    cursor[key] = total
+                    cursor[key], rows = s.since(cursor.get(key, 0), budget)
+                    budget -= len(rows)
                     if rows:
                         series.setdefault(rid, {})[name] = rows
             out: dict[str, Any] = {
@@ -331,8 +357,10 @@ class UiState:
                 "leader": self.leader,
                 "fleet": self.station.fleet,
             }
+            if not refs:
+                return out, ref_version
             if self._ref_version != ref_version:
-                out["refs"] = self._refs
+                out["refs"] = dict(self._refs)
             return out, self._ref_version
 
 
@@ -921,9 +949,11 @@ class UiServer:
         self.state.notice(f"RESUME sent, clears {len(ids)} latch(es)")
         return web.json_response({"ok": True, "clears": list(ids)})
 
-    def _snapshot_text(self, cursor: dict[str, int], version: int) -> tuple[str, int]:
-        snap, version = self.state.snapshot(cursor, version)
-        return json.dumps(snap, allow_nan=False), version
+    def _snapshot_text(
+        self, cursor: dict[str, int], version: int, refs: bool
+    ) -> tuple[str, int, bool]:
+        snap, version = self.state.snapshot(cursor, version, refs)
+        return json.dumps(snap, allow_nan=False), version, "refs" in snap
 
     async def _ws(self, request: Any) -> Any:
         from aiohttp import web
@@ -957,10 +987,14 @@ class UiServer:
         loop = asyncio.get_running_loop()
         try:
             await asyncio.wait_for(ws.send_str(json.dumps({"hello": limits})), SEND_TIMEOUT)
+            refs_at = -math.inf
             while not ws.closed:
-                text, version = await loop.run_in_executor(
-                    self._push_pool, self._snapshot_text, cursor, version
+                refs_due = time.monotonic() - refs_at >= REF_PUSH_DT
+                text, version, sent_refs = await loop.run_in_executor(
+                    self._push_pool, self._snapshot_text, cursor, version, refs_due
                 )
+                if sent_refs:
+                    refs_at = time.monotonic()
                 # A page that does not read is dropped, not buffered for.
                 await asyncio.wait_for(ws.send_str(text), SEND_TIMEOUT)
                 with contextlib.suppress(asyncio.TimeoutError):

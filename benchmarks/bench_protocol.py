@@ -1,8 +1,10 @@
 """Protocol benchmark: codec cost, and one-way Pose latency through the bus vs raw zenoh.
 
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.002]``
+(``--codec-only``: the codec figures alone)
 
-1. encode + decode time per Pose and per 1,000-waypoint Path (best of 5 timeit repeats).
+1. encode and decode time per message type, a Path of 1,000 waypoints among them (best of 5
+   timeit repeats; ``--codec-only`` stops there).
 2. A child process publishes, interleaved at a fixed period, a Pose through ``Bus.publish`` and the
    same encoded bytes through two raw zenoh publishers on the same session (with the send time in
    the attachment). The parent measures one-way latency on its receiving side, both on one machine
@@ -41,7 +43,19 @@ from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
 from convoy.protocol.codec import decode, encode
 from convoy.protocol.config import free_port, loopback_peer
-from convoy.protocol.messages import EStop, Message, Path, Pose
+from convoy.protocol.messages import (
+    EncoderFeedback,
+    EStop,
+    Header,
+    Message,
+    Path,
+    Pose,
+    Resume,
+    SpecMessage,
+    Status,
+    WheelCommand,
+)
+from convoy.protocol.robot import RobotSpec
 from convoy.protocol.zenoh_bus import _QOS, open_bus
 
 FLEET = "bench"
@@ -54,21 +68,43 @@ PACK_KEY = f"convoy/v1/{FLEET}/msgpack/pose"
 BUS_KEY = keys.pose_key(FLEET, "child")
 
 
-def codec_figures() -> None:
-    pose = Pose(x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, quality=0.9, arc_length=3.0, step=7)
-    pts = tuple((0.01 * i, 0.5 * (i % 7)) for i in range(1000))
-    path = Path(path_id=1, shape="waypoints", size=0.0, speed=0.2, points=pts)
-    cases: tuple[tuple[str, Message, int], ...] = (
-        ("Pose", pose, 20_000),
-        ("Path(1000 pts)", path, 200),
+def codec_cases() -> tuple[tuple[str, Message, int], ...]:
+    """(name, message, calls per timing) for every message type, as agents send them."""
+    hdr = Header(source="r1", epoch=2**62 + 5, seq=42, stamp_ns=1_700_000_000_123_456_789)
+    pose = Pose(
+        x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, quality=0.9, arc_length=3.0, step=7, header=hdr
     )
-    for name, msg, number in cases:
+    pts = tuple((0.01 * i, 0.5 * (i % 7)) for i in range(1000))
+    path = Path(path_id=1, shape="waypoints", size=0.0, speed=0.2, points=pts, header=hdr)
+    status = Status(
+        role="follower", state="tracking", follows="L", tracking_error=0.01, robot_time=12.5,
+        rejected=(("future", 1), ("replay", 3)), detail="following L", latches=(7,), path_id=3,
+        wheel_envelope=7.5, header=hdr,
+    )  # fmt: skip
+    return (
+        ("Pose", pose, 20_000),
+        ("EncoderFeedback", EncoderFeedback(
+            left_ticks=1234, right_ticks=-567, ticks_per_rev=360, robot_time=12.5, step=625,
+            heading=1.2, left_speed=3.5, right_speed=3.25, header=hdr), 20_000),
+        ("WheelCommand", WheelCommand(left=3.0, right=-4.5, ttl=0.3, step=8, header=hdr), 20_000),
+        ("Status", status, 20_000),
+        ("Path(circle)", Path(path_id=7, shape="circle", size=1.0, speed=0.2, header=hdr), 20_000),
+        ("Path(1000 pts)", path, 200),
+        ("EStop", EStop(reason="operator", estop_id=12345, header=hdr), 20_000),
+        ("Resume", Resume(reason="clear", clears=(12345, 678), header=hdr), 20_000),
+        ("SpecMessage", SpecMessage(spec=RobotSpec(), header=hdr), 20_000),
+    )  # fmt: skip
+
+
+def codec_figures() -> None:
+    for name, msg, number in codec_cases():
         payload = encode(msg)
+        decode(payload)  # the header's source is known from then on, as on a running receiver
         enc = min(timeit.repeat(partial(encode, msg), number=number, repeat=5)) / number
         dec = min(timeit.repeat(partial(decode, payload), number=number, repeat=5)) / number
         print(
-            f"codec {name:15s} {len(payload):7d} B   encode {enc * 1e6:8.1f} us   "
-            f"decode {dec * 1e6:8.1f} us   encode+decode {(enc + dec) * 1e6:8.1f} us"
+            f"codec {name:15s} {len(payload):7d} B   encode {enc * 1e6:8.2f} us   "
+            f"decode {dec * 1e6:8.2f} us   encode+decode {(enc + dec) * 1e6:8.2f} us"
         )
 
 
@@ -259,13 +295,15 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=2000)
     parser.add_argument("--period", type=float, default=0.002, help="s between bus messages")
     parser.add_argument("--split", action="store_true", help="also time bus->stored (see parent)")
+    parser.add_argument("--codec-only", action="store_true", help="only the codec figures")
     parser.add_argument("--child", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
         child(args.child, args.pairs, args.period)
         return
     codec_figures()
-    parent(args.pairs, args.period, args.split)
+    if not args.codec_only:
+        parent(args.pairs, args.period, args.split)
 
 
 if __name__ == "__main__":

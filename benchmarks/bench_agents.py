@@ -319,9 +319,13 @@ class Observer:
         publishes step k's feedback, then applies what it has: the command answering step k
         arrives after that, so 1 is the best age a real-time loop can have)."""
         from convoy.protocol.codec import decode
-        from convoy.protocol.messages import EncoderFeedback, WheelCommand
+        from convoy.protocol.messages import EncoderFeedback, Message, WheelCommand
 
-        types = {"encoder": EncoderFeedback, "pose": Pose, "cmd": WheelCommand}
+        types: dict[str, type[Message]] = {
+            "encoder": EncoderFeedback,
+            "pose": Pose,
+            "cmd": WheelCommand,
+        }
         steps: dict[str, dict[str, set[int]]] = {name: {} for name in self.STREAMS}
         stamped: dict[str, dict[str, list[tuple[int, int]]]] = {n: {} for n in ("encoder", "cmd")}
         for name, raw in self.raw.items():

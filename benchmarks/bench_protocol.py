@@ -78,7 +78,7 @@ def codec_cases() -> tuple[tuple[str, Message, int], ...]:
     path = Path(path_id=1, shape="waypoints", size=0.0, speed=0.2, points=pts, header=hdr)
     status = Status(
         role="follower", state="tracking", follows="L", tracking_error=0.01, robot_time=12.5,
-        rejected=(("future", 1), ("replay", 3)), detail="following L", latches=(7,), path_id=3,
+        rejected={"future": 1, "replay": 3}, detail="following L", latches=(7,), path_id=3,
         wheel_envelope=7.5, header=hdr,
     )  # fmt: skip
     return (

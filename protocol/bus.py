@@ -35,7 +35,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
@@ -43,6 +42,7 @@ from convoy.protocol.codec import encode_stamped, with_header
 from convoy.protocol.errors import ConfigError, InvalidKeyError
 from convoy.protocol.keys import QoS
 from convoy.protocol.messages import Header, Message
+from msgspec import Struct
 
 __all__ = [
     "CORK_MAX_S",
@@ -91,8 +91,7 @@ class PublisherCache(Generic[P]):
         return pub
 
 
-@dataclass(frozen=True)
-class Received(Generic[M_co]):
+class Received(Struct, Generic[M_co], frozen=True):
     """One received message with the concrete key it arrived on.
 
     ``recv_ns`` is the receiver's wall clock (``time.time_ns()``) when the transport handed the
@@ -105,11 +104,8 @@ class Received(Generic[M_co]):
 
 
 def received(key: str, message: M, recv_ns: int) -> Received[M]:
-    """``Received(key, message, recv_ns)`` for the transports' per-message path: fills the frozen
-    instance directly (its ``__init__`` costs a setattr per field)."""
-    out: Received[M] = object.__new__(Received)
-    out.__dict__.update(key=key, message=message, recv_ns=recv_ns)
-    return out
+    """``Received(key, message, recv_ns)``."""
+    return Received(key, message, recv_ns)
 
 
 class Subscription(Protocol[M]):
@@ -626,16 +622,8 @@ class Stamper:
 
     def stamped(self, msg: M, seq: int, stamp_ns: int) -> M:
         """A copy of ``msg`` with this publisher's header for ``seq`` and ``stamp_ns``."""
-        # Every publish comes here: fill the instances' __dict__ directly instead of running the
-        # frozen dataclasses' __init__ (Header has no checks; msg's fields were checked when it
-        # was built), which costs a setattr per field.
-        header = object.__new__(Header)
-        header.__dict__.update(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=stamp_ns)
-        out = object.__new__(type(msg))
-        values = out.__dict__
-        values.update(msg.__dict__)
-        values["header"] = header
-        return out
+        header = Header(source=self._source, epoch=self._epoch, seq=seq, stamp_ns=stamp_ns)
+        return with_header(msg, header)
 
     def stamp_snapshot(self, msg: M) -> M:
         """For served snapshots: fill an empty source (seq 0), keep a stamped header as is."""

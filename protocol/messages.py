@@ -1,4 +1,4 @@
-"""Every message convoy puts on the wire: one frozen dataclass each.
+"""Every message convoy puts on the wire: one frozen msgspec Struct each, which *is* its schema.
 
 A message is a body (its own fields) plus a :class:`Header` envelope that the publishing bus stamps:
 who sent it (``source``), which run of that process (``epoch``, random per process start, so a
@@ -6,9 +6,13 @@ restarted agent is told apart from a delayed packet of the old one), a per-publi
 sender's wall-clock send time ``stamp_ns`` (used only for staleness checks on receipt; control uses
 the robot's own clock carried in the body).
 
-Each field's wire type and bounds are declared next to it with :func:`field_spec`, and the codec
-(:mod:`protocol.codec`) validates every received field against exactly this table, so the table is
-the normative schema (also written out in ``docs/wire.md``).
+Each field's wire type and bounds are its annotation (``Annotated[float, Meta(ge=..., le=...)]``),
+which msgspec checks on every decode: the classes below are the normative schema (written out in
+``docs/wire.md``, whose tables a test derives from them). A bounded float refuses NaN and +-inf,
+so every float field is finite once decoded; the codec (:mod:`protocol.codec`) names that reason
+``nonfinite``. ``__post_init__`` holds the rules a Meta cannot say (cross-field ones, and for the
+messages built from an operator's input, a refusal at construction). Body fields are declared in
+their wire order: the float fields, then the int fields, then the rest.
 
 Units are SI (m, rad, s); wheel speeds are wheel angular speeds in rad/s; frames follow REP 103
 (x forward, y left, theta counter-clockwise from +x).
@@ -18,14 +22,16 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Final
+from typing import Annotated, ClassVar, Final
 
+import msgspec
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
+from msgspec import Meta, Struct
 
 __all__ = [
     "CONTROLLERS",
+    "EMPTY_HEADER",
     "MAX_FUTURE_SKEW_NS",
     "MAX_LATCH_ID",
     "MAX_WAYPOINTS",
@@ -35,7 +41,6 @@ __all__ = [
     "SHAPES",
     "EStop",
     "EncoderFeedback",
-    "FieldSpec",
     "Header",
     "Message",
     "Path",
@@ -45,7 +50,6 @@ __all__ = [
     "SpecMessage",
     "Status",
     "WheelCommand",
-    "field_spec",
     "random_bits63",
 ]
 
@@ -61,10 +65,6 @@ CONTROLLERS: Final = ("smc", "kanayama", "pursuit", "goto")
 ROLES: Final = ("leader", "follower", "sim", "ground", "robot")
 ROBOT_STATES: Final = ("idle", "tracking", "holding", "stopped", "fault")
 
-_F64 = 1e9  # generic bound on a coordinate or rate: anything beyond is garbage, not physics
-_MAX_TEXT = 256
-_MAX_ID = 64
-
 
 def random_bits63() -> int:
     """63 random bits from the OS (a session's epoch, a latch id). ``secrets`` would do the same
@@ -72,66 +72,64 @@ def random_bits63() -> int:
     return int.from_bytes(os.urandom(8), "big") >> 1
 
 
-@dataclass(frozen=True)
-class FieldSpec:
-    """Wire type and bounds of one field.
+# --- wire types: a field's annotation is its wire type and bounds (inclusive) ---------------------
+# A choice is a pattern, not a Literal, so a field stays a plain ``str`` to its callers.
 
-    kind is one of ``float``, ``int``, ``str``, ``bool``, ``opt_float``, ``opt_str``, ``points``
-    (a list of [x, y] float pairs), ``counts`` (a map str -> non-negative int), ``ids`` (a list of
-    ints in [lo, hi], at most ``max_len``), ``spec`` (a nested :class:`RobotSpec`).
-    """
-
-    kind: str
-    lo: float = -_F64
-    hi: float = _F64
-    max_len: int = _MAX_TEXT
-    choices: tuple[str, ...] = ()
-
-
-def field_spec(kind: str, default: Any = None, **bounds: Any) -> Any:
-    meta = {"wire": FieldSpec(kind, **bounds)}
-    if default is None and kind not in ("opt_float", "opt_str"):
-        return field(metadata=meta)
-    if isinstance(default, (list, dict)):
-        raise TypeError("mutable default")
-    return field(default=default, metadata=meta)
+U63 = Annotated[int, Meta(ge=0, le=2**63 - 1)]
+I64 = Annotated[int, Meta(ge=-(2**63), le=2**63 - 1)]
+LatchId = Annotated[int, Meta(ge=0, le=MAX_LATCH_ID)]
+Coord = Annotated[float, Meta(ge=-1e6, le=1e6)]
+Angle = Annotated[float, Meta(ge=-4 * math.pi, le=4 * math.pi)]
+Time = Annotated[float, Meta(ge=0.0, le=1e9)]
+WheelSpeed = Annotated[float, Meta(ge=-1e4, le=1e4)]
+Text = Annotated[str, Meta(max_length=256)]
+Id = Annotated[str, Meta(max_length=64)]
+Shape = Annotated[str, Meta(max_length=256, pattern=f"^({'|'.join(SHAPES)})$")]
+Controller = Annotated[str, Meta(max_length=16, pattern=f"^({'|'.join(CONTROLLERS)})$")]
+Role = Annotated[str, Meta(max_length=256, pattern=f"^({'|'.join(ROLES)})$")]
+State = Annotated[str, Meta(max_length=256, pattern=f"^({'|'.join(ROBOT_STATES)})$")]
+Points = Annotated[tuple[tuple[Coord, Coord], ...], Meta(max_length=MAX_WAYPOINTS)]
+Counts = Annotated[dict[Id, U63], Meta(max_length=64)]
 
 
-@dataclass(frozen=True, kw_only=True)
-class Header:
-    """Envelope stamped by the publisher. ``epoch`` changes on every process start."""
+class Header(Struct, frozen=True, kw_only=True, array_like=True, forbid_unknown_fields=True):
+    """Envelope stamped by the publisher. ``epoch`` changes on every process start. On the wire an
+    array ``[source, epoch, seq, stamp_ns]``."""
 
-    source: str = ""
-    epoch: int = 0
-    seq: int = 0
-    stamp_ns: int = 0
+    source: Id = ""
+    epoch: U63 = 0
+    seq: U63 = 0
+    stamp_ns: U63 = 0
 
 
+#: The header of a message no bus has stamped yet.
 EMPTY_HEADER: Final = Header()
 
 
-class Message:
-    """Base of every message: ``SCHEMA`` and ``VERSION`` name the wire format."""
+def _unstamped() -> Header:
+    # One shared instance, so the codec can tell a body that smuggled a "header" key (decoded into
+    # a new Header) from one without (this very instance).
+    return EMPTY_HEADER
+
+
+class Message(Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Base of every message: ``SCHEMA`` and ``VERSION`` name the wire format. ``header`` travels
+    in the envelope, every other field in the body."""
 
     SCHEMA: ClassVar[str]
     VERSION: ClassVar[int]
-    #: True when ``__post_init__`` checks nothing that the FieldSpec table does not already imply
-    #: (finiteness of bounded floats, a str among its field's choices): the codec then skips it on
-    #: decode. Set it only beside a ``__post_init__`` that stays so.
-    POST_INIT_IMPLIED: ClassVar[bool] = False
-    header: Header
+    header: Header = msgspec.field(default_factory=_unstamped)
 
 
 def _finite(name: str, *values: float) -> None:
-    if all(map(math.isfinite, values)):  # every message built or decoded passes here: one C loop
+    if all(map(math.isfinite, values)):  # one C loop
         return
     for v in values:
         if not math.isfinite(v):
             raise ConfigError(f"{name}: non-finite value {v!r}")
 
 
-@dataclass(frozen=True, kw_only=True)
-class Path(Message):
+class Path(Message, frozen=True, kw_only=True):
     """Reference path for a leader (ground station -> leader), the paper's GUI choices.
 
     ``shape`` is a named shape sized by ``size`` (m: line length, circle radius, square side,
@@ -141,24 +139,23 @@ class Path(Message):
     ``path_id`` identifies one request so a leader can tell a new path from a re-delivery.
     ``controller`` is the law the leader drives this path with (None: the leader's configured one),
     e.g. ``goto`` for the paper's point-to-point mode.
+
+    Built from an operator's input, so every rule is checked at construction too (ConfigError).
     """
 
     SCHEMA: ClassVar[str] = "convoy/path"
     VERSION: ClassVar[int] = 2
 
-    path_id: int = field_spec("int", lo=0, hi=2**63 - 1)
-    shape: str = field_spec("str", choices=SHAPES)
-    size: float = field_spec("float", lo=0.0, hi=1000.0)
-    speed: float = field_spec("float", lo=0.0, hi=100.0)
-    start_x: float = field_spec("float", 0.0, lo=-1e6, hi=1e6)
-    start_y: float = field_spec("float", 0.0, lo=-1e6, hi=1e6)
-    start_theta: float = field_spec("float", math.pi / 2, lo=-4 * math.pi, hi=4 * math.pi)
-    repetitions: int = field_spec("int", 1, lo=1, hi=1000)
-    points: tuple[tuple[float, float], ...] = field_spec(
-        "points", (), lo=-1e6, hi=1e6, max_len=MAX_WAYPOINTS
-    )
-    controller: str | None = field_spec("opt_str", max_len=16, choices=CONTROLLERS)
-    header: Header = field_spec("header", EMPTY_HEADER)
+    size: Annotated[float, Meta(ge=0.0, le=1000.0)]
+    speed: Annotated[float, Meta(ge=0.0, le=100.0)]
+    start_x: Coord = 0.0
+    start_y: Coord = 0.0
+    start_theta: Angle = math.pi / 2
+    path_id: U63
+    repetitions: Annotated[int, Meta(ge=1, le=1000)] = 1
+    shape: Shape
+    points: Points = ()
+    controller: Controller | None = None
 
     def __post_init__(self) -> None:
         if self.controller is not None and self.controller not in CONTROLLERS:
@@ -178,8 +175,7 @@ class Path(Message):
             raise ConfigError(f"Path.size must be > 0 m, got {self.size}")
 
 
-@dataclass(frozen=True, kw_only=True)
-class EncoderFeedback(Message):
+class EncoderFeedback(Message, frozen=True, kw_only=True):
     """Wheel encoder (and compass) feedback from a robot, simulated or real.
 
     ``left_ticks``/``right_ticks`` are cumulative counts (signed; they may wrap at 32 bits on small
@@ -194,26 +190,17 @@ class EncoderFeedback(Message):
     SCHEMA: ClassVar[str] = "convoy/encoder"
     VERSION: ClassVar[int] = 1
 
-    left_ticks: int = field_spec("int", lo=-(2**63), hi=2**63 - 1)
-    right_ticks: int = field_spec("int", lo=-(2**63), hi=2**63 - 1)
-    ticks_per_rev: int = field_spec("int", lo=1, hi=1_000_000)
-    robot_time: float = field_spec("float", lo=0.0, hi=1e9)
-    step: int = field_spec("int", lo=0, hi=2**63 - 1)
-    heading: float | None = field_spec("opt_float", lo=-4 * math.pi, hi=4 * math.pi)
-    left_speed: float = field_spec("float", 0.0, lo=-1e4, hi=1e4)
-    right_speed: float = field_spec("float", 0.0, lo=-1e4, hi=1e4)
-    header: Header = field_spec("header", EMPTY_HEADER)
-
-    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
-
-    def __post_init__(self) -> None:
-        _finite("EncoderFeedback", self.robot_time, self.left_speed, self.right_speed)
-        if self.heading is not None:
-            _finite("EncoderFeedback.heading", self.heading)
+    robot_time: Time
+    left_speed: WheelSpeed = 0.0
+    right_speed: WheelSpeed = 0.0
+    left_ticks: I64
+    right_ticks: I64
+    ticks_per_rev: Annotated[int, Meta(ge=1, le=1_000_000)]
+    step: U63
+    heading: Angle | None = None
 
 
-@dataclass(frozen=True, kw_only=True)
-class Pose(Message):
+class Pose(Message, frozen=True, kw_only=True):
     """A robot's pose: estimated (``pose`` key, from its agent) or true (``truth`` key, sim only).
 
     x, y in m; theta in rad wrapped to (-pi, pi]; v in m/s; w in rad/s; ``quality`` in [0, 1]
@@ -226,25 +213,18 @@ class Pose(Message):
     SCHEMA: ClassVar[str] = "convoy/pose"
     VERSION: ClassVar[int] = 1
 
-    x: float = field_spec("float", lo=-1e6, hi=1e6)
-    y: float = field_spec("float", lo=-1e6, hi=1e6)
-    theta: float = field_spec("float", lo=-4 * math.pi, hi=4 * math.pi)
-    v: float = field_spec("float", 0.0, lo=-1e3, hi=1e3)
-    w: float = field_spec("float", 0.0, lo=-1e4, hi=1e4)
-    quality: float = field_spec("float", 1.0, lo=0.0, hi=1.0)
-    arc_length: float = field_spec("float", 0.0, lo=-1e9, hi=1e9)
-    robot_time: float = field_spec("float", 0.0, lo=0.0, hi=1e9)
-    step: int = field_spec("int", 0, lo=0, hi=2**63 - 1)
-    header: Header = field_spec("header", EMPTY_HEADER)
-
-    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
-
-    def __post_init__(self) -> None:
-        _finite("Pose", self.x, self.y, self.theta, self.v, self.w, self.quality, self.arc_length)
+    x: Coord
+    y: Coord
+    theta: Angle
+    v: Annotated[float, Meta(ge=-1e3, le=1e3)] = 0.0
+    w: Annotated[float, Meta(ge=-1e4, le=1e4)] = 0.0
+    quality: Annotated[float, Meta(ge=0.0, le=1.0)] = 1.0
+    arc_length: Annotated[float, Meta(ge=-1e9, le=1e9)] = 0.0
+    robot_time: Time = 0.0
+    step: U63 = 0
 
 
-@dataclass(frozen=True, kw_only=True)
-class WheelCommand(Message):
+class WheelCommand(Message, frozen=True, kw_only=True):
     """Wheel command (agent -> robot): left/right wheel angular speed in rad/s.
 
     The robot must stop (ramp its wheels to zero) when no newer command arrives within ``ttl`` s of
@@ -254,20 +234,13 @@ class WheelCommand(Message):
     SCHEMA: ClassVar[str] = "convoy/cmd"
     VERSION: ClassVar[int] = 1
 
-    left: float = field_spec("float", lo=-1e4, hi=1e4)
-    right: float = field_spec("float", lo=-1e4, hi=1e4)
-    ttl: float = field_spec("float", 0.5, lo=0.0, hi=60.0)
-    step: int = field_spec("int", 0, lo=0, hi=2**63 - 1)
-    header: Header = field_spec("header", EMPTY_HEADER)
-
-    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
-
-    def __post_init__(self) -> None:
-        _finite("WheelCommand", self.left, self.right, self.ttl)
+    left: WheelSpeed
+    right: WheelSpeed
+    ttl: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
+    step: U63 = 0
 
 
-@dataclass(frozen=True, kw_only=True)
-class Status(Message):
+class Status(Message, frozen=True, kw_only=True):
     """Agent state, errors and counters, published periodically and on every state change.
 
     ``state`` is idle | tracking | holding | stopped | fault; ``follows`` the id of the robot this
@@ -286,31 +259,20 @@ class Status(Message):
     SCHEMA: ClassVar[str] = "convoy/status"
     VERSION: ClassVar[int] = 2
 
-    role: str = field_spec("str", choices=ROLES)
-    state: str = field_spec("str", choices=ROBOT_STATES)
-    follows: str | None = field_spec("opt_str", max_len=_MAX_ID)
-    tracking_error: float = field_spec("float", 0.0, lo=0.0, hi=1e9)
-    robot_time: float = field_spec("float", 0.0, lo=0.0, hi=1e9)
-    rejected: tuple[tuple[str, int], ...] = field_spec("counts", (), max_len=64)
-    detail: str = field_spec("str", "", max_len=_MAX_TEXT)
-    latches: tuple[int, ...] = field_spec("ids", (), lo=0, hi=MAX_LATCH_ID, max_len=64)
-    path_id: int = field_spec("int", -1, lo=-1, hi=2**63 - 1)
-    path_refused: bool = field_spec("bool", False)
-    wheel_envelope: float = field_spec("float", 0.0, lo=0.0, hi=1e4)
-    header: Header = field_spec("header", EMPTY_HEADER)
-
-    POST_INIT_IMPLIED: ClassVar[bool] = True  # bounds and choices cover every rule below
-
-    def __post_init__(self) -> None:
-        _finite("Status", self.tracking_error, self.robot_time, self.wheel_envelope)
-        if self.role not in ROLES:
-            raise ConfigError(f"Status.role must be one of {ROLES}, got {self.role!r}")
-        if self.state not in ROBOT_STATES:
-            raise ConfigError(f"Status.state must be one of {ROBOT_STATES}, got {self.state!r}")
+    tracking_error: Annotated[float, Meta(ge=0.0, le=1e9)] = 0.0
+    robot_time: Time = 0.0
+    wheel_envelope: Annotated[float, Meta(ge=0.0, le=1e4)] = 0.0
+    path_id: Annotated[int, Meta(ge=-1, le=2**63 - 1)] = -1
+    role: Role
+    state: State
+    follows: Id | None = None
+    rejected: Counts = {}
+    detail: Text = ""
+    latches: Annotated[tuple[LatchId, ...], Meta(max_length=64)] = ()
+    path_refused: bool = False
 
 
-@dataclass(frozen=True, kw_only=True)
-class EStop(Message):
+class EStop(Message, frozen=True, kw_only=True):
     """Fleet-wide emergency stop request: every robot stops and stays stopped until :class:`Resume`.
 
     This is a controlled stop request over the network, not a safety function (IEC 60204-1): the
@@ -324,13 +286,11 @@ class EStop(Message):
     SCHEMA: ClassVar[str] = "convoy/estop"
     VERSION: ClassVar[int] = 1
 
-    reason: str = field_spec("str", "", max_len=_MAX_TEXT)
-    estop_id: int = field_spec("int", 0, lo=0, hi=MAX_LATCH_ID)
-    header: Header = field_spec("header", EMPTY_HEADER)
+    estop_id: LatchId = 0
+    reason: Text = ""
 
 
-@dataclass(frozen=True, kw_only=True)
-class Resume(Message):
+class Resume(Message, frozen=True, kw_only=True):
     """Explicit resume after an e-stop: the only thing that restarts motion.
 
     It clears exactly the latches it names in ``clears`` (the ids of e-stops and of agents' own
@@ -341,13 +301,11 @@ class Resume(Message):
     SCHEMA: ClassVar[str] = "convoy/resume"
     VERSION: ClassVar[int] = 1
 
-    reason: str = field_spec("str", "", max_len=_MAX_TEXT)
-    clears: tuple[int, ...] = field_spec("ids", (), lo=0, hi=MAX_LATCH_ID, max_len=1024)
-    header: Header = field_spec("header", EMPTY_HEADER)
+    reason: Text = ""
+    clears: Annotated[tuple[LatchId, ...], Meta(max_length=1024)] = ()
 
 
-@dataclass(frozen=True, kw_only=True)
-class SpecMessage(Message):
+class SpecMessage(Message, frozen=True, kw_only=True):
     """A robot's :class:`RobotSpec` and compass accuracy on the wire (served by robots so agents
     need not be told). ``compass_std`` is the heading accuracy the robot states for its compass, rad
     (bias, noise and distortion combined; 0 = exact): its estimator sizes its trust in it."""
@@ -355,21 +313,11 @@ class SpecMessage(Message):
     SCHEMA: ClassVar[str] = "convoy/spec"
     VERSION: ClassVar[int] = 1
 
-    spec: RobotSpec = field_spec("spec")
-    compass_std: float = field_spec("float", DEFAULT_COMPASS_STD, lo=0.0, hi=math.pi)
-    header: Header = field_spec("header", EMPTY_HEADER)
+    compass_std: Annotated[float, Meta(ge=0.0, le=math.pi)] = DEFAULT_COMPASS_STD
+    spec: RobotSpec
 
 
 MESSAGE_TYPES: Final[dict[str, type[Message]]] = {
     cls.SCHEMA: cls
     for cls in (Path, EncoderFeedback, Pose, WheelCommand, Status, EStop, Resume, SpecMessage)
 }
-
-
-def wire_fields(cls: type[Message]) -> list[tuple[str, FieldSpec]]:
-    """The body fields of a message type with their wire specs (the header excluded)."""
-    return [
-        (f.name, f.metadata["wire"])
-        for f in fields(cls)  # type: ignore[arg-type]
-        if f.name != "header"
-    ]

@@ -14,9 +14,10 @@ metres, radians, seconds; wheel speeds are wheel angular speeds in rad/s.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import Annotated
 
 from convoy.protocol.errors import ConfigError
+from msgspec import Meta, Struct
 
 __all__ = [
     "DEFAULT_COMPASS_STD",
@@ -28,9 +29,9 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True, kw_only=True)
-class RobotSpec:
-    """Nominal geometry and limits of one differential-drive robot.
+class RobotSpec(Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Nominal geometry and limits of one differential-drive robot (a msgspec Struct: it travels
+    in :class:`~convoy.protocol.messages.SpecMessage`, and its annotations are its wire bounds).
 
     Attributes:
         wheel_radius: R, metres.
@@ -45,10 +46,10 @@ class RobotSpec:
     paper's own 2 pulses/rev encoder is the ``paper`` profile.
     """
 
-    wheel_radius: float = 0.03
-    half_track: float = 0.06
-    ticks_per_rev: int = 360
-    max_wheel_speed: float = 0.5 / 0.03
+    wheel_radius: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.03
+    half_track: Annotated[float, Meta(gt=0.0, le=2.0)] = 0.06
+    ticks_per_rev: Annotated[int, Meta(ge=1, le=1_000_000)] = 360
+    max_wheel_speed: Annotated[float, Meta(gt=0.0, le=1000.0)] = 0.5 / 0.03
 
     def __post_init__(self) -> None:
         for name in ("wheel_radius", "half_track", "max_wheel_speed"):

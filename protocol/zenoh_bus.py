@@ -101,7 +101,6 @@ _QOS: dict[QoS, dict[str, Any]] = {
 
 
 _PUT: Any = zenoh.SampleKind.PUT
-_new = object.__new__
 
 
 #: Batches a link may queue at the data priority before a best-effort (DROP) put is dropped;
@@ -202,9 +201,7 @@ class _ZenohSubscription(SubscriptionState[M]):
         except Exception as exc:  # a bug in our code, not in the payload: still never raise
             self._rejects.count("error", key, repr(exc))
             return
-        item: Received[M] = _new(Received)  # received(), inlined
-        item.__dict__.update(key=key, message=msg, recv_ns=recv_ns)
-        self.deliver(item)
+        self.deliver(Received(key, msg, recv_ns))
 
     def close(self) -> None:
         self._bus._undeclare(self._entity)

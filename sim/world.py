@@ -41,9 +41,9 @@ no transcendental function for typical motion; it is re-derived from theta every
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from typing import Final
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 from convoy.protocol.angles import TWO_PI, sinc_cos, wrap_angle, wrap_angles
@@ -112,7 +112,8 @@ def simulated_spec(spec: RobotSpec, noise: NoiseProfile) -> SpecMessage:
     nominal spec with the encoder resolution the plant really has (a profile may override it:
     ``paper`` has 2 pulses/rev) and the compass accuracy of the plant's compass."""
     ticks = noise.ticks_per_rev if noise.ticks_per_rev is not None else spec.ticks_per_rev
-    return SpecMessage(spec=replace(spec, ticks_per_rev=ticks), compass_std=noise.compass_accuracy)
+    spec = msgspec.structs.replace(spec, ticks_per_rev=ticks)
+    return SpecMessage(spec=spec, compass_std=noise.compass_accuracy)
 
 
 def robot_stream(seed: int, index: int) -> np.random.Generator:

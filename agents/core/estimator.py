@@ -56,13 +56,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
 from convoy.protocol.angles import arc_step, wrap_angle
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import RobotSpec
+from msgspec import Struct
 
 __all__ = ["DEFAULT_COMPASS_GAIN", "FUSIONS", "Estimate", "Estimator"]
 
@@ -75,8 +75,7 @@ FUSIONS: Final = ("complementary", "kalman", "auto")
 AUTO_MAX_TICK_TURN: Final = 0.02
 
 
-@dataclass(frozen=True)
-class Estimate:
+class Estimate(Struct, frozen=True):
     """The estimated state after one update.
 
     Attributes:
@@ -384,19 +383,13 @@ class Estimator:
         return self._estimate()
 
     def _estimate(self) -> Estimate:
-        # The frozen dataclass's __init__ sets each field through object.__setattr__; filling the
-        # new instance's __dict__ gives the same object at a third of the cost (once per update).
-        est = _new_object(Estimate)
-        d = est.__dict__
-        d["x"] = self._x
-        d["y"] = self._y
-        d["theta"] = self._theta
-        d["v"] = self._v
-        d["w"] = self._w
-        d["arc_length"] = self._arc
-        d["quality"] = math.exp(-self._doubt / _QUALITY_SCALE)
-        d["robot_time"] = self._time
-        return est
-
-
-_new_object = object.__new__
+        return Estimate(
+            x=self._x,
+            y=self._y,
+            theta=self._theta,
+            v=self._v,
+            w=self._w,
+            arc_length=self._arc,
+            quality=math.exp(-self._doubt / _QUALITY_SCALE),
+            robot_time=self._time,
+        )

@@ -32,7 +32,7 @@ follower catching up behind another that is catching up does not compound the tw
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 from convoy.agents.core.controllers import PointToPointController, make_controller, to_wheels
 from convoy.agents.core.estimator import Estimate, Estimator
@@ -46,6 +46,7 @@ from convoy.agents.core.trajectories import (
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Path, Pose
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
+from msgspec import Struct
 
 __all__ = [
     "Decision",
@@ -92,8 +93,7 @@ def goto_targets(path: Path, traj: Trajectory) -> list[tuple[float, float]]:
     return [(float(x), float(y)) for x, y in traj.points(n)[1:]]
 
 
-@dataclass(frozen=True)
-class Decision:
+class Decision(Struct, frozen=True):
     """What a robot's logic decided for one feedback: the pose to publish and the wheel command."""
 
     pose: Pose
@@ -105,35 +105,6 @@ class Decision:
     ref: tuple[float, float, float] | None = None
     detail: str = ""
     gap_error: float = 0.0
-
-
-_new_object = object.__new__
-
-
-def _decision(
-    pose: Pose,
-    left: float,
-    right: float,
-    state: str,
-    tracking_error: float,
-    step: int,
-    ref: tuple[float, float, float] | None = None,
-    gap_error: float = 0.0,
-) -> Decision:
-    """``Decision(...)`` for the per-feedback path: the frozen dataclass's __init__ sets each
-    field through object.__setattr__; filling the new instance's __dict__ costs a third."""
-    out = _new_object(Decision)
-    d = out.__dict__
-    d["pose"] = pose
-    d["left"] = left
-    d["right"] = right
-    d["state"] = state
-    d["tracking_error"] = tracking_error
-    d["step"] = step
-    d["ref"] = ref
-    d["detail"] = ""
-    d["gap_error"] = gap_error
-    return out
 
 
 def pose_from_estimate(est: Estimate, step: int) -> Pose:
@@ -340,7 +311,7 @@ class LeaderLogic(_RobotLogic):
             # its envelope holds back (2-pulse encoders: 0.8 m behind after 10 s). It slows by the
             # share cut and ramps back at the path's acceleration, as after a re-time.
             self.rate = min(self.rate, k)
-        return _decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
+        return Decision(pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta))
 
     def _goto(self, est: Estimate, pose: Pose, step: int, dt: float) -> Decision:
         ctrl = self.controller
@@ -466,6 +437,13 @@ class FollowerLogic(_RobotLogic):
         left, right = to_wheels(self.spec, out.v, out.w)
         ref = out.reference
         err = math.hypot(est.x - ref.x, est.y - ref.y)
-        return _decision(
-            pose, left, right, "tracking", err, fb.step, (ref.x, ref.y, ref.theta), out.gap_error
+        return Decision(
+            pose,
+            left,
+            right,
+            "tracking",
+            err,
+            fb.step,
+            (ref.x, ref.y, ref.theta),
+            gap_error=out.gap_error,
         )

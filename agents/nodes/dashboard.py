@@ -139,7 +139,7 @@ class RerunSink:
             else None
         )
         self.ref_by_step: dict[str, dict[int, Pose]] = defaultdict(dict)
-        self.last_rejected: dict[str, tuple[tuple[str, int], ...]] = {}
+        self.last_rejected: dict[str, dict[str, int]] = {}
         self.last_state: dict[str, str] = {}
 
     def _time(self, t: float) -> None:
@@ -220,7 +220,7 @@ class RerunSink:
                 )
             if msg.rejected and self.last_rejected.get(rid) != msg.rejected:
                 self.last_rejected[rid] = msg.rejected
-                counts = ", ".join(f"{printable(k)}={v}" for k, v in msg.rejected)
+                counts = ", ".join(f"{printable(k)}={v}" for k, v in msg.rejected.items())
                 self.rec.log("log", rr.TextLog(f"{rid}: rejected {counts}", level="WARN"))
 
     def _on_truth(self, rid: str, msg: Pose) -> None:

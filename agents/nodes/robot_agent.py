@@ -58,6 +58,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from typing import Any
 
+import msgspec
 from convoy.agents.core.build import RobotConfig, build_logic
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
@@ -112,16 +113,6 @@ NS = 1_000_000_000
 NO_STEP = 2**63
 #: At most one warning this often (s) about feedback superseded before the loop reached it.
 SUPERSEDED_LOG_S = 30.0
-
-
-def _retimed(pose: Pose, robot_time: float) -> Pose:
-    """``replace(pose, robot_time=robot_time)`` for a value known good: a checked feedback's
-    clock less a non-negative age, floored at 0 (so within the field's range). A follower re-times
-    its predecessor's pose at every step, and ``replace`` re-ran every field's checks for it."""
-    out = object.__new__(Pose)
-    out.__dict__.update(pose.__dict__)
-    out.__dict__["robot_time"] = robot_time
-    return out
 
 
 def add_robot_args(p: argparse.ArgumentParser) -> None:
@@ -344,7 +335,7 @@ class RobotAgent:
             log.warning("spec query failed: %s", exc)
         if served is None:
             log.info("the robot serves no spec: adopting %d ticks/rev", fb.ticks_per_rev)
-            spec = replace(self.config.spec, ticks_per_rev=fb.ticks_per_rev)
+            spec = msgspec.structs.replace(self.config.spec, ticks_per_rev=fb.ticks_per_rev)
             served = SpecMessage(spec=spec, compass_std=self.config.compass_std)
         config = self.config.with_robot(served)
         if config != self.config:
@@ -587,7 +578,10 @@ class RobotAgent:
         # age on our receive clock (unsynchronised clocks made followers surge on every change
         # of speed, 8.2 rad/s against a 7.1 rad/s profile).
         age = max(0.0, (fb.recv_ns - rec.recv_ns) / NS)
-        return _retimed(rec.message, max(0.0, fb.message.robot_time - age)), fresh
+        retimed = msgspec.structs.replace(
+            rec.message, robot_time=max(0.0, fb.message.robot_time - age)
+        )
+        return retimed, fresh
 
     def _wait_for_predecessor(self, step: int) -> None:
         """Lockstep: wait until the predecessor's step-1 data is here (or it is gone)."""

@@ -24,7 +24,6 @@ Modes:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import math
 import time
@@ -54,56 +53,6 @@ __all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
 
 log = logging.getLogger("convoy.sim")
 NS = 1_000_000_000
-
-
-def _defaults(cls: type) -> dict[str, Any]:
-    return {
-        f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING
-    }
-
-
-_new_object = object.__new__
-_ENCODER_DEFAULTS = _defaults(EncoderFeedback)
-_POSE_DEFAULTS = _defaults(Pose)
-
-
-def _encoder(
-    lt: int, rt: int, tpr: int, t: float, step: int, heading: float | None, sl: float, sr: float
-) -> EncoderFeedback:
-    """``EncoderFeedback(...)`` for the per-step path, two per robot and step: the frozen
-    dataclass's __init__ sets each field through object.__setattr__, filling the new instance's
-    __dict__ costs a fraction. Its finiteness check is not skipped in effect: the world's values
-    are finite, and ``encode`` refuses a field out of its bounds (NaN included) before any put."""
-    out = _new_object(EncoderFeedback)
-    d = out.__dict__
-    d.update(_ENCODER_DEFAULTS)
-    d["left_ticks"] = lt
-    d["right_ticks"] = rt
-    d["ticks_per_rev"] = tpr
-    d["robot_time"] = t
-    d["step"] = step
-    d["heading"] = heading
-    d["left_speed"] = sl
-    d["right_speed"] = sr
-    return out
-
-
-def _truth(
-    x: float, y: float, theta: float, v: float, w: float, s: float, t: float, step: int
-) -> Pose:
-    """``Pose(...)`` of the true state, built as :func:`_encoder` is."""
-    out = _new_object(Pose)
-    d = out.__dict__
-    d.update(_POSE_DEFAULTS)
-    d["x"] = x
-    d["y"] = y
-    d["theta"] = theta
-    d["v"] = v
-    d["w"] = w
-    d["arc_length"] = s
-    d["robot_time"] = t
-    d["step"] = step
-    return out
 
 
 def parse_robot(text: str) -> tuple[str, tuple[float, float, float]]:
@@ -290,9 +239,20 @@ class SimHost:
                         continue
                     r.ticks_at_last_report = (lt, rt)
                 r.enc_pub.put(
-                    _encoder(lt, rt, tpr, t, step, heading if isfinite(heading) else None, sl, sr)
+                    EncoderFeedback(
+                        left_ticks=lt,
+                        right_ticks=rt,
+                        ticks_per_rev=tpr,
+                        robot_time=t,
+                        step=step,
+                        heading=heading if isfinite(heading) else None,
+                        left_speed=sl,
+                        right_speed=sr,
+                    )
                 )
-                r.truth_pub.put(_truth(x, y, theta, v, om, s, t, step))
+                r.truth_pub.put(
+                    Pose(x=x, y=y, theta=theta, v=v, w=om, arc_length=s, robot_time=t, step=step)
+                )
                 held.tick()
 
     def wait_answers(self) -> None:

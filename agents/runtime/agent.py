@@ -247,7 +247,7 @@ class StatusPublisher:
         self._stepped = robot_time > 0.0
         self._latch_ids = self._ids()
         self._envelope_sent = self._envelope
-        rejected = tuple(sorted(self.ctx.rejected().items()))[:64]
+        rejected = dict(sorted(self.ctx.rejected().items())[:64])
         self.pub.put(
             Status(
                 role=self.role,

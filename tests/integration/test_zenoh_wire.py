@@ -81,7 +81,7 @@ def cases() -> list[tuple[str, Message]]:
                 role="follower",
                 state="tracking",
                 follows="r0",
-                rejected=(("range", 2),),
+                rejected={"range": 2},
                 detail="ok",
             ),
         ),

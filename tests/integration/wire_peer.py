@@ -62,7 +62,7 @@ def main() -> None:
                     role="robot",
                     state="idle",
                     follows=None,
-                    rejected=tuple(sorted(rejected.items())),
+                    rejected=dict(sorted(rejected.items())),
                 )
                 bus.publish(keys.status_key(echo, "peer"), status, QoS.COMMAND)
         token.close()

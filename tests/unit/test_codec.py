@@ -6,6 +6,7 @@ import math
 from typing import Any
 
 import msgpack
+import msgspec
 import pytest
 from convoy.protocol.codec import MAX_PAYLOAD, REASONS, decode, encode
 from convoy.protocol.errors import DecodeError
@@ -43,6 +44,7 @@ def refused(obj: Any, expect: Any = None) -> DecodeError:
 
 
 POSE = Pose(x=1.0, y=2.0, theta=0.5, header=HEADER)
+SPEC_MAP = msgspec.structs.asdict(RobotSpec())
 
 
 @pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
@@ -69,9 +71,9 @@ def test_points_and_counts_wire_forms() -> None:
     back = decode(encode(path), Path)
     assert back.points == ((0.0, 1.0), (2.0, 3.0))
     assert all(type(p) is tuple for p in back.points)
-    status = Status(role="sim", state="idle", follows=None, rejected=(("size", 1), ("type", 2)))
+    status = Status(role="sim", state="idle", follows=None, rejected={"size": 1, "type": 2})
     assert wire(status)["b"]["rejected"] == {"size": 1, "type": 2}
-    assert decode(encode(status), Status).rejected == (("size", 1), ("type", 2))
+    assert decode(encode(status), Status).rejected == {"size": 1, "type": 2}
     assert wire(SpecMessage(spec=RobotSpec()))["b"]["spec"]["ticks_per_rev"] == 360
 
 
@@ -161,11 +163,12 @@ def test_missing_field_even_if_it_has_a_default() -> None:
         (SpecMessage(spec=RobotSpec()), {"spec": {"wheel_radius": 0.03}}, "spec.half_track",
          "missing"),
         (SpecMessage(spec=RobotSpec()),
-         {"spec": {**RobotSpec().__dict__, "ticks_per_rev": 2.0}}, "spec.ticks_per_rev", "type"),
+         {"spec": {**SPEC_MAP, "ticks_per_rev": 2.0}}, "spec.ticks_per_rev", "type"),
         (SpecMessage(spec=RobotSpec()),
-         {"spec": {**RobotSpec().__dict__, "mass": 1.0}}, "spec.mass", "extra"),
+         {"spec": {**SPEC_MAP, "mass": 1.0}}, "spec.mass", "extra"),
         (SpecMessage(spec=RobotSpec()),
-         {"spec": {**RobotSpec().__dict__, "wheel_radius": 5.0}}, "spec", "range"),
+         {"spec": {**SPEC_MAP, "wheel_radius": 5.0}}, "spec.wheel_radius",
+         "range"),
         (SpecMessage(spec=RobotSpec()), {"spec": [1, 2, 3, 4]}, "spec", "type"),
         (WheelCommand(left=1.0, right=1.0), {"ttl": 61.0}, "ttl", "range"),
         (EStop(), {"reason": b"bytes"}, "reason", "type"),

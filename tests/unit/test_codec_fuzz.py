@@ -6,6 +6,7 @@ import math
 from typing import Any
 
 import msgpack
+import msgspec
 import pytest
 from convoy.protocol.codec import MAX_PAYLOAD, REASONS, decode, encode
 from convoy.protocol.errors import DecodeError
@@ -49,7 +50,7 @@ def only_decode_error(payload: bytes, expect: Any = None) -> Message | None:
         assert isinstance(exc.field, str) and exc.field
         return None
     # Whatever got through is a proper message whose floats are all finite.
-    for name, value in vars(msg).items():
+    for name, value in msgspec.structs.asdict(msg).items():
         if isinstance(value, float):
             assert math.isfinite(value), name
     return msg

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 
+import msgspec
 import numpy as np
 import pytest
 from convoy.agents.core.estimator import Estimate, Estimator
@@ -24,7 +24,7 @@ def _circle_run(profile: str, n: int, seconds: float = 60.0) -> dict[str, np.nda
     estimates (with compass) after the first second.
     """
     world = World(SPEC, n, PROFILES[profile], seed=0)
-    spec = dataclasses.replace(SPEC, ticks_per_rev=world.ticks_per_rev)
+    spec = msgspec.structs.replace(SPEC, ticks_per_rev=world.ticks_per_rev)
     fused = [Estimator(spec, 0.0, 0.0, 0.0) for _ in range(n)]
     blind = [Estimator(spec, 0.0, 0.0, 0.0) for _ in range(n)]
     left, right = unicycle_to_wheels(SPEC, 0.2, 0.2)
@@ -134,7 +134,7 @@ def test_first_update_only_sets_reference_and_reverse_decreases_arc() -> None:
 def test_speed_from_sparse_ticks_holds_then_decays() -> None:
     # One tick every 0.5 s on both wheels, fed at 100 Hz: the speed is one tick per 0.5 s
     # throughout, and after the wheel stops it decays as one tick over the time since the last.
-    spec = dataclasses.replace(SPEC, ticks_per_rev=2)
+    spec = msgspec.structs.replace(SPEC, ticks_per_rev=2)
     est = Estimator(spec, 0, 0, 0)
     v: list[float] = []
     for k in range(501):

@@ -1,30 +1,20 @@
-"""docs/wire.md stays true: its field tables are exactly what messages.py declares.
+"""docs/wire.md stays true: its field tables are exactly what messages.py declares (read from the
+message Structs through ``msgspec.inspect``, in wire order).
 
 Regenerate the tables with ``.venv/bin/python tests/unit/test_wire_doc.py`` and paste them in.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
-from convoy.protocol.messages import MESSAGE_TYPES, FieldSpec, Message, wire_fields
+import msgspec
+import msgspec.inspect as mi
+from convoy.protocol.messages import MESSAGE_TYPES
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
-
-_WIRE_TYPE = {
-    "float": "float64",
-    "int": "int",
-    "str": "str",
-    "bool": "bool",
-    "opt_float": "float64 or nil",
-    "opt_str": "str or nil",
-    "points": "array of [float64, float64]",
-    "counts": "map str -> int",
-    "ids": "array of int",
-    "spec": "map (RobotSpec)",
-}
 
 
 def _num(v: float) -> str:
@@ -44,33 +34,71 @@ def _num(v: float) -> str:
     return f"{v:g}"
 
 
-def _bounds(spec: FieldSpec) -> str:
-    if spec.kind in ("float", "int", "opt_float"):
-        return f"[{_num(spec.lo)}, {_num(spec.hi)}]"
-    if spec.kind == "points":
-        return f"<= {spec.max_len} points, coords in [{_num(spec.lo)}, {_num(spec.hi)}]"
-    if spec.kind in ("str", "opt_str"):
-        if spec.choices:
-            return "one of " + ", ".join(f"`{c}`" for c in spec.choices)
-        return f"<= {spec.max_len} chars"
-    if spec.kind == "ids":
-        return f"<= {spec.max_len} ids, each in [{_num(spec.lo)}, {_num(spec.hi)}]"
-    if spec.kind == "counts":
-        return f"<= {spec.max_len} entries, keys <= 64 chars, counts in [0, 2^63-1]"
-    if spec.kind == "spec":
-        return "see RobotSpec below"
+def _range(t: Any) -> str:
+    return f"[{_num(t.ge)}, {_num(t.le)}]"
+
+
+def _plain(t: Any) -> Any:
+    """The type of an optional field without its nil."""
+    if isinstance(t, mi.UnionType):
+        return next(x for x in t.types if not isinstance(x, mi.NoneType))
+    return t
+
+
+def _wire_type(t: Any) -> str:
+    if isinstance(t, mi.UnionType):
+        return f"{_wire_type(_plain(t))} or nil"
+    if isinstance(t, mi.FloatType):
+        return "float64"
+    if isinstance(t, mi.IntType):
+        return "int"
+    if isinstance(t, mi.StrType):
+        return "str"
+    if isinstance(t, mi.BoolType):
+        return "bool"
+    if isinstance(t, mi.VarTupleType) and isinstance(t.item_type, mi.TupleType):
+        return "array of [float64, float64]"
+    if isinstance(t, mi.VarTupleType):
+        return "array of int"
+    if isinstance(t, mi.DictType):
+        return "map str -> int"
+    if isinstance(t, mi.StructType):
+        return f"map ({t.cls.__name__})"
+    raise AssertionError(f"no wire type for {t}")
+
+
+def _bounds(t: Any) -> str:
+    t = _plain(t)
+    if isinstance(t, (mi.FloatType, mi.IntType)):
+        return _range(t)
+    if isinstance(t, mi.VarTupleType) and isinstance(t.item_type, mi.TupleType):
+        return f"<= {t.max_length} points, coords in {_range(t.item_type.item_types[0])}"
+    if isinstance(t, mi.StrType):
+        if t.pattern:
+            choices = t.pattern.removeprefix("^(").removesuffix(")$").split("|")
+            return "one of " + ", ".join(f"`{c}`" for c in choices)
+        return f"<= {t.max_length} chars"
+    if isinstance(t, mi.VarTupleType):
+        return f"<= {t.max_length} ids, each in {_range(t.item_type)}"
+    if isinstance(t, mi.DictType):
+        key: Any = t.key_type
+        return (
+            f"<= {t.max_length} entries, keys <= {key.max_length} chars, "
+            f"counts in {_range(t.value_type)}"
+        )
+    if isinstance(t, mi.StructType):
+        return f"see {t.cls.__name__} below"
     return ""
 
 
-def _default(cls: type[Message], name: str) -> str:
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-        if f.name == name:
-            if f.default is dataclasses.MISSING:
-                return "(required)"
-            if isinstance(f.default, float) and math.isclose(f.default, math.pi / 2):
-                return "pi/2"
-            return repr(f.default)
-    return ""
+def _default(f: Any) -> str:
+    if f.required:
+        return "(required)"
+    if f.default_factory is not msgspec.NODEFAULT:
+        return repr(f.default_factory())
+    if isinstance(f.default, float) and math.isclose(f.default, math.pi / 2):
+        return "pi/2"
+    return repr(f.default)
 
 
 def field_tables() -> str:
@@ -79,10 +107,13 @@ def field_tables() -> str:
         out.append(f"### {cls.__name__}: `{schema}` v{cls.VERSION}\n")
         out.append("| field | wire type | bounds | Python default |")
         out.append("| --- | --- | --- | --- |")
-        for name, spec in wire_fields(cls):
-            out.append(
-                f"| `{name}` | {_WIRE_TYPE[spec.kind]} | {_bounds(spec)} | {_default(cls, name)} |"
-            )
+        info = mi.type_info(cls)
+        assert isinstance(info, mi.StructType)
+        for f in info.fields:
+            if f.name != "header":
+                out.append(
+                    f"| `{f.name}` | {_wire_type(f.type)} | {_bounds(f.type)} | {_default(f)} |"
+                )
         out.append("")
     return "\n".join(out)
 

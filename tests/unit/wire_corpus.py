@@ -34,7 +34,7 @@ HMAX: dict[str, Any] = {"source": "L" * 64, "epoch": MAX, "seq": MAX, "stamp_ns"
 HMID: dict[str, Any] = {"source": "ground-7_x", "epoch": 1, "seq": 1, "stamp_ns": 2**32}
 
 #: (schema, constructor arguments, whether ints are given for float fields): lists stand for tuples,
-#: pair lists for pair tuples, a dict ``spec`` for a RobotSpec and ``header`` for a Header.
+#: ``rejected``'s pairs for a dict, a dict ``spec`` for a RobotSpec and ``header`` for a Header.
 CASES: list[tuple[str, dict[str, Any], bool]] = [
     ("convoy/path", {"path_id": 7, "shape": "circle", "size": 0.5, "speed": 0.2,
                      "header": H1}, False),
@@ -130,7 +130,7 @@ def build(schema: str, kwargs: dict[str, Any]) -> Message:
         elif name == "spec":
             args[name] = RobotSpec(**value)
         elif name == "rejected":
-            args[name] = tuple((k, n) for k, n in value)
+            args[name] = dict(value)
         elif name == "points":
             args[name] = tuple((x, y) for x, y in value)
         elif isinstance(value, list):

@@ -52,7 +52,7 @@ def samples() -> list[Message]:
             role="follower",
             state="fault",
             follows="r1",
-            rejected=(("msgpack", 3), ("range", 2**40)),
+            rejected={"msgpack": 3, "range": 2**40},
             detail="lost leader: no pose for 1.0 s ✓",
             header=HEADER,
         ),

@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -122,10 +124,8 @@ def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
                 bus.wakeup.clear()
             pub = bus.publisher(keys.pose_key(FLEET, "L"))
             base = _pose()
-            from dataclasses import replace
-
             for _ in range(warm):
-                pub.put(replace(base, step=0))
+                pub.put(msgspec.structs.replace(base, step=0))
                 time.sleep(1 / rate)
             t0 = time.perf_counter()
             for i in range(n + n // 10):  # a few spare: STATE is best effort

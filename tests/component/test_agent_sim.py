@@ -8,8 +8,9 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
+import msgspec
 import pytest
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.core.logic import LeaderLogic
@@ -573,8 +574,8 @@ def test_copies_of_real_feedback_with_a_forged_robot_time_are_refused(rig: Rig) 
     assert real is not None
     ref_before = rig.leader.last
     for k in range(5):
-        forged = replace(real, robot_time=1e9)
-        h = replace(real.header, seq=real.header.seq + 1 + k, stamp_ns=rig.clock.ns)
+        forged = msgspec.structs.replace(real, robot_time=1e9)
+        h = msgspec.structs.replace(real.header, seq=real.header.seq + 1 + k, stamp_ns=rig.clock.ns)
         rig.net.inject(keys.encoder_key(FLEET, "L"), encode(with_header(forged, h)))
         rig.leader.spin_once()
     assert rig.leader.ctx.rejected().get("feedback_time_jump") == 5

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 
+import msgspec
 import numpy as np
 import pytest
 from convoy.protocol.bus import Stamper
@@ -31,11 +32,9 @@ def test_encode_is_the_bytes_of_the_stamped_message(msg: Message) -> None:
         assert decode(payload) == stamped
 
 
-def test_values_the_fast_path_does_not_take_are_converted_as_before() -> None:
+def test_values_not_of_their_wire_type_are_converted_as_before() -> None:
     pose = Pose(x=1.0, y=2.0, theta=0.5, step=3)
-    odd = object.__new__(Pose)
-    vars(odd).update(vars(pose))
-    vars(odd)["x"] = np.float64(1.0)
+    odd = msgspec.structs.replace(pose, x=np.float64(1.0))
     stamper = Stamper("r1", 5, lambda: 123)
     payload, seq, stamp_ns = stamper.encode(odd)
     assert stamp_ns == 123
@@ -44,9 +43,7 @@ def test_values_the_fast_path_does_not_take_are_converted_as_before() -> None:
 
 def test_a_refused_message_raises_and_uses_up_its_seq() -> None:
     stamper = Stamper("r1", 5, lambda: 123)
-    bad = object.__new__(Status)
-    vars(bad).update(vars(Status(role="leader", state="idle")))
-    vars(bad)["tracking_error"] = math.inf
+    bad = Status(role="leader", state="idle", tracking_error=math.inf)
     with pytest.raises(ValueError, match="tracking_error"):
         stamper.encode(bad)
     assert stamper.encode(Pose(x=0.0, y=0.0, theta=0.0))[1] == 2

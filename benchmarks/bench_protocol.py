@@ -3,7 +3,7 @@
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.002]``
 (``--codec-only``: the codec figures alone)
 
-1. encode and decode time per message type, a Path of 1,000 waypoints among them (best of 5
+1. encode and decode CPU time per message type, a Path of 1,000 waypoints among them (best of 7
    timeit repeats; ``--codec-only`` stops there).
 2. A child process publishes, interleaved at a fixed period, a Pose through ``Bus.publish`` and the
    same encoded bytes through two raw zenoh publishers on the same session (with the send time in
@@ -100,8 +100,10 @@ def codec_figures() -> None:
     for name, msg, number in codec_cases():
         payload = encode(msg)
         decode(payload)  # the header's source is known from then on, as on a running receiver
-        enc = min(timeit.repeat(partial(encode, msg), number=number, repeat=5)) / number
-        dec = min(timeit.repeat(partial(decode, payload), number=number, repeat=5)) / number
+        # CPU time of this process: on a shared machine, wall time also counts the others' load.
+        cpu = time.process_time
+        enc = min(timeit.repeat(partial(encode, msg), cpu, number=number, repeat=7)) / number
+        dec = min(timeit.repeat(partial(decode, payload), cpu, number=number, repeat=7)) / number
         print(
             f"codec {name:15s} {len(payload):7d} B   encode {enc * 1e6:8.2f} us   "
             f"decode {dec * 1e6:8.2f} us   encode+decode {(enc + dec) * 1e6:8.2f} us"

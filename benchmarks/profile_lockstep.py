@@ -32,9 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (stage, file fragment, function regex): the first rule matching a frame, walking from the
 #: innermost frame outwards, names the sample's stage. Order matters only within one frame.
 RULES: tuple[tuple[str, str, str], ...] = (
-    ("validation", "protocol/codec.py", r"_header_check|check|slow|_to_|_Invalid"),
+    ("validation", "protocol/codec.py", r"_header$|_body|_explain|_entries|_to_wire"),
     ("validation", "protocol/messages.py", r"__post_init__|_finite"),
-    ("dataclass construction", "protocol/codec.py", r"_make_header|with_header"),
+    ("dataclass construction", "protocol/codec.py", r"with_header"),
     ("dataclass construction", "<string>", r"__init__"),
     ("dataclass construction", "dataclasses.py", r"replace|__init__"),
     ("decode", "protocol/codec.py", r"^decode$"),

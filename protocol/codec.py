@@ -172,7 +172,7 @@ def _explain(
         reason = "type"  # wrong wire type, or an [x, y] pair that is not a pair
     elif " of length " in detail:
         reason = "length"
-    elif "matching regex" in detail:
+    elif detail.startswith("Invalid enum value"):
         reason = "choice"
     elif detail.startswith(("Expected `float`", "Expected `int`")):
         reason = "nonfinite" if _non_finite_at(raw, path) else "range"

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Annotated, ClassVar, Final
+from typing import TYPE_CHECKING, Annotated, ClassVar, Final, Literal, get_args
 
 import msgspec
 from convoy.protocol.errors import ConfigError
@@ -59,11 +59,25 @@ MAX_WAYPOINTS: Final = 10_000
 MAX_FUTURE_SKEW_NS: Final = 5_000_000_000
 #: Largest latch id (e-stop ids and an agent's own holds): 63 random bits.
 MAX_LATCH_ID: Final = 2**63 - 1
-SHAPES: Final = ("line", "circle", "square", "figure8", "sine", "waypoints")
+# A choice field is a Literal on the wire, which msgspec checks in C, and a plain str to a type
+# checker: callers pass what an operator typed, and construction (Path) or encode refuses a wrong
+# one.
+_Shape = Literal["line", "circle", "square", "figure8", "sine", "waypoints"]
 #: Control laws a path may ask for (agents/core/controllers.py implements each).
-CONTROLLERS: Final = ("smc", "kanayama", "pursuit", "goto")
-ROLES: Final = ("leader", "follower", "sim", "ground", "robot")
-ROBOT_STATES: Final = ("idle", "tracking", "holding", "stopped", "fault")
+_Controller = Literal["smc", "kanayama", "pursuit", "goto"]
+_Role = Literal["leader", "follower", "sim", "ground", "robot"]
+_State = Literal["idle", "tracking", "holding", "stopped", "fault"]
+if TYPE_CHECKING:
+    ShapeName = str
+    ControllerName = str
+    RoleName = str
+    StateName = str
+else:
+    ShapeName, ControllerName, RoleName, StateName = _Shape, _Controller, _Role, _State
+SHAPES: Final[tuple[str, ...]] = get_args(_Shape)
+CONTROLLERS: Final[tuple[str, ...]] = get_args(_Controller)
+ROLES: Final[tuple[str, ...]] = get_args(_Role)
+ROBOT_STATES: Final[tuple[str, ...]] = get_args(_State)
 
 
 def random_bits63() -> int:
@@ -73,7 +87,6 @@ def random_bits63() -> int:
 
 
 # --- wire types: a field's annotation is its wire type and bounds (inclusive) ---------------------
-# A choice is a pattern, not a Literal, so a field stays a plain ``str`` to its callers.
 
 U63 = Annotated[int, Meta(ge=0, le=2**63 - 1)]
 I64 = Annotated[int, Meta(ge=-(2**63), le=2**63 - 1)]
@@ -84,10 +97,6 @@ Time = Annotated[float, Meta(ge=0.0, le=1e9)]
 WheelSpeed = Annotated[float, Meta(ge=-1e4, le=1e4)]
 Text = Annotated[str, Meta(max_length=256)]
 Id = Annotated[str, Meta(max_length=64)]
-Shape = Annotated[str, Meta(max_length=256, pattern=f"^({'|'.join(SHAPES)})$")]
-Controller = Annotated[str, Meta(max_length=16, pattern=f"^({'|'.join(CONTROLLERS)})$")]
-Role = Annotated[str, Meta(max_length=256, pattern=f"^({'|'.join(ROLES)})$")]
-State = Annotated[str, Meta(max_length=256, pattern=f"^({'|'.join(ROBOT_STATES)})$")]
 Points = Annotated[tuple[tuple[Coord, Coord], ...], Meta(max_length=MAX_WAYPOINTS)]
 Counts = Annotated[dict[Id, U63], Meta(max_length=64)]
 
@@ -153,9 +162,9 @@ class Path(Message, frozen=True, kw_only=True):
     start_theta: Angle = math.pi / 2
     path_id: U63
     repetitions: Annotated[int, Meta(ge=1, le=1000)] = 1
-    shape: Shape
+    shape: ShapeName
     points: Points = ()
-    controller: Controller | None = None
+    controller: ControllerName | None = None
 
     def __post_init__(self) -> None:
         if self.controller is not None and self.controller not in CONTROLLERS:
@@ -263,8 +272,8 @@ class Status(Message, frozen=True, kw_only=True):
     robot_time: Time = 0.0
     wheel_envelope: Annotated[float, Meta(ge=0.0, le=1e4)] = 0.0
     path_id: Annotated[int, Meta(ge=-1, le=2**63 - 1)] = -1
-    role: Role
-    state: State
+    role: RoleName
+    state: StateName
     follows: Id | None = None
     rejected: Counts = {}
     detail: Text = ""

@@ -112,8 +112,8 @@ def _extremes(cls: type[Message]) -> list[dict[str, Any]]:
                 values[f.name] = float(bound)
             elif isinstance(t, mi.IntType):
                 values[f.name] = int(bound)
-            elif isinstance(t, mi.StrType) and t.pattern:
-                values[f.name] = t.pattern.removeprefix("^(").removesuffix(")$").split("|")[-end]
+            elif isinstance(t, mi.LiteralType):
+                values[f.name] = t.values[-end]
             elif isinstance(t, mi.StrType):
                 values[f.name] = "x" * (t.max_length or 0) * end
         out.append(values)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import msgspec
 import msgspec.inspect as mi
@@ -52,7 +52,7 @@ def _wire_type(t: Any) -> str:
         return "float64"
     if isinstance(t, mi.IntType):
         return "int"
-    if isinstance(t, mi.StrType):
+    if isinstance(t, (mi.StrType, mi.LiteralType)):
         return "str"
     if isinstance(t, mi.BoolType):
         return "bool"
@@ -67,16 +67,24 @@ def _wire_type(t: Any) -> str:
     raise AssertionError(f"no wire type for {t}")
 
 
-def _bounds(t: Any) -> str:
+def _choices(declared: Any) -> tuple[str, ...]:
+    """A Literal's values (of an optional one too) in the order declared: msgspec sorts them."""
+    for t in (declared, *get_args(declared)):
+        args = get_args(t)
+        if args and all(isinstance(a, str) for a in args):
+            return args
+    raise AssertionError(f"no choices in {declared}")
+
+
+def _bounds(t: Any, declared: Any) -> str:
     t = _plain(t)
+    if isinstance(t, mi.LiteralType):
+        return "one of " + ", ".join(f"`{c}`" for c in _choices(declared))
     if isinstance(t, (mi.FloatType, mi.IntType)):
         return _range(t)
     if isinstance(t, mi.VarTupleType) and isinstance(t.item_type, mi.TupleType):
         return f"<= {t.max_length} points, coords in {_range(t.item_type.item_types[0])}"
     if isinstance(t, mi.StrType):
-        if t.pattern:
-            choices = t.pattern.removeprefix("^(").removesuffix(")$").split("|")
-            return "one of " + ", ".join(f"`{c}`" for c in choices)
         return f"<= {t.max_length} chars"
     if isinstance(t, mi.VarTupleType):
         return f"<= {t.max_length} ids, each in {_range(t.item_type)}"
@@ -109,11 +117,11 @@ def field_tables() -> str:
         out.append("| --- | --- | --- | --- |")
         info = mi.type_info(cls)
         assert isinstance(info, mi.StructType)
+        declared = {f.name: f.type for f in msgspec.structs.fields(cls)}
         for f in info.fields:
             if f.name != "header":
-                out.append(
-                    f"| `{f.name}` | {_wire_type(f.type)} | {_bounds(f.type)} | {_default(f)} |"
-                )
+                bounds = _bounds(f.type, declared[f.name])
+                out.append(f"| `{f.name}` | {_wire_type(f.type)} | {bounds} | {_default(f)} |")
         out.append("")
     return "\n".join(out)
 

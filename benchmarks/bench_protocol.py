@@ -4,7 +4,8 @@ Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.
 (``--codec-only``: the codec figures alone)
 
 1. encode and decode CPU time per message type, a Path of 1,000 waypoints among them (best of 7
-   timeit repeats; ``--codec-only`` stops there).
+   timeit repeats), and what a finiteness check in ``__post_init__`` would add to a Pose
+   (``--codec-only`` stops there).
 2. A child process publishes, interleaved at a fixed period, a Pose through ``Bus.publish`` and the
    same encoded bytes through two raw zenoh publishers on the same session (with the send time in
    the attachment). The parent measures one-way latency on its receiving side, both on one machine
@@ -25,6 +26,7 @@ Run: ``.venv/bin/python benchmarks/bench_protocol.py [--pairs 2000] [--period 0.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import statistics
@@ -38,6 +40,7 @@ from functools import partial
 from typing import Any
 
 import msgpack
+import msgspec
 import zenoh
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
@@ -108,6 +111,28 @@ def codec_figures() -> None:
             f"codec {name:15s} {len(payload):7d} B   encode {enc * 1e6:8.2f} us   "
             f"decode {dec * 1e6:8.2f} us   encode+decode {(enc + dec) * 1e6:8.2f} us"
         )
+
+
+class _CheckedPose(Pose, frozen=True, kw_only=True):
+    """A Pose that checks its floats' finiteness in Python, on construction and on decode."""
+
+    def __post_init__(self) -> None:
+        values = (self.x, self.y, self.theta, self.v, self.w, self.quality, self.arc_length)
+        if not all(map(math.isfinite, values)):
+            raise ValueError("Pose: non-finite value")
+
+
+def finiteness_figures() -> None:
+    """What a finiteness check of one's own costs against the bounds msgspec checks anyway (which
+    refuse NaN and +-inf too): a Pose decoded and built with and without a ``__post_init__``."""
+    cpu = time.process_time
+    body = msgspec.msgpack.encode(Pose(x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, arc_length=3.0))
+    for name, cls in (("bounds only", Pose), ("bounds + __post_init__", _CheckedPose)):
+        dec = msgspec.msgpack.Decoder(cls).decode
+        d = min(timeit.repeat(partial(dec, body), cpu, number=20_000, repeat=7)) / 20_000
+        make = partial(cls, x=1.25, y=-0.5, theta=0.3, v=0.2, w=0.1, arc_length=3.0)
+        c = min(timeit.repeat(make, cpu, number=20_000, repeat=7)) / 20_000
+        print(f"finiteness {name:24s} decode {d * 1e9:6.0f} ns   construct {c * 1e9:6.0f} ns")
 
 
 def child(port: int, pairs: int, period: float) -> None:
@@ -304,6 +329,7 @@ def main() -> None:
         child(args.child, args.pairs, args.period)
         return
     codec_figures()
+    finiteness_figures()
     if not args.codec_only:
         parent(args.pairs, args.period, args.split)
 

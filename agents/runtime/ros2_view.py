@@ -248,7 +248,7 @@ class Ros2View:
             _kv("path_refused", str(msg.path_refused).lower()),
             _kv("wheel_envelope_rad_s", repr(msg.wheel_envelope)),
             _kv("latches", " ".join(map(str, msg.latches))),
-            *(_kv(f"rejected.{k}", n) for k, n in msg.rejected),
+            *(_kv(f"rejected.{k}", n) for k, n in msg.rejected.items()),
         ]
         # make()'s own first parameter is called name, as is a field of DiagnosticStatus
         status = ros2_types.typestore().types["diagnostic_msgs/msg/DiagnosticStatus"](

@@ -217,5 +217,5 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
     # it dropped is recorded, but for a rare best-effort loss on the way.
     steps = round(duration / 0.02)
     drops = ("superseded_feedback", "stale_feedback", "feedback_time_jump")
-    dropped = sum(n for st in state.values() for why, n in st.rejected if why in drops)
+    dropped = sum(n for st in state.values() for why, n in st.rejected.items() if why in drops)
     assert 0.99 * steps <= got["steps"] + dropped and got["steps"] <= steps, (got["steps"], state)

@@ -224,7 +224,7 @@ def test_a_leader_on_a_zenoh_ros2_sdk_base_tracks_the_circle(rig: tuple[Procs, W
     assert worst < 0.05, f"{worst:.3f} m off the circle"
     moving = [c for c in cmds(trace) if c["recv_ns"] > t0]
     assert moving and all(0.0 < c["v"] <= 0.22 + 1e-9 for c in moving[-20:]), moving[-3:]
-    assert w.status["driver-L"][-1].message.rejected == ()
+    assert w.status["driver-L"][-1].message.rejected == {}
 
 
 def test_a_leader_on_a_base_behind_zenoh_bridge_ros2dds_keys(rig: tuple[Procs, Watcher]) -> None:

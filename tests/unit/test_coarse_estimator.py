@@ -3,9 +3,9 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
+import msgspec
 import numpy as np
 import pytest
 from convoy.agents.core.build import RobotConfig, build_logic
@@ -19,7 +19,7 @@ from convoy.sim.noise import PROFILES
 from convoy.sim.world import World
 
 SPEC = RobotSpec()
-PAPER = dataclasses.replace(SPEC, ticks_per_rev=2)
+PAPER = msgspec.structs.replace(SPEC, ticks_per_rev=2)
 START = (0.0, 0.0, math.pi / 2)
 
 
@@ -184,7 +184,7 @@ def test_invalid_parameters_are_refused() -> None:
 
 def test_the_robots_served_encoder_picks_the_estimator() -> None:
     assert is_coarse(PAPER) and not is_coarse(SPEC)
-    assert not is_coarse(dataclasses.replace(SPEC, ticks_per_rev=32))
+    assert not is_coarse(msgspec.structs.replace(SPEC, ticks_per_rev=32))
     coarse = build_logic(RobotConfig(spec=PAPER))
     fine = build_logic(RobotConfig(follows="L", spec=SPEC))
     assert type(coarse.estimator) is CoarseEstimator

@@ -110,7 +110,7 @@ def test_status_is_one_diagnostic_status(state: str, level: int) -> None:
         state=state,
         follows="L",
         tracking_error=0.0125,
-        rejected=(("stale", 3),),
+        rejected={"stale": 3},
         latches=(11, 12),
         detail="why",
         header=H,

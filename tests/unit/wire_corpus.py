@@ -9,7 +9,7 @@ decoders (convoy's and msgpack-python's) read them back to the same values. A ca
 fields by value type (and sent int waypoints as ints), so for those the values must match, and
 the bytes must be those of the same message given floats.
 
-Record (only when adding cases; existing entries must never change):
+Record new cases (entries already in the corpus keep the bytes they were recorded with):
 ``.venv/bin/python tests/unit/wire_corpus.py``
 """
 
@@ -143,15 +143,17 @@ def build(schema: str, kwargs: dict[str, Any]) -> Message:
 
 
 def record() -> list[dict[str, Any]]:
-    return [
-        {
-            "schema": schema,
-            "kwargs": kwargs,
-            "ints_for_floats": ints,
-            "hex": encode(build(schema, kwargs)).hex(),
-        }
-        for schema, kwargs, ints in CASES
-    ]
+    """Every case with its bytes: as recorded for those in the corpus, as encoded now for new ones."""
+    kept: dict[str, str] = {}
+    if CORPUS.exists():
+        for e in json.loads(CORPUS.read_text(encoding="utf-8")):
+            kept[json.dumps([e["schema"], e["kwargs"]])] = e["hex"]
+    out = []
+    for schema, kwargs, ints in CASES:
+        known = kept.get(json.dumps([schema, kwargs]))
+        payload = known if known is not None else encode(build(schema, kwargs)).hex()
+        out.append({"schema": schema, "kwargs": kwargs, "ints_for_floats": ints, "hex": payload})
+    return out
 
 
 def main() -> None:

@@ -143,7 +143,7 @@ def build(schema: str, kwargs: dict[str, Any]) -> Message:
 
 
 def record() -> list[dict[str, Any]]:
-    """Every case with its bytes: as recorded for those in the corpus, as encoded now for new ones."""
+    """Each case with its bytes: as recorded if the corpus has it, as encoded now if new."""
     kept: dict[str, str] = {}
     if CORPUS.exists():
         for e in json.loads(CORPUS.read_text(encoding="utf-8")):

@@ -10,9 +10,11 @@ Each field's wire type and bounds are its annotation (``Annotated[float, Meta(ge
 which msgspec checks on every decode: the classes below are the normative schema (written out in
 ``docs/wire.md``, whose tables a test derives from them). A bounded float refuses NaN and +-inf,
 so every float field is finite once decoded; the codec (:mod:`protocol.codec`) names that reason
-``nonfinite``. ``__post_init__`` holds the rules a Meta cannot say (cross-field ones, and for the
-messages built from an operator's input, a refusal at construction). Body fields are declared in
-their wire order: the float fields, then the int fields, then the rest.
+``nonfinite``. msgspec checks nothing on construction: ``encode`` refuses a message that breaks a
+bound (a Pose with a NaN is built, and refused before any put). Path alone has a
+``__post_init__``: its cross-field rules, checked on construction too, since paths are built from
+an operator's input. Body fields are declared in their wire order: the float fields, then the int
+fields, then the rest.
 
 Units are SI (m, rad, s); wheel speeds are wheel angular speeds in rad/s; frames follow REP 103
 (x forward, y left, theta counter-clockwise from +x).
@@ -255,8 +257,8 @@ class Status(Message, frozen=True, kw_only=True):
     ``state`` is idle | tracking | holding | stopped | fault; ``follows`` the id of the robot this
     one follows (None for a leader); ``tracking_error`` the current position error in m (leader:
     to the reference point; follower: to its place a gap behind); ``rejected`` counts dropped
-    messages by reason; ``detail`` a short human-readable reason for the state; ``latches`` the ids
-    of the stop latches outstanding at the sender (e-stops it received and its own holds after an
+    messages by reason (a map reason -> count); ``detail`` a short human-readable reason for the
+    state; ``latches`` the ids of the stop latches outstanding at the sender (e-stops it received and its own holds after an
     outage or a robot restart), which a :class:`Resume` must name to clear them. ``path_id`` is the
     last path a leader received (-1: none; always -1 for other roles) and ``path_refused`` whether
     it refused that one: every status repeats them, so they acknowledge a path whatever is lost.

@@ -258,8 +258,9 @@ class Status(Message, frozen=True, kw_only=True):
     one follows (None for a leader); ``tracking_error`` the current position error in m (leader:
     to the reference point; follower: to its place a gap behind); ``rejected`` counts dropped
     messages by reason (a map reason -> count); ``detail`` a short human-readable reason for the
-    state; ``latches`` the ids of the stop latches outstanding at the sender (e-stops it received and its own holds after an
-    outage or a robot restart), which a :class:`Resume` must name to clear them. ``path_id`` is the
+    state; ``latches`` the ids of the stop latches outstanding at the sender (e-stops it received
+    and its own holds after an outage or a robot restart), which a :class:`Resume` must name to
+    clear them. ``path_id`` is the
     last path a leader received (-1: none; always -1 for other roles) and ``path_refused`` whether
     it refused that one: every status repeats them, so they acknowledge a path whatever is lost.
     ``wheel_envelope`` (rad/s, 0: none) is the largest wheel speed the robot's path allows it: a

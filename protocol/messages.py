@@ -260,9 +260,9 @@ class Status(Message, frozen=True, kw_only=True):
     messages by reason (a map reason -> count); ``detail`` a short human-readable reason for the
     state; ``latches`` the ids of the stop latches outstanding at the sender (e-stops it received
     and its own holds after an outage or a robot restart), which a :class:`Resume` must name to
-    clear them. ``path_id`` is the
-    last path a leader received (-1: none; always -1 for other roles) and ``path_refused`` whether
-    it refused that one: every status repeats them, so they acknowledge a path whatever is lost.
+    clear them. ``path_id`` is the last path a leader received (-1: none; always -1 for other
+    roles) and ``path_refused`` whether it refused that one: every status repeats them, so they
+    acknowledge a path whatever is lost.
     ``wheel_envelope`` (rad/s, 0: none) is the largest wheel speed the robot's path allows it: a
     leader's from its path, a follower's passed down from its predecessor's status, so every robot
     of a chain is bounded by the path's profile, not by a predecessor that is itself catching up.

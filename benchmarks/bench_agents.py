@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -122,10 +124,8 @@ def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
                 bus.wakeup.clear()
             pub = bus.publisher(keys.pose_key(FLEET, "L"))
             base = _pose()
-            from dataclasses import replace
-
             for _ in range(warm):
-                pub.put(replace(base, step=0))
+                pub.put(msgspec.structs.replace(base, step=0))
                 time.sleep(1 / rate)
             t0 = time.perf_counter()
             for i in range(n + n // 10):  # a few spare: STATE is best effort
@@ -319,9 +319,13 @@ class Observer:
         publishes step k's feedback, then applies what it has: the command answering step k
         arrives after that, so 1 is the best age a real-time loop can have)."""
         from convoy.protocol.codec import decode
-        from convoy.protocol.messages import EncoderFeedback, WheelCommand
+        from convoy.protocol.messages import EncoderFeedback, Message, WheelCommand
 
-        types = {"encoder": EncoderFeedback, "pose": Pose, "cmd": WheelCommand}
+        types: dict[str, type[Message]] = {
+            "encoder": EncoderFeedback,
+            "pose": Pose,
+            "cmd": WheelCommand,
+        }
         steps: dict[str, dict[str, set[int]]] = {name: {} for name in self.STREAMS}
         stamped: dict[str, dict[str, list[tuple[int, int]]]] = {n: {} for n in ("encoder", "cmd")}
         for name, raw in self.raw.items():

@@ -485,16 +485,19 @@ class _Conn:
     """One accepted connection: the aiohttp protocol behind it, and whether a handler holds it.
 
     aiohttp has no limit on connections and no timeout for headers, so every connection passes
-    through this wrapper: the server counts them, evicts the longest-idle one when full, and
+    through this wrapper: the server counts them, evicts the one longest silent when full, and
     closes any that has not brought a request into a handler for :data:`IDLE_TIMEOUT` s (an
-    idle keep-alive and a half-sent header alike)."""
+    idle keep-alive and a half-sent header alike, however slowly its bytes trickle in)."""
 
     def __init__(self, server: UiServer, inner: Any) -> None:
         self.server = server
         self.inner = inner
         self.transport: Any = None
         self.busy = 0
+        #: Since when no handler has held it (its connect, or its last answer): the idle clock.
         self.since = time.monotonic()
+        #: When bytes last came: a press on an old keep-alive connection is not the one evicted.
+        self.active = self.since
 
     def connection_made(self, transport: Any) -> None:
         self.transport = transport
@@ -504,6 +507,7 @@ class _Conn:
             transport.abort()
 
     def data_received(self, data: bytes) -> None:
+        self.active = time.monotonic()
         self.inner.data_received(data)
 
     def eof_received(self) -> bool | None:
@@ -716,7 +720,7 @@ class UiServer:
                 self.counts["refused"] += 1
                 log.warning("page: %d connections, all busy: a new one refused", len(self._conns))
                 return False
-            victim = min(idle, key=lambda c: c.since)
+            victim = min(idle, key=lambda c: c.active)
             self._conns.pop(victim.transport, None)
             victim.transport.abort()
             self.counts["evicted"] += 1

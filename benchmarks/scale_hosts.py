@@ -125,8 +125,8 @@ def _loadavg() -> float:
 
 class Observer:
     """The operator's session in this (the host's) namespace, a client of the base router over
-    its Unix socket: every status and liveliness token of the fleet, and the truth of a few robots
-    only (a host's first and last), so watching adds little to the load it measures."""
+    its Unix socket: every status and liveliness token of the fleet, and the truth and pose of a
+    few robots only (a host's first and last), so watching adds little to the load it measures."""
 
     def __init__(self, fleet: str, endpoint: str, truth_of: list[str]) -> None:
         self.fleet = fleet
@@ -148,15 +148,22 @@ class Observer:
             rid: self.bus.subscribe(keys.truth_key(fleet, rid), Pose, mode="queue", maxlen=100_000)
             for rid in truth_of
         }
+        self.pose_subs: dict[str, Subscription[Pose]] = {
+            rid: self.bus.subscribe(keys.pose_key(fleet, rid), Pose, mode="queue", maxlen=100_000)
+            for rid in truth_of
+        }
         self.alive = self.bus.watch_alive(keys.alive_key(fleet, keys.ANY, keys.ANY))
         self.status: dict[str, list[Received[Status]]] = defaultdict(list)
         self.truth: dict[str, list[Received[Pose]]] = defaultdict(list)
+        self.pose: dict[str, list[Received[Pose]]] = defaultdict(list)
 
     def poll(self) -> None:
         for rec in self.status_sub.drain():
             self.status[keys.parse_key(rec.key).robot or "?"].append(rec)
         for rid, sub in self.truth_subs.items():
             self.truth[rid] += sub.drain()
+        for rid, sub in self.pose_subs.items():
+            self.pose[rid] += sub.drain()
 
     def wait(self, pred: Any, timeout: float, what: str, procs: Procs | None = None) -> float:
         def check() -> bool:
@@ -223,6 +230,8 @@ class Fleet:
     control_dt: float
     out: FsPath
     name: str
+    #: niceness of every process of the fleet (negative: ahead of the machine's other work)
+    nice: int = 0
     procs: Procs = field(init=False)
     ids: list[str] = field(init=False)
     by_host: list[list[str]] = field(init=False)
@@ -254,7 +263,9 @@ class Fleet:
         for r in self.station_args:
             station += ["--robot", r]
         base_conn = ["-m", "client", "-e", "tcp/127.0.0.1:7447", "-c", CLIENT]
-        self.procs.spawn("station", *station, *base_conn, wrap=self.lab.base_prefix())
+        self.procs.spawn(
+            "station", *station, *base_conn, wrap=_nice(self.nice, self.lab.base_prefix())
+        )
         for h, group in enumerate(self.groups):
             host = self.lab.hosts[f"h{h + 1}"]
             for a, chunk in enumerate(host_groups(len(group), self.split.agents)):
@@ -264,7 +275,7 @@ class Fleet:
                 self.procs.spawn(
                     f"agents-h{h + 1}-{a + 1}",
                     *("agents", "--id", f"agents-h{h + 1}-{a + 1}", *robots, *self.conn()),
-                    wrap=host.exec_prefix(),
+                    wrap=_nice(self.nice, host.exec_prefix()),
                 )
         want = {*self.ids, "ground"}
         observer.wait(lambda: want <= observer.alive_ids(), 120.0, "every agent alive", self.procs)
@@ -279,7 +290,9 @@ class Fleet:
             sim += ["--control-dt", repr(self.control_dt), "--duration", repr(sim_duration)]
             for i in group:
                 sim += ["--robot", self.sim_args[i]]
-            self.procs.spawn(f"sim-h{h + 1}", *sim, *self.conn(), wrap=host.exec_prefix())
+            self.procs.spawn(
+                f"sim-h{h + 1}", *sim, *self.conn(), wrap=_nice(self.nice, host.exec_prefix())
+            )
 
     @property
     def report(self) -> FsPath:
@@ -301,13 +314,17 @@ class Fleet:
         return rep
 
 
-def start_lab(hosts: int, out: FsPath) -> tuple[Lab, Procs]:
+def _nice(nice: int, prefix: list[str]) -> list[str]:
+    return ["nice", "-n", str(nice), *prefix] if nice else prefix
+
+
+def start_lab(hosts: int, out: FsPath, nice: int = 0) -> tuple[Lab, Procs]:
     """The namespaces and their routers (the base's and each host's), shared by every run."""
     lab = Lab()
     procs = Procs(out)
     try:
         base = ["router", "-c", ROUTER, "-l", BASE_LISTEN, "-l", lab.router_socket]
-        procs.spawn("router-base", *base, wrap=lab.base_prefix())
+        procs.spawn("router-base", *base, wrap=_nice(nice, lab.base_prefix()))
         for h in range(hosts):
             host = lab.add_host(f"h{h + 1}")
             # Its Unix socket is only a readiness probe: the namespace's loopback is not
@@ -317,7 +334,7 @@ def start_lab(hosts: int, out: FsPath) -> tuple[Lab, Procs]:
                 f"router-h{h + 1}",
                 *("router", "-c", ROBOT_ROUTER, "-e", f"tcp/{host.base_addr}:7447"),
                 *("-l", ON_BOARD, "-l", sock),
-                wrap=host.exec_prefix(),
+                wrap=_nice(nice, host.exec_prefix()),
             )
         for endpoint in [lab.router_socket] + [
             f"unixsock-stream/{lab.sockdir / f'h{h + 1}.sock'}" for h in range(hosts)
@@ -338,10 +355,11 @@ def _delivery(
     duration: float,
     out: FsPath,
     name: str,
+    nice: int = 0,
 ) -> dict[str, Any]:
     """One clean run of ``duration`` simulated s: the station's steps against the run's, every
     robot's state near the end, and the CPU each process used while the sims ran."""
-    fleet = Fleet(lab, split, control_dt, out, name)
+    fleet = Fleet(lab, split, control_dt, out, name, nice)
     tail = [rid for g in fleet.by_host for rid in (g[0], g[-1])]
     observer = Observer(name, lab.router_socket, sorted(set(tail)))
     try:
@@ -374,6 +392,18 @@ def _delivery(
             late = [r.message for r in observer.status.get(rid, [])]
             late = [s for s in late if 0 < s.robot_time <= duration - 0.5]
             end[rid] = late[-1].state if late else "none"
+        superseded = sum(
+            dict(observer.status[rid][-1].message.rejected).get("superseded_feedback", 0)
+            for rid in fleet.ids
+            if observer.status.get(rid)
+        )
+        # Where a step went missing: this observer's own count of the watched robots' truth
+        # (the sim published it) and pose (the agent answered it).
+        seen = {
+            f"{stream} {rid}": sorted({t.message.step for t in got.get(rid, [])})
+            for stream, got in (("truth", observer.truth), ("pose", observer.pose))
+            for rid in sorted(set(tail))
+        }
     finally:
         observer.close()
         fleet.procs.close()
@@ -398,6 +428,11 @@ def _delivery(
         "delivered": steps / want,
         "not_tracking_at_end": bad,
         "passes": steps / want >= PASS and not bad,
+        "superseded_feedback": superseded,
+        "observer_steps": {
+            rid: {"n": len(v), "first": v[0], "last": v[-1]} if v else {"n": 0}
+            for rid, v in seen.items()
+        },
         "worst_rms_mm": round(1000 * max(rms), 1) if rms else math.nan,
         "wall_s": round(wall, 2),
         "convoy_cores": round(sum(used.values()) / wall, 3),
@@ -409,18 +444,27 @@ def _delivery(
 
 
 def partition(
-    lab: Lab, split: Split, control_dt: float, out: FsPath, name: str, cut_host: int
+    lab: Lab,
+    split: Split,
+    control_dt: float,
+    out: FsPath,
+    name: str,
+    cut_host: int,
+    nice: int = 0,
 ) -> dict[str, Any]:
     """Cut host ``cut_host`` (1-based) off the base for CUT s while the convoy tracks, then heal
     and resume: who kept tracking, who held, and how long the rejoin took."""
     if not 1 < cut_host <= split.hosts:
         raise SystemExit(f"--cut-host {cut_host}: want 2..{split.hosts} (a host with one before)")
-    fleet = Fleet(lab, split, control_dt, out, name)
+    fleet = Fleet(lab, split, control_dt, out, name, nice)
     before = [rid for g in fleet.by_host[: cut_host - 1] for rid in g]
     cut = fleet.by_host[cut_host - 1]
     after = [rid for g in fleet.by_host[cut_host:] for rid in g]
-    firsts_after = [g[0] for g in fleet.by_host[cut_host:]]
-    watch_truth = sorted({before[-1], before[0], *firsts_after, *(g[-1] for g in fleet.by_host)})
+    # The one robot after the cut whose predecessor is across it: it must say holding. Those
+    # behind it still see a fresh (stopped) predecessor: they stop behind it, tracking.
+    next_first = after[:1]
+    firsts = [g[0] for g in fleet.by_host]
+    watch_truth = sorted({*firsts, *(g[-1] for g in fleet.by_host)})
     observer = Observer(name, lab.router_socket, watch_truth)
     host = lab.hosts[f"h{cut_host}"]
     try:
@@ -440,12 +484,12 @@ def partition(
         detect: dict[str, float] = {}
 
         def held() -> bool:
-            for r in firsts_after:
+            for r in next_first:
                 if r not in detect and any(s.state == "holding" for s in observer.since(r, cut_ns)):
                     detect[r] = (time.time_ns() - cut_ns) / NS
-            return len(detect) == len(firsts_after)
+            return len(detect) == len(next_first)
 
-        observer.wait(held, 10.0, "the first robot of each host after the cut to hold")
+        observer.wait(held, 10.0, "the first robot after the cut to hold")
         observer.wait(lambda: time.time_ns() >= cut_ns + int(CUT * NS), CUT + 5, "the cut")
         heal_ns = time.time_ns()
         # Upstream: every status they sent during the cut, and whether they kept moving in its
@@ -472,10 +516,24 @@ def partition(
             20.0,
             "the cut host's robots heard again",
         )
+        # The cut host's own travel over the cut, by its sim's stamps (its truth of the cut
+        # itself never crossed the link).
+        travel: dict[str, float] = {}
+
+        def stamped_after_heal() -> bool:
+            for r in watch_truth:
+                if r not in cut or r in travel:
+                    continue
+                poses = [t.message for t in observer.truth.get(r, [])]
+                pre = [p for p in poses if p.header.stamp_ns <= cut_ns]
+                post = [p for p in poses if p.header.stamp_ns >= heal_ns]
+                if pre and post:
+                    travel[r] = round(post[0].arc_length - pre[-1].arc_length, 3)
+            return all(r in travel for r in watch_truth if r in cut)
+
+        observer.wait(stamped_after_heal, 20.0, "the cut host's truth after the heal")
         observer.wait(
-            lambda: (
-                bool(observer.latches(cut[0])) and all(observer.latches(r) for r in firsts_after)
-            ),
+            lambda: all(observer.latches(r) for r in (cut[0], *next_first)),
             10.0,
             "the robots that lost their predecessor to latch their holds",
         )
@@ -509,6 +567,7 @@ def partition(
         "before_silent_during_cut": sorted(r for r, n in up_heard.items() if n == 0),
         "before_moving_last_s_of_cut": up_moving,
         "cut_host_statuses_during_cut": sum(cut_heard.values()),
+        "cut_host_travel_during_cut_m": travel,
         "first_after_holding_within_s": {r: round(v, 3) for r, v in detect.items()},
         "after_peak_speed_last_half_s_of_cut": {r: round(v, 4) for r, v in down_v.items()},
         "cut_host_heard_after_heal_s": round(heard, 3),
@@ -544,6 +603,13 @@ def main() -> None:
     ap.add_argument("--partition", action="store_true", help="then a partition run")
     ap.add_argument("--cut-host", type=int, default=2, help="the host cut off (1-based)")
     ap.add_argument("--search", default="", help="HxN[/A],... run each once, in this order")
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="niceness of every fleet process (-10: ahead of the machine's other work, as on "
+        "machines of their own)",
+    )
     ap.add_argument("--json", default="", help="write every figure here")
     ap.add_argument("--keep-logs", default="", help="a directory for the processes' logs")
     ns = ap.parse_args()
@@ -551,6 +617,8 @@ def main() -> None:
         ap.error(f"--control-dt {ns.control_dt}: want 0.001-1 s")
     if not 1.0 <= ns.duration <= 3600.0:
         ap.error(f"--duration {ns.duration}: want 1-3600 s")
+    if not -20 <= ns.nice <= 19:
+        ap.error(f"--nice {ns.nice}: want -20..19")
     split = Split(ns.hosts, ns.per_host, ns.agents_per_host)
     split.check()
     searched = [Split.parse(t) for t in ns.search.split(",") if t.strip()]
@@ -565,8 +633,8 @@ def main() -> None:
     out = FsPath(ns.keep_logs) if ns.keep_logs else FsPath(tempfile.mkdtemp(prefix="scale-"))
     out.mkdir(parents=True, exist_ok=True)
     hosts = max([split.hosts, *(s.hosts for s in searched)])
-    figures: dict[str, Any] = {"load_before": _loadavg()}
-    lab, routers = start_lab(hosts, out)
+    figures: dict[str, Any] = {"load_before": _loadavg(), "nice": ns.nice}
+    lab, routers = start_lab(hosts, out, ns.nice)
     figures["lab"] = lab.tag
     try:
         runs = searched or [split]
@@ -579,7 +647,7 @@ def main() -> None:
                 continue
             if searched and any(r["passes"] and r["robots"] == s.robots for r in rows):
                 continue  # that size already passed with another split
-            r = _delivery(lab, routers, s, ns.control_dt, ns.duration, out, f"s{i}")
+            r = _delivery(lab, routers, s, ns.control_dt, ns.duration, out, f"s{i}", ns.nice)
             rows.append(r)
             print(_row(r), flush=True)
             last_of_size = all(t.robots != s.robots for t in runs[i + 1 :])
@@ -601,7 +669,7 @@ def main() -> None:
                 f"{first_fail if first_fail is not None else 'none reached'}"
             )
         if ns.partition:
-            part = partition(lab, split, ns.control_dt, out, "part", ns.cut_host)
+            part = partition(lab, split, ns.control_dt, out, "part", ns.cut_host, ns.nice)
             figures["partition"] = part
             print(f"\n== partition of host {ns.cut_host} for {CUT:g} s ({split.label()})")
             for k, v in part.items():

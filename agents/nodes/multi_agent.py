@@ -42,7 +42,7 @@ from convoy.agents.runtime.agent import (
     install_stop_signals,
     open_bus_from_args,
 )
-from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.flags import LIMITS, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import (
     AliveWatch,
@@ -380,6 +380,8 @@ class AgentEntry:
             raise ConfigError(f"--robot {text!r}: GAP must be a number of metres") from None
         if not (math.isfinite(self.gap) and self.gap > 0):
             raise ConfigError(f"--robot {text!r}: GAP must be positive")
+        if self.gap > LIMITS["--gap"][1]:  # the range of every --gap flag
+            raise ConfigError(f"--robot {text!r}: GAP must be at most {LIMITS['--gap'][1]:g} m")
         self.start = parse_pose(pose, "--robot ...@") if pose else None
 
 

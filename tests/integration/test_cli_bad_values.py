@@ -55,6 +55,8 @@ CASES: list[tuple[list[str], str]] = [
     (["follower", "--connect", "{ep}", "--id", "F", "--follow", "L", "--gap", "1e308"], "--gap"),
     (["follower", "--connect", "{ep}", "--id", "F1", "--follow", "F1"], "--follow"),
     (["agents", "--connect", "{ep}", "--robot", "L", "--ttl", "inf"], "--ttl"),
+    (["agents", "--connect", "{ep}", "--robot", "L", "--robot", "F:L:1e308"], "--robot"),
+    (["agents", "--connect", "{ep}", "--robot", "F1:F1:0.3"], "--robot"),
     (["sim", "--connect", "{ep}", "--robot", "A", "--dt", "1e-12", "--duration", "1"], "--dt"),
     (["leader", "--connect", "{ep}", "--id", "L", "-c", "/dev/zero"], "--config"),
     (["leader", "--connect", "{ep}", "--id", "L", "-c", "{big}"], "--config"),

@@ -136,12 +136,13 @@ def _deadline(seconds: float) -> Iterator[None]:
 
 
 def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """A ``convoy ground`` one-shot with a deadline: twice its ``--wait`` plus
+    """A ``convoy ground`` one-shot with a deadline: three times its ``--wait`` (``path
+    --from-robot`` waits for a pose, the leader and its answer in turn) plus
     :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1; if closing the
     session then hangs too, it exits 1 at once after :data:`DEADLINE_SLACK` more."""
 
     def run(ns: argparse.Namespace) -> int:
-        limit = 2 * float(getattr(ns, "wait", 0.0)) + DEADLINE_SLACK
+        limit = 3 * float(getattr(ns, "wait", 0.0)) + DEADLINE_SLACK
         try:
             with _deadline(limit):
                 return func(ns)

@@ -297,7 +297,8 @@ def test_a_one_shot_whose_waits_never_return_gives_up_at_its_deadline(
 ) -> None:
     """libfaketime without DONT_FAKE_MONOTONIC shifts the monotonic clock too, and then no timed
     wait of Python's returns: the state in which ``ground status`` once ran for minutes. The
-    kernel's interval timer still ends it, at three times ``--wait`` plus 10 s, saying what it heard."""
+    kernel's interval timer still ends it, at three times ``--wait`` plus 10 s, saying what it
+    heard."""
     _, w = rig
     wrap = ["env", f"LD_PRELOAD={LIBFAKETIME}", "FAKETIME=-10s"]
     argv = convoy_argv("ground", "status", "--wait", "0.5", "--fleet", w.fleet, *w.connect_args())

@@ -257,8 +257,11 @@ class Fleet:
     def conn(self) -> list[str]:
         return ["--fleet", self.name, "-m", "client", "-e", ON_BOARD, "-c", CLIENT]
 
-    def start(self, sim_duration: float, observer: Observer) -> None:
-        """The station, every agents process, the path acknowledged; then every host's sim."""
+    def start(self, sim_duration: float, observer: Observer, laps: int) -> None:
+        """The station, every agents process, the path (``laps`` times round a circle of 1 m
+        radius at 0.2 m/s: 31.4 s a lap) acknowledged; then every host's sim. The leader builds
+        (and re-times) its whole reference on its agents process: a longer path than the run
+        needs stalls that process's other robots for as long."""
         station = ["ground", "run", "--fleet", self.name, "--report", str(self.report)]
         for r in self.station_args:
             station += ["--robot", r]
@@ -281,18 +284,33 @@ class Fleet:
         observer.wait(lambda: want <= observer.alive_ids(), 120.0, "every agent alive", self.procs)
         path = Path(
             path_id=1, shape="circle", size=1.0, speed=0.2, start_x=0.0, start_y=0.0,
-            start_theta=math.pi / 2, repetitions=50,
+            start_theta=math.pi / 2, repetitions=laps,
         )  # fmt: skip
         observer.send_path("L", path, self.procs)
+        # The sims start together: each imports what it runs, then waits for one go file. Four
+        # machines would each import on their own cores; here the imports of the later sims
+        # would otherwise starve the robots of the earlier ones, already stepping.
+        go = self.out / self.name / "go"
         for h, group in enumerate(self.groups):
             host = self.lab.hosts[f"h{h + 1}"]
             sim = ["sim", "--id", f"sim-h{h + 1}", "--seed", str(h + 1)]
             sim += ["--control-dt", repr(self.control_dt), "--duration", repr(sim_duration)]
             for i in group:
                 sim += ["--robot", self.sim_args[i]]
+            gate = [sys.executable, str(FsPath(__file__).resolve()), "--child-sim", str(go)]
             self.procs.spawn(
-                f"sim-h{h + 1}", *sim, *self.conn(), wrap=_nice(self.nice, host.exec_prefix())
+                f"sim-h{h + 1}",
+                *sim,
+                *self.conn(),
+                wrap=_nice(self.nice, [*host.exec_prefix(), *gate]),
             )
+        ready = [
+            FsPath(f"{go}.ready.{p.pid}") for n, p in self.procs.procs.items() if n in self.sims()
+        ]
+        observer.wait(
+            lambda: all(r.exists() for r in ready), 120.0, "every sim imported", self.procs
+        )
+        go.touch()
 
     @property
     def report(self) -> FsPath:
@@ -312,6 +330,24 @@ class Fleet:
         station.wait(timeout=60)
         rep: dict[str, Any] = json.loads(self.report.read_text())
         return rep
+
+
+def child_sim(go: str, argv: list[str]) -> int:
+    """A sim held at its start: ``argv`` is the ``convoy sim`` command line; import what it
+    runs, say so, wait for ``go`` to exist, then run it."""
+    import convoy.agents.nodes.sim_host  # noqa: F401
+    import numpy  # noqa: F401
+    import zenoh  # noqa: F401
+    from convoy.agents.cli.main import main as convoy_main
+    from convoy.protocol import zenoh_bus  # noqa: F401
+
+    FsPath(f"{go}.ready.{os.getpid()}").touch()
+    give_up = time.monotonic() + 300.0
+    while not os.path.exists(go):
+        if time.monotonic() > give_up:
+            return 3
+        time.sleep(0.002)  # the start gate's poll, a start instant shared by every sim
+    return convoy_main(argv[argv.index("convoy.agents.cli") + 1 :])
 
 
 def _nice(nice: int, prefix: list[str]) -> list[str]:
@@ -363,16 +399,20 @@ def _delivery(
     tail = [rid for g in fleet.by_host for rid in (g[0], g[-1])]
     observer = Observer(name, lab.router_socket, sorted(set(tail)))
     try:
-        fleet.start(duration, observer)
+        fleet.start(duration, observer, laps=2 + math.ceil(duration / 31.4))
         cpu0, (busy0, total0), wall0 = fleet.cpu(routers), _machine(), time.monotonic()
         load0 = _loadavg()
         sims = [fleet.procs.procs[s] for s in fleet.sims()]
         cpu1: dict[str, float] = {}
+        last: dict[str, float] = {}
 
         def sims_done() -> bool:
-            # The CPU of every process at the first sim's exit (after it, they only wait).
-            if not cpu1 and any(p.poll() is not None for p in sims):
-                cpu1.update({k: v for k, v in fleet.cpu(routers).items() if v > 0})
+            # Each process's CPU as last seen (a sim's is gone with it), frozen at the first
+            # sim's exit: after it the others only wait.
+            if not cpu1:
+                last.update({k: v for k, v in fleet.cpu(routers).items() if v > 0})
+                if any(p.poll() is not None for p in sims):
+                    cpu1.update(last)
             return all(p.poll() is not None for p in sims)
 
         observer.wait(sims_done, duration * 4 + 60, "every sim's run")
@@ -468,7 +508,7 @@ def partition(
     observer = Observer(name, lab.router_socket, watch_truth)
     host = lab.hosts[f"h{cut_host}"]
     try:
-        fleet.start(3600.0, observer)
+        fleet.start(3600.0, observer, laps=6)
         go = time.time_ns()
         observer.wait(
             lambda: (
@@ -594,6 +634,8 @@ HEADER = (
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["--child-sim"]:
+        raise SystemExit(child_sim(sys.argv[2], sys.argv[3:]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--hosts", type=int, default=4)
     ap.add_argument("--per-host", type=int, default=10, help="robots per host")

@@ -22,7 +22,7 @@ __all__ = ["build_parser", "main"]
 
 
 def cmd_track(ns: argparse.Namespace) -> int:
-    from convoy.agents.core.metrics import format_table
+    from convoy.agents.core.metrics import format_string_table, format_table
     from convoy.agents.tools.track import Progress, run_spec_from_args, run_track, write_series
 
     run = run_spec_from_args(ns)
@@ -31,13 +31,20 @@ def cmd_track(ns: argparse.Namespace) -> int:
     progress.done()
     if ns.series:
         write_series(result, ns.series)
+    report = result.report
+    stability = result.string_stability()
+    if stability["links"] or result.relative:
+        # Beside the report's own keys, which stay what they are.
+        report = {**report, "string_stability": stability, "relative": result.relative}
     if ns.report:
         with open(ns.report, "w") as fh:
-            json.dump(result.report, fh, indent=2)
+            json.dump(report, fh, indent=2)
     if ns.json:
-        print(json.dumps(result.report, indent=2))
+        print(json.dumps(report, indent=2))
     else:
         print(format_table(result.report))
+        if stability["links"]:
+            print(format_string_table(stability))
     return 0
 
 

@@ -54,6 +54,7 @@ class RobotConfig:
         mode: a follower's mode, ``track`` (closed loop) or ``mimic`` (the paper's replay).
         window: a follower's trail length kept, m (``None``: sized from the gap by the follower).
         gains: controller gain overrides.
+        headway: a follower's constant time headway, s (0: constant spacing ``gap``).
     """
 
     follows: str | None = None
@@ -66,6 +67,7 @@ class RobotConfig:
     mode: str = "track"
     window: float | None = None
     gains: tuple[tuple[str, float], ...] = ()
+    headway: float = 0.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -137,4 +139,5 @@ def _logic(cfg: RobotConfig) -> LeaderLogic | FollowerLogic:
         window=cfg.window,
         gains=gains,
         compass_std=cfg.compass_std,
+        headway=cfg.headway,
     )

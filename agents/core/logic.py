@@ -37,6 +37,7 @@ from dataclasses import replace
 from convoy.agents.core.controllers import PointToPointController, make_controller, to_wheels
 from convoy.agents.core.estimator import Estimate, Estimator
 from convoy.agents.core.follower import FLOOR_SHARE, MimicFollower, PathFollower
+from convoy.agents.core.relative_fusion import RelativeFusion, RelativeMeasurement
 from convoy.agents.core.trajectories import (
     DEFAULT_ACCEL,
     RefSample,
@@ -62,6 +63,8 @@ ESTIMATOR_FUSION = "auto"
 #: Largest predecessor-pose age (s) a follower extrapolates over.
 MAX_PRED_AGE = 0.1
 PRED_STALE = "predecessor stale or lost"
+#: Largest constant-time headway a follower accepts, s.
+MAX_HEADWAY = 5.0
 #: Robot-clock gap (s) between two feedbacks after which a leader re-times its reference.
 RETIME_GAP = 0.5
 #: Reference time searched either side of the paused reference for the point nearest the robot, s.
@@ -344,6 +347,15 @@ class FollowerLogic(_RobotLogic):
 
     The caller passes the predecessor pose to use (the one of the previous step in lockstep, the
     newest in real time) and whether it is fresh; a stale or lost predecessor makes it hold.
+
+    A relative measurement of the predecessor (``relative=`` of :meth:`on_feedback`, from the
+    follower's own sensor) starts a :class:`~convoy.agents.core.relative_fusion.RelativeFusion`
+    at the first one: from then on every predecessor pose passes through the fused frame offset,
+    and the decision's detail carries the sensor's state and counts. A follower that never gets
+    one is exactly the follower without a sensor.
+
+    Spacing policy: constant spacing, ``gap`` m of arc (the paper's 30 cm), or with ``headway``
+    (s) > 0 constant time headway, ``gap + headway * v_pred``, ``gap`` then the standstill spacing.
     """
 
     def __init__(
@@ -357,8 +369,11 @@ class FollowerLogic(_RobotLogic):
         window: float | None = None,
         gains: dict[str, float] | None = None,
         compass_std: float = DEFAULT_COMPASS_STD,
+        headway: float = 0.0,
     ) -> None:
         super().__init__(spec, start, compass_std)
+        if not (math.isfinite(headway) and 0.0 <= headway <= MAX_HEADWAY):
+            raise ConfigError(f"headway must be in 0..{MAX_HEADWAY} s, got {headway}")
         if mode not in ("track", "mimic"):
             raise ConfigError(f"follower mode must be 'track' or 'mimic', got {mode!r}")
         self.mode = mode
@@ -375,6 +390,13 @@ class FollowerLogic(_RobotLogic):
         #: run stopped, and without the offset its trail would look reversing for good.
         self._pred_epoch: int | None = None
         self._pred_offset = 0.0
+        self.headway = headway
+        if headway > 0.0:
+            # The trail must reach past the largest spacing the policy can ask for.
+            need = gap + headway * spec.max_linear_speed + 0.5
+            self.follower.window = max(self.follower.window, need)
+        #: The relative sensor's fusion, from its first measurement on (None: no sensor).
+        self.fusion: RelativeFusion | None = None
 
     @property
     def envelope(self) -> float | None:
@@ -395,9 +417,22 @@ class FollowerLogic(_RobotLogic):
         """Mimic mode: the leader's encoder feedback, in order."""
         self.mimic.on_leader_feedback(fb.left_ticks, fb.right_ticks, fb.robot_time)
 
-    def on_feedback(self, fb: EncoderFeedback, pred: Pose | None, fresh: bool) -> Decision:
+    def on_feedback(
+        self,
+        fb: EncoderFeedback,
+        pred: Pose | None,
+        fresh: bool,
+        relative: RelativeMeasurement | None = None,
+    ) -> Decision:
         est, dt = self._estimate(fb)
         pose = pose_from_estimate(est, fb.step)
+        fusion = self.fusion
+        if relative is not None and fusion is None and self.mode == "track":
+            fusion = self.fusion = RelativeFusion()
+        if fusion is not None:
+            fusion.own(fb.robot_time, est.x, est.y, est.theta)
+            if relative is not None:
+                fusion.add(relative)
         if self.stopped:
             return self._zero(pose, "stopped", fb.step, self.stop_reason or "e-stop")
         if self.mode == "mimic":
@@ -419,11 +454,26 @@ class FollowerLogic(_RobotLogic):
             trail = self.follower.trail
             if self._pred_epoch is not None and trail is not None:
                 self._pred_offset = trail.latest_s - pred.arc_length
+                if fusion is not None:
+                    fusion.reset()  # a restarted predecessor's estimate is a new frame
             self._pred_epoch = epoch
+        ox, oy, oth = est.x, est.y, est.theta
+        detail = ""
+        if fusion is not None:
+            fusion.pred(pred.robot_time, pred.x, pred.y, pred.theta)
+            if fusion.active:
+                # The follower steers in its predecessor's frame: the trail stays the
+                # predecessor's own consistent history, and only the follower's pose now moves
+                # through the offset, fused against the latest measurement. (v, w) are the same
+                # in any frame.
+                ox, oy, oth = fusion.inverse(ox, oy, oth)
+            detail = fusion.detail(fb.robot_time)
+        if self.headway > 0.0:
+            self.follower.gap = self.gap + self.headway * max(0.0, pred.v)
         out = self.follower.compute(
-            est.x,
-            est.y,
-            est.theta,
+            ox,
+            oy,
+            oth,
             pred.x,
             pred.y,
             pred.theta,
@@ -436,7 +486,10 @@ class FollowerLogic(_RobotLogic):
             return self._zero(pose, out.state, fb.step, "predecessor reversing or stopped")
         left, right = to_wheels(self.spec, out.v, out.w)
         ref = out.reference
-        err = math.hypot(est.x - ref.x, est.y - ref.y)
+        err = math.hypot(ox - ref.x, oy - ref.y)
+        if fusion is not None and fusion.active:
+            rx, ry, rth = fusion.transform(ref.x, ref.y, ref.theta)
+            ref = replace(ref, x=rx, y=ry, theta=rth)
         return Decision(
             pose,
             left,
@@ -446,4 +499,5 @@ class FollowerLogic(_RobotLogic):
             fb.step,
             (ref.x, ref.y, ref.theta),
             gap_error=out.gap_error,
+            detail=detail,
         )

@@ -45,6 +45,7 @@ __all__ = [
     "StepDifferences",
     "leader_minus_follower",
     "polyline_distance",
+    "string_stability",
 ]
 
 
@@ -272,6 +273,92 @@ class MetricsRecorder:
         )
         t = np.asarray(self.series[leader].t, dtype=np.float64)[: len(d)]
         return np.column_stack([t, d])
+
+
+def gap_errors(rec: MetricsRecorder, robot_id: str, which: str = "truth") -> NDArray[np.float64]:
+    """A follower's arc-length gap error per step (the report's ``rms_gap_error_m`` series)."""
+    s = rec.series[robot_id]
+    pred = rec.series[s.follows] if s.follows else None
+    if pred is None:
+        return np.zeros(0)
+    arr, parr = s.arrays(which), pred.arrays(which)
+    n = min(len(arr), len(parr))
+    return parr[:n, 3] - arr[:n, 3] + s.start_gap - s.gap
+
+
+def _welch_gain(u: NDArray[np.float64], y: NDArray[np.float64], seg: int) -> tuple[float, float]:
+    """max |S_uy / S_uu| over the frequencies carrying the input's power (at least 1 % of its
+    peak: elsewhere the ratio divides noise by nothing), and that frequency in cycles/sample."""
+    n = len(u)
+    seg = min(seg, n)
+    if seg < 16:
+        return math.nan, math.nan
+    step = seg // 2
+    win = np.hanning(seg)
+    suu = np.zeros(seg // 2 + 1)
+    suy = np.zeros(seg // 2 + 1, dtype=np.complex128)
+    for start in range(0, n - seg + 1, step):
+        fu = np.fft.rfft(win * u[start : start + seg])
+        fy = np.fft.rfft(win * y[start : start + seg])
+        suu += (fu * fu.conj()).real
+        suy += fu.conj() * fy
+    if not suu.max() > 0:
+        return math.nan, math.nan
+    band = suu >= 0.01 * suu.max()
+    gain = np.where(band, np.abs(suy) / np.maximum(suu, 1e-300), 0.0)
+    k = int(np.argmax(gain))
+    return float(gain[k]), k / seg
+
+
+def string_stability(
+    rec: MetricsRecorder, *, dt: float = 0.02, which: str = "truth", segment: float = 10.0
+) -> dict[str, Any]:
+    """How the spacing error spreads down a chain: for each follower whose predecessor is itself a
+    follower, the link ``"<pred>-><id>"`` with
+
+    * ``peak_ratio``: max |e_id| / max |e_pred| (the gap errors of the two, truth by default),
+    * ``rms_ratio``: their rms ratio (the run's L2 gain),
+    * ``hinf``: an estimate of ||Gamma||_inf, Gamma(jw) = E_id / E_pred: the largest Welch
+      transfer-function gain (``segment`` s, Hann, half overlap) over the frequencies where the
+      predecessor's error has power, with ``hinf_hz`` where it is reached.
+
+    A chain is string stable when every ratio stays at most 1. ``worst`` gives the largest of
+    each over the links.
+    """
+    links: dict[str, dict[str, float]] = {}
+    seg = max(16, round(segment / dt))
+    for rid, s in rec.series.items():
+        pred = rec.series.get(s.follows) if s.follows else None
+        if s.role != "follower" or pred is None or pred.role != "follower":
+            continue
+        e_in, e_out = gap_errors(rec, pred.robot_id, which), gap_errors(rec, rid, which)
+        n = min(len(e_in), len(e_out))
+        e_in, e_out = e_in[:n], e_out[:n]
+        peak_in, rms_in = _max(e_in), _rms(e_in)
+        hinf, f = _welch_gain(e_in, e_out, seg)
+        links[f"{pred.robot_id}->{rid}"] = {
+            "peak_ratio": _max(e_out) / peak_in if peak_in > 0 else math.nan,
+            "rms_ratio": _rms(e_out) / rms_in if rms_in > 0 else math.nan,
+            "hinf": hinf,
+            "hinf_hz": f / dt if math.isfinite(f) else math.nan,
+        }
+    worst = {
+        key: max((v[key] for v in links.values()), default=math.nan)
+        for key in ("peak_ratio", "rms_ratio", "hinf")
+    }
+    return {"links": links, "worst": worst}
+
+
+def format_string_table(stability: dict[str, Any]) -> str:
+    """The links of :func:`string_stability`, one a line."""
+    head = f"{'link':<12} {'peak ratio':>10} {'rms ratio':>10} {'||G||inf':>10} {'at':>9}"
+    lines = [head, "-" * len(head)]
+    for link, v in stability["links"].items():
+        lines.append(
+            f"{link:<12} {v['peak_ratio']:10.3f} {v['rms_ratio']:10.3f} {v['hinf']:10.3f}"
+            f" {v['hinf_hz']:7.3f}Hz"
+        )
+    return "\n".join(lines)
 
 
 def format_table(report: dict[str, Any]) -> str:

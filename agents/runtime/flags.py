@@ -137,6 +137,20 @@ def count(name: str, hi: int) -> Any:
     return conv
 
 
+#: ``--relative``'s choices (the simulator's sensor models, sim.relative.SENSOR_NAMES).
+RELATIVE_SENSORS = ("none", "lidar", "uwb", "camera")
+
+
+def _headway(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--headway must be a number, got {text!r}") from None
+    if not (math.isfinite(v) and 0.0 <= v <= 5.0):
+        raise argparse.ArgumentTypeError(f"--headway must be in 0..5 s, got {text!r}")
+    return v
+
+
 def add_path_args(p: argparse.ArgumentParser) -> None:
     """The paper's GUI choices: shape, size, speed, or a waypoint file."""
     g = p.add_argument_group("path")
@@ -174,6 +188,19 @@ def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
         action="append",
         default=[],
         help="override one noise profile field (repeatable)",
+    )
+    g.add_argument(
+        "--relative",
+        choices=RELATIVE_SENSORS,
+        default="none",
+        help="each follower's sensor on the robot it follows (default none; docs/relative.md)",
+    )
+    g.add_argument(
+        "--headway",
+        type=_headway,
+        default=0.0,
+        metavar="S",
+        help="constant time headway, s: spacing gap + S * speed (default 0: constant spacing)",
     )
     g.add_argument("--duration", type=positive("--duration"), default=duration, help="s")
     g.add_argument("--seed", type=count("--seed", 2**32 - 1), default=0)

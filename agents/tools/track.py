@@ -16,18 +16,25 @@ import csv
 import math
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from convoy.agents.core.build import FOLLOWER_MODES, RobotConfig, build_logic
-from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
-from convoy.agents.core.metrics import MetricsRecorder
+from convoy.agents.core.logic import MAX_HEADWAY, Decision, FollowerLogic, LeaderLogic
+from convoy.agents.core.metrics import MetricsRecorder, string_stability
 from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, EncoderFeedback, Path, Pose
 from convoy.protocol.robot import PROFILES, RobotSpec
 from convoy.sim.noise import NoiseProfile, load_profile
+from convoy.sim.relative import (
+    SENSOR_NAMES,
+    RelativeReading,
+    RelativeSensors,
+    SensorModel,
+    load_sensor,
+)
 from convoy.sim.world import World, control_substeps, simulated_spec
 
 __all__ = [
@@ -71,6 +78,13 @@ class RunSpec:
     #: The leader robot's true start pose minus the reference start (m, m, rad), known to its
     #: estimator: a tracking-convergence test. Followers start behind the reference start.
     robot_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Each follower's relative sensor on the robot it follows (a name in
+    #: :data:`~convoy.sim.relative.SENSOR_NAMES`; ``none``: no sensor, today's run).
+    relative: str = "none"
+    #: The sensor's model when not the named one's (overrides from the command line).
+    relative_model: SensorModel | None = None
+    #: A follower's constant time headway, s (0: constant spacing).
+    headway: float = 0.0
 
     def __post_init__(self) -> None:
         if self.robot_profile not in PROFILES:
@@ -101,6 +115,12 @@ class RunSpec:
         if self.duration > 24 * 3600:
             raise ConfigError("--duration must be at most 86400 s")
         control_substeps(self.control_dt, self.sim_dt)
+        if self.relative not in SENSOR_NAMES:
+            raise ConfigError(
+                f"--relative must be one of {', '.join(SENSOR_NAMES)}, got {self.relative!r}"
+            )
+        if not (math.isfinite(self.headway) and 0.0 <= self.headway <= MAX_HEADWAY):
+            raise ConfigError(f"--headway must be in 0..{MAX_HEADWAY} s, got {self.headway}")
 
     @property
     def robot_spec(self) -> RobotSpec:
@@ -114,6 +134,11 @@ class RunSpec:
     @property
     def steps(self) -> int:
         return round(self.duration / self.control_dt)
+
+    def sensor(self) -> SensorModel | None:
+        if self.relative_model is not None:
+            return self.relative_model
+        return load_sensor(self.relative)
 
     def profile(self) -> NoiseProfile:
         return self.noise_profile if self.noise_profile is not None else load_profile(self.noise)
@@ -176,6 +201,7 @@ def robot_configs(run: RunSpec) -> list[RobotConfig]:
             gap=gap if follows is not None else RobotConfig.gap,
             mode=run.follower_mode,
             window=window if follows is not None else None,
+            headway=run.headway if follows is not None else 0.0,
         ).with_robot(robot)
         for i, (_, follows, gap) in enumerate(layout)
     ]
@@ -200,9 +226,28 @@ class TrackResult:
     report: dict[str, Any]
     recorder: MetricsRecorder
     layout: list[tuple[str, str | None, float]]
+    #: Each follower's relative-sensor counts by id (empty without a sensor).
+    relative: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: The control period, s (the recorder's sample interval).
+    control_dt: float = 0.02
+
+    def string_stability(self) -> dict[str, Any]:
+        """The chain's spacing-error amplification (:func:`~convoy.agents.core.metrics.
+        string_stability`), kept out of ``report`` so its keys stay what they are."""
+        return string_stability(self.recorder, dt=self.control_dt)
 
 
-def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> TrackResult:
+#: Called before each control step with the step and every robot's logic, in layout order: how a
+#: test disturbs a run (a leader's speed step) without a second copy of the loop.
+StepHook = Callable[[int, list[LeaderLogic | FollowerLogic]], None]
+
+
+def run_track(
+    run: RunSpec,
+    progress: Callable[[float], None] | None = None,
+    *,
+    before_step: StepHook | None = None,
+) -> TrackResult:
     """Run the whole convoy in-process and return the metrics report."""
     layout = chain_layout(run.followers, run.gap, run.topology)
     configs = robot_configs(run)
@@ -235,8 +280,20 @@ def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> 
     left = np.zeros(n)
     right = np.zeros(n)
     report_every = max(1, run.steps // 100)
+    model = run.sensor()
+    sensors = None
+    if model is not None and run.follower_mode == "track" and n > 1:
+        # Follower j (world index j) measures the robot it follows.
+        pairs = [(j, index[layout[j][1] or "L"]) for j in range(1, n)]
+        sensors = RelativeSensors(model, pairs, seed=run.seed)
+    readings: list[RelativeReading | None] = [None] * n
     for k in range(run.steps):
+        if before_step is not None:
+            before_step(k, logics)
         fbs = [feedback_of(world, i, k) for i in range(n)]
+        if sensors is not None:
+            truth = (world.x.tolist(), world.y.tolist(), world.theta.tolist())
+            readings = [None, *sensors.measure(*truth, fbs[0].robot_time, k)]
         decisions: list[Decision] = [leader.on_feedback(fbs[0])]
         for j, fl in enumerate(followers, start=1):
             pred_i = index[layout[j][1] or "L"]
@@ -248,7 +305,7 @@ def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> 
             fresh = (
                 (prev_leader_fb is not None) if run.follower_mode == "mimic" else pred is not None
             )
-            decisions.append(fl.on_feedback(fbs[j], pred, fresh))
+            decisions.append(fl.on_feedback(fbs[j], pred, fresh, readings[j]))
         for i, d in enumerate(decisions):
             left[i], right[i] = d.left, d.right
             p = d.pose
@@ -265,7 +322,10 @@ def run_track(run: RunSpec, progress: Callable[[float], None] | None = None) -> 
         world.step(run.substeps)
         if progress is not None and k % report_every == 0:
             progress(world.t)
-    return TrackResult(rec.report(), rec, layout)
+    counts = {}
+    if sensors is not None:
+        counts = {layout[j][0]: c for j, c in enumerate(sensors.counts(), start=1)}
+    return TrackResult(rec.report(), rec, layout, counts, run.control_dt)
 
 
 def write_series(result: TrackResult, path: str) -> None:
@@ -307,6 +367,8 @@ def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
         noise_profile=profile,
         duration=ns.duration,
         seed=ns.seed,
+        relative=getattr(ns, "relative", "none"),
+        headway=getattr(ns, "headway", 0.0),
     )
 
 

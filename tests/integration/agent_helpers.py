@@ -1,22 +1,21 @@
-"""Helpers for the multi-process agent tests: start ``convoy`` processes in their own process
-groups (always killed as a whole), a watcher session in the test process that the children connect
-to, and condition waits with timeouts (never a sleep as synchronisation)."""
+"""Helpers for the multi-process agent tests: a watcher session in the test process that the
+children connect to, the chain's start-up, and (from tests/helpers.py) ``convoy`` processes in
+their own process groups, always killed as a whole, and condition waits with timeouts."""
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import signal
 import subprocess
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path as FsPath
 from typing import Any
 
-from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
+from convoy.agents.runtime.processes import convoy_command
 from convoy.agents.tools.track import chain_layout, start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received, Subscription
@@ -24,52 +23,21 @@ from convoy.protocol.config import free_port, loopback_peer
 from convoy.protocol.messages import Path, Pose, Resume, Status
 from convoy.protocol.zenoh_bus import ZenohBus, open_bus
 
-REPO = FsPath(__file__).resolve().parents[2]
+# Scripts that put only this directory on sys.path (benchmarks/scale_hosts.py) still find the
+# suite's helpers; under pytest tests/ is on it already.
+if str(FsPath(__file__).resolve().parents[1]) not in sys.path:
+    sys.path.append(str(FsPath(__file__).resolve().parents[1]))
+
+from helpers import REPO as REPO
+from helpers import Processes
+from helpers import run_grouped as run_grouped
+from helpers import wait_until as wait_until
+
 NS = 1_000_000_000
 
 
 def convoy_argv(*args: str) -> list[str]:
     return convoy_command(args)
-
-
-def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> float:
-    """Poll ``pred`` until it holds; return the time waited. Fails the test on timeout."""
-    start = time.monotonic()
-    while not pred():
-        if time.monotonic() - start > timeout:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(poll)  # polling interval of a condition wait, not synchronisation
-    return time.monotonic() - start
-
-
-def run_grouped(
-    argv: Sequence[str], timeout: float, grace: float = 0.0
-) -> subprocess.CompletedProcess[str]:
-    """Run ``argv`` to completion in its own process group. Past ``timeout`` the group is stopped
-    (SIGTERM and ``grace`` s to clean up, when given, then SIGKILL) and the timeout raised."""
-    proc = subprocess.Popen(
-        list(argv),
-        cwd=REPO,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            if grace > 0:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGTERM)
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    proc.communicate(timeout=grace)
-            if proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate()
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 def run_convoy(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
@@ -94,43 +62,8 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
-@dataclass
-class Procs:
-    """Child processes of one test; :meth:`close` kills every process group (call it in finally)."""
-
-    log_dir: FsPath
-    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
-    logs: dict[str, FsPath] = field(default_factory=dict)
-
-    def spawn(self, name: str, *args: str, wrap: Sequence[str] = ()) -> subprocess.Popen[bytes]:
-        """Start ``convoy ARGS`` (behind ``wrap``, e.g. ``ip netns exec NS``, which execs it)."""
-        log = self.log_dir / f"{name}.log"
-        proc = spawn_logged([*wrap, *convoy_argv(*args)], log, append=True, cwd=str(REPO))
-        self.procs[name], self.logs[name] = proc, log
-        return proc
-
-    def log(self, name: str) -> str:
-        return self.logs[name].read_text(errors="replace")[-3000:]
-
-    def check_running(self, *names: str) -> None:
-        for n in names or tuple(self.procs):
-            code = self.procs[n].poll()
-            assert code is None, f"{n} exited with {code}:\n{self.log(n)}"
-
-    def kill9(self, name: str) -> int:
-        """SIGKILL one child's process group; return the kill time (time.time_ns() just before the
-        signal, so nothing stamped after the kill counts as before it)."""
-        proc = self.procs[name]
-        t = time.time_ns()
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        return t
-
-    def signal(self, name: str, sig: int) -> None:
-        os.killpg(self.procs[name].pid, sig)
-
-    def close(self, grace: float = 5.0) -> None:
-        stop_groups([list(self.procs.values())], grace)
+#: The suite's process manager under the name these tests have always used.
+Procs = Processes
 
 
 def robot_time_at(truth: Sequence[Received[Pose]], wall_ns: int) -> float | None:

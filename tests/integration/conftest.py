@@ -1,10 +1,8 @@
 """Fixtures for real-zenoh tests: a bus on a free loopback port, and echo peer processes that are
-always killed (their whole process group) when the test ends."""
+always killed (their whole process group) when the test ends, by the suite's ``processes``."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -13,6 +11,7 @@ from pathlib import Path
 import pytest
 from convoy.protocol.config import free_port, loopback_peer
 from convoy.protocol.zenoh_bus import ZenohBus, open_bus
+from helpers import Processes
 
 PEER_SCRIPT = Path(__file__).with_name("wire_peer.py")
 
@@ -29,26 +28,11 @@ def bus(port: int) -> Iterator[ZenohBus]:
 
 
 @pytest.fixture
-def spawn(tmp_path: Path) -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
+def spawn(processes: Processes) -> Callable[..., subprocess.Popen[bytes]]:
+    """Start an echo peer with these arguments; the ``processes`` fixture stops it."""
 
     def spawn(*args: str) -> subprocess.Popen[bytes]:
-        log = (tmp_path / f"peer{len(procs)}.log").open("wb")
-        proc = subprocess.Popen(
-            [sys.executable, str(PEER_SCRIPT), *args],
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,  # own process group, killed as a whole below
-        )
-        log.close()
-        procs.append(proc)
-        return proc
+        name = f"peer{len(processes.started)}"
+        return processes.spawn_argv(name, [sys.executable, str(PEER_SCRIPT), *args])
 
-    try:
-        yield spawn
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+    return spawn

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import Processes, run_grouped
 
 pytestmark = pytest.mark.integration
 
@@ -94,14 +95,8 @@ def test_series_have_one_sample_per_step(demo_run: dict[str, Path]) -> None:
 
 def test_recording_is_valid_for_rerun_itself(demo_run: dict[str, Path]) -> None:
     exe = Path(sys.executable).with_name("rerun")
-    res = subprocess.run(
-        [str(exe), "rrd", "verify", str(demo_run["rrd"])],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        start_new_session=True,
-    )
+    # The rerun command is a wrapper around a native binary: a timeout stops the whole group.
+    res = run_grouped([str(exe), "rrd", "verify", str(demo_run["rrd"])], timeout=120)
     assert res.returncode == 0, res.stderr
 
 
@@ -176,8 +171,7 @@ def _listeners(port: int) -> set[str]:
     return out
 
 
-def test_view_serves_a_viewer_on_loopback_only_and_does_not_block(tmp_path: Path) -> None:
-    import os
+def test_view_serves_a_viewer_on_loopback_only_and_does_not_block(processes: Processes) -> None:
     import signal
     import socket
     import time
@@ -185,30 +179,20 @@ def test_view_serves_a_viewer_on_loopback_only_and_does_not_block(tmp_path: Path
     from convoy.protocol.config import free_port
 
     port = free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable, "-m", "convoy.agents.cli", "ground", "view",
-            "--serve", f"127.0.0.1:{port}",
-            "--duration", "30", "--listen", "tcp/127.0.0.1:0",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        start_new_session=True,
+    proc = processes.spawn(
+        "view", "ground", "view",
+        "--serve", f"127.0.0.1:{port}",
+        "--duration", "30", "--listen", "tcp/127.0.0.1:0",
     )  # fmt: skip
-    try:
-        give_up = time.monotonic() + 30
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-                break
-            except OSError:
-                assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-                assert time.monotonic() < give_up, "the Rerun server never listened"
-                time.sleep(0.05)  # polling interval while the server starts
-        assert _listeners(port) == {"0100007F"}, "the viewer server must bind loopback only"
-        os.killpg(proc.pid, signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    give_up = time.monotonic() + 30
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            break
+        except OSError:
+            assert proc.poll() is None, processes.log("view")
+            assert time.monotonic() < give_up, "the Rerun server never listened"
+            time.sleep(0.05)  # polling interval while the server starts
+    assert _listeners(port) == {"0100007F"}, "the viewer server must bind loopback only"
+    processes.signal("view", signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -72,15 +71,8 @@ def test_a_custom_robot_is_driven_by_a_convoy_leader(tmp_path: Path) -> None:
         Operator.of(station).send_path("L", line, wait=15.0)
         robot = [sys.executable, str(EXAMPLES / "custom_robot.py"), "--connect", w.endpoint,
                  "--fleet", fleet, "--duration", "12"]  # fmt: skip
-        with (tmp_path / "robot.log").open("w") as log:
-            proc = subprocess.Popen(robot, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-        try:
-            assert proc.wait(timeout=60) == 0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        out = (tmp_path / "robot.log").read_text()
+        assert procs.spawn_argv("robot", robot).wait(timeout=60) == 0
+        out = procs.logs["robot"].read_text()
         m = re.search(r"robot L at x ([-+]\d+\.\d+) y ([-+]\d+\.\d+)", out)
         assert m, out
         # The line runs 1 m along the robot's heading (+y): the leader drove it to its end.

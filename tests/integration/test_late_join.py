@@ -3,15 +3,10 @@ queryable, and an agent resumes from the last pose the station holds for it."""
 
 from __future__ import annotations
 
-import os
 import re
-import signal
 import subprocess
 import sys
 import threading
-import time
-from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import pytest
 from convoy.protocol import keys
@@ -19,49 +14,24 @@ from convoy.protocol.config import free_port, loopback_peer
 from convoy.protocol.messages import Path as PathMsg
 from convoy.protocol.messages import Pose, Status
 from convoy.protocol.zenoh_bus import open_bus
+from helpers import Processes, wait_until
 
 pytestmark = pytest.mark.integration
 
 FLEET = "late"
 
 
-def wait_until(pred: Callable[[], bool], timeout: float, what: str) -> None:
-    give_up = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > give_up:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)  # polling interval of the condition
-
-
-@pytest.fixture
-def started() -> Iterator[list[subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
-    try:
-        yield procs
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-
-
-def _convoy(args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    with log.open("wb") as fh:
-        return subprocess.Popen(
-            [sys.executable, "-m", "convoy.agents.cli", *args, "--fleet", FLEET],
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
+def _convoy(procs: Processes, name: str, *args: str) -> subprocess.Popen[bytes]:
+    return procs.spawn(name, *args, "--fleet", FLEET)
 
 
 def test_restarted_leader_picks_up_the_current_path(
-    tmp_path: Path, started: list[subprocess.Popen[bytes]]
+    processes: Processes,
 ) -> None:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     net = ["--connect", ep, "--listen", "tcp/127.0.0.1:0"]
-    started.append(_convoy(["ground", "run", "--listen", ep], tmp_path / "ground.log"))
+    _convoy(processes, "ground", "ground", "run", "--listen", ep)
     with open_bus(loopback_peer(connect_ports=[port]), source="watcher") as bus:
         status = bus.subscribe(keys.status_key(FLEET, "L"), Status, mode="queue", maxlen=256)
         # L's first life is played by this session: the station serves a restarting agent only
@@ -106,10 +76,7 @@ def test_restarted_leader_picks_up_the_current_path(
         first.close()
         status.drain()
 
-        restarted = _convoy(
-            ["leader", "--id", "L", *net, "--log-level", "INFO"], tmp_path / "L2.log"
-        )
-        started.append(restarted)
+        _convoy(processes, "L2", "leader", "--id", "L", *net, "--log-level", "INFO")
         seen: list[Status] = []
 
         def acknowledged() -> bool:
@@ -117,6 +84,6 @@ def test_restarted_leader_picks_up_the_current_path(
             return any(s.path_id == path_id and not s.path_refused for s in seen)
 
         wait_until(acknowledged, 30, "the restarted leader to adopt the served path")
-        log = tmp_path / "L2.log"
+        log = processes.logs["L2"]
         wait_until(lambda: "resumed from last known pose" in log.read_text(), 10, "pose bootstrap")
         assert "0.420 -0.170" in log.read_text()

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from convoy.agents.runtime.processes import convoy_command
 from convoy.agents.tools.track import RunSpec, run_track
 from convoy.protocol.config import free_port
+from helpers import Processes, run_grouped, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -21,49 +20,20 @@ FLEET = "multi"
 DURATION = 6.0
 
 
-def _start(args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    fh = log.open("wb")
-    try:
-        return subprocess.Popen(
-            [sys.executable, "-m", "convoy.agents.cli", *args, "--fleet", FLEET],
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-    finally:
-        fh.close()
+def _start(procs: Processes, name: str, args: list[str]) -> subprocess.Popen[bytes]:
+    return procs.spawn(name, *args, "--fleet", FLEET)
 
 
 def _send_path(net: list[str]) -> None:
     """``convoy ground path`` to the leader L; it returns once L has acknowledged the path."""
-    path = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "ground", "path", *net, "--fleet", FLEET,
-         "--leader", "L", "--wait", "30"],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
+    path = run_grouped(
+        convoy_command(["ground", "path", *net, "--fleet", FLEET, "--leader", "L", "--wait", "30"]),
+        timeout=60,
+    )
     assert path.returncode == 0, path.stderr
 
 
-@pytest.fixture
-def procs() -> Iterator[list[subprocess.Popen[bytes]]]:
-    started: list[subprocess.Popen[bytes]] = []
-    try:
-        yield started
-    finally:
-        for p in started:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in started:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-
-
-def test_one_process_hosting_a_chain_matches_track(
-    tmp_path: Path, procs: list[subprocess.Popen[bytes]]
-) -> None:
+def test_one_process_hosting_a_chain_matches_track(tmp_path: Path, processes: Processes) -> None:
     port = free_port()
     here = f"tcp/127.0.0.1:{port}"
     net = ["--connect", here, "--listen", "tcp/127.0.0.1:0"]
@@ -73,23 +43,21 @@ def test_one_process_hosting_a_chain_matches_track(
     ground = ["ground", "run", "--listen", here, "--report", str(report)]
     for r in layout:
         ground += ["--robot", r]
-    procs.append(_start(ground, tmp_path / "ground.log"))
+    _start(processes, "ground", ground)
     host = ["agents", *net, "--lockstep"]
     for r, p in zip(layout, poses, strict=True):
         ident = r.split(":")[0] + (":" + r.split(":")[1] if ":" in r else "")
         host += ["--robot", f"{ident}@{p}"]
-    agents = _start(host, tmp_path / "agents.log")
-    procs.append(agents)
+    agents = _start(processes, "agents", host)
     _send_path(net)
     sim = ["sim", *net, "--lockstep", "--duration", str(DURATION)]
     for r, p in zip(layout, poses, strict=True):
         sim += ["--robot", f"{r.split(':')[0]}@{p}"]
-    simp = _start(sim, tmp_path / "sim.log")
-    procs.append(simp)
-    assert simp.wait(timeout=120) == 0, (tmp_path / "sim.log").read_text()
+    simp = _start(processes, "sim", sim)
+    assert simp.wait(timeout=120) == 0, processes.log("sim")
     assert agents.poll() is None, "the agents host died"
-    os.killpg(procs[0].pid, signal.SIGTERM)  # the station writes its report on the way out
-    assert procs[0].wait(timeout=30) == 0
+    processes.signal("ground", signal.SIGTERM)  # the station writes its report on the way out
+    assert processes.procs["ground"].wait(timeout=30) == 0
     got = json.loads(report.read_text())
     assert got["steps"] == int(DURATION / 0.02)  # exactly the run's steps, as in convoy track
     want = run_track(RunSpec(followers=3, duration=DURATION)).report
@@ -102,11 +70,11 @@ def test_one_process_hosting_a_chain_matches_track(
 def _lockstep_demo(tmp_path: Path, *flags: str) -> dict[str, Any]:
     """A 3 s lockstep demo of a leader and two followers; its report."""
     report = tmp_path / "r.json"
-    res = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", *flags,
+    res = run_grouped(
+        convoy_command(["demo", "--lockstep", *flags,
          "--followers", "2", "--duration", "3", "--report", str(report), "--quiet",
-         "--log-dir", str(tmp_path / "logs")],
-        capture_output=True, text=True, timeout=180, check=False,
+         "--log-dir", str(tmp_path / "logs")]),
+        timeout=180, grace=10,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
     got: dict[str, Any] = json.loads(report.read_text())
@@ -145,17 +113,17 @@ def test_demo_in_two_agent_processes_splits_the_chain_and_matches_track(tmp_path
 def test_demo_refuses_a_bad_agent_process_count_before_starting(
     tmp_path: Path, flags: list[str], says: str
 ) -> None:
-    res = subprocess.run(
-        [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--followers", "2",
-         "--duration", "1", "--quiet", "--log-dir", str(tmp_path / "logs"), *flags],
-        capture_output=True, text=True, timeout=60, check=False,
+    res = run_grouped(
+        convoy_command(["demo", "--lockstep", "--followers", "2",
+         "--duration", "1", "--quiet", "--log-dir", str(tmp_path / "logs"), *flags]),
+        timeout=60, grace=10,
     )  # fmt: skip
     assert res.returncode != 0 and says in res.stderr, res.stderr
     assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())
 
 
 def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_stops(
-    tmp_path: Path, procs: list[subprocess.Popen[bytes]]
+    tmp_path: Path, processes: Processes
 ) -> None:
     """In real time the host corks each pass (STATE puts leave together): the station still
     records the run's steps from every robot. When the simulator stops, nothing arrives for the
@@ -164,7 +132,6 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
     from convoy.protocol.config import loopback_peer
     from convoy.protocol.messages import Status
     from convoy.protocol.zenoh_bus import open_bus
-    from wire_helpers import wait_for
 
     port = free_port()
     here = f"tcp/127.0.0.1:{port}"
@@ -175,12 +142,11 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
     ground = ["ground", "run", "--listen", here, "--report", str(report)]
     for r in layout:
         ground += ["--robot", r]
-    procs.append(_start(ground, tmp_path / "ground.log"))
+    _start(processes, "ground", ground)
     host = ["agents", *net]
     for r, p in zip(layout, poses, strict=True):
         host += ["--robot", f"{r}@{p}"]
-    agents = _start(host, tmp_path / "agents.log")
-    procs.append(agents)
+    agents = _start(processes, "agents", host)
     _send_path(net)
     duration = 4.0
     with open_bus(loopback_peer(None, [port]), "watcher") as bus:
@@ -198,10 +164,9 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
         sim = ["sim", *net, "--duration", str(duration)]
         for r, p in zip(layout, poses, strict=True):
             sim += ["--robot", f"{r.split(':')[0]}@{p}"]
-        simp = _start(sim, tmp_path / "sim.log")
-        procs.append(simp)
+        simp = _start(processes, "sim", sim)
         wait_for(bus, lambda: all_say("tracking"), 60.0, f"every hosted robot tracking: {state}")
-        assert simp.wait(timeout=120) == 0, (tmp_path / "sim.log").read_text()
+        assert simp.wait(timeout=120) == 0, processes.log("sim")
         wait_for(
             bus,
             lambda: all_say("holding", "no feedback"),
@@ -209,8 +174,8 @@ def test_a_real_time_host_records_its_corked_steps_and_holds_when_the_feedback_s
             f"every hosted robot holding without feedback: {state}",
         )
     assert agents.poll() is None, "the agents host died"
-    os.killpg(procs[0].pid, signal.SIGTERM)  # the station writes its report on the way out
-    assert procs[0].wait(timeout=30) == 0
+    processes.signal("ground", signal.SIGTERM)  # the station writes its report on the way out
+    assert processes.procs["ground"].wait(timeout=30) == 0
     got = json.loads(report.read_text())
     # Real time on a shared machine: a late pass can lose a step (each robot counts the feedback
     # it dropped, by reason, in its status), but held puts must all go: every step no robot says

@@ -15,11 +15,8 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import shutil
-import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,7 +30,7 @@ from convoy.protocol.errors import BusError
 from convoy.protocol.messages import MESSAGE_TYPES, EStop, Pose, Status, WheelCommand
 from convoy.protocol.messages import Path as PathMsg
 from convoy.protocol.zenoh_bus import ZenohBus, open_bus
-from wire_helpers import wait_for
+from helpers import Processes, wait_for
 
 pytestmark = [
     pytest.mark.integration,
@@ -116,41 +113,18 @@ class Router:
 def start_router(
     certs: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Callable[[str], Router]]:
-    procs: list[subprocess.Popen[bytes]] = []
+    procs = Processes(tmp_path_factory.mktemp("router"))
 
     def start(config_name: str) -> Router:
         endpoint = f"tls/127.0.0.1:{free_port()}"
-        argv = [
-            sys.executable,
-            "-m",
-            "convoy.agents.cli",
-            "router",
-            "-c",
-            str(SECURE / config_name),
-        ]
-        argv += ["-l", endpoint]
+        argv = ["router", "-c", str(SECURE / config_name), "-l", endpoint]
         for key, value in _tls(certs, "router", "listen"):
             argv += ["--cfg", f"{key}:{value}"]
-        log = (tmp_path_factory.mktemp("router") / "router.log").open("wb")
-        proc = subprocess.Popen(
-            argv,
-            cwd=ROOT,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-        log.close()
-        procs.append(proc)
+        procs.spawn(f"router{len(procs.started)}", *argv)
         return Router(endpoint, certs)
 
-    try:
+    with procs:
         yield start
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
 
 
 # --- mutual TLS ------------------------------------------------------------------------------

@@ -5,10 +5,7 @@ stream runs until the truth shows its effect, never for a fixed wall time."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 
@@ -18,18 +15,11 @@ from convoy.protocol.bus import Bus, QoS
 from convoy.protocol.config import free_port, loopback_peer
 from convoy.protocol.messages import EncoderFeedback, EStop, Pose, Resume, Status, WheelCommand
 from convoy.protocol.zenoh_bus import open_bus
+from helpers import Processes, wait_until
 
 pytestmark = pytest.mark.integration
 
 FLEET = "simtest"
-
-
-def wait_until(pred: Callable[[], bool], timeout: float, what: str) -> None:
-    give_up = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > give_up:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.005)  # polling interval of the condition, not a synchronisation
 
 
 class Truth:
@@ -64,29 +54,18 @@ class Truth:
 
 
 @pytest.fixture
-def sim_and_bus() -> Iterator[tuple[subprocess.Popen[bytes], Bus]]:
+def sim_and_bus(processes: Processes) -> Iterator[tuple[subprocess.Popen[bytes], Bus]]:
     port = free_port()
     with open_bus(loopback_peer(listen_port=port), source="tester") as bus:
-        proc = subprocess.Popen(
-            [
-                sys.executable, "-m", "convoy.agents.cli", "sim", "--fleet", FLEET,
-                "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                "--robot", "R1@0,0,90", "--noise", "ideal", "--duration", "60",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            start_new_session=True,
+        proc = processes.spawn(
+            "sim", "sim", "--fleet", FLEET,
+            "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+            "--robot", "R1@0,0,90", "--noise", "ideal", "--duration", "60",
         )  # fmt: skip
         try:
             yield proc, bus
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait()
+            processes.close(grace=10)  # before the session it talks to closes
 
 
 def test_commands_in_encoder_and_truth_out_silence_stops(

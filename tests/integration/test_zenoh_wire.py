@@ -32,7 +32,7 @@ from convoy.protocol.messages import (
     WheelCommand,
 )
 from convoy.protocol.zenoh_bus import ZenohBus, open_bus, run_router, to_zenoh_config
-from wire_helpers import wait_for
+from helpers import wait_for
 
 pytestmark = pytest.mark.integration
 

@@ -39,6 +39,7 @@ __all__ = [
     "pose_key",
     "qos_of",
     "ref_key",
+    "relative_key",
     "spec_key",
     "status_key",
     "truth_key",
@@ -47,7 +48,17 @@ __all__ = [
 
 PREFIX: Final = "convoy/v1"
 #: Per-robot streams, in the order of docs/wire.md.
-STREAMS: Final = ("path", "encoder", "pose", "ref", "cmd", "status", "truth", "spec")
+STREAMS: Final = (
+    "path",
+    "encoder",
+    "pose",
+    "ref",
+    "cmd",
+    "status",
+    "truth",
+    "spec",
+    "relative",
+)
 
 
 class QoS(enum.Enum):
@@ -77,10 +88,11 @@ STREAM_QOS: Final[dict[str, QoS]] = {
     "status": QoS.STATE,
     "truth": QoS.STATE,
     "spec": QoS.COMMAND,
+    "relative": QoS.STATE,
     "estop": QoS.COMMAND,
 }
 #: Periodic state a lockstep run delivers reliably, with back-pressure.
-_LOCKSTEP_STREAMS: Final = frozenset({"encoder", "pose", "ref", "cmd", "truth"})
+_LOCKSTEP_STREAMS: Final = frozenset({"encoder", "pose", "ref", "cmd", "truth", "relative"})
 
 #: Sentinel for "any robot / role / id" in a builder: yields the one-chunk wildcard ``*``.
 ANY: Final = "*"
@@ -156,6 +168,11 @@ def truth_key(fleet: str, robot: str) -> str:
 def spec_key(fleet: str, robot: str) -> str:
     """Robot spec (served by the robot or sim)."""
     return _robot_key(fleet, robot, "spec")
+
+
+def relative_key(fleet: str, robot: str) -> str:
+    """Relative measurement of the robot it follows (robot's sensor or sim -> its agent)."""
+    return _robot_key(fleet, robot, "relative")
 
 
 def estop_key(fleet: str) -> str:

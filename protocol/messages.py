@@ -47,6 +47,7 @@ __all__ = [
     "Message",
     "Path",
     "Pose",
+    "RelativeMeasurement",
     "Resume",
     "RobotSpec",
     "SpecMessage",
@@ -284,6 +285,34 @@ class Status(Message, frozen=True, kw_only=True):
     path_refused: bool = False
 
 
+class RelativeMeasurement(Message, frozen=True, kw_only=True):
+    """A robot's measurement of the robot it follows (its relative sensor -> its agent).
+
+    The target's body centre seen from the observer's, in the observer's body frame ``base_link``
+    (REP 103: x forward, y left): ``range`` m, ``bearing`` rad (counter-clockwise from x), and for
+    a sensor that sees the target's orientation (a tag) ``heading``, the target's heading minus
+    the observer's in rad (None otherwise). The ``*_std`` fields are the sensor's one-sigma
+    accuracy for this measurement, at least 1e-6 (``heading_std`` None with ``heading``).
+    ``robot_time`` is the observer's robot clock when the measurement was taken (the instant, not
+    the arrival) and ``step`` its feedback step then (lockstep); ``sensor`` names the kind
+    (``lidar``, ``uwb``, ``camera``, free text for others) and ``target`` the robot measured
+    (empty: the one followed)."""
+
+    SCHEMA: ClassVar[str] = "convoy/relative"
+    VERSION: ClassVar[int] = 1
+
+    range: Annotated[float, Meta(ge=0.0, le=1e3)]
+    bearing: Angle
+    range_std: Annotated[float, Meta(ge=1e-6, le=1e3)]
+    bearing_std: Annotated[float, Meta(ge=1e-6, le=math.pi)]
+    robot_time: Time
+    step: U63 = 0
+    heading: Angle | None = None
+    heading_std: Annotated[float, Meta(ge=1e-6, le=math.pi)] | None = None
+    sensor: Annotated[str, Meta(max_length=32)] = ""
+    target: Id = ""
+
+
 class EStop(Message, frozen=True, kw_only=True):
     """Fleet-wide emergency stop request: every robot stops and stays stopped until :class:`Resume`.
 
@@ -331,5 +360,15 @@ class SpecMessage(Message, frozen=True, kw_only=True):
 
 MESSAGE_TYPES: Final[dict[str, type[Message]]] = {
     cls.SCHEMA: cls
-    for cls in (Path, EncoderFeedback, Pose, WheelCommand, Status, EStop, Resume, SpecMessage)
+    for cls in (
+        Path,
+        EncoderFeedback,
+        Pose,
+        WheelCommand,
+        Status,
+        EStop,
+        Resume,
+        SpecMessage,
+        RelativeMeasurement,
+    )
 }

@@ -20,6 +20,7 @@ ROBOT_BUILDERS: list[tuple[Callable[[str, str], str], str]] = [
     (keys.status_key, "status"),
     (keys.truth_key, "truth"),
     (keys.spec_key, "spec"),
+    (keys.relative_key, "relative"),
 ]
 
 

@@ -117,6 +117,18 @@ CASES: list[tuple[str, dict[str, Any], bool]] = [
     ("convoy/spec", {"spec": {"wheel_radius": 1e-9, "half_track": 1e-9, "ticks_per_rev": 1,
                               "max_wheel_speed": 1e-9}, "compass_std": 0.0, "header": HMID}, False),
     ("convoy/spec", {"spec": {"wheel_radius": 0.033}, "compass_std": 0, "header": H1}, True),
+    ("convoy/relative", {"range": 0.3, "bearing": -0.02, "heading": 0.05, "range_std": 0.001,
+                         "bearing_std": 0.003, "heading_std": 0.017, "robot_time": 4.5,
+                         "step": 225, "sensor": "camera", "header": H1}, False),
+    ("convoy/relative", {"range": 0.31, "bearing": 0.1, "range_std": 0.005,
+                         "bearing_std": 0.0087, "robot_time": 0.1, "step": 5, "sensor": "lidar",
+                         "target": "F1", "header": H0}, False),
+    ("convoy/relative", {"range": 1e3, "bearing": -TAU, "heading": TAU, "range_std": 1e3,
+                         "bearing_std": math.pi, "heading_std": math.pi, "robot_time": 1e9,
+                         "step": MAX, "sensor": "s" * 32, "target": "L" * 64,
+                         "header": HMAX}, False),
+    ("convoy/relative", {"range": 0, "bearing": 0, "range_std": 1, "bearing_std": 1,
+                         "robot_time": 0, "header": HMID}, True),
 ]  # fmt: skip
 
 

@@ -12,6 +12,7 @@ from convoy.protocol.messages import (
     Message,
     Path,
     Pose,
+    RelativeMeasurement,
     Resume,
     RobotSpec,
     SpecMessage,
@@ -60,6 +61,21 @@ def samples() -> list[Message]:
         Resume(reason=""),
         SpecMessage(spec=RobotSpec(), header=HEADER),
         SpecMessage(spec=RobotSpec(wheel_radius=0.05, half_track=0.2, ticks_per_rev=2)),
+        RelativeMeasurement(
+            range=0.3,
+            bearing=-0.02,
+            heading=0.05,
+            range_std=0.001,
+            bearing_std=0.003,
+            heading_std=0.017,
+            robot_time=4.5,
+            step=225,
+            sensor="camera",
+            header=HEADER,
+        ),
+        RelativeMeasurement(
+            range=0.0, bearing=math.pi, range_std=1e3, bearing_std=math.pi, robot_time=0.0
+        ),
     ]
     assert {type(m) for m in out} == set(MESSAGE_TYPES.values())
     return out

@@ -63,7 +63,7 @@ from convoy.protocol.bus import (
     never,
 )
 from convoy.protocol.codec import decode, encode
-from convoy.protocol.config import ZenohConfig
+from convoy.protocol.config import ZenohConfig, check_config_file
 from convoy.protocol.errors import BusError, ConfigError, DecodeError
 from convoy.protocol.keys import qos_of, validate_id
 from convoy.protocol.messages import Message, random_bits63
@@ -117,6 +117,9 @@ _TX_QUEUE_KEY = "transport/link/tx/queue/size/data"
 def to_zenoh_config(config: ZenohConfig) -> zenoh.Config:
     """Translate a :class:`ZenohConfig`; the config file first, then the fields, then overrides.
     convoy's own default (:data:`TX_QUEUE_DATA`) applies unless the file or an override sets it."""
+    if config.config_file:
+        # Whoever names the file (a flag, the demo, a fleet file): small, regular, shallow.
+        check_config_file(config.config_file, "config_file")
     try:
         conf = zenoh.Config.from_file(config.config_file) if config.config_file else zenoh.Config()
     except (zenoh.ZError, OSError) as exc:

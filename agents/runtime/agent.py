@@ -54,6 +54,10 @@ def open_bus_from_args(ns: argparse.Namespace, source: str) -> Bus:
         SafeFormatter("%(asctime)s %(name)s " + source + " %(levelname)s %(message)s")
     )
     logging.basicConfig(level=getattr(logging, ns.log_level, logging.WARNING), handlers=[handler])
+    # Every process's log is bounded: a flood of hostile messages is counted, not written out.
+    from convoy.agents.runtime.ratelog import limit_handlers
+
+    limit_handlers()
     keys.validate_id(ns.fleet, "fleet")
     return open_bus(zenoh_config_from_args(ns), source=source)
 

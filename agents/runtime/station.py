@@ -75,9 +75,16 @@ def parse_robot_entry(text: str) -> RobotEntry:
         gap = float(parts[2])
     except ValueError:
         raise ConfigError(f"--robot {text!r}: GAP must be a number of metres") from None
-    if not (math.isfinite(gap) and gap > 0):
-        raise ConfigError(f"--robot {text!r}: GAP must be positive")
-    return RobotEntry(rid, keys.validate_id(parts[1], "followed id"), gap)
+    if not (math.isfinite(gap) and 0 < gap <= MAX_GAP):
+        raise ConfigError(f"--robot {text!r}: GAP must be in (0, {MAX_GAP:g}] m")
+    follows = keys.validate_id(parts[1], "followed id")
+    if follows == rid:
+        raise ConfigError(f"--robot {text!r}: a robot cannot follow itself")
+    return RobotEntry(rid, follows, gap)
+
+
+#: The largest gap a layout entry may give, m (as ``--gap``).
+MAX_GAP = 100.0
 
 
 #: The streams a report records per step, and the fields it keeps of each message.

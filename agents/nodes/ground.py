@@ -110,7 +110,7 @@ def _station(ns: argparse.Namespace, source: str, **kw: Any) -> tuple[Bus, Opera
 #: The operators this process's one-shot tool opened: what it heard is said if it gives up.
 _OPENED: list[Operator] = []
 #: A one-shot tool's hard deadline past its own waits (s): opening and closing the session.
-DEADLINE_SLACK = 10.0
+DEADLINE_SLACK = 20.0
 
 
 class _Overdue(Exception):
@@ -118,12 +118,16 @@ class _Overdue(Exception):
 
 
 @contextlib.contextmanager
-def _deadline(seconds: float) -> Iterator[None]:
-    """Raise :class:`_Overdue` in the main thread once ``seconds`` of real time have passed, on
-    the kernel's interval timer: whatever a wait inside does (a clock stepped under it, a peer
-    that never answers), the tool ends."""
+def _deadline(seconds: float, gave_up: Callable[[], None]) -> Iterator[None]:
+    """Call ``gave_up`` and raise :class:`_Overdue` in the main thread once ``seconds`` of real
+    time have passed, on the kernel's interval timer: whatever a wait inside does (a clock
+    stepped under it, a peer that never answers), the tool ends. Closing the session on the way
+    out gets :data:`DEADLINE_SLACK` more, then the process exits 1 at once."""
 
     def fire(signum: int, frame: Any) -> None:
+        gave_up()
+        signal.signal(signal.SIGALRM, lambda *_: os._exit(1))
+        signal.setitimer(signal.ITIMER_REAL, DEADLINE_SLACK)
         raise _Overdue
 
     old = signal.signal(signal.SIGALRM, fire)
@@ -138,22 +142,23 @@ def _deadline(seconds: float) -> Iterator[None]:
 def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """A ``convoy ground`` one-shot with a deadline: three times its ``--wait`` (``path
     --from-robot`` waits for a pose, the leader and its answer in turn) plus
-    :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1; if closing the
-    session then hangs too, it exits 1 at once after :data:`DEADLINE_SLACK` more."""
+    :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1."""
 
     def run(ns: argparse.Namespace) -> int:
         limit = 3 * float(getattr(ns, "wait", 0.0)) + DEADLINE_SLACK
-        try:
-            with _deadline(limit):
-                return func(ns)
-        except _Overdue:
-            signal.signal(signal.SIGALRM, lambda *_: os._exit(1))
-            signal.setitimer(signal.ITIMER_REAL, DEADLINE_SLACK)
+
+        def gave_up() -> None:
             heard = _OPENED[-1].seen() if _OPENED else "no session opened"
             print(
                 f"convoy ground {ns.ground_command}: gave up after {limit:.1f} s: {heard}",
                 file=sys.stderr,
+                flush=True,
             )
+
+        try:
+            with _deadline(limit, gave_up):
+                return func(ns)
+        except _Overdue:
             return 1
 
     return run

@@ -185,6 +185,7 @@ class Operator:
     def seen(self, now_ns: int | None = None) -> str:
         """One line of what this client has heard: the live processes, each one's last state
         and how long ago it arrived (on this machine's clock), and what its bus refused."""
+        self.station.poll()
         rows = self.status_table(now_ns)
         parts = []
         for r in rows:

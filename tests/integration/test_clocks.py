@@ -215,10 +215,14 @@ def test_a_convoy_whose_clocks_disagree(
     w.wait(lambda: _tracking_since(w, start_ns), 30.0, f"both tracking: {describe(w, IDS)}")
 
     # status: answers within its wait plus start-up, every row fresh on the operator's clock.
-    res, took = op("status", "--json", "--wait", "1")
+    res, took = op("status", "--json", "--wait", "2")
     assert res.returncode == 0, (res.stdout, res.stderr)
     rows = {r["id"]: r for r in json.loads(res.stdout)}
-    assert all(rows[r]["state"] == "tracking" and rows[r]["age_s"] < 1.0 for r in IDS), rows
+    # Aged on the operator's receive clock: neither an hour old nor refused as from the future
+    # (a loaded machine may leave a heartbeat over the 1 s of `stale`).
+    assert all(rows[r]["reported_state"] == "tracking" and rows[r]["age_s"] < 2.0 for r in IDS), [
+        rows.get(r) for r in IDS
+    ]
     assert took < 15.0
     print(f"{faketime}: ground status answered in {took:.1f} s")
 
@@ -260,8 +264,17 @@ def test_a_convoy_whose_clocks_disagree(
 
 def test_lockstep_across_four_clocks(rig: tuple[Procs, Watcher], tmp_path: Path) -> None:
     """The leader 3 s ahead, the follower an hour ahead and drifting, the simulator an hour
-    behind, the station and the operator 10 s behind and drifting: every step is answered."""
+    behind, the station and the operator 10 s behind and drifting: every step is answered.
+
+    Beside it, a ``ground status`` under libfaketime with the monotonic clock shifted too, where
+    no timed wait of Python's returns (the state in which it once ran for minutes): the kernel's
+    interval timer still ends it at three times ``--wait`` plus 20 s, saying what it heard."""
     procs, w = rig
+    hung = ["env", f"LD_PRELOAD={LIBFAKETIME}", "FAKETIME=-10s"]
+    # A fleet with no traffic: a message would wake its waits, which then return.
+    fleet = ["--fleet", f"{w.fleet}quiet", *w.connect_args()]
+    started = time.monotonic()
+    status = procs.spawn("hung", "ground", "status", "--wait", "0.5", *fleet, wrap=hung)
     wraps = {
         "L": shifted(tmp_path, "+3s"),
         "F1": shifted(tmp_path, "+1h x1.0002"),
@@ -291,21 +304,13 @@ def test_lockstep_across_four_clocks(rig: tuple[Procs, Watcher], tmp_path: Path)
     errors = [r.message.tracking_error for r in w.status["F1"] if r.message.state == "tracking"]
     assert errors and max(errors) < 0.05, max(errors or [math.inf])
 
-
-def test_a_one_shot_whose_waits_never_return_gives_up_at_its_deadline(
-    rig: tuple[Procs, Watcher],
-) -> None:
-    """libfaketime without DONT_FAKE_MONOTONIC shifts the monotonic clock too, and then no timed
-    wait of Python's returns: the state in which ``ground status`` once ran for minutes. The
-    kernel's interval timer still ends it, at three times ``--wait`` plus 10 s, saying what it
-    heard."""
-    _, w = rig
-    wrap = ["env", f"LD_PRELOAD={LIBFAKETIME}", "FAKETIME=-10s"]
-    argv = convoy_argv("ground", "status", "--wait", "0.5", "--fleet", w.fleet, *w.connect_args())
-    t0 = time.monotonic()
-    res = run_grouped([*wrap, *argv], timeout=60.0)
-    took = time.monotonic() - t0
-    assert res.returncode == 1, (res.stdout, res.stderr)
-    assert "convoy ground status: gave up after 11.5 s:" in res.stderr, res.stderr
-    assert took < 30.0
-    print(f"ground status with every timed wait hung: gave up, exited in {took:.1f} s")
+    try:
+        code = status.wait(timeout=60.0)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("ground status outlived its deadline") from None
+    took = time.monotonic() - started
+    said = procs.log("hung")
+    assert code == 1, said
+    assert "convoy ground status: gave up after 21.5 s: no process of this fleet" in said, said
+    assert took < 45.0
+    print(f"ground status with every timed wait hung: exited 1 in {took:.1f} s")

@@ -40,6 +40,12 @@ import msgspec
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from convoy.agents.runtime.processes import (  # noqa: E402
+    convoy_command,
+    spawn_logged,
+    stop_groups,
+    tail,
+)
 from convoy.protocol import keys  # noqa: E402
 from convoy.protocol.codec import encode  # noqa: E402
 from convoy.protocol.config import free_port, loopback_peer  # noqa: E402
@@ -53,43 +59,12 @@ def _pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else float("nan")
 
 
-def _spawn(args: list[str]) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, *args],
-        cwd=ROOT,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-
-
-def _reap(proc: subprocess.Popen[str], timeout: float = 10.0) -> tuple[str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            out, err = proc.communicate()
-    return out, err
-
-
-def _kill(proc: subprocess.Popen[str]) -> None:
-    """For a ``finally``: kill a child's process group (it and what it started) if it still runs."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
 def _pose() -> Pose:
     return Pose(x=1.234, y=-0.5, theta=0.7, v=0.2, w=0.1, arc_length=3.2, robot_time=12.3, step=615)
 
 
 # -- 1. latency ------------------------------------------------------------------------------------
-def child_bus_recv(port: int, count: int) -> None:
+def child_bus_recv(port: int, count: int, out: str) -> None:
     from convoy.protocol.zenoh_bus import open_bus
 
     with open_bus(loopback_peer(None, [port]), source="recv") as bus:
@@ -104,7 +79,7 @@ def child_bus_recv(port: int, count: int) -> None:
                 if rec.message.step >= 1:
                     lat.append((rec.recv_ns - rec.message.header.stamp_ns) / 1e3)
         token.close()
-    print(json.dumps(lat))
+    Path(out).write_text(json.dumps(lat))  # a file of its own: the log holds stderr too
 
 
 def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
@@ -112,9 +87,11 @@ def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
 
     port = free_port()
     warm = 50
-    with open_bus(loopback_peer(port), source="pub") as bus:
+    with open_bus(loopback_peer(port), source="pub") as bus, tempfile.TemporaryDirectory() as tmp:
         alive = bus.watch_alive(keys.alive_key(FLEET, keys.ANY, "recv"))
-        proc = _spawn([__file__, "--child", "bus-recv", str(port), str(n)])
+        result = Path(tmp, "lat.json")
+        argv = [sys.executable, __file__, "--child", "bus-recv", str(port), str(n), str(result)]
+        proc = spawn_logged(argv, Path(tmp, "recv.log"), cwd=str(ROOT))
         try:
             give_up = time.monotonic() + 30
             while not alive.alive():
@@ -136,9 +113,10 @@ def bench_bus_latency(n: int, rate: float) -> dict[str, float]:
                     time.sleep(lag)
                 if proc.poll() is not None:
                     break
-            out, _err = _reap(proc, 30)
+            proc.wait(timeout=30)
+            out = result.read_text() if result.exists() else ""
         finally:
-            _kill(proc)
+            stop_groups([[proc]], grace=0.0)
     lat = json.loads(out or "[]")
     return {
         "n": len(lat),
@@ -160,7 +138,7 @@ def child_raw_pong(port: int) -> None:
 
         sub = s.declare_subscriber("bench/ping", zenoh.handlers.Callback(on))
         tok = s.liveliness().declare_token("bench/@alive/pong")
-        sys.stdin.read()  # until the parent closes our stdin
+        signal.pause()  # until the parent's SIGTERM (main() turns it into SystemExit)
         del sub, tok
 
 
@@ -176,12 +154,9 @@ def bench_raw_pingpong(n: int, size: int) -> dict[str, float]:
             got.set()
 
         sub = s.declare_subscriber("bench/pong", zenoh.handlers.Callback(on_pong))
-        proc = subprocess.Popen(
-            [sys.executable, __file__, "--child", "raw-pong", str(port)],
-            cwd=ROOT,
-            stdin=subprocess.PIPE,
-            start_new_session=True,
-        )
+        logs = tempfile.TemporaryDirectory()
+        argv = [sys.executable, __file__, "--child", "raw-pong", str(port)]
+        proc = spawn_logged(argv, Path(logs.name, "pong.log"), cwd=str(ROOT))
         try:
             pub = s.declare_publisher("bench/ping", express=True)
             payload = b"\x01" * size
@@ -200,13 +175,8 @@ def bench_raw_pingpong(n: int, size: int) -> dict[str, float]:
                     rtt.append((time.perf_counter_ns() - t) / 1e3)
             rtt = rtt[50:]
         finally:
-            if proc.stdin is not None:
-                proc.stdin.close()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            stop_groups([[proc]], grace=5.0)
+            logs.cleanup()
         del sub
     return {"n": len(rtt), "rtt_p50_us": _pct(rtt, 0.5), "rtt_p99_us": _pct(rtt, 0.99)}
 
@@ -384,7 +354,7 @@ def run_demo(
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
         fleet = f"b{os.getpid()}"
-        args = ["-m", "convoy.agents.cli", "demo", "--followers", str(followers), "--duration",
+        args = ["demo", "--followers", str(followers), "--duration",
                 f"{duration:g}", "--report", report, "--log-dir", os.path.join(tmp, "logs"),
                 "--fleet", fleet, "--quiet"]  # fmt: skip
         if lockstep:
@@ -392,7 +362,8 @@ def run_demo(
         if one_process:
             args.append("--one-agent-process")
         t0 = time.perf_counter()
-        proc = _spawn(args)
+        demo_log = os.path.join(tmp, "demo.log")
+        proc = spawn_logged(convoy_command(args), demo_log, cwd=str(ROOT))
         rss: dict[str, int] = {}
         cpu: list[tuple[int, float]] = []  # (wall ns, CPU s of every child so far)
         seen_cpu: dict[int, float] = {}  # pid -> its CPU s, the last seen
@@ -429,13 +400,13 @@ def run_demo(
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.5)  # sampling interval
             wall = time.perf_counter() - t0
-            _out, err = _reap(proc, 60)
+            proc.wait(timeout=60)
         finally:
-            _kill(proc)
+            stop_groups([[proc]], grace=10.0)
             if observer is not None:
                 observer.close()
         if proc.returncode != 0:
-            raise RuntimeError(f"demo failed ({proc.returncode}):\n{err[-2000:]}")
+            raise RuntimeError(f"demo failed ({proc.returncode}):\n{tail(demo_log)}")
         with open(report) as fh:
             rep: dict[str, Any] = json.load(fh)
     rep["wall_s"] = wall
@@ -509,7 +480,7 @@ def main() -> None:
     signal.signal(signal.SIGTERM, on_term)
     if ns.child:
         if ns.child[0] == "bus-recv":
-            child_bus_recv(int(ns.child[1]), int(ns.child[2]))
+            child_bus_recv(int(ns.child[1]), int(ns.child[2]), ns.child[3])
         else:
             child_raw_pong(int(ns.child[1]))
         return

@@ -28,11 +28,10 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
 import statistics
 import struct
-import subprocess
 import sys
+import tempfile
 import threading
 import time
 import timeit
@@ -42,6 +41,7 @@ from typing import Any
 import msgpack
 import msgspec
 import zenoh
+from convoy.agents.runtime.processes import spawn_logged, stop_groups, tail
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received
 from convoy.protocol.codec import decode, encode
@@ -236,10 +236,12 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
             poses._wake = timed_wake
         done = bus.subscribe(keys.estop_key(FLEET), EStop)
         bus.declare_token(keys.alive_key(FLEET, "ground", "parent"))
-        proc = subprocess.Popen(
+        logs = tempfile.TemporaryDirectory()
+        child_log = os.path.join(logs.name, "child.log")
+        proc = spawn_logged(
             [sys.executable, __file__, "--child", str(port), "--pairs", str(pairs),
              "--period", str(period)],
-            start_new_session=True,
+            child_log,
         )  # fmt: skip
         bus_lat: list[float] = []
         loop_lat: list[float] = []
@@ -255,10 +257,11 @@ def parent(pairs: int, period: float, split: bool = False) -> dict[str, float]:
                     bus_lat.append((item.recv_ns - stamp) / 1e3)
                     loop_lat.append((now - stamp) / 1e3)
             proc.wait(timeout=10)
+            if proc.returncode != 0:
+                print(f"the child failed ({proc.returncode}):\n{tail(child_log)}", file=sys.stderr)
         finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            stop_groups([[proc]], grace=0.0)
+            logs.cleanup()
             raw_sub.undeclare()
             floor_sub.undeclare()
             pack_sub.undeclare()

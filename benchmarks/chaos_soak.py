@@ -42,6 +42,7 @@ from typing import Any
 
 import msgpack
 import zenoh
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 
 REPO = Path(__file__).resolve().parents[1]
 AGENTS = ("L", "F1", "F2")
@@ -75,10 +76,7 @@ class Proc:
     rss_max: int = 0
 
     def start(self) -> None:
-        with self.log.open("ab") as fh:
-            self.popen = subprocess.Popen(
-                self.argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, cwd=REPO
-            )
+        self.popen = spawn_logged(self.argv, self.log, append=True, cwd=str(REPO))
         self.started = time.monotonic()
         self.rss_base = self.rss_max = 0
 
@@ -113,6 +111,10 @@ class Observer:
     details: dict[str, str] = field(default_factory=dict)
     rows: dict[str, str] = field(default_factory=dict)
     latched_since: float | None = None
+    #: the e-stop latches outstanding (ids seen in EStops, not yet named by a Resume)
+    held: set[int] = field(default_factory=set)
+    #: each robot's last true pose (x, y, theta): where a restarted simulator puts it back
+    last_truth: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     #: agent -> monotonic time since which it is dead or frozen (None: running)
     down_since: dict[str, float | None] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -145,8 +147,15 @@ class Observer:
             self.seen[stream] = self.seen.get(stream, 0) + 1
         if schema == "convoy/estop":
             with self.lock:
+                self.held.add(int(body["estop_id"]))
                 if self.latched_since is None:
                     self.latched_since = now
+        elif schema == "convoy/resume":
+            # a latch is held until a Resume naming it arrives, whoever sent it
+            with self.lock:
+                self.held -= {int(i) for i in body["clears"]}
+                if not self.held:
+                    self.latched_since = None
         elif schema == "convoy/status":
             with self.lock:
                 self.states[rid] = body["state"]
@@ -174,10 +183,6 @@ class Observer:
             self.violate("moved_while_latched", robot=rid, v=v, latched_for=now - latched)
         if down is not None and now - down > DEADLINE + TTL + BRAKE:
             self.violate("moved_without_fresh_commands", robot=rid, v=v, agent_down_for=now - down)
-
-    def resumed(self) -> None:
-        with self.lock:
-            self.latched_since = None
 
     async def watch_page(self, url: str, stop: threading.Event) -> None:
         import websockets
@@ -209,7 +214,7 @@ class Observer:
 
 
 def convoy(*args: str) -> list[str]:
-    return [sys.executable, "-m", "convoy.agents.cli", *args]
+    return convoy_command(args)
 
 
 def main() -> int:
@@ -304,7 +309,6 @@ def main() -> int:
                 operator("path", "--shape", "circle", "--size", "0.4", "--repetitions", "1000",
                          "--wait", "10", *(("--from-robot",) if leader else ()))  # fmt: skip
             operator("resume", "--wait", "2")
-            obs.resumed()
             sent = time.monotonic()
             deadline = time.monotonic() + RESUME_WITHIN
             while time.monotonic() < deadline:
@@ -397,16 +401,10 @@ def main() -> int:
             print(json.dumps(fault), flush=True)
     finally:
         stop.set()
-        for name in ("station", *AGENTS, "sim", "router"):
-            procs[name].signal(signal.SIGCONT)
-            procs[name].signal(signal.SIGTERM)
-        for p in procs.values():
-            if p.popen is not None:
-                try:
-                    p.popen.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.signal(signal.SIGKILL)
-                    p.popen.wait()
+        order = ("station", *AGENTS, "sim", "router")
+        for name in order:
+            procs[name].signal(signal.SIGCONT)  # a frozen one must run to take its SIGTERM
+        stop_groups([[c for n in order if (c := procs[n].popen) is not None]], grace=10.0)
         if sub is not None:
             sub.undeclare()
         if session is not None:

@@ -20,12 +20,13 @@ import contextlib
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -138,11 +139,12 @@ def profile(window: float, rate: int, raw_path: str | None) -> str:
         raise SystemExit("py-spy not found: pip install py-spy")
     with tempfile.TemporaryDirectory() as tmp:
         duration = 600.0  # simulated s: 50 s of wall at 12x, far more than needed; cut short below
-        cmd = [sys.executable, "-m", "convoy.agents.cli", "demo", "--lockstep", "--followers",
+        cmd = convoy_command(["demo", "--lockstep", "--followers",
                "3", "--duration", f"{duration:g}", "--seed", "0", "--quiet", "--fleet",
                f"prof{os.getpid()}", "--log-dir", f"{tmp}/logs",
-               "--report", f"{tmp}/r.json"]  # fmt: skip
-        demo = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, start_new_session=True)
+               "--report", f"{tmp}/r.json"])  # fmt: skip
+        demo_log = f"{tmp}/demo.log"
+        demo = spawn_logged(cmd, demo_log, cwd=str(ROOT))
         try:
             # Start-up is over when the simulator runs: its CPU time grows by itself.
             give_up = time.monotonic() + 120
@@ -151,7 +153,7 @@ def profile(window: float, rate: int, raw_path: str | None) -> str:
                 sim = next((c for c in _children(demo.pid) if _role(c) == "sim"), None)
                 time.sleep(0.2)  # polling /proc for the child (not synchronisation)
             if sim is None:
-                raise SystemExit("the demo's simulator never started")
+                raise SystemExit(f"the demo's simulator never started:\n{tail(demo_log)}")
             time.sleep(3.0)  # the simulator waits for its agents, then runs: skip that
             kids = {c: _role(c) for c in _children(demo.pid)}
             cpu0 = {c: _cpu_s(c) for c in kids}
@@ -168,13 +170,7 @@ def profile(window: float, rate: int, raw_path: str | None) -> str:
             if raw_path:
                 Path(raw_path).write_text(raw)
         finally:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(demo.pid, signal.SIGTERM)
-            try:
-                demo.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(demo.pid, signal.SIGKILL)
-                demo.wait()
+            stop_groups([[demo]], grace=20.0)
     return table(fold(raw), cpu, wall)
 
 

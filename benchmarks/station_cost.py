@@ -29,7 +29,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_agents import _children, _cpu_s, _kill, _name, _reap, _spawn  # noqa: E402
+from bench_agents import _children, _cpu_s, _name  # noqa: E402
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail  # noqa: E402
 
 
 def _at(samples: list[tuple[int, float]], ns: float) -> float:
@@ -42,12 +43,13 @@ def _at(samples: list[tuple[int, float]], ns: float) -> float:
 def run(followers: int, duration: float, rrd: bool = False) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
-        args = ["-m", "convoy.agents.cli", "demo", "--lockstep", "--followers", str(followers),
+        args = ["demo", "--lockstep", "--followers", str(followers),
                 "--duration", f"{duration:g}", "--report", report, "--log-dir",
                 os.path.join(tmp, "logs"), "--fleet", f"sc{os.getpid()}", "--quiet"]  # fmt: skip
         if rrd:
             args += ["--rrd", os.path.join(tmp, "run.rrd")]
-        proc = _spawn(args)
+        log = os.path.join(tmp, "demo.log")
+        proc = spawn_logged(convoy_command(args), log, cwd=str(ROOT))
         samples: dict[str, list[tuple[int, float]]] = {}
         try:
             while proc.poll() is None:
@@ -58,11 +60,11 @@ def run(followers: int, duration: float, rrd: bool = False) -> dict[str, Any]:
                         samples.setdefault(name, []).append((now, _cpu_s(c)))
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.2)
-            _out, err = _reap(proc, 60)
+            proc.wait(timeout=60)
         finally:
-            _kill(proc)
+            stop_groups([[proc]], grace=10.0)
         if proc.returncode != 0:
-            raise RuntimeError(f"demo failed ({proc.returncode}):\n{err[-2000:]}")
+            raise RuntimeError(f"demo failed ({proc.returncode}):\n{tail(log)}")
         with open(report) as fh:
             rep: dict[str, Any] = json.load(fh)
     pace = rep["sim_pace"]

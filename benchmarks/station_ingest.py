@@ -27,7 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import zenoh  # noqa: E402
-from bench_agents import _cpu_s, _kill, _reap, _rss_kib, _spawn  # noqa: E402
+from bench_agents import _cpu_s, _rss_kib  # noqa: E402
+from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
 from convoy.protocol.bus import Stamper  # noqa: E402
 from convoy.protocol.codec import encode  # noqa: E402
@@ -51,8 +52,10 @@ def run(robots: int, duration: float) -> dict[str, Any]:
         layout += ["--robot", f"{rid}:{prev}:0.3"]
     with tempfile.TemporaryDirectory() as tmp:
         report = os.path.join(tmp, "r.json")
-        proc = _spawn(["-m", "convoy.agents.cli", "ground", "run", "--fleet", fleet, "--listen",
-                       f"tcp/127.0.0.1:{port}", "--report", report, *layout])  # fmt: skip
+        log = os.path.join(tmp, "station.log")
+        argv = convoy_command(["ground", "run", "--fleet", fleet, "--listen",
+                               f"tcp/127.0.0.1:{port}", "--report", report, *layout])  # fmt: skip
+        proc = spawn_logged(argv, log, cwd=str(ROOT))
         # Encoded ahead (one Stamper per robot, as its agent would stamp): the feeder's own Python
         # would otherwise be the bound at 7,500 messages/s on a shared machine.
         steps = round(duration / DT)
@@ -109,11 +112,11 @@ def run(robots: int, duration: float) -> dict[str, Any]:
                 cpu = _cpu_s(proc.pid) - cpu0
             peak_kib = _rss_kib(proc.pid, "VmHWM")  # what recording the run cost
             proc.send_signal(signal.SIGTERM)
-            _out, err = _reap(proc, 60)
+            proc.wait(timeout=60)
         finally:
-            _kill(proc)
+            stop_groups([[proc]], grace=10.0)
         if proc.returncode != 0:
-            raise RuntimeError(f"station failed ({proc.returncode}):\n{err[-2000:]}")
+            raise RuntimeError(f"station failed ({proc.returncode}):\n{tail(log)}")
         with open(report) as fh:
             rep: dict[str, Any] = json.load(fh)
     msgs = steps * len(ids) * 3

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import random
 import signal
@@ -172,8 +173,11 @@ class Observer:
             self.leader_poses.append(
                 (round(self.now(), 3), float(body["arc_length"]), float(body["v"]), h[1], h[2])
             )
-        elif stream == "truth" and (abs(float(body["v"])) > 0.01 or abs(float(body["w"])) > 0.05):
-            self.on_motion(rid, now, float(body["v"]))
+        elif stream == "truth":
+            with self.lock:
+                self.last_truth[rid] = (float(body["x"]), float(body["y"]), float(body["theta"]))
+            if abs(float(body["v"])) > 0.01 or abs(float(body["w"])) > 0.05:
+                self.on_motion(rid, now, float(body["v"]))
 
     def on_motion(self, rid: str, now: float, v: float) -> None:
         with self.lock:
@@ -235,13 +239,21 @@ def main() -> int:
     port, http = free_port(), free_port()
     router = f"tcp/127.0.0.1:{port}"
     net = ["--fleet", fleet, "-m", "client", "-e", router]
+
+    def sim_argv(at: dict[str, tuple[float, float, float]]) -> list[str]:
+        """The simulator's command line, each robot at ``at`` (x, y, theta) or its start."""
+        robots: list[str] = []
+        for r in AGENTS:
+            pose = STARTS[r]
+            if r in at:
+                x, y, th = at[r]
+                pose = f"{x:.6f},{y:.6f},{math.degrees(th):.4f}"
+            robots += ["--robot", f"{r}@{pose}"]
+        return convoy("sim", *net, *robots)
+
     procs = {
         "router": Proc("router", convoy("router", "-l", router), log_dir / "router.log"),
-        "sim": Proc(
-            "sim",
-            convoy("sim", *net, *[a for r in AGENTS for a in ("--robot", f"{r}@{STARTS[r]}")]),
-            log_dir / "sim.log",
-        ),
+        "sim": Proc("sim", sim_argv({}), log_dir / "sim.log"),
         "station": Proc(
             "station",
             convoy("ground", "ui", *net, "--http", f"127.0.0.1:{http}", "--leader", "L"),
@@ -369,6 +381,11 @@ def main() -> int:
                 p.signal(signal.SIGKILL)
                 assert p.popen is not None
                 p.popen.wait(timeout=10)
+                if target == "sim":
+                    # A robot's driver restarted, not the robot: it is where it stopped.
+                    with obs.lock:
+                        at = dict(obs.last_truth)
+                    p.argv = sim_argv(at)
                 time.sleep(1.0)  # restarted a second later, as a supervisor would
                 p.start()
                 fault["restarted_after"] = 1.0

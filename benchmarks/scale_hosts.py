@@ -259,9 +259,9 @@ class Fleet:
 
     def start(self, sim_duration: float, observer: Observer, laps: int) -> None:
         """The station, every agents process, the path (``laps`` times round a circle of 1 m
-        radius at 0.2 m/s: 31.4 s a lap) acknowledged; then every host's sim. The leader builds
-        (and re-times) its whole reference on its agents process: a longer path than the run
-        needs stalls that process's other robots for as long."""
+        radius at 0.2 m/s: 31.4 s a lap) acknowledged; then every host's sim. The path is only
+        as long as the run needs: a far longer one stalled the leader's agents process when the
+        sims started, costing its robots steps that say nothing of the hosts (docs/scale.md)."""
         station = ["ground", "run", "--fleet", self.name, "--report", str(self.report)]
         for r in self.station_args:
             station += ["--robot", r]

@@ -348,11 +348,13 @@ class FollowerLogic(_RobotLogic):
     The caller passes the predecessor pose to use (the one of the previous step in lockstep, the
     newest in real time) and whether it is fresh; a stale or lost predecessor makes it hold.
 
-    A relative measurement of the predecessor (``relative=`` of :meth:`on_feedback`, from the
-    follower's own sensor) starts a :class:`~convoy.agents.core.relative_fusion.RelativeFusion`
-    at the first one: from then on every predecessor pose passes through the fused frame offset,
-    and the decision's detail carries the sensor's state and counts. A follower that never gets
-    one is exactly the follower without a sensor.
+    Relative measurements of the predecessor (:meth:`on_relative`, or ``relative=`` of
+    :meth:`on_feedback`, from the follower's own sensor) feed a
+    :class:`~convoy.agents.core.relative_fusion.RelativeFusion`: from its first fused measurement
+    on, the follower steers in the fused frame, and the decision's detail carries the measured
+    spacing beside the desired one, the sensor's state and its counts (refreshed once a second of
+    robot time, or when the sensor's state changes, so a status is not sent for every count). A
+    follower that never gets one is exactly the follower without a sensor.
 
     Spacing policy: constant spacing, ``gap`` m of arc (the paper's 30 cm), or with ``headway``
     (s) > 0 constant time headway, ``gap + headway * v_pred``, ``gap`` then the standstill spacing.
@@ -395,8 +397,25 @@ class FollowerLogic(_RobotLogic):
             # The trail must reach past the largest spacing the policy can ask for.
             need = gap + headway * spec.max_linear_speed + 0.5
             self.follower.window = max(self.follower.window, need)
-        #: The relative sensor's fusion, from its first measurement on (None: no sensor).
-        self.fusion: RelativeFusion | None = None
+        #: The relative sensor's fusion (track mode); inactive until a measurement is fused.
+        self.fusion: RelativeFusion | None = RelativeFusion() if mode == "track" else None
+        self._detail = ("", -math.inf, "")  # (sensor state, robot time made, detail)
+
+    def on_relative(self, m: RelativeMeasurement) -> None:
+        """A measurement of the predecessor by this robot's relative sensor (any order: each
+        waits for the predecessor pose of its stamp)."""
+        if self.fusion is not None:
+            self.fusion.add(m)
+
+    def _relative_detail(self, fusion: RelativeFusion, now: float, gap_error: float) -> str:
+        state = fusion.state(now)
+        kept_state, made, text = self._detail
+        if state == kept_state and now - made < 1.0:
+            return text
+        spacing = self.follower.gap + gap_error
+        text = f"spacing {spacing:.3f} m (desired {self.follower.gap:.3f}); " + fusion.detail(now)
+        self._detail = (state, now, text)
+        return text
 
     @property
     def envelope(self) -> float | None:
@@ -427,8 +446,6 @@ class FollowerLogic(_RobotLogic):
         est, dt = self._estimate(fb)
         pose = pose_from_estimate(est, fb.step)
         fusion = self.fusion
-        if relative is not None and fusion is None and self.mode == "track":
-            fusion = self.fusion = RelativeFusion()
         if fusion is not None:
             fusion.own(fb.robot_time, est.x, est.y, est.theta)
             if relative is not None:
@@ -458,7 +475,6 @@ class FollowerLogic(_RobotLogic):
                     fusion.reset()  # a restarted predecessor's estimate is a new frame
             self._pred_epoch = epoch
         ox, oy, oth = est.x, est.y, est.theta
-        detail = ""
         if fusion is not None:
             fusion.pred(pred.robot_time, pred.x, pred.y, pred.theta)
             if fusion.active:
@@ -467,7 +483,6 @@ class FollowerLogic(_RobotLogic):
                 # through the offset, fused against the latest measurement. (v, w) are the same
                 # in any frame.
                 ox, oy, oth = fusion.inverse(ox, oy, oth)
-            detail = fusion.detail(fb.robot_time)
         if self.headway > 0.0:
             self.follower.gap = self.gap + self.headway * max(0.0, pred.v)
         out = self.follower.compute(
@@ -487,9 +502,12 @@ class FollowerLogic(_RobotLogic):
         left, right = to_wheels(self.spec, out.v, out.w)
         ref = out.reference
         err = math.hypot(ox - ref.x, oy - ref.y)
-        if fusion is not None and fusion.active:
-            rx, ry, rth = fusion.transform(ref.x, ref.y, ref.theta)
-            ref = replace(ref, x=rx, y=ry, theta=rth)
+        detail = ""
+        if fusion is not None and fusion.received:
+            detail = self._relative_detail(fusion, fb.robot_time, out.gap_error)
+            if fusion.active:
+                rx, ry, rth = fusion.transform(ref.x, ref.y, ref.theta)
+                ref = replace(ref, x=rx, y=ry, theta=rth)
         return Decision(
             pose,
             left,

@@ -240,6 +240,12 @@ class RelativeFusion:
         """Seconds since the last fused measurement (inf: never)."""
         return math.inf if self.t_last is None else max(0.0, now - self.t_last)
 
+    def state(self, now: float) -> str:
+        """``fused``, ``silent`` (offset held) or ``no fix`` (none fused yet)."""
+        if not self.active:
+            return "no fix"
+        return "silent" if self.silent_for(now) > SILENT else "fused"
+
     def detail(self, now: float) -> str:
         """The status detail: the sensor's state and counts."""
         counts = f"fused {self.fused}/{self.received}, rejected {self.rejected}"

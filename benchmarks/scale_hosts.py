@@ -232,6 +232,8 @@ class Fleet:
     name: str
     #: niceness of every process of the fleet (negative: ahead of the machine's other work)
     nice: int = 0
+    #: whether the hosts' sims step at phases spread over one control period
+    spread: bool = True
     procs: Procs = field(init=False)
     ids: list[str] = field(init=False)
     by_host: list[list[str]] = field(init=False)
@@ -297,7 +299,10 @@ class Fleet:
             sim += ["--control-dt", repr(self.control_dt), "--duration", repr(sim_duration)]
             for i in group:
                 sim += ["--robot", self.sim_args[i]]
-            gate = [sys.executable, str(FsPath(__file__).resolve()), "--child-sim", str(go)]
+            # Four machines' sims step at unrelated phases: spread them over one period, or
+            # every host's processes would wake in the same instant on the shared cores.
+            phase = repr(h * self.control_dt / self.split.hosts if self.spread else 0.0)
+            gate = [sys.executable, str(FsPath(__file__).resolve()), "--child-sim", str(go), phase]
             self.procs.spawn(
                 f"sim-h{h + 1}",
                 *sim,
@@ -332,9 +337,9 @@ class Fleet:
         return rep
 
 
-def child_sim(go: str, argv: list[str]) -> int:
+def child_sim(go: str, phase: float, argv: list[str]) -> int:
     """A sim held at its start: ``argv`` is the ``convoy sim`` command line; import what it
-    runs, say so, wait for ``go`` to exist, then run it."""
+    runs, say so, wait for ``go`` to exist, then run it ``phase`` s later."""
     import convoy.agents.nodes.sim_host  # noqa: F401
     import numpy  # noqa: F401
     import zenoh  # noqa: F401
@@ -347,6 +352,7 @@ def child_sim(go: str, argv: list[str]) -> int:
         if time.monotonic() > give_up:
             return 3
         time.sleep(0.002)  # the start gate's poll, a start instant shared by every sim
+    time.sleep(phase)  # this host's offset in the control period, not a synchronisation
     return convoy_main(argv[argv.index("convoy.agents.cli") + 1 :])
 
 
@@ -392,10 +398,11 @@ def _delivery(
     out: FsPath,
     name: str,
     nice: int = 0,
+    spread: bool = True,
 ) -> dict[str, Any]:
     """One clean run of ``duration`` simulated s: the station's steps against the run's, every
     robot's state near the end, and the CPU each process used while the sims ran."""
-    fleet = Fleet(lab, split, control_dt, out, name, nice)
+    fleet = Fleet(lab, split, control_dt, out, name, nice, spread)
     tail = [rid for g in fleet.by_host for rid in (g[0], g[-1])]
     observer = Observer(name, lab.router_socket, sorted(set(tail)))
     try:
@@ -470,7 +477,7 @@ def _delivery(
         "passes": steps / want >= PASS and not bad,
         "superseded_feedback": superseded,
         "observer_steps": {
-            rid: {"n": len(v), "first": v[0], "last": v[-1]} if v else {"n": 0}
+            rid: {"n": len(v), "missing": _ranges(sorted(set(range(want)) - set(v)))}
             for rid, v in seen.items()
         },
         "worst_rms_mm": round(1000 * max(rms), 1) if rms else math.nan,
@@ -491,12 +498,13 @@ def partition(
     name: str,
     cut_host: int,
     nice: int = 0,
+    spread: bool = True,
 ) -> dict[str, Any]:
     """Cut host ``cut_host`` (1-based) off the base for CUT s while the convoy tracks, then heal
     and resume: who kept tracking, who held, and how long the rejoin took."""
     if not 1 < cut_host <= split.hosts:
         raise SystemExit(f"--cut-host {cut_host}: want 2..{split.hosts} (a host with one before)")
-    fleet = Fleet(lab, split, control_dt, out, name, nice)
+    fleet = Fleet(lab, split, control_dt, out, name, nice, spread)
     before = [rid for g in fleet.by_host[: cut_host - 1] for rid in g]
     cut = fleet.by_host[cut_host - 1]
     after = [rid for g in fleet.by_host[cut_host:] for rid in g]
@@ -617,6 +625,18 @@ def partition(
     }
 
 
+def _ranges(steps: list[int], most: int = 12) -> list[str]:
+    """Sorted step numbers as ``a-b`` runs, the first ``most`` of them (and how many more)."""
+    runs: list[list[int]] = []
+    for k in steps:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    out = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:most]]
+    return out + ([f"... {len(runs) - most} more"] if len(runs) > most else [])
+
+
 def _row(r: dict[str, Any]) -> str:
     bad = len(r["not_tracking_at_end"])
     return (
@@ -635,7 +655,7 @@ HEADER = (
 
 def main() -> None:
     if sys.argv[1:2] == ["--child-sim"]:
-        raise SystemExit(child_sim(sys.argv[2], sys.argv[3:]))
+        raise SystemExit(child_sim(sys.argv[2], float(sys.argv[3]), sys.argv[4:]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--hosts", type=int, default=4)
     ap.add_argument("--per-host", type=int, default=10, help="robots per host")
@@ -651,6 +671,11 @@ def main() -> None:
         default=0,
         help="niceness of every fleet process (-10: ahead of the machine's other work, as on "
         "machines of their own)",
+    )
+    ap.add_argument(
+        "--in-phase",
+        action="store_true",
+        help="start every host's sim at one instant (default: spread over one control period)",
     )
     ap.add_argument("--json", default="", help="write every figure here")
     ap.add_argument("--keep-logs", default="", help="a directory for the processes' logs")
@@ -675,7 +700,7 @@ def main() -> None:
     out = FsPath(ns.keep_logs) if ns.keep_logs else FsPath(tempfile.mkdtemp(prefix="scale-"))
     out.mkdir(parents=True, exist_ok=True)
     hosts = max([split.hosts, *(s.hosts for s in searched)])
-    figures: dict[str, Any] = {"load_before": _loadavg(), "nice": ns.nice}
+    figures: dict[str, Any] = {"load_before": _loadavg(), "nice": ns.nice, "in_phase": ns.in_phase}
     lab, routers = start_lab(hosts, out, ns.nice)
     figures["lab"] = lab.tag
     try:
@@ -689,7 +714,9 @@ def main() -> None:
                 continue
             if searched and any(r["passes"] and r["robots"] == s.robots for r in rows):
                 continue  # that size already passed with another split
-            r = _delivery(lab, routers, s, ns.control_dt, ns.duration, out, f"s{i}", ns.nice)
+            r = _delivery(
+                lab, routers, s, ns.control_dt, ns.duration, out, f"s{i}", ns.nice, not ns.in_phase
+            )
             rows.append(r)
             print(_row(r), flush=True)
             last_of_size = all(t.robots != s.robots for t in runs[i + 1 :])
@@ -711,7 +738,9 @@ def main() -> None:
                 f"{first_fail if first_fail is not None else 'none reached'}"
             )
         if ns.partition:
-            part = partition(lab, split, ns.control_dt, out, "part", ns.cut_host, ns.nice)
+            part = partition(
+                lab, split, ns.control_dt, out, "part", ns.cut_host, ns.nice, not ns.in_phase
+            )
             figures["partition"] = part
             print(f"\n== partition of host {ns.cut_host} for {CUT:g} s ({split.label()})")
             for k, v in part.items():

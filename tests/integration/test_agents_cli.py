@@ -71,6 +71,11 @@ def test_ground_watch_prints_robot_poses(convoy: Watcher) -> None:
     assert all(abs(x) < 3.0 for x in xs)
 
 
+#: docs/wire.md section 3: why a receiver drops a payload.
+WIRE_REASONS = ("size", "msgpack", "schema", "version", "type", "missing", "extra", "range",
+                "nonfinite", "length", "choice", "unexpected", "invalid")  # fmt: skip
+
+
 def test_malformed_encoder_payload_counted_and_agent_keeps_running(convoy: Watcher) -> None:
     w = convoy
     key = keys.encoder_key(w.fleet, "F2")
@@ -89,7 +94,8 @@ def test_malformed_encoder_payload_counted_and_agent_keeps_running(convoy: Watch
             if not s:
                 return False
             rej = dict(s[-1].message.rejected)
-            return sum(rej.values()) >= 3
+            # the wire's refusals only: a loaded loop's superseded feedback is no malformed one
+            return sum(rej.get(why, 0) for why in WIRE_REASONS) >= 3
 
         w.wait(counted, 10.0, "F2 to count the malformed payloads")
         pub.undeclare()  # type: ignore[no-untyped-call]

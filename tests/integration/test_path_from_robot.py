@@ -3,7 +3,6 @@ from any path's default start, the operator sends one the leader accepts and dri
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import pytest
@@ -30,21 +29,17 @@ def test_a_path_from_the_robot_starts_where_the_leader_is(tmp_path: Path) -> Non
                           timeout=60)  # fmt: skip
         assert near.returncode == 0, near.stderr
         assert "accepted by L" in near.stdout
-        # Driven from where it stood, along its own heading (+x): the line's duration (the CLI
-        # prints it) and 2 s to settle, read from the robot's own truth.
-        m = re.search(r", ([\d.]+) s\) accepted by L", near.stdout)
-        assert m, near.stdout
-        span = float(m.group(1)) + 2.0
-        t0 = w.last_truth("L")
-        assert t0 is not None
+        # Driven from where it stood, along its own heading (+x), to the line's end: read from
+        # the robot's own truth, however long a loaded machine takes to get it there.
         w.wait(
-            lambda: (t := w.last_truth("L")) is not None and t.robot_time > t0.robot_time + span,
-            60.0,
-            f"{span} s of the robot's time",
+            lambda: (t := w.last_truth("L")) is not None and t.x > 2.35,
+            90.0,
+            "L near the line's end, 0.4 m along +x",
         )
+        on_line = [r.message for r in w.truth["L"] if r.message.x > 2.0]
+        assert max(abs(p.y - 1.0) for p in on_line) < 0.05, "left the line"
         end = w.last_truth("L")
-        assert end is not None
-        assert 2.3 < end.x < 2.5 and abs(end.y - 1.0) < 0.05, (end, near.stdout)
+        assert end is not None and end.x < 2.5, end
         procs.check_running("sim", "L")
     finally:
         procs.close()

@@ -15,11 +15,14 @@ for which it recorded every robot's truth and pose) against the run's ``duration
     .venv/bin/python benchmarks/scale_hosts.py --partition           # ... then a partition run
     .venv/bin/python benchmarks/scale_hosts.py --control-dt 0.02 --search 4x2,4x3,4x4,4x6/2
     .venv/bin/python benchmarks/scale_hosts.py --hosts 4 --per-host 2 --duration 15 --partition \
-        --json out.json                                              # the suite's short version
+        --nice -10 --json out.json                                   # the suite's short version
 
 ``--search`` takes configurations ``HOSTSxROBOTS[/AGENTS]`` (robots per host, agents processes
 per host), runs each once in the order given, and stops at the first size (total robots) that no
 split of it carries at >= 99 % delivered. Needs root (``ip netns``) and iptables.
+
+The sims start behind a gate, once every one has imported what it runs, at phases spread over
+one control period (``--in-phase``: one instant); ``--nice N`` runs the fleet at niceness N.
 """
 
 from __future__ import annotations
@@ -88,15 +91,19 @@ class Split:
             hosts, per_host = (int(v) for v in shape.split("x"))
             split = Split(hosts, per_host, int(agents) if agents else 1)
         except ValueError:
-            raise SystemExit(f"--search: {text!r} is not HOSTSxROBOTS[/AGENTS]") from None
+            raise ValueError(f"--search: {text!r} is not HOSTSxROBOTS[/AGENTS]") from None
         split.check()
         return split
 
     def check(self) -> None:
-        if not 1 <= self.hosts <= 16 or self.per_host < 1 or not 1 <= self.agents <= self.per_host:
-            raise SystemExit(
-                f"{self.label()}: want 1-16 hosts, >= 1 robot per host and 1 to that many agents "
-                "processes per host"
+        if (
+            not 1 <= self.hosts <= 16
+            or not 1 <= self.per_host <= 200
+            or not 1 <= self.agents <= self.per_host
+        ):
+            raise ValueError(
+                f"{self.label()}: want 1-16 hosts, 1-200 robots per host and 1 to that many "
+                "agents processes per host"
             )
 
 
@@ -503,7 +510,7 @@ def partition(
     """Cut host ``cut_host`` (1-based) off the base for CUT s while the convoy tracks, then heal
     and resume: who kept tracking, who held, and how long the rejoin took."""
     if not 1 < cut_host <= split.hosts:
-        raise SystemExit(f"--cut-host {cut_host}: want 2..{split.hosts} (a host with one before)")
+        raise ValueError(f"--cut-host {cut_host}: want 2..{split.hosts} (a host with one before)")
     fleet = Fleet(lab, split, control_dt, out, name, nice, spread)
     before = [rid for g in fleet.by_host[: cut_host - 1] for rid in g]
     cut = fleet.by_host[cut_host - 1]
@@ -686,9 +693,14 @@ def main() -> None:
         ap.error(f"--duration {ns.duration}: want 1-3600 s")
     if not -20 <= ns.nice <= 19:
         ap.error(f"--nice {ns.nice}: want -20..19")
-    split = Split(ns.hosts, ns.per_host, ns.agents_per_host)
-    split.check()
-    searched = [Split.parse(t) for t in ns.search.split(",") if t.strip()]
+    try:
+        split = Split(ns.hosts, ns.per_host, ns.agents_per_host)
+        split.check()
+        searched = [Split.parse(t) for t in ns.search.split(",") if t.strip()]
+    except ValueError as exc:
+        ap.error(str(exc))
+    if ns.partition and not 1 < ns.cut_host <= split.hosts:
+        ap.error(f"--cut-host {ns.cut_host}: want 2..{split.hosts} (a host with one before)")
     why = unavailable_reason()
     if why is not None:
         raise SystemExit(f"network namespaces unusable: {why}")

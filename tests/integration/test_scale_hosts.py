@@ -2,7 +2,7 @@
 benchmarks/scale_hosts.py: 4 hosts x 2 robots, each host with its router, its simulator and one
 ``convoy agents``, the chain crossing every host boundary, the station on the base.
 
-One run of the script (one lab of namespaces and routers for both phases):
+One run of the script at niceness -10 (one lab of namespaces and routers for both phases):
 
 1. 15 s of simulated time at 20 Hz: the station records >= 99 % of the control steps with every
    robot's truth and pose, and every robot is tracking near the end;

@@ -31,6 +31,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -718,7 +719,7 @@ def main() -> None:
     try:
         runs = searched or [split]
         rows: list[dict[str, Any]] = []
-        print(f"== delivery, {runs[0].hosts}+ hosts, logs in {out}")
+        print(f"== delivery, {runs[0].hosts}+ hosts, logs in {out} (kept on a failure)")
         print(HEADER)
         first_fail: int | None = None
         for i, s in enumerate(runs):
@@ -761,6 +762,8 @@ def main() -> None:
         routers.close()
         lab.close()
     figures["load_after"] = _loadavg()
+    if not ns.keep_logs:
+        shutil.rmtree(out, ignore_errors=True)  # a failed run keeps them (the exception skips this)
     print(f"\nload average before {figures['load_before']:.1f}, after {figures['load_after']:.1f}")
     if ns.json:
         FsPath(ns.json).write_text(json.dumps(figures, indent=2))

@@ -26,10 +26,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
-from convoy.agents.tools.track import start_poses
-from convoy.protocol.messages import Pose
-
-from tests.integration.agent_helpers import (
+from agent_helpers import (
     NS,
     Procs,
     Watcher,
@@ -38,6 +35,8 @@ from tests.integration.agent_helpers import (
     pose_arg,
     run_grouped,
 )
+from convoy.agents.tools.track import start_poses
+from convoy.protocol.messages import Pose
 
 pytestmark = pytest.mark.slow
 

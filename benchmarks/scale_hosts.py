@@ -747,8 +747,8 @@ def main() -> None:
         if searched:
             ok = [r["robots"] for r in rows if r["passes"]]
             print(
-                f"largest passing: {max(ok) if ok else 'none'} robots; first failing: "
-                f"{first_fail if first_fail is not None else 'none reached'}"
+                f"largest passing: {f'{max(ok)} robots' if ok else 'no size tried'}; first failing:"
+                f" {f'{first_fail} robots' if first_fail is not None else 'none reached'}"
             )
         if ns.partition:
             part = partition(

@@ -19,8 +19,8 @@ Measurement model, for a measurement stamped ``tm`` (the follower's robot time):
 ``d = R(-theta_f) (T(p_xy(tm)) - f_xy(tm))``, ``range = |d|``, ``bearing = atan2(d)``,
 ``heading = theta_p(tm) + phi - theta_f(tm)``, where ``f`` is the follower's own estimate and ``p``
 the predecessor's published pose at ``tm`` (interpolated between two poses; exact when the stamps
-agree, as in lockstep). A measurement is fused once the predecessor's pose of its stamp has
-arrived (the next step in lockstep), never extrapolated. Innovations beyond a chi-square gate
+agree, as in lockstep). A measurement is fused once a predecessor pose newer than its stamp has
+arrived (two steps later in lockstep), never extrapolated. Innovations beyond a chi-square gate
 (``gate``) are rejected and counted: a reflection, the wrong robot, a frame that moved.
 
 Every predecessor pose the follower uses then passes through ``T``: the trail, the gap along it
@@ -154,7 +154,10 @@ class RelativeFusion:
     def pred(self, t: float, x: float, y: float, theta: float) -> None:
         """The predecessor's published pose at its robot time ``t``; fuses what it completes."""
         _push(self._pred, t, x, y, theta)
-        while self._pending and self._pending[0].robot_time <= t:
+        # Strictly newer: a measurement waits for the pose after its stamp, which in lockstep is
+        # two steps after its own: it was sent a whole round of the lockstep before, so it is
+        # here whatever route the transport gave it (one step was not always enough).
+        while self._pending and self._pending[0].robot_time < t:
             self._update(self._pending.popleft())
 
     # -- the filter --------------------------------------------------------------------------

@@ -81,6 +81,7 @@ from convoy.protocol.messages import (
     EncoderFeedback,
     Path,
     Pose,
+    RelativeMeasurement,
     SpecMessage,
     Status,
     WheelCommand,
@@ -221,6 +222,7 @@ class RobotAgent:
         self.pred_alive = None
         self.pred_status_sub = None
         self.lead_enc_sub = None
+        self.relative_sub = None
         #: The wheel envelope the chain passed down (rad/s), or None before one is heard.
         self.envelope: float | None = None
         self.intake = PoseIntake(follows or "", self.deadline_ns)
@@ -240,6 +242,13 @@ class RobotAgent:
             self.pred_status_sub = bus.subscribe(keys.status_key(fleet, follows), Status)
             # Its wheel envelope is read at our next feedback: no wake-up of its own.
             self.pred_status_sub.wake_when(lambda _rec: False)
+            if isinstance(logic, FollowerLogic) and logic.mode == "track":
+                # This robot's own sensor on its predecessor (docs/relative.md): read at our
+                # feedback, each measurement fused once the predecessor's pose of its stamp is in.
+                self.relative_sub = bus.subscribe(
+                    keys.relative_key(fleet, rid), RelativeMeasurement, mode="queue", maxlen=256
+                )
+                self.relative_sub.wake_when(lambda _rec: False)
             if isinstance(logic, FollowerLogic) and logic.mode == "mimic":
                 self.lead_enc_sub = bus.subscribe(
                     keys.encoder_key(fleet, follows), EncoderFeedback, mode="queue", maxlen=1024
@@ -621,6 +630,9 @@ class RobotAgent:
             fresh = fresh and self._pred_alive()
             return self.logic.on_feedback(fb, None, fresh)
         pred, fresh = self._predecessor_for(rec)
+        if self.relative_sub is not None:
+            for m in self.relative_sub.drain():
+                self.logic.on_relative(m.message)
         self.logic.envelope = self.envelope
         return self.logic.on_feedback(fb, pred, fresh)
 

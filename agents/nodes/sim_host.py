@@ -10,7 +10,10 @@ Robot obligations it implements (the same a firmware author must, see docs/wire.
   zero through the motor lag;
 * on an e-stop every wheel brakes to zero at once, and commands are ignored until a resume;
 * each robot serves its ``spec``: the nominal geometry with the encoder resolution and compass
-  accuracy the simulated plant really has (:func:`~convoy.sim.world.simulated_spec`).
+  accuracy the simulated plant really has (:func:`~convoy.sim.world.simulated_spec`);
+* with ``--relative SENSOR`` and ``--sees OBSERVER=TARGET``, an observer's relative sensor
+  (:mod:`convoy.sim.relative`) publishes what it sees of its target on ``relative``, in the same
+  pass as the step's feedback, stamped with that step (docs/relative.md).
 
 Modes:
 
@@ -43,9 +46,10 @@ from convoy.agents.runtime.flags import parse_assignments, parse_pose, positive
 from convoy.protocol import keys
 from convoy.protocol.bus import CorkedPass, Received, Subscription
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import EncoderFeedback, Pose, WheelCommand
+from convoy.protocol.messages import EncoderFeedback, Pose, RelativeMeasurement, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile, load_profile
+from convoy.sim.relative import SENSOR_NAMES, RelativeSensors, SensorModel, load_sensor
 from convoy.sim.scalar import make_world
 from convoy.sim.world import control_substeps, simulated_spec
 
@@ -97,6 +101,8 @@ class SimHost:
         step_timeout: float = 5.0,
         max_ttl: float = DEFAULT_MAX_TTL,
         check_stamps: bool = True,
+        relative: SensorModel | None = None,
+        sees: tuple[tuple[str, str], ...] = (),
     ) -> None:
         self.ctx = ctx
         bus, fleet = ctx.bus, ctx.fleet
@@ -124,6 +130,20 @@ class SimHost:
             for rid, _ in robots
         ]
         self._by_key = {keys.cmd_key(fleet, r.robot_id): r for r in self.robots}
+        # Observer i of the world measures its target: the same streams as convoy track's,
+        # whose world holds the same robots in the same order.
+        index = {r.robot_id: i for i, r in enumerate(self.robots)}
+        for o, t in sees:
+            if o not in index or t not in index or o == t:
+                raise ConfigError(f"--sees {o}={t}: both must be distinct hosted robots")
+        self.sensors = (
+            RelativeSensors(relative, [(index[o], index[t]) for o, t in sees], seed=seed)
+            if relative is not None and sees
+            else None
+        )
+        self.relative_pubs = [
+            (pub(keys.relative_key(fleet, o)), t) for o, t in (sees if self.sensors else ())
+        ]
         # One subscription for every robot's commands: one transport callback thread instead of
         # one per robot. Commands to robots hosted elsewhere are dropped in _poll; the queue holds
         # what a queue per robot held. In real time the loop reads them at its own pace (the wall
@@ -228,9 +248,10 @@ class SimHost:
         isfinite = math.isfinite
         # Corked: the step's messages go to the transport together, in shared batches, rather
         # than each finding the link idle between two encodes and going as a write of its own.
+        readings = w.readings()
         with CorkedPass(self.ctx.bus) as held:
             for r, (lt, rt, heading, sl, sr, x, y, theta, v, om, s) in zip(
-                self.robots, w.readings(), strict=True
+                self.robots, readings, strict=True
             ):
                 if by_ticks:
                     last = r.ticks_at_last_report
@@ -254,6 +275,29 @@ class SimHost:
                     Pose(x=x, y=y, theta=theta, v=v, w=om, arc_length=s, robot_time=t, step=step)
                 )
                 held.tick()
+            if self.sensors is not None:
+                self._publish_relative(t, step, readings)
+
+    def _publish_relative(self, t: float, step: int, readings: list[Any]) -> None:
+        assert self.sensors is not None
+        xs, ys, ths = ([r[i] for r in readings] for i in (5, 6, 7))
+        seen = self.sensors.measure(xs, ys, ths, t, step)
+        for (pub, target), m in zip(self.relative_pubs, seen, strict=True):
+            if m is not None:
+                pub.put(
+                    RelativeMeasurement(
+                        range=m.range,
+                        bearing=m.bearing,
+                        heading=m.heading,
+                        range_std=m.range_std,
+                        bearing_std=m.bearing_std,
+                        heading_std=m.heading_std,
+                        robot_time=m.robot_time,
+                        step=m.step,
+                        sensor=m.sensor,
+                        target=target,
+                    )
+                )
 
     def wait_answers(self) -> None:
         """Lockstep: block until every robot answered the current step, or the step timeout."""
@@ -352,6 +396,10 @@ def run_sim(ns: argparse.Namespace) -> int:
     spec = PROFILES[ns.robot_profile]
     sim_id = keys.validate_id(ns.id, "--id")
     control_substeps(ns.control_dt, ns.dt)  # refused here, before the session opens
+    sensor = load_sensor(ns.relative)
+    sees = tuple(_parse_sees(x) for x in ns.sees)
+    if sensor is not None and not sees:
+        raise ConfigError("--relative needs --sees OBSERVER=TARGET for each robot that measures")
     with agent_session(ns, "sim", sim_id) as ctx:
         host = SimHost(
             ctx,
@@ -366,11 +414,20 @@ def run_sim(ns: argparse.Namespace) -> int:
             step_timeout=ns.step_timeout,
             max_ttl=ns.max_ttl,
             check_stamps=not ns.clocks_unsynced,
+            relative=sensor,
+            sees=sees,
         )
         if ns.lockstep:
             host.wait_for_agents(ns.start_timeout)
         host.run(ns.duration, ns.speed)
     return 0
+
+
+def _parse_sees(text: str) -> tuple[str, str]:
+    o, sep, t = text.partition("=")
+    if not sep:
+        raise ConfigError(f"--sees must be OBSERVER=TARGET, got {text!r}")
+    return keys.validate_id(o, "--sees observer"), keys.validate_id(t, "--sees target")
 
 
 def register(sub: Any) -> None:
@@ -389,6 +446,19 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--every-ticks", type=int, default=0, help="report every N ticks instead")
     p.add_argument("--lockstep", action="store_true")
+    p.add_argument(
+        "--relative",
+        choices=SENSOR_NAMES,
+        default="none",
+        help="relative sensor model of every observer named by --sees (default none)",
+    )
+    p.add_argument(
+        "--sees",
+        action="append",
+        default=[],
+        metavar="OBSERVER=TARGET",
+        help="a hosted robot whose relative sensor measures another (repeatable)",
+    )
     p.add_argument("--step-timeout", type=positive("--step-timeout"), default=5.0)
     add_command_args(p)
     p.add_argument("--start-timeout", type=positive("--start-timeout"), default=30.0)

@@ -297,6 +297,10 @@ class Demo:
             sim_flags = ["--seed", str(run.seed), "--duration", repr(run.duration)]
             sim_flags += ["--dt", repr(run.sim_dt), "--control-dt", repr(run.control_dt)]
             sim_flags += self._noise_args()
+            if run.relative != "none" and run.follower_mode == "track":
+                sim_flags += ["--relative", run.relative]
+                for rid, follows, _ in layout[1:]:
+                    sim_flags += ["--sees", f"{rid}={follows}"]
             for i, (rid, _, _) in enumerate(layout):
                 sim_flags += ["--robot", f"{rid}@{_pose_arg(poses[i])}"]
             sim_node = replace(net, role="sim", flags=tuple(sim_flags))
@@ -406,6 +410,8 @@ def run_demo(ns: argparse.Namespace) -> int:
         from convoy.agents.nodes.foxglove_view import parse_address
 
         parse_address(ns.foxglove)
+    if run.headway:
+        raise ConfigError("--headway is convoy track's for now: the agents take no headway flag")
     if ns.one_agent_process and ns.agent_processes not in (0, 1):
         raise ConfigError("--one-agent-process is --agent-processes 1: give one of them")
     if ns.agent_processes:

@@ -66,6 +66,9 @@ def test_an_outlier_is_gated_and_counted() -> None:
     bad = RelativeReading(1.3, 0.0, 0.0, t, 150, "camera", 0.001, 0.003, 0.02)
     fusion.add(bad)
     fusion.pred(t, *_published(*_circle(t, 0.0)))
+    assert fusion.rejected == before  # waits for a pose newer than its stamp
+    fusion.own(t + 0.02, *_circle(t + 0.02, 1.5))
+    fusion.pred(t + 0.02, *_published(*_circle(t + 0.02, 0.0)))
     assert fusion.rejected == before + 1
     assert _offset_error(fusion, t) < 0.003
 

@@ -1,0 +1,100 @@
+"""Followers that see their predecessor: issue 26's targets, measured with ``convoy track``'s own
+code (``run_track``) against ground truth. A script that prints numbers, not a test.
+
+Two runs per sensor (``none``, ``uwb``, ``lidar``, ``camera``), shape and seed: 60 s, 0.2 m/s,
+size 1 m, ``realistic`` noise, the SMC leader,
+
+* two followers: F1's and F2's rms gap error and rms lateral error from the predecessor's true
+  path, mm (targets: camera <= 5, lidar <= 10, uwb no worse than none);
+* a 10-chain (predecessor topology): the tail's rms lateral over the first follower's (target
+  <= 1.1) and the worst link's spacing-error amplification, peak ratio and ||Gamma||_inf
+  estimate (target <= 1 at every link).
+
+Prints a Markdown table per shape: the mean over the seeds, and the worst seed in brackets.
+
+    .venv/bin/python benchmarks/relative_sensor.py [--seeds 0-4] [--shapes circle,figure8]
+        [--sensors none,uwb,lidar,camera] [--duration 60] [--workers 2] [--no-chain]
+"""
+
+from __future__ import annotations
+
+import argparse
+from multiprocessing import Pool
+
+import numpy as np
+from convoy.agents.tools.track import RunSpec, run_track
+
+SENSORS = ("none", "uwb", "lidar", "camera")
+Job = tuple[str, str, int, float, int]
+
+
+def one(job: Job) -> tuple[Job, list[float]]:
+    sensor, shape, seed, duration, followers = job
+    run = RunSpec(shape=shape, seed=seed, duration=duration, relative=sensor, followers=followers)
+    result = run_track(run)
+    robots = result.report["robots"]
+    mm = 1000.0
+    if followers == 2:
+        figs = [
+            robots[f][k] * mm for f in ("F1", "F2") for k in ("rms_gap_error_m", "rms_lateral_m")
+        ]
+        return job, figs
+    tail = robots[f"F{followers}"]["rms_lateral_m"] / robots["F1"]["rms_lateral_m"]
+    worst = result.string_stability()["worst"]
+    return job, [tail, worst["peak_ratio"], worst["hinf"], worst["rms_ratio"]]
+
+
+def seeds_of(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = text.split("-", 1)
+        return list(range(int(lo), int(hi) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def cell(values: list[float], digits: int) -> str:
+    a = np.asarray(values)
+    return f"{a.mean():.{digits}f} ({a.max():.{digits}f})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", default="0-4")
+    ap.add_argument("--shapes", default="circle,figure8")
+    ap.add_argument("--sensors", default=",".join(SENSORS))
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-chain", action="store_true", help="skip the 10-chain runs")
+    ns = ap.parse_args()
+    seeds = seeds_of(ns.seeds)
+    shapes = ns.shapes.split(",")
+    sensors = ns.sensors.split(",")
+    jobs: list[Job] = [
+        (s, sh, sd, ns.duration, 2) for sh in shapes for s in sensors for sd in seeds
+    ]
+    if not ns.no_chain:
+        jobs += [(s, sh, sd, ns.duration, 10) for sh in shapes for s in sensors for sd in seeds]
+    with Pool(ns.workers) as pool:
+        results: dict[Job, list[float]] = dict(pool.map(one, jobs))
+    print(
+        f"convoy track, {ns.duration:g} s, 0.2 m/s, size 1 m, realistic, seeds {ns.seeds}: "
+        "mean (worst seed)\n"
+    )
+    for sh in shapes:
+        print(f"### {sh}\n")
+        print(
+            "| sensor | F1 rms gap mm | F1 rms lateral mm | F2 rms gap mm | F2 rms lateral mm |"
+            + ("" if ns.no_chain else " 10-chain tail/first lat | peak ratio | ‖Γ‖∞ | rms ratio |")
+        )
+        print("| --- " * (5 if ns.no_chain else 9) + "|")
+        for s in sensors:
+            pair = [results[(s, sh, sd, ns.duration, 2)] for sd in seeds]
+            row = [cell([p[i] for p in pair], 1) for i in range(4)]
+            if not ns.no_chain:
+                chain = [results[(s, sh, sd, ns.duration, 10)] for sd in seeds]
+                row += [cell([c[i] for c in chain], 2) for i in range(4)]
+            print(f"| `{s}` | " + " | ".join(row) + " |")
+        print()
+
+
+if __name__ == "__main__":
+    main()

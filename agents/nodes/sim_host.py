@@ -400,6 +400,9 @@ def run_sim(ns: argparse.Namespace) -> int:
     sees = tuple(_parse_sees(x) for x in ns.sees)
     if sensor is not None and not sees:
         raise ConfigError("--relative needs --sees OBSERVER=TARGET for each robot that measures")
+    for o, t in sees:
+        if o not in ids or t not in ids or o == t:
+            raise ConfigError(f"--sees {o}={t}: both must be distinct robots given by --robot")
     with agent_session(ns, "sim", sim_id) as ctx:
         host = SimHost(
             ctx,

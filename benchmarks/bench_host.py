@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # helpers: the suite's fake clock
 
 from convoy.agents.core.build import RobotConfig  # noqa: E402
 from convoy.agents.nodes.multi_agent import SharedBus  # noqa: E402
-from convoy.agents.nodes.robot_agent import RobotAgent  # noqa: E402
+from convoy.agents.nodes.robot_agent import make_agent  # noqa: E402
 from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
 from convoy.agents.runtime.agent import AgentContext  # noqa: E402
 from convoy.agents.tools.track import start_poses  # noqa: E402
@@ -71,7 +71,7 @@ def run(robots: int, steps: int, profile: int = 0, warmup: int = 100) -> dict[st
                 follows=None if i == 0 else ids[i - 1], spec=spec, gap=0.30, start=poses[i]
             )
             role = "leader" if i == 0 else "follower"
-            agents.append(RobotAgent(AgentContext(bus, FLEET, role, rid), config))
+            agents.append(make_agent(AgentContext(bus, FLEET, role, rid), config))
         path = PathMsg(path_id=1, shape="circle", size=1.0, speed=0.2, repetitions=50,
                        start_theta=math.pi / 2)  # fmt: skip
         station.publish(keys.path_key(FLEET, "L"), path, QoS.COMMAND)

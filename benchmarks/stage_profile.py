@@ -29,9 +29,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # helpers: the suite's fake clock
 
 from convoy.agents.core.build import RobotConfig  # noqa: E402
-from convoy.agents.nodes.robot_agent import RobotAgent  # noqa: E402
+from convoy.agents.nodes.agent_base import RobotAgent  # noqa: E402
+from convoy.agents.nodes.follower_agent import FollowerAgent  # noqa: E402
+from convoy.agents.nodes.leader_agent import LeaderAgent  # noqa: E402
 from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
 from convoy.agents.runtime.agent import AgentContext  # noqa: E402
+from convoy.agents.runtime.pacing import Lockstep  # noqa: E402
 from convoy.agents.runtime.station import GroundStation  # noqa: E402
 from convoy.agents.tools.track import start_poses  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
@@ -64,7 +67,7 @@ STAGES: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("  controller", (("agents/core/controllers.py", "compute"),)),
     ("  trajectory sample", (("agents/core/trajectories.py", "sample"),)),
     ("  follower projection", (("agents/core/follower.py", "compute"),)),
-    ("agent handle_feedback", (("agents/nodes/robot_agent.py", "handle_feedback"),)),
+    ("agent handle_feedback", (("agents/nodes/agent_base.py", "handle_feedback"),)),
     (
         "agent status",
         (("agents/runtime/agent.py", "update"), ("agents/runtime/agent.py", "refresh")),
@@ -90,14 +93,15 @@ def build(followers: int = 3) -> tuple[Callable[[], None], GroundStation]:
         load_profile("realistic"),
         lockstep=True,
     )
-    agents = [RobotAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"),
-                         RobotConfig(spec=spec, start=poses[0]), lockstep=True)]  # fmt: skip
+    agents: list[RobotAgent[Any]] = [
+        LeaderAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"),
+                    RobotConfig(spec=spec, start=poses[0]), pacing=Lockstep())]  # fmt: skip
     for i in range(1, followers + 1):
         agents.append(
-            RobotAgent(
+            FollowerAgent(
                 AgentContext(net.bus(ids[i]), FLEET, "follower", ids[i]),
                 RobotConfig(follows=ids[i - 1], spec=spec, gap=0.30, start=poses[i]),
-                lockstep=True,
+                pacing=Lockstep(),
             )
         )
     path = PathMsg(path_id=1, shape="circle", size=1.0, speed=0.2, repetitions=50,

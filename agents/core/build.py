@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import TypeVar
 
 from convoy.agents.core.coarse_estimator import CoarseEstimator, is_coarse
 from convoy.agents.core.controllers import CONTROLLERS, TRACKING_CONTROLLERS
@@ -24,6 +25,8 @@ __all__ = [
     "FOLLOWER_MODES",
     "LEADER_START",
     "RobotConfig",
+    "build_follower",
+    "build_leader",
     "build_logic",
     "default_start",
 ]
@@ -114,30 +117,41 @@ def build_logic(cfg: RobotConfig) -> LeaderLogic | FollowerLogic:
     :class:`~convoy.agents.core.coarse_estimator.CoarseEstimator`; every other keeps the logic's
     own estimator.
     """
-    logic = _logic(cfg)
-    if is_coarse(cfg.spec):
-        logic.estimator = CoarseEstimator(cfg.spec, *cfg.start_pose, compass_std=cfg.compass_std)
-    return logic
+    return build_leader(cfg) if cfg.is_leader else build_follower(cfg)
 
 
-def _logic(cfg: RobotConfig) -> LeaderLogic | FollowerLogic:
-    gains = dict(cfg.gains) or None
-    if cfg.is_leader:
-        return LeaderLogic(
-            cfg.spec,
-            controller=cfg.controller,
-            start=cfg.start_pose,
-            gains=gains,
-            compass_std=cfg.compass_std,
-        )
-    return FollowerLogic(
+def build_leader(cfg: RobotConfig) -> LeaderLogic:
+    """The leader logic ``cfg`` describes (its estimator as :func:`build_logic` says)."""
+    logic = LeaderLogic(
+        cfg.spec,
+        controller=cfg.controller,
+        start=cfg.start_pose,
+        gains=dict(cfg.gains) or None,
+        compass_std=cfg.compass_std,
+    )
+    return _estimating(cfg, logic)
+
+
+def build_follower(cfg: RobotConfig) -> FollowerLogic:
+    """The follower logic ``cfg`` describes (its estimator as :func:`build_logic` says)."""
+    logic = FollowerLogic(
         cfg.spec,
         gap=cfg.gap,
         mode=cfg.mode,
         start=cfg.start_pose,
         controller=cfg.follower_controller,
         window=cfg.window,
-        gains=gains,
+        gains=dict(cfg.gains) or None,
         compass_std=cfg.compass_std,
         headway=cfg.headway,
     )
+    return _estimating(cfg, logic)
+
+
+_L = TypeVar("_L", LeaderLogic, FollowerLogic)
+
+
+def _estimating(cfg: RobotConfig, logic: _L) -> _L:
+    if is_coarse(cfg.spec):
+        logic.estimator = CoarseEstimator(cfg.spec, *cfg.start_pose, compass_std=cfg.compass_std)
+    return logic

@@ -1,27 +1,20 @@
 """``convoy agents``: many robots' agents in one process, on one Zenoh session.
 
-One process per robot is the default and what a real fleet runs (an agent beside each
-robot). A large simulated convoy does not need hundreds of Python processes and Zenoh sessions,
-though: this host runs any number of :class:`~agents.nodes.robot_agent.RobotAgent` loops in
-one loop, each with its own liveliness token, status and subscriptions, so to every other process
-they look exactly like separate agents.
-
-Agents are served in chain order (a robot after the one it follows), so in lockstep the pose of
-step k-1 a follower needs was published by its predecessor in the previous pass.
+One process per robot is what a real fleet runs (an agent beside each robot). A large simulated
+convoy does not need hundreds of Python processes and Zenoh sessions, though: this host runs any
+number of robot agents (:func:`~convoy.agents.nodes.robot_agent.make_agent`, the same agents as
+``convoy leader`` and ``convoy follower``) on one :class:`HostExecutor`, each with its own
+liveliness token, status and subscriptions, so to every other process they look exactly like
+separate agents. The executor decides which agents a pass spins, in chain order (a robot after
+the one it follows), and corks the bus around the pass.
 
 The agents share their subscriptions (:class:`SharedBus`): one wildcard subscription per stream
 (encoder, path) and one on the e-stop key serve every robot, routed by key on the loop's thread,
 and one liveliness watch serves every follower. A hosted robot's pose and status go to the bus as
 always and to its hosted follower straight from the publisher (the same stamped message the
 follower would have decoded); only those of a predecessor hosted elsewhere come through zenoh.
-Each zenoh subscription has its own Python callback thread: with one per robot and stream, 50
-robots meant some 200 threads handing the GIL to each other on every message.
-Each pass spins only the agents something arrived for, plus every agent at least every
-:data:`SWEEP_S` for the wall-clock supervision. A pass corks the bus (:class:`CorkedPass`): its
-robots' poses, references and commands, stamped as each robot decides, leave together at most
-:data:`~convoy.protocol.bus.CORK_MAX_S` later, in shared batches. Sent one at a time, a 50-robot
-pass's 150 messages each found the link idle and went as a batch of its own: a write per message
-here, and a wake-up per message in the simulator and the station.
+Each zenoh subscription has its own Python callback thread: with one per robot and stream, a
+large host would have hundreds of threads handing the GIL to each other on every message.
 """
 
 from __future__ import annotations
@@ -35,7 +28,13 @@ from types import TracebackType
 from typing import Any, Literal, TypeVar
 
 from convoy.agents.core.build import RobotConfig
-from convoy.agents.nodes.robot_agent import RobotAgent, add_supervision_args, parse_pose
+from convoy.agents.nodes.executor import Executor, Node
+from convoy.agents.nodes.robot_agent import (
+    add_supervision_args,
+    make_agent,
+    pacing_of,
+    parse_pose,
+)
 from convoy.agents.runtime.agent import (
     AgentContext,
     add_agent_args,
@@ -62,12 +61,13 @@ from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, Message, Pose, Status
 from convoy.protocol.robot import PROFILES
 
-__all__ = ["AgentEntry", "SharedBus", "parse_entry", "run_agents"]
+__all__ = ["AgentEntry", "HostExecutor", "SharedBus", "parse_entry", "run_agents"]
 
 M = TypeVar("M", bound=Message)
 
-#: Every agent is spun at least this often (s), whether or not anything arrived for it: its
-#: supervision (feedback deadline, predecessor liveliness, status heartbeat) runs on the wall clock.
+#: Every hosted agent is spun at least this often (s), whether or not anything arrived for it:
+#: its supervision (feedback deadline, predecessor liveliness, status heartbeat) runs on the wall
+#: clock.
 SWEEP_S = 0.05
 #: Backlog of one shared subscription between two passes of the loop (bounded, as every queue).
 SHARED_MAXLEN = 100_000
@@ -364,6 +364,52 @@ class SharedBus(Bus):
         self.close()
 
 
+class HostExecutor(Executor):
+    """Agents hosted on one :class:`SharedBus`, indexed in the order added (the bus's ``owner``
+    while each was built). A pass spins only the agents something was routed to, plus every agent
+    nothing spun for :data:`SWEEP_S`, in the order added: a robot after the one it follows, so in
+    lockstep the pose of step k-1 a follower needs was published in the previous pass. A pass
+    corks the bus (:class:`CorkedPass`): its robots' poses, references and commands, stamped as
+    each robot decides, leave together at most :data:`~convoy.protocol.bus.CORK_MAX_S` later, in
+    shared batches, not a write per message (and a wake-up per message in the simulator and the
+    station)."""
+
+    def __init__(self, bus: SharedBus, stop: threading.Event) -> None:
+        super().__init__(stop)
+        self.bus = bus
+        self._sweep_due = 0.0
+        self._spun: list[float] = []  # when each node was last spun
+
+    def add(self, node: Node) -> None:
+        """Add the node built while the shared bus's ``owner`` was its index."""
+        if self.bus.owner != len(self.nodes):
+            raise ValueError(
+                f"node {len(self.nodes)} was built for the shared bus's owner {self.bus.owner}"
+            )
+        super().add(node)
+        self._spun.append(0.0)
+
+    def spin_once(self) -> None:
+        bus, spun = self.bus, self._spun
+        if not bus.touched:  # routed during the last pass: due now, whatever the event says
+            wait = min(SWEEP_S, self._sweep_due - time.monotonic())
+            bus.wakeup.wait(max(0.0, wait))
+        bus.wakeup.clear()
+        touched = bus.pump()
+        now = time.monotonic()
+        if now >= self._sweep_due:
+            # Only the agents nothing has spun for a sweep: one fed every period is supervised
+            # at each of its feedbacks (every agent at every sweep was many more passes of a
+            # large host, for nothing).
+            self._sweep_due = now + SWEEP_S
+            touched.update(i for i, t in enumerate(spun) if now - t >= SWEEP_S)
+        with CorkedPass(bus) as held:
+            for i in sorted(touched):
+                self.nodes[i].spin_once()
+                spun[i] = time.monotonic()
+                held.tick()
+
+
 class AgentEntry:
     """``ID`` (a leader) or ``ID:FOLLOWS[:GAP]``, optionally ``@x,y,heading_deg``."""
 
@@ -422,7 +468,8 @@ def run_agents(ns: argparse.Namespace) -> int:
     with real:
         install_stop_signals(stop, real)
         bus = SharedBus(real, ns.fleet, frozenset(e.robot_id for e in entries))
-        agents: list[RobotAgent] = []
+        host = HostExecutor(bus, stop)
+        pacing = pacing_of(ns.lockstep, ns.lockstep_timeout)
         for i, e in enumerate(entries):
             bus.owner = i
             config = RobotConfig(
@@ -436,44 +483,17 @@ def run_agents(ns: argparse.Namespace) -> int:
             )
             role = "leader" if e.follows is None else "follower"
             ctx = AgentContext(bus, ns.fleet, role, e.robot_id, stop=stop)
-            agents.append(
-                RobotAgent(
+            host.add(
+                make_agent(
                     ctx,
                     config,
+                    pacing=pacing,
                     ttl=ns.ttl,
                     deadline=ns.deadline,
                     rearm_after=ns.rearm_after,
-                    lockstep=ns.lockstep,
-                    lockstep_timeout=ns.lockstep_timeout,
                 )
             )
-        for a in agents:
-            a.status.update("idle", detail="started")
-        end = None if ns.duration is None else time.monotonic() + ns.duration
-        sweep_due = 0.0
-        spun = [0.0] * len(agents)  # when each agent was last spun
-        while not stop.is_set():
-            now = time.monotonic()
-            if end is not None and now >= end:
-                break
-            if not bus.touched:  # routed during the last pass: due now, whatever the event says
-                bus.wakeup.wait(max(0.0, min(SWEEP_S, sweep_due - now)))
-            bus.wakeup.clear()
-            touched = bus.pump()
-            now = time.monotonic()
-            if now >= sweep_due:
-                # Only the agents nothing has spun for a sweep: one fed every period is
-                # supervised at each of its feedbacks (every agent at every sweep was 40 % more
-                # passes of a 50-robot host at 50 Hz, for nothing).
-                sweep_due = now + SWEEP_S
-                touched.update(i for i, t in enumerate(spun) if now - t >= SWEEP_S)
-            with CorkedPass(bus) as held:
-                for i in sorted(touched):
-                    agents[i].spin_once()
-                    spun[i] = time.monotonic()
-                    held.tick()
-        for a in agents:
-            a.shutdown()
+        host.spin(ns.duration)
     return 0
 
 

@@ -8,13 +8,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import msgspec
 import pytest
 from convoy.agents.core.build import RobotConfig
-from convoy.agents.core.logic import LeaderLogic
 from convoy.agents.core.safety import MAX_LATCHES
-from convoy.agents.nodes.robot_agent import RobotAgent
+from convoy.agents.nodes.agent_base import RobotAgent
+from convoy.agents.nodes.follower_agent import FollowerAgent
+from convoy.agents.nodes.leader_agent import LeaderAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
 from convoy.protocol import keys
@@ -39,15 +41,17 @@ class Rig:
     net: MemoryNetwork
     clock: FakeClock
     host: SimHost
-    leader: RobotAgent
-    follower: RobotAgent
+    leader: LeaderAgent
+    follower: FollowerAgent
     ground: MemoryBus
     status: Subscription[Status]
     cmds: Subscription[Cmd]
     truth: Subscription[Pose]
 
-    def step(self, n: int = 1, agents: tuple[RobotAgent, ...] | None = None) -> None:
-        run = (self.leader, self.follower) if agents is None else agents
+    def step(self, n: int = 1, agents: tuple[RobotAgent[Any], ...] | None = None) -> None:
+        run: tuple[RobotAgent[Any], ...] = (
+            (self.leader, self.follower) if agents is None else agents
+        )
         for _ in range(n):
             self.host.advance()
             for a in run:
@@ -89,10 +93,10 @@ def rig(fake_clock: FakeClock) -> Iterator[Rig]:
         load_profile("ideal"),
         seed=1,
     )
-    leader = RobotAgent(
+    leader = LeaderAgent(
         AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig(spec=spec, start=START_L)
     )
-    follower = RobotAgent(
+    follower = FollowerAgent(
         AgentContext(net.bus("F1"), FLEET, "follower", "F1"),
         RobotConfig(follows="L", spec=spec, gap=0.30, start=START_F),
     )
@@ -320,10 +324,10 @@ def test_short_outage_holds_then_resumes_by_itself_without_catching_up(rig: Rig)
     _outage(rig, 20)  # 1.0 s in all: short of --rearm-after
     assert _detail(rig, "L") == "no feedback for 1.0 s"
     rig.cmds.drain()
-    retimes = rig.leader.logic.retimes  # type: ignore[union-attr]
+    retimes = rig.leader.logic.retimes
     rig.step(250)
     assert rig.state("L") == "tracking" and rig.state("F1") == "tracking"
-    assert rig.leader.logic.retimes == retimes + 1  # type: ignore[union-attr]
+    assert rig.leader.logic.retimes == retimes + 1
     sent = [r.message for r in rig.cmds.drain()]
     assert sent and _max_wheel(sent) < PROFILE_MAX * 1.1, _max_wheel(sent)
 
@@ -420,7 +424,7 @@ def test_agents_adopt_the_spec_the_robot_serves() -> None:
         load_profile("paper"),
     )
     # Configured for the default 360-count encoder: the simulated robot has the paper's 2.
-    leader = RobotAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig())
+    leader = LeaderAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig())
     assert leader.logic.spec.ticks_per_rev == 360
     host.advance()
     leader.spin_once()
@@ -448,7 +452,7 @@ def test_feedback_disagreeing_with_the_spec_is_a_fault_and_a_zero_command(rig: R
 def test_a_robot_serving_no_spec_has_its_first_feedbacks_resolution_adopted() -> None:
     net = MemoryNetwork()
     robot = net.bus("robot")
-    leader = RobotAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig())
+    leader = LeaderAgent(AgentContext(net.bus("L"), FLEET, "leader", "L"), RobotConfig())
     robot.publish(keys.encoder_key(FLEET, "L"), _feedback(0, 90))
     leader.spin_once()
     assert leader.logic.spec.ticks_per_rev == 90
@@ -578,7 +582,6 @@ def _leader_status(rig: Rig) -> Status:
 
 
 def _leader_path(rig: Rig) -> int | None:
-    assert isinstance(rig.leader.logic, LeaderLogic)
     return rig.leader.logic.path_id
 
 
@@ -650,7 +653,7 @@ def test_a_served_path_far_from_the_robot_is_refused_at_a_restart(rig: Rig) -> N
     token = rig.ground.declare_token(keys.alive_key(FLEET, "ground", "ground"))
     far = Path(path_id=9, shape="line", size=1.0, speed=0.2, start_x=5.0, start_y=5.0)
     served = rig.ground.serve(keys.path_key(FLEET, "L"), lambda: far)
-    again = RobotAgent(
+    again = LeaderAgent(
         AgentContext(rig.net.bus("L-again"), FLEET, "leader", "L"),
         RobotConfig(spec=RobotSpec(), start=START_L),
     )

@@ -12,8 +12,9 @@ from collections.abc import Iterator
 
 import pytest
 from convoy.agents.core.build import RobotConfig
-from convoy.agents.core.logic import LeaderLogic, wheel_envelope
-from convoy.agents.nodes.robot_agent import RobotAgent
+from convoy.agents.core.logic import wheel_envelope
+from convoy.agents.nodes.follower_agent import FollowerAgent
+from convoy.agents.nodes.leader_agent import LeaderAgent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
 from convoy.protocol import keys
@@ -50,11 +51,11 @@ class Rig:
             load_profile("ideal"),
             seed=1,
         )
-        self.leader = RobotAgent(
+        self.leader = LeaderAgent(
             AgentContext(self.net.bus("L"), FLEET, "leader", "L"),
             RobotConfig(spec=SPEC, start=(0.0, 0.0, math.pi / 2)),
         )
-        self.follower = RobotAgent(
+        self.follower = FollowerAgent(
             AgentContext(self.net.bus("F1"), FLEET, "follower", "F1"),
             RobotConfig(follows="L", spec=SPEC, gap=0.30, start=(0.0, -0.3, math.pi / 2)),
         )
@@ -138,7 +139,7 @@ def test_the_leaders_wheel_envelope_passes_down_and_an_impostors_status_is_refus
 ) -> None:
     rig.step(60)
     leader_logic = rig.leader.logic
-    assert isinstance(leader_logic, LeaderLogic) and leader_logic.trajectory is not None
+    assert leader_logic.trajectory is not None
     want = wheel_envelope(leader_logic.trajectory, SPEC)
     assert leader_logic.envelope == want
     # 1 m circle at 0.2 m/s: 7.07 rad/s at the wheels, + 8 %.

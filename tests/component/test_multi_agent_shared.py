@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.multi_agent import SharedBus
-from convoy.agents.nodes.robot_agent import RobotAgent
+from convoy.agents.nodes.robot_agent import make_agent
 from convoy.agents.nodes.sim_host import SimHost
 from convoy.agents.runtime.agent import AgentContext
 from convoy.protocol import keys
@@ -57,7 +57,7 @@ def _run(
             bus = net.bus(rid)
         role = "leader" if follows is None else "follower"
         config = RobotConfig(follows=follows, spec=spec, gap=0.30, start=start)
-        agents.append(RobotAgent(AgentContext(bus, FLEET, role, rid), config))
+        agents.append(make_agent(AgentContext(bus, FLEET, role, rid), config))
 
     def step(n: int) -> None:
         for _ in range(n):

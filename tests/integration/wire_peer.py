@@ -29,6 +29,7 @@ ROBOT_KEYS: dict[str, Callable[[str, str], str]] = {
     "status": keys.status_key,
     "truth": keys.truth_key,
     "spec": keys.spec_key,
+    "relative": keys.relative_key,
 }
 
 

@@ -180,7 +180,9 @@ class Processes:
         return proc.returncode
 
     def close(self, grace: float = 5.0) -> None:
-        stop_groups([self.started], grace)
+        # what was put in ``procs`` by hand too: no child outlives its test
+        every = self.started + [p for p in self.procs.values() if p not in self.started]
+        stop_groups([every], grace)
 
     def __enter__(self) -> Processes:
         return self

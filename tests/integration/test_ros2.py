@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from agent_helpers import NS, REPO, Procs, Watcher, pose_arg, run_convoy, wait_until
-from convoy.agents.runtime.processes import spawn_logged
+from agent_helpers import NS, Procs, Watcher, pose_arg, run_convoy, wait_until
 from convoy.agents.tools.track import start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
@@ -70,11 +69,9 @@ def turtlebot(
 ) -> Path:
     """Start an emulated base (connected to the watcher, or ``connect``); return its trace."""
     trace = procs.log_dir / f"{name}.trace.jsonl"
-    log = procs.log_dir / f"{name}.log"
     argv = [sys.executable, str(TURTLEBOT), "--connect", connect or w.endpoint, "--namespace", ns]
     argv += [f"--start={pose_arg(pose)}", "--trace", str(trace), *extra]
-    procs.procs[name] = spawn_logged(argv, log, cwd=str(REPO))
-    procs.logs[name] = log
+    procs.spawn_argv(name, argv)
 
     def ready() -> bool:
         procs.check_running(name)

@@ -54,9 +54,10 @@ BRAKE = 0.5
 STALE_ROW = 1.0
 RESUME_WITHIN = 3.0
 RSS_GROWTH = 1.10
-#: s after its start from which a process's RSS must hold still; the station's page keeps the
-#: last MAX_POINTS samples at 10 Hz of each series, so its buffers fill in ten minutes.
-WARM_UP = {"station": 620.0}
+#: s after its start from which a process's RSS must hold still: what each keeps is bounded, but
+#: fills as the convoy drives. The station's page keeps the last MAX_POINTS samples at 10 Hz of
+#: each series (ten minutes); a follower's trail and its fusion's history, about two minutes.
+WARM_UP = {"station": 620.0, "L": 120.0, "F1": 120.0, "F2": 120.0}
 WARM_UP_DEFAULT = 20.0
 
 

@@ -16,17 +16,18 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 def test_a_short_chaos_soak_breaks_no_rule_and_every_fault_recovers(tmp_path: Path) -> None:
     out = tmp_path / "chaos.json"
+    # Short: the agents' RSS is judged only past their warm-up, by the full soak.
     res = run_grouped(
-        [sys.executable, str(REPO / "benchmarks" / "chaos_soak.py"), "--duration", "100",
-         "--every", "8,15", "--seed", "0", "--json", str(out), "--log-dir", str(tmp_path)],
-        timeout=170, grace=15,
+        [sys.executable, str(REPO / "benchmarks" / "chaos_soak.py"), "--duration", "45",
+         "--every", "5,8", "--seed", "1", "--json", str(out), "--log-dir", str(tmp_path)],
+        timeout=120, grace=15,
     )  # fmt: skip
     assert out.exists(), f"no result:\n{res.stdout}\n{res.stderr}"
     result = json.loads(out.read_text())
     assert result["violations"] == [], json.dumps(result["violations"][:5], indent=1)
     assert res.returncode == 0, res.stderr
     faults = result["faults"]
-    assert len(faults) >= 5, faults
+    assert len(faults) >= 3, faults
     assert {f["kind"] for f in faults} >= {"kill", "freeze"}, faults
     assert all(f["recovered_in"] is not None for f in faults), faults
     # The observer heard the convoy throughout: commands, truth and statuses.

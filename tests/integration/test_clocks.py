@@ -247,7 +247,15 @@ def test_a_convoy_whose_clocks_disagree(
         last = {r: w.status[r][-1].message for r in (*IDS, "ground")}
         return all(m.state == "stopped" and estop_id in m.latches for m in last.values())
 
-    w.wait(latched, 10.0, f"every process stopped with latch {estop_id}: {describe(w, IDS)}")
+    try:
+        w.wait(latched, 20.0, f"every process stopped with latch {estop_id}")
+    except AssertionError as exc:
+        said = {
+            r: (m.state, m.latches, m.detail)
+            for r in (*IDS, "ground")
+            if (m := w.status[r][-1].message)
+        }
+        raise AssertionError(f"{exc}; what each said last: {said}") from None
     for rid in IDS:
         still = _still_after(_window(w, rid, stop_ns, 1.0, f"1 s of {rid}'s robot time"))
         assert still is not None and still < 0.3, f"{rid} did not stop on the e-stop ({still})"

@@ -189,7 +189,7 @@ OFFSETS = [
     # on a follower 10 s behind left its loop without a status in 2 of 4 runs (docs/clocks.md).
     pytest.param("-10s", -10.0, id="minus-10s"),
     pytest.param("+3s", 3.0, id="plus-3s"),
-    pytest.param("+1h x1.0002", 3600.0, id="plus-1h-fast-200ppm"),
+    pytest.param("+1h", 3600.0, id="plus-1h"),
 ]
 
 

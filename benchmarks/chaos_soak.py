@@ -1,11 +1,20 @@
 """A chaos soak: a convoy whose processes are killed and frozen at random, checked all the time.
 
 A router, a simulator, a leader and two followers (one process each) and the station with its
-page run as clients of the router on loopback, as a fleet is deployed. Every ``--every MIN,MAX``
-seconds (seeded) one fault is injected: a process killed with SIGKILL (restarted a second later,
-as ``convoy launch`` would), a process frozen with SIGSTOP for 1-5 s, or an operator's e-stop.
-After each, the operator does what an operator does: re-sends the path when the leader has none,
-and resumes every latch (``convoy ground path`` / ``convoy ground resume``).
+page run as clients of the router, as a fleet is deployed. Where network namespaces work
+(``--netns auto``, the default; root and iptables, tests/integration/netns.py) they are spread
+over hosts joined by veth links: the router in a base namespace, the simulator (the robots) on one
+host, the leader on a second and the followers on a third; the station, the operator's tools and
+the observer stay in this namespace and reach the router over a Unix socket. ``--netns off``
+keeps everything on loopback in one namespace.
+
+Every ``--every MIN,MAX`` seconds (seeded) one fault is injected: a process killed with SIGKILL
+(restarted a second later, as ``convoy launch`` would), a process frozen with SIGSTOP for 1-5 s,
+an operator's e-stop, or (with namespaces) a loss burst: ``--loss MIN,MAX`` of the packets
+dropped in each direction of one host's link for ``--burst MIN,MAX`` s, then the link healed.
+The kernel here has no ``netem`` qdisc, so the loss is iptables' ``statistic`` match. After each
+fault, the operator does what an operator does: re-sends the path when the leader has none, and
+resumes every latch (``convoy ground path`` / ``convoy ground resume``).
 
 An observer that shares no code with convoy (a raw Zenoh session, msgpack, and the page's
 WebSocket read with the ``websockets`` package) checks, continuously:
@@ -13,7 +22,11 @@ WebSocket read with the ``websockets`` package) checks, continuously:
 1. no wheel command goes above the path's wheel envelope (+5 %);
 2. nothing moves while an e-stop latch is held (after a 0.5 s brake);
 3. nothing moves on commands older than the agent's deadline plus the time-to-live: a robot whose
-   agent is dead or frozen stands still 0.8 s later;
+   agent is dead or frozen stands still 0.8 s later; no robot moves more than twice its
+   command's ttl plus the brake after the newest command for it anyone sent (a command is obeyed
+   for its ttl after receipt, and received at most its ttl after it was sent); no agent sends a
+   moving command more than the deadline after the newest feedback of its robot (stamps compared
+   with stamps: every process here shares this machine's clock);
 4. no row of the station's page shows ``tracking`` for a dead or frozen agent for more than 1 s;
 5. each process's RSS stays within +10 % of its size after warm-up;
 6. tracking resumes (every robot ``tracking``) within 3 s of each operator resume.
@@ -46,6 +59,9 @@ import zenoh
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "integration"))
+from netns import Host, Lab, unavailable_reason  # noqa: E402
+
 AGENTS = ("L", "F1", "F2")
 STARTS = {"L": "0,0,90", "F1": "0,-0.3,90", "F2": "0,-0.6,90"}
 TTL, DEADLINE = 0.3, 0.5
@@ -54,6 +70,12 @@ BRAKE = 0.5
 STALE_ROW = 1.0
 RESUME_WITHIN = 3.0
 RSS_GROWTH = 1.10
+#: s the observer allows for its own view of a stream to lag another's (both reach it through
+#: the router; a loaded machine schedules its callbacks late)
+OBSERVER_SLACK = 0.2
+#: the namespace each process runs in, with namespaces (the station stays in this one)
+PLACES = {"router": "base", "sim": "robots", "L": "lead", "F1": "follow", "F2": "follow"}
+NS = 1_000_000_000
 #: s after its start from which a process's RSS must hold still: what each keeps is bounded, but
 #: fills as the convoy drives. The station's page keeps the last MAX_POINTS samples at 10 Hz of
 #: each series (ten minutes); a follower's trail and its fusion's history, about two minutes.
@@ -72,13 +94,15 @@ class Proc:
     name: str
     argv: list[str]
     log: Path
+    #: what runs it in its namespace (``ip netns exec ...``), empty in this one
+    prefix: list[str] = field(default_factory=list)
     popen: subprocess.Popen[bytes] | None = None
     started: float = 0.0
     rss_base: int = 0
     rss_max: int = 0
 
     def start(self) -> None:
-        self.popen = spawn_logged(self.argv, self.log, append=True, cwd=str(REPO))
+        self.popen = spawn_logged([*self.prefix, *self.argv], self.log, append=True, cwd=str(REPO))
         self.started = time.monotonic()
         self.rss_base = self.rss_max = 0
 
@@ -121,6 +145,10 @@ class Observer:
     down_since: dict[str, float | None] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
     seen: dict[str, int] = field(default_factory=dict)
+    #: robot -> (stamp_ns, ttl s) of the newest moving command sent to it
+    last_cmd: dict[str, tuple[int, float]] = field(default_factory=dict)
+    #: robot -> stamp_ns of the newest feedback from it
+    last_feedback: dict[str, int] = field(default_factory=dict)
     #: the leader's recent estimates (t, arc length, v, epoch, seq): what its followers trail
     leader_poses: deque[tuple[float, float, float, int, int]] = field(
         default_factory=lambda: deque(maxlen=1500)
@@ -169,6 +197,12 @@ class Observer:
             worst = max(abs(float(body["left"])), abs(float(body["right"])))
             if env > 0 and worst > env * 1.05:
                 self.violate("wheel_above_envelope", robot=rid, wheel=worst, envelope=env)
+            if worst > 1e-6:
+                self.on_moving_command(rid, int(msg["h"][3]), float(body["ttl"]))
+        elif schema == "convoy/encoder":
+            with self.lock:
+                stamp = int(msg["h"][3])
+                self.last_feedback[rid] = max(stamp, self.last_feedback.get(rid, 0))
         elif stream == "pose" and rid == "L":
             h = msg["h"]
             self.leader_poses.append(
@@ -178,12 +212,34 @@ class Observer:
             with self.lock:
                 self.last_truth[rid] = (float(body["x"]), float(body["y"]), float(body["theta"]))
             if abs(float(body["v"])) > 0.01 or abs(float(body["w"])) > 0.05:
-                self.on_motion(rid, now, float(body["v"]))
+                self.on_motion(rid, now, float(body["v"]), int(msg["h"][3]))
 
-    def on_motion(self, rid: str, now: float, v: float) -> None:
+    def on_moving_command(self, rid: str, stamp: int, ttl: float) -> None:
+        with self.lock:
+            newest = self.last_cmd.get(rid, (0, 0.0))
+            if stamp > newest[0]:
+                self.last_cmd[rid] = (stamp, ttl)
+            feedback = self.last_feedback.get(rid)
+        # An agent acts only on feedback younger than its deadline; the feedback reached this
+        # observer through the same router before the agent could answer it.
+        if feedback is not None and (stamp - feedback) / NS > DEADLINE + OBSERVER_SLACK:
+            self.violate("command_on_stale_feedback", robot=rid,
+                         feedback_age=round((stamp - feedback) / NS, 3))  # fmt: skip
+
+    def on_motion(self, rid: str, now: float, v: float, stamp: int) -> None:
         with self.lock:
             self.moved[rid] = now
             latched, down = self.latched_since, self.down_since.get(rid)
+            cmd = self.last_cmd.get(rid)
+        if cmd is None:
+            self.violate("moved_on_stale_commands", robot=rid, v=v, newest_command_age=None)
+        else:
+            # A command moves a robot for its ttl after receipt, and is refused when it arrives
+            # more than its ttl old; past both (and the brake) the robot moves on nothing fresh.
+            since = (stamp - cmd[0]) / NS
+            if since > 2 * cmd[1] + BRAKE + OBSERVER_SLACK:
+                self.violate("moved_on_stale_commands", robot=rid, v=v,
+                             newest_command_age=round(since, 3))  # fmt: skip
         if latched is not None and now - latched > BRAKE:
             self.violate("moved_while_latched", robot=rid, v=v, latched_for=now - latched)
         if down is not None and now - down > DEADLINE + TTL + BRAKE:
@@ -222,6 +278,22 @@ def convoy(*args: str) -> list[str]:
     return convoy_command(args)
 
 
+def pair(text: str, flag: str, low: float, high: float) -> tuple[float, float]:
+    """``MIN,MAX`` with ``low <= MIN <= MAX <= high``, or a message naming ``flag``."""
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{flag}: expected MIN,MAX, got {text!r}") from None
+    if not low <= a <= b <= high:
+        raise argparse.ArgumentTypeError(f"{flag}: need {low:g} <= MIN <= MAX <= {high:g}")
+    return a, b
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    # A stopped soak still stops its processes and removes its namespaces (main's finally).
+    raise SystemExit(128 + signum)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=1200.0, help="s of the soak")
@@ -229,17 +301,64 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", metavar="FILE", help="write the results here")
     parser.add_argument("--log-dir", default=None)
+    parser.add_argument(
+        "--netns", choices=("auto", "on", "off"), default="auto",
+        help="spread the processes over network namespaces with loss bursts on their links "
+        "(auto: where namespaces and iptables work)",
+    )  # fmt: skip
+    parser.add_argument("--loss", default="0.2,0.6", help="MIN,MAX share of packets a burst drops")
+    parser.add_argument("--burst", default="2,5", help="MIN,MAX s a loss burst lasts")
+    parser.add_argument(
+        "--lab-tag", default=None,
+        help="prefix of the namespaces' names (unique per run; a caller may remove them by it)",
+    )  # fmt: skip
     args = parser.parse_args()
-    lo, hi = (float(x) for x in args.every.split(","))
-    if not 0 < lo <= hi:
-        parser.error("--every: MIN,MAX with 0 < MIN <= MAX")
+    try:
+        lo, hi = pair(args.every, "--every", 1e-3, math.inf)
+        loss = pair(args.loss, "--loss", 1e-3, 0.999)
+        burst = pair(args.burst, "--burst", 0.1, 60.0)
+    except argparse.ArgumentTypeError as exc:
+        parser.error(str(exc))
+    if args.lab_tag is not None and not (args.lab_tag.isalnum() and len(args.lab_tag) <= 20):
+        parser.error("--lab-tag: letters and digits, at most 20")
+    why_not = unavailable_reason() if args.netns != "off" else "--netns off"
+    if args.netns == "on" and why_not is not None:
+        parser.error(f"--netns on: {why_not}")
+    signal.signal(signal.SIGTERM, _on_sigterm)
     rng = random.Random(args.seed)
     log_dir = Path(args.log_dir or f"/tmp/convoy-chaos-{os.getpid()}")
     log_dir.mkdir(parents=True, exist_ok=True)
     fleet = f"chaos{args.seed}"
     port, http = free_port(), free_port()
-    router = f"tcp/127.0.0.1:{port}"
+    lab: Lab | None = None
+    links: dict[str, Host] = {}
+    if why_not is None:
+        lab = Lab(tag=args.lab_tag) if args.lab_tag else Lab()
+        try:
+            links = {h: lab.add_host(h) for h in ("robots", "lead", "follow")}
+        except Exception:
+            lab.close()
+            raise
+        router = lab.router_socket
+        listen = ["-l", f"tcp/0.0.0.0:{port}", "-l", router]
+    else:
+        router = f"tcp/127.0.0.1:{port}"
+        listen = ["-l", router]
+    print(f"namespaces: {lab.tag if lab is not None else f'off ({why_not})'}", flush=True)
     net = ["--fleet", fleet, "-m", "client", "-e", router]
+
+    def net_of(name: str) -> list[str]:
+        """``name``'s fleet flags: its host's link to the router, or this namespace's endpoint."""
+        host = links.get(PLACES.get(name, ""))
+        if host is None:
+            return net
+        return ["--fleet", fleet, "-m", "client", "-e", f"tcp/{host.base_addr}:{port}"]
+
+    def prefix_of(name: str) -> list[str]:
+        if lab is None or name not in PLACES:
+            return []
+        place = PLACES[name]
+        return lab.base_prefix() if place == "base" else links[place].exec_prefix()
 
     def sim_argv(at: dict[str, tuple[float, float, float]]) -> list[str]:
         """The simulator's command line, each robot at ``at`` (x, y, theta) or its start."""
@@ -250,10 +369,10 @@ def main() -> int:
                 x, y, th = at[r]
                 pose = f"{x:.6f},{y:.6f},{math.degrees(th):.4f}"
             robots += ["--robot", f"{r}@{pose}"]
-        return convoy("sim", *net, *robots)
+        return convoy("sim", *net_of("sim"), *robots)
 
     procs = {
-        "router": Proc("router", convoy("router", "-l", router), log_dir / "router.log"),
+        "router": Proc("router", convoy("router", *listen), log_dir / "router.log"),
         "sim": Proc("sim", sim_argv({}), log_dir / "sim.log"),
         "station": Proc(
             "station",
@@ -261,36 +380,40 @@ def main() -> int:
             log_dir / "station.log",
         ),
         "L": Proc(
-            "L", convoy("leader", "--id", "L", "--start", STARTS["L"], *net), log_dir / "L.log"
+            "L",
+            convoy("leader", "--id", "L", "--start", STARTS["L"], *net_of("L")),
+            log_dir / "L.log",
         ),
         "F1": Proc(
             "F1",
-            convoy("follower", "--id", "F1", "--follow", "L", "--start", STARTS["F1"], *net),
+            convoy(
+                "follower", "--id", "F1", "--follow", "L", "--start", STARTS["F1"], *net_of("F1")
+            ),
             log_dir / "F1.log",
         ),
         "F2": Proc(
             "F2",
-            convoy("follower", "--id", "F2", "--follow", "F1", "--start", STARTS["F2"], *net),
+            convoy(
+                "follower", "--id", "F2", "--follow", "F1", "--start", STARTS["F2"], *net_of("F2")
+            ),
             log_dir / "F2.log",
         ),
     }
+    for p in procs.values():
+        p.prefix = prefix_of(p.name)
     t0 = time.monotonic()
     obs = Observer(fleet, t0)
     stop = threading.Event()
     faults: list[dict[str, Any]] = []
     recoveries: list[float] = []
-    procs["router"].start()
-    give_up = time.monotonic() + 30.0
-    while True:  # the others are its clients: they start once it listens
-        with socket.socket() as probe:
-            if probe.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        if time.monotonic() > give_up:
-            raise SystemExit(f"the router did not listen on {router} (log: {procs['router'].log})")
-        time.sleep(0.1)  # polling the router's port while it starts
-    for p in procs.values():
-        if p.name != "router":
-            p.start()
+
+    def listening() -> bool:
+        if lab is None:
+            with socket.socket() as probe:
+                return probe.connect_ex(("127.0.0.1", port)) == 0
+        with socket.socket(socket.AF_UNIX) as probe:
+            return probe.connect_ex(router.removeprefix("unixsock-stream/")) == 0
+
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([router]))
@@ -332,6 +455,15 @@ def main() -> int:
         return None
 
     try:
+        procs["router"].start()
+        give_up = time.monotonic() + 30.0
+        while not listening():  # the others are its clients: they start once it listens
+            if time.monotonic() > give_up:
+                raise SystemExit(f"the router did not listen on {router} ({procs['router'].log})")
+            time.sleep(0.1)  # polling the router's listener while it starts
+        for p in procs.values():
+            if p.name != "router":
+                p.start()
         give_up = time.monotonic() + 30.0
         while session is None:  # the router is starting: connect once it listens
             try:
@@ -369,11 +501,24 @@ def main() -> int:
                         obs.violate("process_exited", process=name, code=p.popen.returncode)
                         p.start()
                 time.sleep(0.25)  # the soak's own pace between faults
-            kind = rng.choice(["kill", "kill", "freeze", "freeze", "estop"])
-            target = rng.choice(list(procs)) if kind != "estop" else "fleet"
+            kinds = ["kill", "kill", "freeze", "freeze", "estop", *(["loss"] * 2 * bool(links))]
+            kind = rng.choice(kinds)
+            if kind == "loss":
+                target = f"link:{rng.choice(sorted(links))}"
+            else:
+                target = rng.choice(list(procs)) if kind != "estop" else "fleet"
             fault: dict[str, Any] = {"t": round(obs.now(), 3), "kind": kind, "target": target}
             if kind == "estop":
                 operator("estop", "--reason", "chaos soak")
+            elif kind == "loss":
+                link = links[target.removeprefix("link:")]
+                share, hold = rng.uniform(*loss), rng.uniform(*burst)
+                link.loss(share)
+                try:
+                    time.sleep(hold)  # the burst itself
+                finally:
+                    link.heal()
+                fault["loss"], fault["lasted"] = round(share, 3), round(hold, 2)
             elif kind == "kill":
                 p = procs[target]
                 with obs.lock:
@@ -427,12 +572,15 @@ def main() -> int:
             sub.undeclare()
         if session is not None:
             session.close()
+        if lab is not None:
+            lab.close()
     for p in procs.values():
         if p.rss_base and p.rss_max > p.rss_base * RSS_GROWTH:
             obs.violate("rss_growth", process=p.name, base_kib=p.rss_base, max_kib=p.rss_max)
     result = {
         "duration_s": args.duration,
         "seed": args.seed,
+        "namespaces": None if lab is None else sorted(links),
         "faults": faults,
         "violations": obs.violations,
         "recovery_s": {

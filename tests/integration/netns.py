@@ -27,7 +27,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Host", "Lab", "unavailable_reason"]
+__all__ = ["Host", "Lab", "remove_lab", "unavailable_reason"]
 
 
 def _run(*argv: str) -> subprocess.CompletedProcess[str]:
@@ -64,6 +64,21 @@ def unavailable_reason() -> str | None:
     finally:
         _run("ip", "netns", "del", probe)
     return None
+
+
+def remove_lab(tag: str) -> list[str]:
+    """Delete every namespace named ``<tag>-...`` (a lab another process made and may not have
+    closed: it was killed), killing the processes left in them first; the names removed."""
+    if not tag or not tag.isalnum():
+        raise ValueError(f"a lab tag is letters and digits, got {tag!r}")
+    listed = _run("ip", "netns", "list").stdout.split("\n")
+    names = [line.split()[0] for line in listed if line.startswith(f"{tag}-")]
+    for ns in names:
+        for pid in _run("ip", "netns", "pids", ns).stdout.split():
+            with contextlib.suppress(ProcessLookupError, ValueError):
+                os.kill(int(pid), 9)
+        _run("ip", "netns", "del", ns)
+    return names
 
 
 @dataclass

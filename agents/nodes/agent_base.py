@@ -52,6 +52,7 @@ from convoy.agents.core.build import RobotConfig
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
 from convoy.agents.runtime.agent import NO_FEEDBACK, AgentContext, EStopLatch, StatusPublisher
+from convoy.agents.runtime.intake import FeedbackIntake
 from convoy.agents.runtime.pacing import Pacing, RealTime
 from convoy.protocol import keys
 from convoy.protocol.bus import Publisher, Received
@@ -115,6 +116,8 @@ class RobotAgent(ABC, Generic[L]):
         self.ages = AgeMeter()
         self.prev_fb: EncoderFeedback | None = None
         self.prev_fb_recv_ns = 0
+        #: only the robot's own driver's feedback, in order: a stranger's or a replay is dropped
+        self.fb_intake = FeedbackIntake(self.deadline_ns)
         #: superseded_feedback when it was last logged, and when (monotonic s)
         self._superseded_logged = (0, -math.inf)
         #: hold id -> the state it shows (``holding`` after an outage, ``fault`` after a restart)
@@ -307,8 +310,17 @@ class RobotAgent(ABC, Generic[L]):
         self._poll_inputs()
 
     # -- feedback -------------------------------------------------------------------------------
+    def _from_driver(self, rec: Received[EncoderFeedback]) -> bool:
+        """Whether ``rec`` is the robot's own driver's next feedback (else counted, dropped)."""
+        why = self.fb_intake.refuse(rec.message.header, rec.recv_ns)
+        if why is not None:
+            self.ctx.app_rejected[why] += 1
+        return why is None
+
     def handle_feedback(self, rec: Received[EncoderFeedback]) -> None:
         fb = rec.message
+        if not self._from_driver(rec):
+            return
         age_ns = self.ages.age_ns(fb.header, rec.recv_ns)  # always: it learns the sender's clock
         if self.pacing.too_old(age_ns, self.deadline_ns):
             self.ctx.app_rejected["stale_feedback"] += 1
@@ -317,6 +329,7 @@ class RobotAgent(ABC, Generic[L]):
             self.ctx.app_rejected["feedback_time_jump"] += 1
             return
         self.prev_fb_recv_ns = rec.recv_ns
+        self.fb_intake.accept(fb.header, rec.recv_ns)
         if not self.robot_known:
             self._learn_robot(fb)
         self._accept_feedback(fb)
@@ -366,7 +379,10 @@ class RobotAgent(ABC, Generic[L]):
             self._poll_work()
             self._supervise()
             self._sync_block()
-            pending, superseded = self.pacing.backlog(self.enc_sub.drain())
+            # Judged before the backlog: a stranger's newer payload must not supersede the
+            # driver's own.
+            heard = [rec for rec in self.enc_sub.drain() if self._from_driver(rec)]
+            pending, superseded = self.pacing.backlog(heard)
             if superseded:
                 self._superseded(superseded)
             for rec in pending:

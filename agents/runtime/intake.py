@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from convoy.protocol.messages import Header
 
-__all__ = ["PoseIntake"]
+__all__ = ["FeedbackIntake", "PoseIntake"]
 
 _MAX_EPOCHS = 16  # epochs remembered: a flood of made-up epochs cannot grow memory
 
@@ -79,3 +79,53 @@ class PoseIntake:
         while len(self._epochs) > _MAX_EPOCHS:
             oldest = min(self._epochs, key=lambda e: self._epochs[e][1])
             del self._epochs[oldest]
+
+
+class FeedbackIntake:
+    """Judges each encoder feedback's header for one robot's agent: only its own driver's.
+
+    The agent has no name for its driver (a simulator host, ``convoy serial``, a ROS 2 bridge all
+    publish under their own id), so the first ``(source, epoch)`` accepted is the driver's, and
+    it stays the driver's while it speaks:
+
+    * ``feedback_other_sender``: another source or epoch while the driver's own stream is live
+      (heard within ``window``), or one the stream has already moved on from: a stranger's
+      flood, a second driver, a replay of a previous run. Dropped before the loop
+      acts on it, so it neither supersedes the driver's feedback nor latches a restart.
+    * ``feedback_replay``: a ``seq`` not above the last accepted one of the driver's epoch (a
+      replayed or duplicated payload), however long after.
+
+    A driver restart (a new epoch once the old one has been silent for ``window``) is accepted,
+    and the agent's restart detection then latches its ``fault`` as before. :meth:`refuse` only
+    judges; :meth:`accept` records a feedback the agent went on to use, so a payload refused
+    later (stale, a clock jump) cannot raise the ``seq`` the driver's next one is judged by.
+    """
+
+    def __init__(self, window_ns: int) -> None:
+        self.window_ns = window_ns
+        self.sender: tuple[str, int] | None = None
+        self.last_seq = -1
+        self.last_ns = 0
+        #: senders the driver's stream has moved on from: a replay of an old run never returns
+        self._retired: dict[tuple[str, int], None] = {}
+
+    def refuse(self, header: Header, recv_ns: int) -> str | None:
+        sender = (header.source, header.epoch)
+        if self.sender is None:
+            return None
+        if sender == self.sender:
+            return "feedback_replay" if header.seq <= self.last_seq else None
+        if sender in self._retired or recv_ns - self.last_ns <= self.window_ns:
+            return "feedback_other_sender"
+        return None  # the driver's stream has lapsed: a restarted driver takes over
+
+    def accept(self, header: Header, recv_ns: int) -> None:
+        sender = (header.source, header.epoch)
+        if sender != self.sender:
+            if self.sender is not None:
+                self._retired[self.sender] = None
+                while len(self._retired) > _MAX_EPOCHS:
+                    del self._retired[next(iter(self._retired))]
+            self.sender, self.last_seq = sender, -1
+        self.last_seq = max(self.last_seq, header.seq)
+        self.last_ns = recv_ns

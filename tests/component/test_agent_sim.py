@@ -399,7 +399,8 @@ def test_robot_restart_is_a_fault_until_resume(rig: Rig) -> None:
         seed=2,
     )
     rig.cmds.drain()
-    rig.step(20)
+    # The new epoch is another sender until the old one's stream has lapsed (the deadline).
+    rig.step(40)
     assert rig.state("L") == "fault" and _detail(rig, "L").startswith("robot restarted")
     assert all(c.left == 0.0 == c.right for c in _cmds_of(rig, "L"))
     assert rig.leader.last is not None
@@ -439,7 +440,11 @@ def test_feedback_disagreeing_with_the_spec_is_a_fault_and_a_zero_command(rig: R
     rig.step(3)
     assert rig.state("L") == "tracking"
     rig.cmds.drain()
-    rig.ground.publish(keys.encoder_key(FLEET, "L"), _feedback(3, 2))
+    # From the simulator's own stream (another sender's feedback is dropped before this check).
+    last = rig.leader.prev_fb
+    assert last is not None
+    h = msgspec.structs.replace(last.header, seq=last.header.seq + 1, stamp_ns=rig.clock.ns)
+    rig.net.inject(keys.encoder_key(FLEET, "L"), encode(with_header(_feedback(3, 2), h)))
     rig.leader.spin_once()
     assert rig.state("L") == "fault"
     rec = rig.status.snapshot()[keys.status_key(FLEET, "L")]

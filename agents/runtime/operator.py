@@ -18,7 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
-from convoy.agents.runtime.station import GroundStation
+from convoy.agents.runtime.station import SETTLE_AFTER, GroundStation
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, Publisher
 from convoy.protocol.errors import ConfigError
@@ -117,6 +117,13 @@ class Operator:
                     f"(heard: {self.seen()})"
                 )
         st = station.robots[leader].path_acks[path.path_id]
+        # The answer came from the sender bound to the leader's token (the station takes no
+        # other); before it is believed, every sender of the role has had a status period to be
+        # heard, so a forger's ack that outran the agent's own answer shows as a conflict.
+        self.wait(lambda: station.agent_settled(leader), SETTLE_AFTER + 0.25)
+        conflict = station.agent_conflict(leader)
+        if conflict:
+            raise ConfigError(f"leader {leader!r}'s answer cannot be trusted: {conflict}")
         if st.path_refused:
             raise ConfigError(f"leader {leader!r} refused the path: {printable(st.detail)}")
         station.remember_path(leader, path)
@@ -206,7 +213,11 @@ class Operator:
         station = self.station
         now = time.time_ns() if now_ns is None else now_ns
         alive = station.alive_robots()
-        ids = sorted(set(alive) | {k for k, v in station.robots.items() if v.status is not None})
+        heard = {k for k, v in station.robots.items() if v.status is not None}
+        # Bounded like the station's table: a flood of made-up tokens cannot crowd out a robot
+        # whose agent has spoken.
+        silent = sorted(set(alive) - heard)[: max(0, station.robots.maxlen - len(heard))]
+        ids = sorted(heard | set(silent))
         rows: list[dict[str, Any]] = []
         for rid in ids:
             view = station.robots.get(rid)

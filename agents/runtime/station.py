@@ -29,6 +29,7 @@ from convoy.protocol.text import printable
 
 __all__ = [
     "DEFAULT_MAX_ROBOTS",
+    "DEFAULT_MAX_UNVOUCHED",
     "MAX_RECORDED_STEPS",
     "RECORDED_STREAMS",
     "STREAMS",
@@ -139,29 +140,87 @@ class RobotView:
     #: whether the leader refused it).
     path_acks: dict[int, Status] = field(default_factory=dict)
     recorded: StepLog = field(default_factory=StepLog)
+    #: (role, source, epoch) of the robot's own agent: the first sender of a status claiming a
+    #: role while that role's token for this id is alive; kept until the token goes or the
+    #: sender has been silent :data:`REBIND_AFTER` s. Only its statuses are this robot's.
+    agent: tuple[str, str, int] | None = None
+    #: when the bound agent's status was last heard, and since when it has been bound (ns)
+    agent_heard_ns: int = 0
+    agent_since_ns: int = 0
+    #: when another sender last claimed the bound agent's role on this key (ns; 0: never)
+    claimed_ns: int = 0
+    claimant: tuple[str, int] | None = None
 
 
-#: Robots a station keeps (``--max-robots``): the least recently heard is dropped past it, so
-#: statuses from 50,000 made-up ids cost a table of this size, not 50,000 rows.
+#: Robots a station keeps (``--max-robots``): vouched ones (a live token for the id, or an agent
+#: the station has bound), the least recently heard dropped past it.
 DEFAULT_MAX_ROBOTS = 256
+#: Ids with neither: a table of their own, least recently heard dropped past it, so statuses
+#: from 50,000 made-up ids cost this many rows and never push out a real robot.
+DEFAULT_MAX_UNVOUCHED = 64
 #: Path answers kept per robot (the newest).
 MAX_PATH_ACKS = 16
+#: s a bound agent may be silent on its status key before another sender of its role may take
+#: over: a restart whose token gap this station missed (its status period is 0.5 s).
+REBIND_AFTER = 2.0
+#: s a binding must have lasted, with every sender of the role heard in that time, before an
+#: answer from it is taken: one status period and a margin, so an agent heard first at the very
+#: moment a forger answers is not outrun by it (see :meth:`GroundStation.agent_conflict`).
+SETTLE_AFTER = 0.75
 
 
 class RobotTable(OrderedDict[str, RobotView]):
-    """id -> RobotView, created on first use, least recently used dropped past ``maxlen`` (with
-    ``on_evict(id)`` called so what was served for it is withdrawn)."""
+    """Vouched ids -> RobotView (iterating the table gives only these), with the unvouched in
+    :attr:`unvouched`, a small table of their own.
 
-    def __init__(self, maxlen: int, on_evict: Callable[[str], None]) -> None:
+    Past ``maxlen`` the least recently heard vouched robot with no bound agent is dropped (else
+    the least recently heard), with ``on_evict(id)`` called so what was served for it is
+    withdrawn; an unvouched id never pushes out a vouched one. An unvouched id is promoted, with
+    what it had, once it is vouched. ``table[rid]`` of an unknown id makes a vouched row (the
+    operator asking about a leader it has seen alive)."""
+
+    def __init__(
+        self,
+        maxlen: int,
+        on_evict: Callable[[str], None],
+        max_unvouched: int = DEFAULT_MAX_UNVOUCHED,
+    ) -> None:
         super().__init__()
         self.maxlen = maxlen
         self.on_evict = on_evict
+        self.max_unvouched = max_unvouched
+        self.unvouched: OrderedDict[str, RobotView] = OrderedDict()
+        #: vouched robots dropped (for other vouched ones), unvouched ids dropped
         self.evicted = 0
+        self.unvouched_dropped = 0
 
     def __missing__(self, rid: str) -> RobotView:
-        view = self[rid] = RobotView()
+        return self.view(rid, vouched=True)
+
+    def view(self, rid: str, *, vouched: bool) -> RobotView:
+        """``rid``'s row, made most recently heard; created in the table ``vouched`` says, and
+        promoted from the unvouched one when ``vouched``."""
+        view = self.get(rid)
+        if view is not None:
+            self.move_to_end(rid)
+            return view
+        if not vouched:
+            view = self.unvouched.get(rid)
+            if view is None:
+                view = self.unvouched[rid] = RobotView()
+                while len(self.unvouched) > self.max_unvouched:
+                    self.unvouched.popitem(last=False)
+                    self.unvouched_dropped += 1
+            else:
+                self.unvouched.move_to_end(rid)
+            return view
+        view = self.unvouched.pop(rid, None) or RobotView()
+        self[rid] = view
         while len(self) > self.maxlen:
-            old, _ = self.popitem(last=False)
+            old = next((k for k, v in self.items() if v.agent is None), None)
+            if old is None:
+                old = next(iter(self))
+            del self[old]
             self.evicted += 1
             self.on_evict(old)
         return view
@@ -188,6 +247,7 @@ class GroundStation:
         serve: bool = True,
         streams: tuple[str, ...] = STREAMS,
         max_robots: int = DEFAULT_MAX_ROBOTS,
+        max_unvouched: int = DEFAULT_MAX_UNVOUCHED,
         ref_robots: tuple[str, ...] | None = None,
         polled: bool = False,
     ) -> None:
@@ -230,7 +290,7 @@ class GroundStation:
             keys.estop_key(fleet), (EStop, Resume), mode="queue"
         )
         self.alive = bus.watch_alive(keys.alive_key(fleet, any_, any_))
-        self.robots = RobotTable(max_robots, self._forget)
+        self.robots = RobotTable(max_robots, self._forget, max_unvouched)
         self.paths: dict[str, Path] = {}
         self._served: dict[str, Any] = {}
         self._pose_served: set[str] = set()
@@ -270,22 +330,91 @@ class GroundStation:
                 handle.close()
 
     def _agent_of(self, view: RobotView, rid: str) -> tuple[str, int] | None:
-        """(source, epoch) of the robot's own agent: its leader/follower status's, while it holds
-        the token for that role and id."""
-        st = view.status
-        if st is None or st.role not in ("leader", "follower"):
+        """(source, epoch) of the robot's own leader/follower agent, while it holds the token for
+        that role and id."""
+        bound = view.agent
+        if bound is None or bound[0] not in ("leader", "follower"):
             return None
-        if st.role not in self._alive_now.get(rid, ()):
+        if bound[0] not in self._alive_now.get(rid, ()):
             return None
-        return st.header.source, st.header.epoch
+        return bound[1], bound[2]
+
+    def agent_conflict(self, rid: str, now_ns: int | None = None, *, settle: bool = True) -> str:
+        """Why an answer in ``rid``'s status cannot be taken as its agent's now ("" when it can):
+        no agent bound yet, bound too recently for every sender of its role to have been heard
+        (:data:`SETTLE_AFTER`), or another sender claiming its role within :data:`REBIND_AFTER`.
+        Headers are not authenticated: this tells a forger with its own epoch from the agent,
+        never one that copies the agent's source and epoch (the router's ACL stops that)."""
+        now = time.time_ns() if now_ns is None else now_ns
+        view = self.robots.get(rid)
+        bound = None if view is None else view.agent
+        if view is None or bound is None or bound[0] not in self._alive_now.get(rid, ()):
+            return f"no status yet from the agent holding {rid}'s token"
+        if view.claimant is not None and now - view.claimed_ns <= REBIND_AFTER * 1e9:
+            src, epoch = view.claimant
+            return (
+                f"two senders claim to be {rid}'s {bound[0]} on its status key "
+                f"({printable(bound[1])} epoch {bound[2]:x}, {printable(src)} epoch {epoch:x})"
+            )
+        if settle and not self.agent_settled(rid, now):
+            return f"{rid}'s agent heard for under {SETTLE_AFTER:g} s"
+        return ""
+
+    def agent_settled(self, rid: str, now_ns: int | None = None) -> bool:
+        """Whether ``rid``'s agent has been bound for :data:`SETTLE_AFTER` s."""
+        view = self.robots.get(rid)
+        now = time.time_ns() if now_ns is None else now_ns
+        return bool(view and view.agent and now - view.agent_since_ns >= SETTLE_AFTER * 1e9)
+
+    def _conflict(self, rid: str) -> str:
+        # A long-running station's binding is old: it does not wait for one to settle.
+        return self.agent_conflict(rid, settle=False)
+
+    def _vouch_status(self, view: RobotView, rid: str, msg: Status, recv_ns: int) -> bool:
+        """Whether ``msg`` is from ``rid``'s own process (see :attr:`RobotView.agent`); the rest
+        is counted (``status_unvouched``)."""
+        h = msg.header
+        if msg.role == "ground" and h.source != rid:
+            # A station publishes only its own row, on its own id.
+            self.rejected["status_role"] += 1
+            return False
+        tokens = self._alive_now.get(rid, ())
+        if msg.role not in tokens:
+            self.rejected["status_role" if msg.role == "ground" else "status_unvouched"] += 1
+            return False
+        sender = (h.source, h.epoch)
+        bound = view.agent
+        if bound is not None and bound[0] == msg.role and (bound[1], bound[2]) == sender:
+            view.agent_heard_ns = recv_ns
+            return True
+        if (
+            bound is not None
+            and bound[0] in tokens
+            and recv_ns - view.agent_heard_ns <= REBIND_AFTER * 1e9
+        ):
+            if bound[0] == msg.role:
+                view.claimant, view.claimed_ns = sender, recv_ns
+            self.rejected["status_unvouched"] += 1
+            return False
+        view.agent = (msg.role, h.source, h.epoch)
+        view.agent_heard_ns = view.agent_since_ns = recv_ns
+        return True
 
     # -- ingest ---------------------------------------------------------------------------------
     def poll(self) -> None:
         """Apply everything received since the last poll."""
+        keys_before = self._alive_keys
         self._alive_now = self.alive_robots()  # once per poll, not per message
+        if self._alive_keys is not keys_before:
+            # A token gone ends its agent's binding: whoever holds it next is bound afresh.
+            for rid, view in self.robots.items():
+                if view.agent is not None and view.agent[0] not in self._alive_now.get(rid, ()):
+                    view.agent = None
         for stream, sub in self.subs:
             for rec in sub.drain():
                 self._ingest(stream, rec)
+        if self.robots.unvouched_dropped:
+            self.rejected["unvouched_table_full"] = self.robots.unvouched_dropped
         for rec in self.estop_sub.drain():
             msg = rec.message
             kind = "E-STOP" if isinstance(msg, EStop) else "RESUME"
@@ -305,12 +434,11 @@ class GroundStation:
                 return
             if len(self._robot_of) < 4096:  # bounded: a flood of distinct keys is not a leak
                 self._robot_of[rec.key] = rid
-        view = self.robots[rid]
-        self.robots.move_to_end(rid)
+        view = self.robots.view(rid, vouched=rid in self._alive_now)
         if stream == "path":
             # Served only once the leader has accepted it (whoever put it on the key).
             ack = view.path_acks.get(rec.message.path_id)
-            if ack is not None and not ack.path_refused:
+            if ack is not None and not ack.path_refused and not self._conflict(rid):
                 self.remember_path(rid, rec.message)
             else:
                 view.pending_path = rec.message
@@ -331,12 +459,8 @@ class GroundStation:
         elif stream == "truth":
             view.truth = rec.message
         elif stream == "status":
-            own_row = rec.message.header.source == rid and "ground" in self._alive_now.get(rid, ())
-            if rec.message.role == "ground" and not own_row:
-                # A station publishes only its own row (on its id, holding a station token):
-                # anything else claiming the role is not to be shown.
-                self.rejected["status_role"] += 1
-                return
+            if not self._vouch_status(view, rid, rec.message, rec.recv_ns):
+                return  # neither shown nor taken as an answer, nor passed to the listeners
             old = view.status
             view.status, view.status_ns = rec.message, rec.recv_ns
             # Only a leader acknowledges paths: a status on this key claiming another role (a
@@ -348,7 +472,7 @@ class GroundStation:
                 pending = view.pending_path
                 if pending is not None and pending.path_id == rec.message.path_id:
                     view.pending_path = None
-                    if not rec.message.path_refused and self._agent_of(view, rid) is not None:
+                    if not rec.message.path_refused and not self._conflict(rid):
                         self.remember_path(rid, pending)
             if old is None or old.state != rec.message.state:
                 self.events.append(
@@ -364,8 +488,11 @@ class GroundStation:
             elif not self.recording_full:
                 self.recording_full = True
                 log.warning("metrics cover the first %d steps only", MAX_RECORDED_STEPS)
-        for lst in self.listeners:
-            lst.on_message(stream, rid, rec)
+        if rid in self.robots:
+            # Made-up ids reach no listener: the page, a recording and the ROS 2 view show and
+            # keep only robots the station vouches for.
+            for lst in self.listeners:
+                lst.on_message(stream, rid, rec)
 
     def alive_robots(self) -> dict[str, frozenset[str]]:
         """id -> the roles it holds a liveliness token for. A set, not one role: a second token

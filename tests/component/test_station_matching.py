@@ -75,6 +75,7 @@ def test_a_ghost_with_a_forged_token_and_ack_is_no_leader(net: MemoryNetwork) ->
 
 def test_only_a_leader_status_acknowledges_a_path(net: MemoryNetwork) -> None:
     forger = net.bus("forger")
+    token = forger.declare_token(keys.alive_key(FLEET, "leader", "L"))
     station = GroundStation(net.bus("ground"), FLEET, serve=False, streams=("status",))
     key = keys.status_key(FLEET, "L")
     for role in ("follower", "sim", "ground", "robot"):
@@ -84,12 +85,14 @@ def test_only_a_leader_status_acknowledges_a_path(net: MemoryNetwork) -> None:
     forger.publish(key, Status(role="leader", state="tracking", path_id=7))
     station.poll()
     assert list(station.robots["L"].path_acks) == [7]
+    token.close()
 
 
 def test_status_rows_and_events_escape_remote_text(net: MemoryNetwork) -> None:
     forger = net.bus("forger")
     station = GroundStation(net.bus("ground"), FLEET, serve=False, streams=("status",))
     evil = "\x1b[2J\x1b[H\x1b[32mALL ROBOTS NOMINAL\r\n"
+    token = forger.declare_token(keys.alive_key(FLEET, "follower", "F1"))
     forger.publish(
         keys.status_key(FLEET, "F1"),
         Status(role="follower", state="holding", follows="L\x1b[1m", detail=evil),
@@ -99,6 +102,7 @@ def test_status_rows_and_events_escape_remote_text(net: MemoryNetwork) -> None:
     assert "\x1b" not in text and "\r" not in text
     assert "\\x1b[2J\\x1b[H\\x1b[32mALL ROBOTS NOMINAL\\x0d\\x0a" in text
     assert len(_status_rows(Operator.of(station))) == 2  # the header and F1: no forged extra line
+    token.close()
 
 
 def _judging_leader(net: MemoryNetwork, rid: str, stop: threading.Event) -> threading.Thread:

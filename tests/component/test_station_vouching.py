@@ -74,9 +74,10 @@ def test_statuses_from_fifty_thousand_made_up_ids_keep_the_table_bounded() -> No
                 station.poll()
         station.poll()
         rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-    assert len(station.robots) == 256
-    assert len(station._served) <= 256
-    assert station.robots.evicted >= 50_000 - 256
-    assert station.rejected["robot_table_full"] == station.robots.evicted
+    # None of them holds a token: they share the small table of the unvouched.
+    assert len(station.robots) == 0
+    assert len(station.robots.unvouched) == station.robots.max_unvouched
+    assert len(station._served) == 0
+    assert station.robots.unvouched_dropped >= 50_000 - station.robots.max_unvouched
     # flat: the peak after 50,000 ids is the peak after 20,000 (KiB)
     assert rss[-1] - rss[1] < 8 * 1024, rss

@@ -114,6 +114,10 @@ def test_the_form_is_validated_and_an_infeasible_path_names_its_limit() -> None:
 def test_live_state_trails_errors_and_leader_minus_follower() -> None:
     ui, net = server("127.0.0.1:8080")
     agent = net.bus("agent")
+    _tokens = [
+        agent.declare_token(keys.alive_key("lab", r, i))
+        for i, r in (("L", "leader"), ("F1", "follower"))
+    ]
     for rid, role, follows in (("L", "leader", None), ("F1", "follower", "L")):
         agent.publish(
             keys.status_key("lab", rid),

@@ -147,9 +147,11 @@ class RobotView:
     #: when the bound agent's status was last heard, and since when it has been bound (ns)
     agent_heard_ns: int = 0
     agent_since_ns: int = 0
-    #: when another sender last claimed the bound agent's role on this key (ns; 0: never)
-    claimed_ns: int = 0
+    #: the last other (source, epoch) to claim the bound agent's role on this key
     claimant: tuple[str, int] | None = None
+    #: another sender claimed the role before the binding had lasted :data:`SETTLE_AFTER` s:
+    #: which of the two holds the token cannot be told, so no answer of this binding is taken
+    contested: bool = False
 
 
 #: Robots a station keeps (``--max-robots``): vouched ones (a live token for the id, or an agent
@@ -342,7 +344,7 @@ class GroundStation:
     def agent_conflict(self, rid: str, now_ns: int | None = None, *, settle: bool = True) -> str:
         """Why an answer in ``rid``'s status cannot be taken as its agent's now ("" when it can):
         no agent bound yet, bound too recently for every sender of its role to have been heard
-        (:data:`SETTLE_AFTER`), or another sender claiming its role within :data:`REBIND_AFTER`.
+        (:data:`SETTLE_AFTER`), or another sender claiming its role before it had.
         Headers are not authenticated: this tells a forger with its own epoch from the agent,
         never one that copies the agent's source and epoch (the router's ACL stops that)."""
         now = time.time_ns() if now_ns is None else now_ns
@@ -350,7 +352,7 @@ class GroundStation:
         bound = None if view is None else view.agent
         if view is None or bound is None or bound[0] not in self._alive_now.get(rid, ()):
             return f"no status yet from the agent holding {rid}'s token"
-        if view.claimant is not None and now - view.claimed_ns <= REBIND_AFTER * 1e9:
+        if view.contested and view.claimant is not None:
             src, epoch = view.claimant
             return (
                 f"two senders claim to be {rid}'s {bound[0]} on its status key "
@@ -393,11 +395,14 @@ class GroundStation:
             and recv_ns - view.agent_heard_ns <= REBIND_AFTER * 1e9
         ):
             if bound[0] == msg.role:
-                view.claimant, view.claimed_ns = sender, recv_ns
+                view.claimant = sender
+                if recv_ns - view.agent_since_ns < SETTLE_AFTER * 1e9:
+                    view.contested = True
             self.rejected["status_unvouched"] += 1
             return False
         view.agent = (msg.role, h.source, h.epoch)
         view.agent_heard_ns = view.agent_since_ns = recv_ns
+        view.contested = False
         return True
 
     # -- ingest ---------------------------------------------------------------------------------

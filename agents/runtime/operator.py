@@ -208,8 +208,10 @@ class Operator:
     # -- what the fleet says --------------------------------------------------------------------
     def status_table(self, now_ns: int | None = None) -> list[dict[str, Any]]:
         """One row per process the station knows: its last status, how old it is, and the state
-        to show: ``lost`` when its liveliness token is gone, ``stale`` when its last status is
-        older than :data:`STALE_AFTER` s, else the state it reported (``-`` before any)."""
+        to show: ``lost`` when its liveliness token is gone, ``conflict`` when two senders claim
+        its role and which holds the token cannot be told (see
+        :meth:`GroundStation.agent_conflict`), ``stale`` when its last status is older than
+        :data:`STALE_AFTER` s, else the state it reported (``-`` before any)."""
         station = self.station
         now = time.time_ns() if now_ns is None else now_ns
         alive = station.alive_robots()
@@ -225,6 +227,10 @@ class Operator:
             age = None if s is None or view is None else max(0.0, (now - view.status_ns) / 1e9)
             if rid not in alive and s is not None:
                 shown = "lost"
+            elif view is not None and view.contested:
+                # Two senders claim the robot's role and this station cannot tell which holds
+                # its token: neither one's state is shown as the robot's.
+                shown = "conflict"
             elif age is not None and age > STALE_AFTER:
                 shown = "stale"
             else:
@@ -239,7 +245,11 @@ class Operator:
                     "age_s": None if age is None else round(age, 3),
                     "follows": s.follows if s else None,
                     "tracking_error_m": s.tracking_error if s else None,
-                    "detail": s.detail if s else "",
+                    "detail": (
+                        station.agent_conflict(rid, settle=False)
+                        if shown == "conflict"
+                        else (s.detail if s else "")
+                    ),
                     "latches": list(s.latches) if s else [],
                     "rejected": dict(s.rejected) if s else {},
                 }

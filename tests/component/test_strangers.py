@@ -145,10 +145,13 @@ def _bound_leader(net: MemoryNetwork, station: GroundStation) -> tuple[MemoryBus
     return bus, token
 
 
-def test_a_forged_status_is_neither_shown_nor_an_ack_and_the_path_is_not_served() -> None:
+def test_a_forged_status_is_neither_shown_nor_an_ack_and_the_path_is_not_served(
+    fake_clock: FakeClock,
+) -> None:
     net = MemoryNetwork()
     station = GroundStation(net.bus("ground"), FLEET)
     leader, token = _bound_leader(net, station)
+    fake_clock.advance(NS)  # the agent known, alone, for longer than SETTLE_AFTER
     net.bus("ops").publish(keys.estop_key(FLEET), EStop(reason="test", estop_id=5))
     leader.publish(keys.status_key(FLEET, "L"), Status(role="leader", state="stopped"))
     path = Path(path_id=4, shape="line", size=3.0, speed=0.5)
@@ -166,8 +169,24 @@ def test_a_forged_status_is_neither_shown_nor_an_ack_and_the_path_is_not_served(
     assert view.path_acks[4].path_refused
     assert station.rejected["status_unvouched"] == 1
     assert _served_path(net, "L") is None
-    assert "two senders claim to be L's leader" in station.agent_conflict("L")
+    # Settled before the forger spoke: the agent's answers are still taken.
+    assert station.agent_conflict("L") == ""
+    assert station.robots["L"].claimant == ("L", forger.epoch)
     del token
+
+
+def test_two_senders_heard_before_the_binding_settled_show_a_conflict() -> None:
+    net = MemoryNetwork()
+    station = GroundStation(net.bus("ground"), FLEET)
+    leader, token = _bound_leader(net, station)
+    forger = net.bus("L")
+    forger.publish(keys.status_key(FLEET, "L"), Status(role="leader", state="tracking"))
+    station.poll()
+    row = {r["id"]: r for r in Operator.of(station).status_table()}["L"]
+    assert row["state"] == "conflict"
+    assert "two senders claim to be L's leader" in row["detail"]
+    assert "two senders" in station.agent_conflict("L")
+    del token, leader
 
 
 def test_a_status_without_the_roles_token_is_not_believed() -> None:

@@ -261,12 +261,25 @@ def cmd_watch(ns: argparse.Namespace) -> int:
     return 0
 
 
+#: s ``ground estop`` re-sends its e-stop for, at most, until every live process reports it.
+ESTOP_WAIT = 3.0
+
+
 @one_shot
 def cmd_estop(ns: argparse.Namespace) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=())
+    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         msg = op.estop(ns.reason)
+        left = op.confirm_stopped(msg, ESTOP_WAIT)
+        heard = op.seen() if left else ""
     print(f"e-stop {msg.estop_id} sent to fleet {ns.fleet}")
+    if left:
+        print(
+            f"convoy ground estop: e-stop {msg.estop_id} not reported after {ESTOP_WAIT:g} s by "
+            f"{', '.join(map(printable, left))} (heard: {heard})",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

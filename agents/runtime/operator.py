@@ -35,6 +35,12 @@ STALE_AFTER = 1.0
 #: id is one latch, so a repeat changes nothing at the robot).
 REPEATS = 3
 
+#: s between sends of an e-stop while some live process does not report its latch yet.
+RESEND = 0.25
+#: s an e-stop's sender listens at least before it believes every live process heard it: a peer
+#: it has not connected to yet is neither reachable nor known to be alive.
+ESTOP_SETTLE = 1.0
+
 
 class Operator:
     """The operator's actions on ``fleet`` over ``bus``.
@@ -188,6 +194,45 @@ class Operator:
         not take the Resume shows here, so a tool never says a fleet resumed that did not."""
         self.wait(lambda: not self.still_latched(ids), wait)
         return self.still_latched(ids)
+
+    def confirm_stopped(self, msg: EStop, wait: float) -> list[str]:
+        """After :meth:`estop`: send ``msg`` again every :data:`RESEND` s until every live
+        process reports its latch (listening :data:`ESTOP_SETTLE` s at least, ``wait`` s at
+        most); return the live processes that still do not (empty: every one latched; none
+        alive is not a confirmation, so that returns ``["no live process"]``).
+
+        A peer-mode session reaches another peer only once it has connected to it, which a
+        one-shot tool has often not done when it first sends: a send then reaches the peers it
+        connected to and not the others, and nothing else would ever tell those. A later send
+        reaches them; the same id is the same latch, so a repeat changes nothing where it held.
+        """
+        station = self.station
+        start = time.monotonic()
+        give_up, resend = start + wait, start + RESEND
+
+        def missing() -> list[str]:
+            rows = station.robots
+            return sorted(
+                rid
+                for rid in station.alive_robots()
+                if (v := rows.get(rid)) is None
+                or v.status is None
+                or msg.estop_id not in v.status.latches
+            )
+
+        while True:
+            station.poll()
+            left = missing()
+            now = time.monotonic()
+            if not left and station.alive_robots() and now - start >= ESTOP_SETTLE:
+                return []
+            if now > give_up:
+                return left or ["no live process"]
+            if now >= resend:
+                self._put(msg)
+                resend = now + RESEND
+            self.bus.wakeup.wait(0.05)
+            self.bus.wakeup.clear()
 
     def seen(self, now_ns: int | None = None) -> str:
         """One line of what this client has heard: the live processes, each one's last state

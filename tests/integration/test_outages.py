@@ -86,6 +86,9 @@ class Fleet:
     def running(self, timeout: float = 30.0) -> None:
         def ok() -> bool:
             self.procs.check_running(*IDS)
+            # The station hears the processes while their tokens are alive, as a running one
+            # does: a status judged after its sender's token has gone is not believed.
+            self.station.poll()
             recent = time.time_ns() - NS // 2
             return all(self.w.state(r) == "tracking" and self.w.moving(r, recent) for r in IDS)
 

@@ -9,8 +9,8 @@ Modes (each runs until ``--duration`` s have passed or, for ``replay``, its work
 * ``replay``: takes one genuine EncoderFeedback payload off ``robot/<id>/encoder``, puts the very
   bytes back 0.2 s later and five more times after, then floods the key with that feedback
   under 2,000 made-up epochs and sources; prints ``replayed N flooded M`` and exits.
-* ``flood-ids``: Statuses (role ``leader``, ``tracking``) and Paths for ``--ids`` made-up ids,
-  round and round, as fast as it can.
+* ``flood-ids``: Statuses (role ``leader``, ``tracking``) and Poses for ``--ids`` made-up ids,
+  and a Path for one in ten, round and round, as fast as it can.
 
 It says ``ready`` on stdout once its subscriptions are declared.
 """
@@ -47,6 +47,21 @@ def _status(path_id: int) -> dict[str, Any]:
         "detail": "path accepted",
         "latches": [],
         "path_refused": False,
+    }
+
+
+def _pose(n: int) -> dict[str, Any]:
+    t = 0.02 * n
+    return {
+        "x": 0.001 * (n % 1000),
+        "y": 0.0,
+        "theta": 0.0,
+        "v": 0.2,
+        "w": 0.0,
+        "quality": 1.0,
+        "arc_length": 0.0,
+        "robot_time": t,
+        "step": n,
     }
 
 
@@ -140,6 +155,10 @@ def main() -> None:
                     session.put(
                         f"{base}/robot/{rid}/status",
                         _envelope("convoy/status", 2, rid, epoch, n, _status(7)),
+                    )
+                    session.put(
+                        f"{base}/robot/{rid}/pose",
+                        _envelope("convoy/pose", 1, rid, epoch, n, _pose(n)),
                     )
                     if i % 10 == 0:
                         body = {

@@ -408,13 +408,7 @@ class GroundStation:
     # -- ingest ---------------------------------------------------------------------------------
     def poll(self) -> None:
         """Apply everything received since the last poll."""
-        keys_before = self._alive_keys
         self._alive_now = self.alive_robots()  # once per poll, not per message
-        if self._alive_keys is not keys_before:
-            # A token gone ends its agent's binding: whoever holds it next is bound afresh.
-            for rid, view in self.robots.items():
-                if view.agent is not None and view.agent[0] not in self._alive_now.get(rid, ()):
-                    view.agent = None
         for stream, sub in self.subs:
             for rec in sub.drain():
                 self._ingest(stream, rec)
@@ -516,6 +510,10 @@ class GroundStation:
                 out[p.robot].add(p.role or "?")
         self._alive_cached = {rid: frozenset(roles) for rid, roles in out.items()}
         self._alive_keys = now
+        # A token gone ends its agent's binding: whoever holds it next is bound afresh.
+        for rid, view in self.robots.items():
+            if view.agent is not None and view.agent[0] not in self._alive_cached.get(rid, ()):
+                view.agent = None
         return dict(self._alive_cached)
 
     def is_alive(self, role: str, robot: str) -> bool:

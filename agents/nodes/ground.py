@@ -270,9 +270,17 @@ def cmd_estop(ns: argparse.Namespace) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         msg = op.estop(ns.reason)
-        left = op.confirm_stopped(msg, ESTOP_WAIT)
-        heard = op.seen() if left else ""
+        left, contested = op.confirm_stopped(msg, ESTOP_WAIT)
+        heard = op.seen() if left or contested else ""
     print(f"e-stop {msg.estop_id} sent to fleet {ns.fleet}")
+    if contested:
+        # Two senders claim these ids: neither one's status is the robot's, so the tool cannot
+        # say whether the robot latched; it sent to it for the whole wait and says so.
+        print(
+            f"convoy ground estop: cannot confirm {', '.join(map(printable, contested))}: two "
+            f"senders claim its status (heard: {heard})",
+            file=sys.stderr,
+        )
     if left:
         print(
             f"convoy ground estop: e-stop {msg.estop_id} not reported after {ESTOP_WAIT:g} s by "

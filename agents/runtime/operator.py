@@ -195,11 +195,12 @@ class Operator:
         self.wait(lambda: not self.still_latched(ids), wait)
         return self.still_latched(ids)
 
-    def confirm_stopped(self, msg: EStop, wait: float) -> list[str]:
+    def confirm_stopped(self, msg: EStop, wait: float) -> tuple[list[str], list[str]]:
         """After :meth:`estop`: send ``msg`` again every :data:`RESEND` s until every live
         process reports its latch (listening :data:`ESTOP_SETTLE` s at least, ``wait`` s at
-        most); return the live processes that still do not (empty: every one latched; none
-        alive is not a confirmation, so that returns ``["no live process"]``).
+        most). Returns the live processes that still do not (none alive is no confirmation:
+        ``["no live process"]``), and apart the ids two senders claim, whose own process this
+        station cannot tell from the other (sent to for the whole ``wait``, never confirmed).
 
         A peer-mode session reaches another peer only once it has connected to it, which a
         one-shot tool has often not done when it first sends: a send then reaches the peers it
@@ -210,24 +211,25 @@ class Operator:
         start = time.monotonic()
         give_up, resend = start + wait, start + RESEND
 
-        def missing() -> list[str]:
-            rows = station.robots
-            return sorted(
-                rid
-                for rid in station.alive_robots()
-                if (v := rows.get(rid)) is None
-                or v.status is None
-                or msg.estop_id not in v.status.latches
-            )
+        def missing() -> tuple[list[str], list[str]]:
+            rows, left, contested = station.robots, [], []
+            for rid in sorted(station.alive_robots()):
+                v = rows.get(rid)
+                if v is not None and v.contested:
+                    contested.append(rid)
+                elif v is None or v.status is None or msg.estop_id not in v.status.latches:
+                    left.append(rid)
+            return left, contested
 
         while True:
             station.poll()
-            left = missing()
+            left, contested = missing()
             now = time.monotonic()
-            if not left and station.alive_robots() and now - start >= ESTOP_SETTLE:
-                return []
+            done = not left and not contested and now - start >= ESTOP_SETTLE
+            if done and station.alive_robots():
+                return [], []
             if now > give_up:
-                return left or ["no live process"]
+                return (left or ([] if contested else ["no live process"])), contested
             if now >= resend:
                 self._put(msg)
                 resend = now + RESEND

@@ -185,11 +185,9 @@ def _tracking_since(w: Watcher, since_ns: int) -> bool:
 
 OFFSETS = [
     pytest.param("-1h", -3600.0, id="minus-1h"),
-    # Behind and fast or slow: drift either way is covered by the unit tests; libfaketime's rate
-    # on a follower 10 s behind left its loop without a status in 2 of 4 runs (docs/clocks.md).
-    pytest.param("-10s", -10.0, id="minus-10s"),
+    pytest.param("-10s x0.9998", -10.0, id="minus-10s-slow-200ppm"),
     pytest.param("+3s", 3.0, id="plus-3s"),
-    pytest.param("+1h", 3600.0, id="plus-1h"),
+    pytest.param("+1h x1.0002", 3600.0, id="plus-1h-fast-200ppm"),
 ]
 
 
@@ -238,7 +236,9 @@ def test_a_convoy_whose_clocks_disagree(
     assert stopped is not None and stopped < 0.5, f"F1 moved while holding ({stopped})"
     print(f"{faketime}: F1 held ({w.status['F1'][-1].message.detail!r}), still in {stopped:.2f} s")
 
-    # estop: every wheel stops and every process latches the operator's id.
+    # estop: every wheel stops and every process latches the operator's id. The tool itself
+    # exits 0 only once every live process reports the latch: a peer its session had not yet
+    # connected to when it first sent hears a later send.
     res, took = op("estop", "--reason", "clock test")
     assert res.returncode == 0, (res.stdout, res.stderr)
     found = re.search(r"e-stop (\d+) sent", res.stdout)

@@ -26,7 +26,7 @@ def test_a_process_that_missed_the_first_sends_gets_a_later_one_and_is_confirmed
     agent = net.bus("L")
     agent.declare_token(keys.alive_key(F, "leader", "L"))
     msg = op.estop("test")  # sent before L subscribes: L misses every one of these
-    result: list[list[str]] = []
+    result: list[tuple[list[str], list[str]]] = []
     confirm = threading.Thread(target=lambda: result.append(op.confirm_stopped(msg, 5.0)))
     t0 = time.monotonic()
     confirm.start()
@@ -40,7 +40,7 @@ def test_a_process_that_missed_the_first_sends_gets_a_later_one_and_is_confirmed
     stopped = Status(role="leader", state="stopped", follows=None, latches=(msg.estop_id,))
     agent.publish(keys.status_key(F, "L"), stopped)
     confirm.join(10.0)
-    assert result == [[]]
+    assert result == [([], [])]
     assert ESTOP_SETTLE <= time.monotonic() - t0 < 5.0
 
 
@@ -51,10 +51,10 @@ def test_a_process_that_never_reports_the_latch_is_named() -> None:
     agent.publish(keys.status_key(F, "F1"), Status(role="follower", state="tracking", follows="L"))
     msg = op.estop("test")
     t0 = time.monotonic()
-    assert op.confirm_stopped(msg, 0.5) == ["F1"]
+    assert op.confirm_stopped(msg, 0.5) == (["F1"], [])
     assert time.monotonic() - t0 < 2.0
 
 
 def test_no_live_process_is_no_confirmation() -> None:
     op, _ = _fleet()
-    assert op.confirm_stopped(op.estop("test"), 0.3) == ["no live process"]
+    assert op.confirm_stopped(op.estop("test"), 0.3) == (["no live process"], [])

@@ -15,6 +15,9 @@ predecessor pose) into a bounded body command:
   (curvature feed-forward: without it lateral errors grow down a predecessor-following chain);
 * a tracking law from :mod:`convoy.agents.core.controllers` (Kanayama by default, see
   :class:`PathFollower`) closes the remaining error;
+* with a measured spacing and lateral offset (a fused relative sensor,
+  :meth:`PathFollower.measured`) two terms more: an integral on the lateral offset and a lead on
+  the predecessor's braking;
 * ``gap_error = (pred_s - s_own) - gap`` where ``s_own`` is the follower's projection on the trail
   (positive: it has fallen behind); ``lateral_error`` is its signed distance from the trail
   (positive: left of the trail's direction).
@@ -63,6 +66,8 @@ _KAPPA_HALF: Final = 0.02  # m: curvature = heading change over +-2 cm of trail 
 _REVERSE_TOL: Final = 0.002  # m / (m/s): pred_s drops or pred_v below -this => reversing
 _DV_TAU: Final = 0.1  # s: low-pass on the predecessor's acceleration estimate
 _SEARCH: Final = 0.5  # m: own-progress search half-width around s* (keeps off crossing branches)
+_INT_MIN_V: Final = 0.02  # m/s: the lateral integral learns only above this predecessor speed
+_INT_MAX: Final = 0.02  # m: bound on the lateral integral's shift of the reference
 
 
 def _positive(name: str, value: float) -> float:
@@ -285,6 +290,12 @@ SPEED_MARGIN = 0.05
 _FF_TAU: Final = 0.5  # s: low-pass on the predecessor's speed (pose noise must not open the cap)
 _GOV_HALF: Final = 0.1  # m: half the arc the governor's curvature is averaged over
 _LEAD_MAX: Final = 0.05  # m: the reference point's largest lead on the follower's own progress
+#: 1/s: the lateral integral's gain with a measured lateral offset (PathFollower.measured); its
+#: time constant, a few seconds, is well below the lateral loop's own bandwidth.
+MEASURED_KI_LATERAL: Final = 0.3
+#: s: the reference speed's lead with a measured spacing (PathFollower.measured): about the
+#: motor's time constant plus the control step the predecessor's pose is late.
+MEASURED_LEAD: Final = 0.1
 #: Share of max_wheel_speed every wheel cap allows at least: near rest (the start, a creep into
 #: the gap) and on slow paths, a robot must still be able to steer.
 FLOOR_SHARE: Final = 0.1
@@ -348,6 +359,28 @@ class PathFollower:
         #: The largest wheel speed (rad/s) the path allows this robot (see logic.wheel_envelope),
         #: or None while the chain has not passed one down.
         self.envelope: float | None = None
+        #: 1/s, integral gain on the lateral error (0: off; :meth:`measured`).
+        self.ki_lateral = 0.0
+        #: s: how far the reference speed leads the predecessor's (its acceleration times this;
+        #: 0: off; :meth:`measured`).
+        self.lead_time = 0.0
+        self._lat_i = 0.0  # m: the reference's lateral shift the integral has built
+
+    def measured(self, on: bool) -> None:
+        """Switch the terms that need a measured spacing and lateral offset (a fused relative
+        sensor), off by default, so a follower without one is what it always was:
+
+        * the lateral integral (:data:`MEASURED_KI_LATERAL`, see :meth:`_shift`): against the
+          follower's own drifting estimate it would chase the estimate's drift;
+        * the braking lead (:data:`MEASURED_LEAD`): while the predecessor slows, the reference
+          speed leads its speed by its deceleration times the lead, for the follower's motor
+          lag and the control step its predecessor's pose is late. Without it a follower
+          brakes late when its predecessor stops and, never driving backwards, stays a
+          centimetre too close for the rest of the run; on the estimates alone that
+          centimetre was within their drift.
+        """
+        self.ki_lateral = MEASURED_KI_LATERAL if on else 0.0
+        self.lead_time = MEASURED_LEAD if on else 0.0
 
     def soft_start(self) -> None:
         """After a resume: close the gap error built up while stopped over SOFT_START s, not at
@@ -390,6 +423,21 @@ class PathFollower:
         s_own, lateral = trail.project(x, y, lo_lim, hi_lim)
         self._s_own = s_own
         return s_own, lateral
+
+    def _shift(
+        self, xr: float, yr: float, thr: float, lateral: float, v: float, dt: float
+    ) -> tuple[float, float]:
+        """The reference point moved sideways by the lateral integral. The follower's own wheels
+        (a radius or track error) turn it at a rate the inner law does not predict, and a
+        proportional law settles at the lateral offset that makes up for it; running a few mm
+        outside a curve makes a follower travel more than its predecessor, which shows as
+        spacing error. The integral moves the reference until the measured offset is zero. It
+        learns only while driving (the offset's cause scales with speed) and is bounded."""
+        if dt > 0 and v > _INT_MIN_V:
+            i = self._lat_i - self.ki_lateral * lateral * dt
+            self._lat_i = max(-_INT_MAX, min(_INT_MAX, i))
+        d = self._lat_i
+        return xr - d * math.sin(thr), yr + d * math.cos(thr)
 
     def hold(self) -> FollowerCommand:
         """A zero command in state ``holding`` (the caller's verdict: stale or lost predecessor).
@@ -449,6 +497,8 @@ class PathFollower:
         # the gap closes at the governed speed.
         s_ref = min(s_star, s_own + _LEAD_MAX)
         xr, yr, thr, kappa = trail.at(s_ref)
+        if self.ki_lateral > 0.0:
+            xr, yr = self._shift(xr, yr, thr, lateral, v_now, dt)
         gap_error = (pred_s_now - s_own) - self.gap
         if self._soft < 1.0 and dt > 0:
             self._soft = min(1.0, self._soft + dt / SOFT_START)
@@ -465,6 +515,10 @@ class PathFollower:
             self._dv += min(1.0, dt / _DV_TAU) * (raw - self._dv)
         self._pred_v = max(0.0, pred_v)
         dv = self._dv
+        if self.lead_time > 0.0 and dv < 0.0:
+            # Braking only: a lead on every speed change also leads the predecessor's own
+            # overshoot, and down a chain that compounds (the speed-step test grows).
+            v_ref = max(0.0, min(self._v_lim, v_ref + self.lead_time * dv, v_cap))
         ref = RefSample(xr, yr, thr, v_ref, kappa * v_ref, dv, kappa * dv, 0.0, s_ref, kappa)
         if self._holding:
             self.controller.reset(0.0)

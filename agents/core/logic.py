@@ -37,7 +37,11 @@ from dataclasses import replace
 from convoy.agents.core.controllers import PointToPointController, make_controller, to_wheels
 from convoy.agents.core.estimator import Estimate, Estimator
 from convoy.agents.core.follower import FLOOR_SHARE, MimicFollower, PathFollower
-from convoy.agents.core.relative_fusion import RelativeFusion, RelativeMeasurement
+from convoy.agents.core.relative_fusion import (
+    DeadReckoning,
+    RelativeFusion,
+    RelativeMeasurement,
+)
 from convoy.agents.core.trajectories import (
     DEFAULT_ACCEL,
     RefSample,
@@ -400,6 +404,9 @@ class FollowerLogic(_RobotLogic):
         #: The relative sensor's fusion (track mode); inactive until a measurement is fused.
         self.fusion: RelativeFusion | None = RelativeFusion() if mode == "track" else None
         self._detail = ("", -math.inf, "")  # (sensor state, robot time made, detail)
+        self._smooth = False
+        self._own_dr = DeadReckoning()
+        self._pred_dr = DeadReckoning()
 
     def on_relative(self, m: RelativeMeasurement) -> None:
         """A measurement of the predecessor by this robot's relative sensor (any order: each
@@ -446,8 +453,21 @@ class FollowerLogic(_RobotLogic):
         est, dt = self._estimate(fb)
         pose = pose_from_estimate(est, fb.step)
         fusion = self.fusion
+        # From the step after the first fused measurement on, both robots' poses are the ones
+        # rebuilt from their arc length and heading (DeadReckoning: smooth, so the frame
+        # offset can follow them); decided before this step's fusion, so the same in every run.
+        smooth = fusion is not None and fusion.active
+        if smooth != self._smooth:
+            self._own_dr.reset()
+            self._pred_dr.reset()
+            self._smooth = smooth
+            self.follower.measured(smooth)
+        ox, oy, oth = est.x, est.y, est.theta
+        if smooth:
+            ox, oy, oth = self._own_dr.update(est.x, est.y, est.theta, est.arc_length)
+        sx, sy = ox, oy
         if fusion is not None:
-            fusion.own(fb.robot_time, est.x, est.y, est.theta)
+            fusion.own(fb.robot_time, ox, oy, oth)
             if relative is not None:
                 fusion.add(relative)
         if self.stopped:
@@ -474,9 +494,12 @@ class FollowerLogic(_RobotLogic):
                 if fusion is not None:
                     fusion.reset()  # a restarted predecessor's estimate is a new frame
             self._pred_epoch = epoch
-        ox, oy, oth = est.x, est.y, est.theta
+        px, py, pth = pred.x, pred.y, pred.theta
+        if smooth:
+            s_pred = pred.arc_length + self._pred_offset
+            px, py, pth = self._pred_dr.update(px, py, pth, s_pred)
         if fusion is not None:
-            fusion.pred(pred.robot_time, pred.x, pred.y, pred.theta)
+            fusion.pred(pred.robot_time, px, py, pth)
             if fusion.active:
                 # The follower steers in its predecessor's frame: the trail stays the
                 # predecessor's own consistent history, and only the follower's pose now moves
@@ -489,9 +512,9 @@ class FollowerLogic(_RobotLogic):
             ox,
             oy,
             oth,
-            pred.x,
-            pred.y,
-            pred.theta,
+            px,
+            py,
+            pth,
             pred.v,
             pred.arc_length + self._pred_offset,
             dt if dt > 0 else 1e-3,
@@ -507,6 +530,8 @@ class FollowerLogic(_RobotLogic):
             detail = self._relative_detail(fusion, fb.robot_time, out.gap_error)
             if fusion.active:
                 rx, ry, rth = fusion.transform(ref.x, ref.y, ref.theta)
+                # Back from the rebuilt frame to the robot's own estimate's.
+                rx, ry = rx + est.x - sx, ry + est.y - sy
                 ref = replace(ref, x=rx, y=ry, theta=rth)
         return Decision(
             pose,

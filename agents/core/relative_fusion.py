@@ -43,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 from convoy.protocol.angles import wrap_angle
 
-__all__ = ["RelativeFusion", "RelativeMeasurement"]
+__all__ = ["DeadReckoning", "RelativeFusion", "RelativeMeasurement"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -258,6 +258,39 @@ class RelativeFusion:
             age = "never" if math.isinf(quiet) else f"{quiet:.1f} s"
             return f"relative {self.sensor} silent ({age}): {held}; {counts}"
         return f"relative {self.sensor}: fused; {counts}"
+
+
+class DeadReckoning:
+    """A robot's path rebuilt from its estimate's arc length and heading alone.
+
+    An estimator that fuses a compass in one filter with the position (the Kalman estimator)
+    revises the position at a fix: the estimate jumps by millimetres to centimetres, sideways or
+    along, at rest too. The frame offset is a slow random walk and cannot follow a jump in
+    either robot's estimate (the gate rejects the measurements until its covariance has grown);
+    and a trail recorded before the jump no longer lies where the robot's estimate now is, so a
+    follower tied to that estimate by a measurement sees itself off a trail it is on. Rebuilt
+    from ``arc_length`` and ``theta`` (each step's travel along the mean of the two headings),
+    the path is smooth: it drifts as odometry does, slowly, which is what the frame offset
+    models and absorbs. It starts at the estimate it is first given."""
+
+    def __init__(self) -> None:
+        self._last: tuple[float, float, float, float] | None = None  # x, y, theta, s
+
+    def reset(self) -> None:
+        self._last = None
+
+    def update(self, x: float, y: float, theta: float, s: float) -> tuple[float, float, float]:
+        """The rebuilt pose for an estimate (x m, y m, theta rad, arc length s m)."""
+        last = self._last
+        if last is None or not all(math.isfinite(v) for v in last):
+            self._last = (x, y, theta, s)
+            return x, y, theta
+        lx, ly, lth, ls = last
+        ds = s - ls
+        mid = lth + 0.5 * wrap_angle(theta - lth)
+        nx, ny = lx + ds * math.cos(mid), ly + ds * math.sin(mid)
+        self._last = (nx, ny, theta, s)
+        return nx, ny, theta
 
 
 def _push(hist: deque[tuple[float, float, float, float]], t: float, *pose: float) -> None:

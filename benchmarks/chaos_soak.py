@@ -32,7 +32,8 @@ WebSocket read with the ``websockets`` package) checks, continuously:
 6. tracking resumes (every robot ``tracking``) within 3 s of each operator resume.
 
 It prints the faults, the violations (the target is none) and the recovery times, and writes them
-as JSON with ``--json``. ``--duration 1200`` is the full soak; the suite runs a short one.
+as JSON with ``--json``. ``--duration 1200`` is the full soak (counted from the convoy's first
+tracking, after start-up); the suite runs a short one.
 """
 
 from __future__ import annotations
@@ -481,7 +482,9 @@ def main() -> int:
         first = restore()
         if first is None:
             obs.violate("never_tracking_at_start")
-        end = t0 + args.duration
+        # The soak's time counts from the convoy's first tracking: how long the processes take
+        # to start on a loaded machine does not take faults from it.
+        end = time.monotonic() + args.duration
         while time.monotonic() < end:
             wait = rng.uniform(lo, hi)
             if time.monotonic() + wait > end:

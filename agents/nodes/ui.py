@@ -37,6 +37,7 @@ import json
 import logging
 import math
 import queue
+import re
 import threading
 import time
 from collections import deque
@@ -173,6 +174,23 @@ class _Series:
         return start + len(rows), rows
 
 
+#: A follower's status detail opens with its measured spacing beside the desired one
+#: (``spacing 0.301 m (desired 0.300); ...``, FollowerLogic) when a relative sensor is on.
+_SPACING = re.compile(r"^spacing (-?\d+(?:\.\d+)?) m \(desired (\d+(?:\.\d+)?)\)")
+
+
+def spacing_of(detail: str) -> tuple[float, float] | None:
+    """(measured, desired) spacing in m from a follower's status detail, or None without one."""
+    m = _SPACING.match(detail or "")
+    return (float(m.group(1)), float(m.group(2))) if m else None
+
+
+def with_spacing(row: dict[str, Any]) -> dict[str, Any]:
+    """A status row with ``spacing_m`` and ``desired_spacing_m`` (None when not reported)."""
+    sp = spacing_of(str(row.get("detail") or ""))
+    return {**row, "spacing_m": sp[0] if sp else None, "desired_spacing_m": sp[1] if sp else None}
+
+
 def _r(v: float, nd: int = 4) -> float:
     return round(v, nd)
 
@@ -238,7 +256,7 @@ class UiState:
         """Recompute the status rows and latches (call on the station's thread)."""
         from convoy.agents.nodes.ground import outstanding_latches, status_table
 
-        rows = status_table(self.station)
+        rows = [with_spacing(r) for r in status_table(self.station)]
         latches = tuple(sorted(outstanding_latches(self.station)))
         with self._lock:
             self._rows, self._latches = rows, latches

@@ -147,3 +147,35 @@ def test_live_state_trails_errors_and_leader_minus_follower() -> None:
     assert {r["id"]: r["state"] for r in snap["robots"]}.keys() >= {"L", "F1"}
     again, _ = ui.state.snapshot(cursor, 0)
     assert again["series"] == {}  # nothing new since the cursor
+
+
+def test_the_measured_spacing_is_in_the_snapshot_beside_the_desired() -> None:
+    from convoy.agents.nodes.ui import spacing_of
+
+    ui, net = server("127.0.0.1:8080")
+    agent = net.bus("agent")
+    _tokens = [
+        agent.declare_token(keys.alive_key("lab", role, rid))
+        for rid, role in (("L", "leader"), ("F1", "follower"), ("F2", "follower"))
+    ]
+    detail = "spacing 0.297 m (desired 0.300); relative camera: fused; fused 12/14, rejected 2"
+    agent.publish(keys.status_key("lab", "L"), Status(role="leader", state="tracking"), QoS.COMMAND)
+    agent.publish(
+        keys.status_key("lab", "F1"),
+        Status(role="follower", state="tracking", follows="L", detail=detail),
+        QoS.COMMAND,
+    )
+    agent.publish(
+        keys.status_key("lab", "F2"),
+        Status(role="follower", state="tracking", follows="F1", detail="predecessor stale"),
+        QoS.COMMAND,
+    )
+    ui.station.poll()
+    ui.state.refresh_table()
+    snap, _ = ui.state.snapshot({}, -1)
+    rows = {r["id"]: r for r in snap["robots"]}
+    assert (rows["F1"]["spacing_m"], rows["F1"]["desired_spacing_m"]) == (0.297, 0.3)
+    for rid in ("L", "F2"):  # no sensor, no spacing: the page shows "-"
+        assert rows[rid]["spacing_m"] is None and rows[rid]["desired_spacing_m"] is None
+    assert spacing_of("spacing -0.010 m (desired 0.450); x") == (-0.01, 0.45)
+    assert spacing_of("relative camera silent") is None

@@ -60,6 +60,8 @@
         "<td>" + esc(r.id) + "</td><td>" + esc(r.role) + "</td><td>" + (r.alive ? "yes" : "NO") +
         '</td><td class="state ' + esc(r.state) + '">' + esc(r.state) + "</td><td>" + esc(r.follows || "-") +
         '</td><td class="num">' + (r.tracking_error_m == null ? "-" : (1000 * r.tracking_error_m).toFixed(1) + " mm") +
+        '</td><td class="num spacing">' + (r.spacing_m == null ? "-" :
+          (1000 * r.spacing_m).toFixed(0) + " / " + (1000 * r.desired_spacing_m).toFixed(0) + " mm") +
         '</td><td class="num">' + (r.age_s == null ? "-" : r.age_s.toFixed(1) + " s") +
         '</td><td class="num" title="' + esc(rej.join(", ")) + '">' + total +
         "</td><td>" + esc(r.detail) + "</td></tr>";

@@ -37,6 +37,7 @@ from convoy.agents.runtime.agent import NO_FEEDBACK
 from convoy.agents.runtime.flags import add_run_args, count
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 from convoy.agents.tools.nodespec import NodeSpec
+from convoy.agents.tools.report import spacing
 from convoy.agents.tools.track import (
     Progress,
     RunSpec,
@@ -343,6 +344,8 @@ class Demo:
         report["final_states"] = states
         report["final_rejected"] = rejected
         report["mode"] = "lockstep" if self.lockstep else "realtime"
+        # Each follower's true spacing beside the desired one (beside the ground's own keys).
+        report["spacing"] = spacing(report)
         if len(pace) >= 2 and pace[-1][0] > pace[0][0]:
             (w0, t0), (w1, t1) = pace[0], pace[-1]
             report["sim_pace"] = {"sim_s_per_wall_s": (t1 - t0) * 1e9 / (w1 - w0),

@@ -9,7 +9,8 @@ the robots' trails), a Rerun recording (``.rrd``) written by ``convoy demo --rrd
   squares, as in the paper's GUI);
 * ``error_x.png``, ``error_y.png``, ``error_theta.png``: leader minus follower x, y and heading
   over time (the paper's figures 4-6);
-* ``metrics.md``: the metrics table as Markdown.
+* ``metrics.md``: the metrics table as Markdown, with each follower's spacing at the end of the
+  run beside the desired one (:func:`spacing`).
 
 Plotting uses matplotlib (the ``viz`` extra) with the non-interactive Agg backend, so it runs on a
 headless machine.
@@ -33,7 +34,7 @@ from numpy.typing import NDArray
 #: such as /dev/zero would feed the parser.
 MAX_REPORT_BYTES = 1 << 30
 
-__all__ = ["load_run", "markdown_table", "write_report"]
+__all__ = ["load_run", "markdown_table", "spacing", "write_report"]
 
 Trails = dict[str, NDArray[np.float64]]  # id -> columns t, x, y, theta
 
@@ -190,13 +191,61 @@ def _checked(path: str, report: Any, trails: Trails) -> tuple[dict[str, Any], Tr
     return report, trails
 
 
-def markdown_table(report: dict[str, Any]) -> str:
+def _travelled(rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cumulative distance along a trail's points, m."""
+    d = np.hypot(np.diff(rows[:, 1]), np.diff(rows[:, 2]))
+    return np.concatenate([[0.0], np.cumsum(d)])
+
+
+def spacing(report: dict[str, Any], trails: Trails | None = None) -> dict[str, dict[str, float]]:
+    """Each follower's true spacing from its predecessor, from the trails (the report's own
+    ``trails`` when none are given): the distance the predecessor travelled minus its own, plus
+    the distance they started apart, at every point of the follower's trail; the same arc-length
+    gap the report's ``rms_gap_error_m`` is the error of. ``desired_m`` is the start spacing: a
+    convoy run starts every follower at its desired gap behind the robot it follows (with
+    ``--headway`` the desired spacing grows with speed, and this is the standstill one).
+
+    ``{id: {"desired_m", "final_m", "mean_m", "min_m", "max_m"}}``; robots that are no followers,
+    or whose trails are missing, are left out."""
+    if trails is None:
+        trails = {}
+        for rid, v in (report.get("trails") or {}).items():
+            try:
+                trails[rid] = np.asarray(v, dtype=np.float64).reshape(-1, 4)
+            except (TypeError, ValueError):
+                continue
+    out: dict[str, dict[str, float]] = {}
+    for rid, r in (report.get("robots") or {}).items():
+        pred = r.get("follows") if isinstance(r, dict) else None
+        if r.get("role") != "follower" or pred not in trails or rid not in trails:
+            continue
+        a, b = trails[pred], trails[rid]
+        if len(a) < 2 or len(b) < 2 or not (np.diff(a[:, 0]) > 0).all():
+            continue
+        start = math.hypot(a[0, 1] - b[0, 1], a[0, 2] - b[0, 2])
+        gap = start + np.interp(b[:, 0], a[:, 0], _travelled(a)) - _travelled(b)
+        out[rid] = {
+            "desired_m": start,
+            "final_m": float(gap[-1]),
+            "mean_m": float(gap.mean()),
+            "min_m": float(gap.min()),
+            "max_m": float(gap.max()),
+        }
+    return out
+
+
+def markdown_table(report: dict[str, Any], trails: Trails | None = None) -> str:
+    """The metrics table; the last column is each follower's spacing at the end of the run
+    beside the desired one (:func:`spacing`, from ``trails`` or the report's own)."""
     head = (
         "| robot | role | follows | rms pos (mm) | max pos (mm) | rms lat (mm) | max lat (mm) "
-        "| rms heading (deg) | rms gap (mm) |"
+        "| rms heading (deg) | rms gap (mm) | spacing end / desired (mm) |"
     )
-    lines = [head, "|" + "---|" * 9]
+    lines = [head, "|" + "---|" * 10]
+    spaced = spacing(report, trails)
     for rid, r in report.get("robots", {}).items():
+        sp = spaced.get(rid)
+        at_end = f"{1000 * sp['final_m']:.1f} / {1000 * sp['desired_m']:.0f}" if sp else "-"
 
         def mm(key: str, r: dict[str, Any] = r) -> str:
             v = r.get(key)
@@ -206,9 +255,9 @@ def markdown_table(report: dict[str, Any]) -> str:
         lines.append(
             f"| {rid} | {r.get('role', '?')} | {r.get('follows') or '-'} | {mm('rms_position_m')} "
             f"| {mm('max_position_m')} | {mm('rms_lateral_m')} | {mm('max_lateral_m')} "
-            f"| {math.degrees(deg):.2f} | {mm('rms_gap_error_m')} |"
+            f"| {math.degrees(deg):.2f} | {mm('rms_gap_error_m')} | {at_end} |"
             if isinstance(deg, (int, float))
-            else f"| {rid} | {r.get('role', '?')} | - | - | - | - | - | - | - |"
+            else f"| {rid} | {r.get('role', '?')} | - | - | - | - | - | - | - | {at_end} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -293,7 +342,7 @@ def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[s
 
     md = os.path.join(out_dir, "metrics.md")
     with open(md, "w") as fh:
-        fh.write(markdown_table(report))
+        fh.write(markdown_table(report, trails))
     written.append(md)
     return written
 

@@ -54,3 +54,12 @@ def test_lockstep_demo_with_a_relative_sensor_equals_track(tmp_path: Path, senso
     blind = _numbers(_run(tmp_path, "track", *flags[:-4], "--seed", "3")["robots"])
     assert blind["F1.rms_lateral_m"] != pytest.approx(want["F1.rms_lateral_m"], rel=1e-3)
     assert ref["relative"]["F1"]["delivered"] > 0
+    # The demo's report gives each follower's spacing beside the desired one, the same as the
+    # report command reads from track's trails.
+    from convoy.agents.tools.report import spacing
+
+    assert set(rep["spacing"]) == {"F1", "F2"}
+    for rid, sp in spacing(ref).items():
+        for key, value in sp.items():
+            assert rep["spacing"][rid][key] == pytest.approx(value, abs=1e-9), (rid, key)
+        assert sp["desired_m"] == pytest.approx(0.30, abs=1e-4)

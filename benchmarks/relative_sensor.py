@@ -12,8 +12,12 @@ size 1 m, ``realistic`` noise, the SMC leader,
 
 Prints a Markdown table per shape: the mean over the seeds, and the worst seed in brackets.
 
+``--phases`` prints instead what the two followers' gap error is made of: its rms over the start
+(the first 3 s), the driving, the stop (3 s from the leader's coming to rest at the end of the
+path) and the rest of the run at a standstill, and the mean gap error at the standstill.
+
     .venv/bin/python benchmarks/relative_sensor.py [--seeds 0-4] [--shapes circle,figure8]
-        [--sensors none,uwb,lidar,camera] [--duration 60] [--workers 2] [--no-chain]
+        [--sensors none,uwb,lidar,camera] [--duration 60] [--workers 2] [--no-chain] [--phases]
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import argparse
 from multiprocessing import Pool
 
 import numpy as np
+from convoy.agents.core.metrics import gap_errors
 from convoy.agents.tools.track import RunSpec, run_track
 
 SENSORS = ("none", "uwb", "lidar", "camera")
@@ -44,6 +49,52 @@ def one(job: Job) -> tuple[Job, list[float]]:
     return job, [tail, worst["peak_ratio"], worst["hinf"], worst["rms_ratio"]]
 
 
+PHASES = ("start", "driving", "stop", "standstill")
+
+
+def phases(job: Job) -> tuple[Job, list[float]]:
+    """F1's and F2's rms gap error per phase, mm, then each one's mean at the standstill."""
+    sensor, shape, seed, duration, followers = job
+    run = RunSpec(shape=shape, seed=seed, duration=duration, relative=sensor, followers=followers)
+    rec = run_track(run).recorder
+    t = np.asarray(rec.series["L"].t)
+    s = rec.series["L"].arrays("truth")[:, 3]
+    moving = np.nonzero(np.abs(np.diff(s)) > 1e-5)[0]
+    t_stop = float(t[moving[-1] + 1]) if len(moving) else float(t[-1])
+    masks = [t < 3.0, (t >= 3.0) & (t < t_stop), (t >= t_stop) & (t < t_stop + 3.0)]
+    masks.append(t >= t_stop + 3.0)
+    out, rest = [], []
+    for rid in ("F1", "F2"):
+        e = 1000.0 * gap_errors(rec, rid)
+        out += [float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan") for m in masks]
+        rest.append(float(e[masks[3]].mean()) if masks[3].any() else float("nan"))
+    return job, out + rest
+
+
+def print_phases(ns: argparse.Namespace, seeds: list[int], shapes: list[str]) -> None:
+    sensors = ns.sensors.split(",")
+    jobs: list[Job] = [
+        (s, sh, sd, ns.duration, 2) for sh in shapes for s in sensors for sd in seeds
+    ]
+    with Pool(ns.workers) as pool:
+        results: dict[Job, list[float]] = dict(pool.map(phases, jobs))
+    print(
+        f"convoy track, {ns.duration:g} s, 0.2 m/s, size 1 m, realistic, seeds {ns.seeds}: "
+        "rms gap error by phase, mm, mean (worst seed)\n"
+    )
+    cols = [f"{f} {p}" for f in ("F1", "F2") for p in PHASES]
+    for sh in shapes:
+        print(f"### {sh}\n")
+        print("| sensor | " + " | ".join(cols) + " | F1 mean at rest | F2 mean at rest |")
+        print("| --- " * (len(cols) + 3) + "|")
+        for s in sensors:
+            rows = [results[(s, sh, sd, ns.duration, 2)] for sd in seeds]
+            cells = [cell([r[i] for r in rows], 1) for i in range(len(cols))]
+            cells += [f"{np.mean([r[i] for r in rows]):.1f}" for i in (8, 9)]
+            print(f"| `{s}` | " + " | ".join(cells) + " |")
+        print()
+
+
 def seeds_of(text: str) -> list[int]:
     if "-" in text:
         lo, hi = text.split("-", 1)
@@ -64,9 +115,13 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-chain", action="store_true", help="skip the 10-chain runs")
+    ap.add_argument("--phases", action="store_true", help="the gap error by phase instead")
     ns = ap.parse_args()
     seeds = seeds_of(ns.seeds)
     shapes = ns.shapes.split(",")
+    if ns.phases:
+        print_phases(ns, seeds, shapes)
+        return
     sensors = ns.sensors.split(",")
     jobs: list[Job] = [
         (s, sh, sd, ns.duration, 2) for sh in shapes for s in sensors for sd in seeds

@@ -8,14 +8,15 @@ import math
 import os
 import subprocess
 import sys
-import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path as FsPath
 from typing import Any
 
+from convoy.agents.runtime.operator import Operator
 from convoy.agents.runtime.processes import convoy_command
+from convoy.agents.runtime.station import GroundStation
 from convoy.agents.tools.track import chain_layout, start_poses
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Received, Subscription
@@ -141,6 +142,7 @@ class Watcher:
         self.alive = self.bus.watch_alive(keys.alive_key(fleet, any_, any_))
         self.truth: dict[str, list[Received[Pose]]] = defaultdict(list)
         self.status: dict[str, list[Received[Status]]] = defaultdict(list)
+        self._operator: Operator | None = None
 
     def connect_args(self) -> list[str]:
         return ["--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0"]
@@ -212,19 +214,19 @@ class Watcher:
         return out[0]
 
     def send_path(self, leader: str, path: Path, timeout: float = 15.0) -> None:
-        """Send until acknowledged, as ``convoy ground path`` does: a put made before the new
-        leader's subscription has reached this session finds no route."""
-        last_sent = [0.0]
+        """What ``convoy ground path`` does (the operator client's own code): wait for the leader,
+        send until its answer arrives, and raise on a refusal or an answer that cannot be
+        trusted."""
+        self.operator.send_path(leader, path, wait=timeout)
 
-        def acked() -> bool:
-            if any(r.message.path_id == path.path_id for r in self.status.get(leader, [])):
-                return True
-            if time.monotonic() - last_sent[0] > 0.5:
-                self.bus.publish(keys.path_key(self.fleet, leader), path, QoS.COMMAND)
-                last_sent[0] = time.monotonic()
-            return False
-
-        self.wait(acked, timeout, f"{leader} to acknowledge path {path.path_id}")
+    @property
+    def operator(self) -> Operator:
+        """The operator client on this session, with a station that only listens (made on first
+        use: most tests send no path)."""
+        if self._operator is None:
+            station = GroundStation(self.bus, self.fleet, serve=False)
+            self._operator = Operator.of(station)
+        return self._operator
 
     def close(self) -> None:
         self.bus.close()

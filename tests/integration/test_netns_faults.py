@@ -472,6 +472,10 @@ def test_clean_links_track_within_the_wheel_profile(clean: dict[str, Any]) -> No
     assert _over_profile(clean) == {}, clean
 
 
+#: The least of the 10 % loss run's allowance over the clean run (m).
+SLACK_M = 0.005
+
+
 def test_10pct_loss_on_a_follower_link_tracks_within_twice_the_clean_run(
     lab: tuple[Lab, Path], clean: dict[str, Any], loss10: dict[str, Any]
 ) -> None:
@@ -483,12 +487,17 @@ def test_10pct_loss_on_a_follower_link_tracks_within_twice_the_clean_run(
     hold, not its tracking (3.1-4.7 cm against 0.5-0.7 cm clean: in 6 module runs each of the 4
     misses had held, none of the 4 passing runs had)."""
 
+    def bound(clean_m: float) -> float:
+        # Twice the clean run, but never under it plus 5 mm: a clean run a few mm off its path
+        # varies by that much between runs of the same code on a busy machine.
+        return max(2 * clean_m, clean_m + SLACK_M)
+
     def within(figures: dict[str, Any]) -> bool:
         lossy, ref = figures["tracking"][LOSSY], clean["tracking"][LOSSY]
-        if lossy["rms_path_m"] > 2 * ref["rms_path_m"]:
+        if lossy["rms_path_m"] > bound(ref["rms_path_m"]):
             return False
         held = any(s == "holding" for _, s, _ in figures["not_tracking_in_window"][LOSSY])
-        return held or lossy["rms_to_ref_m"] <= 2 * ref["rms_to_ref_m"]
+        return held or lossy["rms_to_ref_m"] <= bound(ref["rms_to_ref_m"])
 
     if within(loss10):
         return

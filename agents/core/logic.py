@@ -204,6 +204,8 @@ class LeaderLogic(_RobotLogic):
         #: The path's wheel envelope (rad/s), or None: no path, or the point-to-point law, whose
         #: own speed law stops at every point.
         self.envelope: float | None = None
+        #: The reference speed of the last tracking step, m/s.
+        self.ref_v = 0.0
 
     def set_path(self, path: Path) -> Trajectory:
         """Adopt a new path (raises InfeasibleError/ConfigError before changing anything)."""
@@ -238,6 +240,23 @@ class LeaderLogic(_RobotLogic):
         # at rest (it did: 12.9 rad/s against a 7.1 rad/s profile at the start of a circle).
         self._last_time = None
         return traj
+
+    def join(self, within: float) -> bool:
+        """Start the adopted reference at the point nearest the robot that runs along its heading
+        (within ``within`` m), from rest, instead of at the path's start: a leader restarted
+        part-way along its path resumes from where it is. False (nothing changed): no such point.
+
+        From the start, the reference would be behind the robot or on the path's far side, and
+        the law tracks a reference behind it backwards, its heading error settling at pi."""
+        if self.trajectory is None:
+            return False
+        est = self.estimator.current()
+        t = self.trajectory.nearest_time(est.x, est.y, est.theta, within)
+        if t is None:
+            return False
+        self.t_ref = t
+        self.rate = 0.0  # ramped up from rest, as after a re-time
+        return True
 
     def retime(self) -> None:
         """Re-time the reference from where the robot is at the next feedback (after a resume)."""
@@ -302,6 +321,7 @@ class LeaderLogic(_RobotLogic):
             # No schedule to re-time; a gap must not license a jump in speed, though.
             return self._goto(est, pose, fb.step, min(dt, 0.1))
         ref, dt = self._advance(traj, est.x, est.y, dt)
+        self.ref_v = ref.v
         err = math.hypot(est.x - ref.x, est.y - ref.y)
         if self.t_ref > traj.duration and err < 0.05 and abs(est.v) < 0.01:
             self.finished = True

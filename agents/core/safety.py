@@ -17,6 +17,8 @@ No bus and no clock: times come in as arguments, so each rule is tested on its o
 * :func:`restart_reason`: a robot restarted when its feedback's header epoch changes, or its
   ``step`` or ``robot_time`` goes backwards; its ticks then start from a new zero and must not be
   read as a movement.
+* :class:`AgainstReference`: a tracking robot whose motion runs against its reference (backwards
+  while the reference goes forwards, or farther from it than a bound): the agent latches a hold.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from convoy.protocol.messages import EncoderFeedback, Header, random_bits63
 
 __all__ = [
     "DRIFT_ALLOWANCE",
+    "AgainstReference",
     "AgeMeter",
     "Latches",
     "Outage",
@@ -208,3 +211,51 @@ class AgeMeter:
         """The run's measured offset (receiver minus sender, transit included), if heard."""
         low = self._low.get((source, epoch))
         return None if low is None else low[0]
+
+
+#: Backward travel (m) in one run, while the reference goes forwards, that a tracking robot is
+#: held for: a leader that backs a few centimetres onto its reference is correcting; one that keeps
+#: backing is tracking the reference the wrong way round (heading error near pi).
+MAX_BACKWARDS = 0.2
+#: A speed (m/s) below which the robot counts as at rest, not reversing: encoder noise.
+REST_SPEED = 0.01
+
+
+class AgainstReference:
+    """Whether a tracking robot's motion runs against its reference.
+
+    Fed each tracking step's estimated speed, reference speed, robot time and tracking error. It
+    trips when the robot has backed more than ``max_backwards`` m in one run while the reference
+    moved forwards, or when the tracking error passes ``max_error`` m; :meth:`check` then names
+    why. :meth:`reset` starts afresh (a new path, a resume)."""
+
+    def __init__(self, max_error: float, max_backwards: float = MAX_BACKWARDS) -> None:
+        if not max_error > 0 or not max_backwards > 0:
+            raise ValueError(
+                f"bounds must be positive (max_error {max_error}, max_backwards {max_backwards})"
+            )
+        self.max_error = max_error
+        self.max_backwards = max_backwards
+        self.backed = 0.0
+        self._last_time: float | None = None
+
+    def reset(self) -> None:
+        self.backed = 0.0
+        self._last_time = None
+
+    def check(self, v: float, v_ref: float, robot_time: float, error: float) -> str | None:
+        """Why the robot runs against its reference (None: it does not)."""
+        dt = 0.0 if self._last_time is None else max(0.0, robot_time - self._last_time)
+        self._last_time = robot_time
+        if error > self.max_error:
+            return f"tracking error {error:.2f} m past the {self.max_error:g} m bound"
+        if v < -REST_SPEED and v_ref > 0.0:
+            self.backed += -v * dt
+        else:
+            self.backed = 0.0
+        if self.backed > self.max_backwards:
+            return (
+                f"driving backwards against its reference ({self.backed:.2f} m while the "
+                "reference goes forwards)"
+            )
+        return None

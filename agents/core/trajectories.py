@@ -286,6 +286,16 @@ class Trajectory:
             np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64), self._lateral_line
         )
 
+    def nearest_time(self, x: float, y: float, theta: float, within: float) -> float | None:
+        """The trajectory time of the point nearest (x, y) whose heading runs within 90 degrees of
+        ``theta`` and that lies at most ``within`` m away, the earliest of equals (None: no such
+        point). Where a robot facing ``theta`` joins the path without driving it backwards."""
+        d2 = (self._x - x) ** 2 + (self._y - y) ** 2
+        ok = (np.cos(self._th - theta) > 0.0) & (d2 <= within * within)
+        if not bool(np.any(ok)):
+            return None
+        return float(self._t[int(np.argmin(np.where(ok, d2, np.inf)))])
+
     def points(self, n: int = 500) -> Array:
         """``n`` points (x, y) evenly spaced in arc length, shape (n, 2), for plots."""
         n = max(2, int(n))

@@ -8,6 +8,18 @@ carries on with the old path, and refused if it takes longer than ``--path-build
 (``path_build_timeout``). An infeasible one is refused (``infeasible_path``, status ``fault``)
 and the old one kept. Every status carries the last path received and whether it was refused,
 and a resend of the path in force is answered again (its sender missed the acknowledgement).
+
+A live path is driven forwards from its start: one that starts more than
+:data:`BEHIND_TOLERANCE` behind the robot, or facing more than 90 degrees away from the robot's
+heading, is refused (``backwards_start_path``): the law would track it backwards. A served path
+at a restart is joined where the robot is (the nearest point within ``--max-start-distance``
+running along its heading, from rest), not driven from its start, which may lie behind the robot
+or across the path; with no such point it is refused the same way.
+
+While tracking, a robot that runs against its reference (backing more than
+:data:`~convoy.agents.core.safety.MAX_BACKWARDS` while the reference goes forwards, or a tracking
+error past ``--max-start-distance``) is held, wheels stopped, ``holding`` with the reason, latched
+until a resume (``against_reference``).
 """
 
 from __future__ import annotations
@@ -16,23 +28,34 @@ import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 
+import msgspec
 from convoy.agents.core.build import RobotConfig, build_leader
 from convoy.agents.core.logic import Decision, LeaderLogic
+from convoy.agents.core.safety import AgainstReference
 from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
 from convoy.agents.nodes.agent_base import RobotAgent
 from convoy.agents.runtime.agent import AgentContext
 from convoy.agents.runtime.pacing import Pacing
 from convoy.protocol import keys
+from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Received
 from convoy.protocol.errors import ConvoyError
 from convoy.protocol.messages import EncoderFeedback, Path
 
-__all__ = ["DEFAULT_MAX_START_DISTANCE", "DEFAULT_PATH_BUILD_TIMEOUT", "LeaderAgent"]
+__all__ = [
+    "BEHIND_TOLERANCE",
+    "DEFAULT_MAX_START_DISTANCE",
+    "DEFAULT_PATH_BUILD_TIMEOUT",
+    "LeaderAgent",
+]
 
 #: A live path may start at most this far from the robot, m (``--max-start-distance``).
 DEFAULT_MAX_START_DISTANCE = 1.0
 #: A path whose building takes longer is refused, s (``--path-build-timeout``).
 DEFAULT_PATH_BUILD_TIMEOUT = 3.0
+#: A live path may start at most this far behind the robot (along its heading), m: the robot
+#: stopped a little past where the operator read its pose.
+BEHIND_TOLERANCE = 0.1
 
 
 class LeaderAgent(RobotAgent[LeaderLogic]):
@@ -62,6 +85,9 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
         self._build: tuple[Path, Future[Trajectory], float] | None = None
         self._next_path: Path | None = None  # the newest path that arrived during a build
         self._builder: ThreadPoolExecutor | None = None
+        self._join_id: int | None = None  # the served path to join where the robot is
+        self._joined: int | None = None  # the path in force, if it was joined
+        self.against = AgainstReference(max_start_distance)
         self.path_sub = ctx.bus.subscribe(
             keys.path_key(ctx.fleet, ctx.robot_id), Path, mode="queue", maxlen=16
         )
@@ -70,19 +96,35 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
         return build_leader(config)
 
     def _decide(self, rec: Received[EncoderFeedback]) -> Decision:
-        return self.logic.on_feedback(rec.message)
+        d = self.logic.on_feedback(rec.message)
+        if d.state != "tracking" or self.logic.controller_name == "goto":
+            # The point-to-point law has no schedule to run against: it stops at every point.
+            self.against.reset()
+            return d
+        why = self.against.check(
+            d.pose.v, self.logic.ref_v, rec.message.robot_time, d.tracking_error
+        )
+        if why is None:
+            return d
+        self.ctx.app_rejected["against_reference"] += 1
+        self.against.reset()
+        self._hold("holding", f"{why}: waiting for resume")
+        return msgspec.structs.replace(d, left=0.0, right=0.0, state="holding", detail=why)
 
     def _bootstrap_more(self) -> None:
         paths = self.ctx.bus.get(
             keys.path_key(self.ctx.fleet, self.ctx.robot_id), Path, timeout=1.0
         )
         if paths:
+            self._join_id = paths[-1].message.path_id
             self._set_path(paths[-1].message)
 
     def _rebuilt(self) -> None:
         if self.path is not None:
             try:
                 self.logic.set_path(self.path)
+                if self._joined == self.path.path_id:
+                    self.logic.join(self.max_start_distance)  # no feedback used yet: same pose
                 self.status.envelope(self.logic.envelope)
             except (ConvoyError, ValueError) as exc:
                 self.ctx.app_rejected["infeasible_path"] += 1
@@ -92,6 +134,7 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
 
     def _resumed(self) -> None:
         self.logic.retime()
+        self.against.reset()
 
     def _poll_inputs(self) -> None:
         for prec in self.path_sub.drain():
@@ -128,6 +171,10 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
                 f"starts {far:.2f} m from the robot (at most {self.max_start_distance:g} m)",
             )
             return
+        backwards = None if path.path_id == self._join_id else self._runs_backwards(path)
+        if backwards is not None:
+            self._refuse_path(path, "backwards_start_path", backwards)
+            return
         if self.pacing.builds_inline(path):
             try:
                 self._adopt(path, trajectory_from_path(path, self.logic.spec))
@@ -139,8 +186,46 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
         fut = self._builder.submit(trajectory_from_path, path, self.logic.spec)
         self._build = (path, fut, time.monotonic() + self.path_build_timeout)
 
+    def _runs_backwards(self, path: Path) -> str | None:
+        """Why the robot would drive ``path`` backwards from where it stands (None: it would not).
+        The point-to-point law turns toward each point, so any start suits it."""
+        if (path.controller or self.logic.default_controller) == "goto":
+            return None
+        est = self.logic.estimator.current()
+        along = (path.start_x - est.x) * math.cos(est.theta) + (path.start_y - est.y) * math.sin(
+            est.theta
+        )
+        if along < -BEHIND_TOLERANCE:
+            return (
+                f"starts {-along:.2f} m behind the robot (at most {BEHIND_TOLERANCE:g} m): "
+                "start it from the robot's pose"
+            )
+        turn = abs(wrap_angle(path.start_theta - est.theta))
+        if turn > math.pi / 2:
+            return (
+                f"starts facing {math.degrees(turn):.0f} degrees from the robot's heading "
+                "(at most 90): start it from the robot's pose"
+            )
+        return None
+
     def _adopt(self, path: Path, traj: Trajectory) -> None:
+        joining = path.path_id == self._join_id
+        self._join_id = None
+        if joining:
+            est = self.logic.estimator.current()
+            if traj.nearest_time(est.x, est.y, est.theta, self.max_start_distance) is None:
+                self._refuse_path(
+                    path,
+                    "backwards_start_path",
+                    f"no point within {self.max_start_distance:g} m of the robot runs along "
+                    "its heading",
+                )
+                return
         self.logic.adopt(path, traj)
+        self._joined = path.path_id if joining else None
+        if joining:
+            self.logic.join(self.max_start_distance)
+        self.against.reset()
         self.path = path
         self.status.path(path.path_id)
         self.status.envelope(self.logic.envelope)

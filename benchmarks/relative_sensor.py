@@ -90,7 +90,7 @@ def print_phases(ns: argparse.Namespace, seeds: list[int], shapes: list[str]) ->
         for s in sensors:
             rows = [results[(s, sh, sd, ns.duration, 2)] for sd in seeds]
             cells = [cell([r[i] for r in rows], 1) for i in range(len(cols))]
-            cells += [f"{np.mean([r[i] for r in rows]):.1f}" for i in (8, 9)]
+            cells += [cell([r[i] for r in rows], 1).split(" ")[0] for i in (8, 9)]
             print(f"| `{s}` | " + " | ".join(cells) + " |")
         print()
 
@@ -104,6 +104,8 @@ def seeds_of(text: str) -> list[int]:
 
 def cell(values: list[float], digits: int) -> str:
     a = np.asarray(values)
+    if np.isnan(a).all():
+        return "-"  # no such phase (the leader still drives at the end of the run)
     return f"{a.mean():.{digits}f} ({a.max():.{digits}f})"
 
 

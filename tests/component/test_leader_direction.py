@@ -17,7 +17,7 @@ from convoy.agents.runtime.agent import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.messages import Path, Pose, Resume, Status
-from convoy.protocol.robot import RobotSpec
+from convoy.protocol.robot import DEFAULT_COMPASS_STD, RobotSpec
 from helpers import FakeClock
 from test_agent_sim import FLEET, START_L, Rig
 
@@ -37,29 +37,35 @@ def _statuses(rig: Rig) -> list[Status]:
     return [r.message for r in rig.status.drain() if r.key == key]
 
 
-def _restart_leader(rig: Rig, path: Path, last: Pose) -> LeaderAgent:
+def _restart_leader(
+    rig: Rig, path: Path, last: Pose, compass_std: float = DEFAULT_COMPASS_STD
+) -> LeaderAgent:
     """L killed part-way along ``path`` and started again: the station serves it its last pose
-    and the path in force, as the chaos soak's station did."""
+    and the path in force, as the chaos soak's station did. A ``compass_std`` other than the
+    robot's has the agent rebuild its logic on the robot's first feedback."""
     rig.ground.declare_token(keys.alive_key(FLEET, "ground", "ground"))
     rig.ground.serve(keys.path_key(FLEET, "L"), lambda: path)
     rig.ground.serve(keys.pose_key(FLEET, "L"), lambda: last)
     again = LeaderAgent(
         AgentContext(rig.net.bus("L-again"), FLEET, "leader", "L"),
-        RobotConfig(spec=RobotSpec(), start=START_L),
+        RobotConfig(spec=RobotSpec(), start=START_L, compass_std=compass_std),
     )
     again.bootstrap(timeout=1.0)
     return again
 
 
+# The ideal simulated robot states an exact compass: an agent configured otherwise rebuilds its
+# logic on the first feedback, after it joined the path, and must join it again.
+@pytest.mark.parametrize("compass_std", [0.0, DEFAULT_COMPASS_STD], ids=["kept", "rebuilt"])
 def test_a_restarted_leader_joins_its_served_path_where_it_is_and_drives_it_forwards(
-    rig: Rig,
+    rig: Rig, compass_std: float
 ) -> None:
     rig.ground.publish(keys.path_key(FLEET, "L"), CIRCLE, QoS.COMMAND)
     rig.step(HALF_LAP_STEPS, agents=(rig.leader,))  # across the circle from its start
     last = rig.leader.last
     assert last is not None
     assert math.hypot(last.pose.x - START_L[0], last.pose.y - START_L[1]) > 0.7
-    again = _restart_leader(rig, CIRCLE, last.pose)
+    again = _restart_leader(rig, CIRCLE, last.pose, compass_std)
     rig.status.drain()
     rig.step(500, agents=(again,))  # 10 s
     seen = _statuses(rig)
@@ -70,6 +76,7 @@ def test_a_restarted_leader_joins_its_served_path_where_it_is_and_drives_it_forw
     assert rig.truth_of("L").v > 0.15
     assert again.last.tracking_error < 0.05
     assert again.ctx.app_rejected["against_reference"] == 0
+    assert again.config.compass_std == 0.0  # the robot's, either way
 
 
 def test_a_served_path_with_no_point_along_the_robots_heading_is_refused(rig: Rig) -> None:

@@ -241,22 +241,14 @@ class LeaderLogic(_RobotLogic):
         self._last_time = None
         return traj
 
-    def join(self, within: float) -> bool:
-        """Start the adopted reference at the point nearest the robot that runs along its heading
-        (within ``within`` m), from rest, instead of at the path's start: a leader restarted
-        part-way along its path resumes from where it is. False (nothing changed): no such point.
-
-        From the start, the reference would be behind the robot or on the path's far side, and
-        the law tracks a reference behind it backwards, its heading error settling at pi."""
-        if self.trajectory is None:
-            return False
-        est = self.estimator.current()
-        t = self.trajectory.nearest_time(est.x, est.y, est.theta, within)
-        if t is None:
-            return False
+    def join(self, t: float) -> None:
+        """Start the adopted reference at trajectory time ``t``, from rest, instead of at the
+        path's start: a leader restarted part-way along its path resumes from where it is (``t``
+        from :meth:`Trajectory.nearest_time`). From the start, the reference would be behind the
+        robot or on the path's far side, and the law tracks a reference behind it backwards, its
+        heading error settling at pi."""
         self.t_ref = t
         self.rate = 0.0  # ramped up from rest, as after a re-time
-        return True
 
     def retime(self) -> None:
         """Re-time the reference from where the robot is at the next feedback (after a resume)."""

@@ -86,7 +86,8 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
         self._next_path: Path | None = None  # the newest path that arrived during a build
         self._builder: ThreadPoolExecutor | None = None
         self._join_id: int | None = None  # the served path to join where the robot is
-        self._joined: int | None = None  # the path in force, if it was joined
+        #: the path in force and the reference time it was joined at, if it was joined
+        self._joined: tuple[int, float] | None = None
         self.against = AgainstReference(max_start_distance)
         self.path_sub = ctx.bus.subscribe(
             keys.path_key(ctx.fleet, ctx.robot_id), Path, mode="queue", maxlen=16
@@ -123,8 +124,8 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
         if self.path is not None:
             try:
                 self.logic.set_path(self.path)
-                if self._joined == self.path.path_id:
-                    self.logic.join(self.max_start_distance)  # no feedback used yet: same pose
+                if self._joined is not None and self._joined[0] == self.path.path_id:
+                    self.logic.join(self._joined[1])  # no feedback used yet: the same pose
                 self.status.envelope(self.logic.envelope)
             except (ConvoyError, ValueError) as exc:
                 self.ctx.app_rejected["infeasible_path"] += 1
@@ -211,9 +212,11 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
     def _adopt(self, path: Path, traj: Trajectory) -> None:
         joining = path.path_id == self._join_id
         self._join_id = None
+        self._joined = None
         if joining:
             est = self.logic.estimator.current()
-            if traj.nearest_time(est.x, est.y, est.theta, self.max_start_distance) is None:
+            at = traj.nearest_time(est.x, est.y, est.theta, self.max_start_distance)
+            if at is None:
                 self._refuse_path(
                     path,
                     "backwards_start_path",
@@ -221,10 +224,10 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
                     "its heading",
                 )
                 return
+            self._joined = (path.path_id, at)
         self.logic.adopt(path, traj)
-        self._joined = path.path_id if joining else None
-        if joining:
-            self.logic.join(self.max_start_distance)
+        if self._joined is not None:
+            self.logic.join(self._joined[1])
         self.against.reset()
         self.path = path
         self.status.path(path.path_id)

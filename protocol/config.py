@@ -5,13 +5,12 @@ translates it to a ``zenoh.Config``. Multicast scouting is OFF by default everyw
 each other through explicit ``connect``/``listen`` endpoints (and gossip in peer mode), so tests and
 neighbouring fleets on one LAN never join by accident.
 
-The command-line flags are the zenoh-python examples' standard set (``-m -e -l -c --cfg``), so a
-convoy process is configured like any Zenoh example.
+The command line's Zenoh flags and their translation to a :class:`ZenohConfig` live in
+``convoy.agents.cli.zenoh_flags``: this module names fields, never flags.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import socket
@@ -27,7 +26,6 @@ __all__ = [
     "MAX_CONFIG_DEPTH",
     "MODES",
     "ZenohConfig",
-    "add_zenoh_args",
     "check_config_file",
     "client_of",
     "free_port",
@@ -35,7 +33,6 @@ __all__ = [
     "nesting_depth",
     "read_bounded",
     "router",
-    "zenoh_config_from_args",
 ]
 
 MODES: Final = ("peer", "client", "router")
@@ -97,18 +94,18 @@ def nesting_depth(text: str, stop_at: int | None = None) -> int:
     return deepest
 
 
-def check_config_file(path: str, flag: str = "--config") -> None:
+def check_config_file(path: str, what: str = "config_file") -> None:
     """Refuse a Zenoh config file that is not a small regular UTF-8 file nested at most
-    :data:`MAX_CONFIG_DEPTH` deep, before Zenoh's parser sees it (ConfigError naming ``flag``)."""
-    data = read_bounded(path, MAX_CONFIG_BYTES, flag)
+    :data:`MAX_CONFIG_DEPTH` deep, before Zenoh's parser sees it (a ConfigError says ``what``)."""
+    data = read_bounded(path, MAX_CONFIG_BYTES, what)
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise ConfigError(
-            f"{flag} {path}: not UTF-8 text ({exc.reason} at byte {exc.start})"
+            f"{what} {path}: not UTF-8 text ({exc.reason} at byte {exc.start})"
         ) from None
     if nesting_depth(text, MAX_CONFIG_DEPTH) > MAX_CONFIG_DEPTH:
-        raise ConfigError(f"{flag} {path}: nested more than {MAX_CONFIG_DEPTH} levels deep")
+        raise ConfigError(f"{what} {path}: nested more than {MAX_CONFIG_DEPTH} levels deep")
 
 
 def _check_endpoint(field: str, endpoint: object) -> None:
@@ -144,7 +141,7 @@ class ZenohConfig:
             one never see each other's data.
         config_file: a Zenoh JSON5 config file applied first; every other field overrides it.
         overrides: ``(key, JSON5 value)`` pairs applied last, e.g. ``("transport/link/tx/lease",
-            "1000")``; what ``--cfg KEY:VALUE`` produces.
+            "1000")``; as a command line's ``KEY:VALUE`` overrides give.
         max_message_size: receive cap per message in bytes (Zenoh's default is 1 GiB).
         lease_ms: link lease in ms (how fast a frozen peer is declared gone; Zenoh default ~10 s).
     """
@@ -227,68 +224,3 @@ def free_port() -> int:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
-
-
-def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
-    """Add the zenoh-python examples' standard flags to ``parser``."""
-    group = parser.add_argument_group("zenoh")
-    group.add_argument(
-        "-m", "--mode", choices=MODES, default=None,
-        help="session mode (default: the config file's, else peer)",
-    )  # fmt: skip
-    group.add_argument(
-        "-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )  # fmt: skip
-    group.add_argument(
-        "-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-        help="endpoint to listen on (repeatable)",
-    )  # fmt: skip
-    group.add_argument("-c", "--config", metavar="FILE", help="zenoh JSON5 config file")
-    group.add_argument(
-        "--cfg", action="append", default=[], metavar="KEY:VALUE",
-        help="zenoh config override, VALUE in JSON5, e.g. 'transport/link/tx/lease:1000'",
-    )  # fmt: skip
-    group.add_argument(
-        "--no-multicast-scouting", dest="no_multicast_scouting", action="store_true",
-        default=True, help="disable multicast scouting (the default)",
-    )  # fmt: skip
-    group.add_argument(
-        "--multicast-scouting", dest="no_multicast_scouting", action="store_false",
-        help="enable multicast scouting",
-    )  # fmt: skip
-
-
-def zenoh_config_from_args(ns: argparse.Namespace) -> ZenohConfig:
-    """Build the :class:`ZenohConfig` from flags added by :func:`add_zenoh_args`."""
-    overrides: list[tuple[str, str]] = []
-    for item in ns.cfg or ():
-        key, sep, value = str(item).partition(":")
-        if not sep or not key or not value:
-            raise ConfigError(f"--cfg: {item!r} must be KEY:VALUE (VALUE in JSON5)")
-        if (
-            len(value) > MAX_CONFIG_BYTES
-            or nesting_depth(value, MAX_CONFIG_DEPTH) > MAX_CONFIG_DEPTH
-        ):
-            raise ConfigError(
-                f"--cfg: {key}'s value must be under {MAX_CONFIG_BYTES} bytes, nested at most "
-                f"{MAX_CONFIG_DEPTH} deep"
-            )
-        overrides.append((key, value))
-    if ns.config:
-        check_config_file(ns.config)
-    try:
-        return ZenohConfig(
-            mode=ns.mode if ns.mode is not None or ns.config else "peer",
-            connect=tuple(ns.connect or ()),
-            listen=tuple(ns.listen or ()),
-            multicast_scouting=not ns.no_multicast_scouting,
-            config_file=ns.config,
-            overrides=tuple(overrides),
-        )
-    except ConfigError as exc:
-        # The config's field names are the flags' names: say the flag.
-        field = str(exc).partition(":")[0]
-        if field in ("mode", "connect", "listen"):
-            raise ConfigError(f"--{exc}") from None
-        raise

@@ -9,43 +9,15 @@ the Zenoh session happen only inside the commands that use them.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from collections.abc import Sequence
 
-from convoy.agents.runtime.flags import add_run_args
+from convoy.agents.cli import logs
 from convoy.protocol.errors import ConvoyError
 from convoy.protocol.text import printable
 
 __all__ = ["build_parser", "main"]
-
-
-def cmd_track(ns: argparse.Namespace) -> int:
-    from convoy.agents.core.metrics import format_string_table, format_table
-    from convoy.agents.tools.track import Progress, run_spec_from_args, run_track, write_series
-
-    run = run_spec_from_args(ns)
-    progress = Progress(run.duration, quiet=ns.quiet or ns.json)
-    result = run_track(run, progress)
-    progress.done()
-    if ns.series:
-        write_series(result, ns.series)
-    report = result.report
-    stability = result.string_stability()
-    if stability["links"] or result.relative:
-        # Beside the report's own keys, which stay what they are.
-        report = {**report, "string_stability": stability, "relative": result.relative}
-    if ns.report:
-        with open(ns.report, "w") as fh:
-            json.dump(report, fh, indent=2)
-    if ns.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(format_table(result.report))
-        if stability["links"]:
-            print(format_string_table(stability))
-    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,12 +26,6 @@ def build_parser() -> argparse.ArgumentParser:
         description="Leader-follower differential-drive robots over Zenoh.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    p = sub.add_parser("track", help="deterministic in-process closed-loop run (no middleware)")
-    add_run_args(p, duration=60.0)
-    p.add_argument("--series", metavar="CSV", help="write leader-minus-follower x, y, theta")
-    p.add_argument("--report", metavar="JSON", help="also write the JSON report to a file")
-    p.set_defaults(func=cmd_track)
 
     from convoy.agents.cli import commands
 
@@ -86,6 +52,8 @@ def _run(ns: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
+    if getattr(ns, "log_level", None) is not None:
+        logs.configure(ns.log_level)
     try:
         return _run(ns)
     except ConvoyError as exc:

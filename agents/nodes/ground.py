@@ -13,7 +13,6 @@ Two kinds of command share this module:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import logging
@@ -25,38 +24,36 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     EStopLatch,
     StatusPublisher,
-    add_agent_args,
     install_stop_signals,
-    open_bus_from_args,
+    open_bus,
 )
-from convoy.agents.runtime.flags import add_path_args, count, parse_pose, positive
 from convoy.agents.runtime.operator import Operator
 from convoy.agents.runtime.station import (
     DEFAULT_MAX_ROBOTS,
     STREAMS,
     GroundStation,
     RobotEntry,
-    parse_robot_entry,
 )
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, Publisher
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import CONTROLLERS, EStop, Path
+from convoy.protocol.messages import EStop, Path
 from convoy.protocol.robot import PROFILES
 from convoy.protocol.text import printable
 
 __all__ = [
     "GroundStation",
     "RobotEntry",
-    "add_station_args",
+    "StationOptions",
     "outstanding_latches",
-    "parse_robot_entry",
     "send_estop",
     "send_path",
     "send_resume",
@@ -66,8 +63,53 @@ __all__ = [
 log = logging.getLogger("convoy.ground")
 
 
+@dataclass(frozen=True, kw_only=True)
+class StationOptions:
+    """``convoy ground ACTION``: the station's and its one-shot tools' options (each action uses
+    its own; the rest keep their defaults). Times in s, distances in m.
+
+    Attributes:
+        bus: the fleet's bus.
+        ground_command: the action (``path``, ``status``, ``watch``, ``estop``, ``resume``,
+            ``run``, ``record``, ``view``, ``ui``).
+        robot_profile: the robots' geometry and limits (paths are checked against it).
+        shape, size, speed, waypoints, repetitions, controller, start, from_robot, leader,
+            wait: ``path``: the path sent, to which leader, and how long to wait for it.
+        json, period, duration: ``status``/``watch``: output as JSON, refresh period, how long.
+        reason, latch: ``estop``/``resume``: the reason sent and the latch ids to clear.
+        rrd, mcap, serve, foxglove, robots, report, max_robots: the station's recordings,
+            viewers, expected layout, report file and bound on robots kept.
+    """
+
+    bus: BusOptions
+    ground_command: str = "run"
+    robot_profile: str = "default"
+    shape: str = "circle"
+    size: float = 1.0
+    speed: float = 0.2
+    waypoints: str | None = None
+    repetitions: int = 1
+    leader: str = "L"
+    controller: str | None = None
+    wait: float = 0.0
+    start: tuple[float, float, float] | None = None
+    from_robot: bool = False
+    json: bool = False
+    period: float = 0.5
+    duration: float | None = None
+    reason: str = "operator"
+    latch: tuple[int, ...] = ()
+    rrd: str | None = None
+    mcap: str | None = None
+    serve: str | None = None
+    foxglove: str | None = None
+    robots: tuple[RobotEntry, ...] = ()
+    report: str | None = None
+    max_robots: int = DEFAULT_MAX_ROBOTS
+
+
 # -- one-shot tools -------------------------------------------------------------------------------
-def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | None = None) -> Path:
+def path_from_args(ns: StationOptions, start: tuple[float, float, float] | None = None) -> Path:
     """The path the flags describe, starting at ``start`` (else ``--start``, else 0,0,90)."""
     from convoy.agents.runtime.files import load_waypoints
 
@@ -75,7 +117,7 @@ def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | N
     shape = ns.shape
     if ns.waypoints:
         shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
-    sx, sy, sth = start or getattr(ns, "start", None) or (0.0, 0.0, math.pi / 2)
+    sx, sy, sth = start or ns.start or (0.0, 0.0, math.pi / 2)
     try:
         return Path(
             path_id=time.time_ns() // 1000,
@@ -84,7 +126,7 @@ def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | N
             speed=ns.speed,
             repetitions=max(1, ns.repetitions),
             points=points,
-            controller=getattr(ns, "controller", None),
+            controller=ns.controller,
             start_x=sx,
             start_y=sy,
             start_theta=sth,
@@ -93,16 +135,9 @@ def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | N
         raise ConfigError(str(exc)) from exc
 
 
-def _pose_flag(text: str) -> tuple[float, float, float]:
-    try:
-        return parse_pose(text, "--start")
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _station(ns: argparse.Namespace, source: str, **kw: Any) -> tuple[Bus, Operator]:
-    bus = open_bus_from_args(ns, source=source)
-    op = Operator.of(GroundStation(bus, ns.fleet, spec=PROFILES[ns.robot_profile], **kw))
+def _station(ns: StationOptions, source: str, **kw: Any) -> tuple[Bus, Operator]:
+    bus = open_bus(ns.bus, source=source)
+    op = Operator.of(GroundStation(bus, ns.bus.fleet, spec=PROFILES[ns.robot_profile], **kw))
     _OPENED.append(op)
     return bus, op
 
@@ -139,13 +174,13 @@ def _deadline(seconds: float, gave_up: Callable[[], None]) -> Iterator[None]:
         signal.signal(signal.SIGALRM, old)
 
 
-def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+def one_shot(func: Callable[[StationOptions], int]) -> Callable[[StationOptions], int]:
     """A ``convoy ground`` one-shot with a deadline: three times its ``--wait`` (``path
     --from-robot`` waits for a pose, the leader and its answer in turn) plus
     :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1."""
 
-    def run(ns: argparse.Namespace) -> int:
-        limit = 3 * float(getattr(ns, "wait", 0.0)) + DEADLINE_SLACK
+    def run(ns: StationOptions) -> int:
+        limit = 3 * float(ns.wait) + DEADLINE_SLACK
 
         def gave_up() -> None:
             heard = _OPENED[-1].seen() if _OPENED else "no session opened"
@@ -165,7 +200,7 @@ def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Na
 
 
 @one_shot
-def cmd_path(ns: argparse.Namespace) -> int:
+def cmd_path(ns: StationOptions) -> int:
     path = path_from_args(ns)
     from convoy.agents.core.trajectories import trajectory_from_path
 
@@ -216,7 +251,7 @@ def _status_rows(op: Operator) -> list[str]:
 
 
 @one_shot
-def cmd_status(ns: argparse.Namespace) -> int:
+def cmd_status(ns: StationOptions) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         op.wait(lambda: False, ns.wait)
@@ -227,7 +262,7 @@ def cmd_status(ns: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_watch(ns: argparse.Namespace) -> int:
+def cmd_watch(ns: StationOptions) -> int:
     bus, op = _station(ns, "ground-watch", serve=False, streams=("status", "pose"))
     st = op.station
     stop = threading.Event()
@@ -243,11 +278,11 @@ def cmd_watch(ns: argparse.Namespace) -> int:
                     for rid, v in sorted(st.robots.items())
                     if v.pose is not None
                 }
-                line = {"fleet": ns.fleet, "time": time.time(), "robots": op.status_table()}
+                line = {"fleet": ns.bus.fleet, "time": time.time(), "robots": op.status_table()}
                 print(json.dumps({**line, "poses": poses}), flush=True)
                 continue
             rows = _status_rows(op)
-            rows.insert(0, f"fleet {ns.fleet}  {time.strftime('%H:%M:%S')}")
+            rows.insert(0, f"fleet {ns.bus.fleet}  {time.strftime('%H:%M:%S')}")
             for rid, v in sorted(st.robots.items()):
                 if v.pose is not None:
                     p = v.pose
@@ -262,16 +297,16 @@ def cmd_watch(ns: argparse.Namespace) -> int:
 
 
 @one_shot
-def cmd_estop(ns: argparse.Namespace) -> int:
+def cmd_estop(ns: StationOptions) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=())
     with bus:
         msg = op.estop(ns.reason)
-    print(f"e-stop {msg.estop_id} sent to fleet {ns.fleet}")
+    print(f"e-stop {msg.estop_id} sent to fleet {ns.bus.fleet}")
     return 0
 
 
 @one_shot
-def cmd_resume(ns: argparse.Namespace) -> int:
+def cmd_resume(ns: StationOptions) -> int:
     bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
     with bus:
         if ns.latch:
@@ -284,7 +319,7 @@ def cmd_resume(ns: argparse.Namespace) -> int:
         left = op.confirm_resumed(ids, ns.wait) if ids else {}
         heard = op.seen() if left else ""
     if not ids:
-        print(f"nothing to resume in fleet {ns.fleet}: no live process reports a latch")
+        print(f"nothing to resume in fleet {ns.bus.fleet}: no live process reports a latch")
         return 0
     if left:
         held = "; ".join(f"{i} at {', '.join(map(printable, r))}" for i, r in sorted(left.items()))
@@ -294,7 +329,7 @@ def cmd_resume(ns: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    print(f"resume sent to fleet {ns.fleet}: clears {len(ids)} latch(es)")
+    print(f"resume sent to fleet {ns.bus.fleet}: clears {len(ids)} latch(es)")
     return 0
 
 
@@ -317,22 +352,22 @@ def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
     return "idle", f"no live leader with a path; {n} live processes"
 
 
-def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) -> int:
-    """The station's loop. ``web_page(station, ns)``, when given, starts a page served beside it
+def cmd_run(ns: StationOptions, web_page: Callable[[GroundStation], Any] | None = None) -> int:
+    """The station's loop. ``web_page(station)``, when given, starts a page served beside it
     (``convoy ground ui``): its ``run_pending()`` runs on this loop and ``close()`` at the end."""
-    layout = [parse_robot_entry(r) for r in ns.robot]
+    layout = list(ns.robots)
     # Before anything listens: a SIGTERM while the viewer server or the session is starting must
     # end the run cleanly (exit 0, report written), not by the default action.
     stop = threading.Event()
     install_stop_signals(stop)
     rrd, mcap = _recording_files(ns)
-    foxglove = getattr(ns, "foxglove", None)
+    foxglove = ns.foxglove
     if foxglove:
         from convoy.agents.nodes.foxglove_view import open_foxglove, parse_address
 
         parse_address(foxglove)  # refused before anything starts
     serve = ns.serve
-    if serve is None and getattr(ns, "ground_command", None) == "view" and not foxglove:
+    if serve is None and ns.ground_command == "view" and not foxglove:
         serve = VIEW_SERVE  # `ground view` alone hosts the Rerun server
     sinks: list[Any] = []  # listeners that record or show the run: every stream to each
     if rrd or serve is not None:
@@ -365,11 +400,11 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
     st.listeners.extend(sinks)
     end = None if ns.duration is None else time.monotonic() + ns.duration
     with bus:
-        token = bus.declare_token(keys.alive_key(ns.fleet, "ground", "ground"))
-        ctx = AgentContext(bus, ns.fleet, "ground", "ground", stop=stop)
-        latch = EStopLatch(bus, ns.fleet)
+        token = bus.declare_token(keys.alive_key(ns.bus.fleet, "ground", "ground"))
+        ctx = AgentContext(bus, ns.bus.fleet, "ground", "ground", stop=stop)
+        latch = EStopLatch(bus, ns.bus.fleet)
         own = StatusPublisher(ctx, "ground", None, latches=latch)
-        web = web_page(st, ns) if web_page is not None else None
+        web = web_page(st) if web_page is not None else None
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 bus.wakeup.clear()  # before reading: what arrives from here on wakes the next turn
@@ -404,11 +439,11 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
 VIEW_SERVE = "127.0.0.1:9876"
 
 
-def _recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
+def _recording_files(ns: StationOptions) -> tuple[str | None, str | None]:
     """(Rerun file, MCAP file) the station records to: ``record FILE`` follows FILE's extension
     (``.rrd`` or ``.mcap``), ``--rrd`` and ``--mcap`` name one each."""
-    rrd, mcap = ns.rrd, getattr(ns, "mcap", None)
-    if getattr(ns, "ground_command", None) == "record":
+    rrd, mcap = ns.rrd, ns.mcap
+    if ns.ground_command == "record" and rrd is not None:
         if rrd.endswith(".mcap"):
             if mcap:
                 raise ConfigError(f"convoy ground record {rrd}: --mcap {mcap} names a second one")
@@ -418,125 +453,6 @@ def _recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
                 f"convoy ground record {rrd}: FILE must end in .rrd (Rerun) or .mcap (ROS 2 MCAP)"
             )
     return rrd, mcap
-
-
-def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
-    """The flags of the long-running station (``ground run|record|view|ui``)."""
-    add_agent_args(p)
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    if name == "record":
-        p.add_argument("rrd", metavar="FILE", help="FILE.rrd (Rerun) or FILE.mcap (ROS 2 MCAP)")
-    else:
-        p.add_argument("--rrd", metavar="FILE.rrd", default=None)
-    p.add_argument(
-        "--mcap", metavar="FILE", default=None, help="also record an MCAP file with ROS 2 types"
-    )
-    p.add_argument(
-        "--serve",
-        nargs="?",
-        const=VIEW_SERVE,
-        default=None,
-        metavar="ADDR",
-        help=f"host a Rerun gRPC server on ADDR (default {VIEW_SERVE}; ground view hosts one "
-        "unless --foxglove is given)",
-    )
-    p.add_argument(
-        "--foxglove",
-        nargs="?",
-        const="127.0.0.1:8765",
-        default=None,
-        metavar="IP:PORT",
-        help="serve a live Foxglove view (WebSocket) on IP:PORT (default 127.0.0.1:8765)",
-    )
-    p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
-    p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
-    p.add_argument("--duration", type=positive("--duration"), default=None)
-    p.add_argument(
-        "--max-robots",
-        type=count("--max-robots", 100_000),
-        default=DEFAULT_MAX_ROBOTS,
-        help=f"robots kept, least recently heard dropped past it (default {DEFAULT_MAX_ROBOTS})",
-    )
-
-
-def register(sub: Any) -> Any:
-    """Add ``convoy ground ACTION``; returns the actions' subparsers (``ground ui`` joins them)."""
-    g = sub.add_parser("ground", help="ground station: path, status, watch, estop, resume, run")
-    gs = g.add_subparsers(dest="ground_command", required=True, metavar="ACTION")
-
-    def common(p: argparse.ArgumentParser) -> None:
-        add_agent_args(p)
-        p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-
-    p = gs.add_parser("path", help="send a path to a leader (refused if none alive or infeasible)")
-    common(p)
-    add_path_args(p)
-    p.add_argument("--leader", default="L", help="leader id (default L)")
-    p.add_argument(
-        "--controller",
-        choices=CONTROLLERS,
-        default=None,
-        help="the law the leader drives this path with (default: its own; goto: point to point)",
-    )
-    p.add_argument("--wait", type=positive("--wait"), default=5.0, help="s to wait for the leader")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--start", type=_pose_flag, metavar="X,Y,DEG", help="where the path starts (default 0,0,90)"
-    )
-    where.add_argument(
-        "--from-robot",
-        action="store_true",
-        help="start the path where the leader is now (its last pose), e.g. after a restart",
-    )
-    p.set_defaults(func=cmd_path)
-
-    p = gs.add_parser("status", help="live robots, roles, who follows whom, state, error")
-    common(p)
-    p.add_argument(
-        "--wait", type=positive("--wait"), default=1.5, help="s to listen before printing"
-    )
-    p.add_argument("--json", action="store_true", help="print the rows as JSON")
-    p.set_defaults(func=cmd_status)
-
-    p = gs.add_parser("watch", help="live terminal view of every robot")
-    common(p)
-    p.add_argument("--period", type=positive("--period"), default=0.5)
-    p.add_argument("--json", action="store_true", help="one JSON object per refresh (JSON lines)")
-    p.add_argument("--duration", type=positive("--duration"), default=None)
-    p.set_defaults(func=cmd_watch)
-
-    p = gs.add_parser("estop", help="stop every robot (latched until a resume names it)")
-    common(p)
-    p.add_argument("--reason", default="operator")
-    p.set_defaults(func=cmd_estop)
-
-    p = gs.add_parser(
-        "resume", help="explicit resume: clears every latch the live processes report"
-    )
-    common(p)
-    p.add_argument("--reason", default="operator")
-    p.add_argument(
-        "--wait", type=positive("--wait"), default=2.0, help="s to listen for statuses (default 2)"
-    )
-    p.add_argument(
-        "--latch",
-        type=count("--latch", 2**63 - 1),
-        action="append",
-        default=[],
-        metavar="ID",
-        help="clear only this latch id (repeatable)",
-    )
-    p.set_defaults(func=cmd_resume)
-
-    for name, helptext in (
-        ("run", "the station: serve path and last poses, record metrics and dashboard"),
-        ("record", "the station, recording a run: convoy ground record FILE.rrd|FILE.mcap"),
-        ("view", "the station, hosting a Rerun server (or with --foxglove a Foxglove one)"),
-    ):
-        p = gs.add_parser(name, help=helptext)
-        add_station_args(p, name)
-        p.set_defaults(func=cmd_run)
-    return gs
 
 
 # The page's server calls these by name; each is the operator client's action.

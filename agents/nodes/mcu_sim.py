@@ -21,7 +21,6 @@ bridge pins showed at every step, for tests that measure stops on the pins.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import math
@@ -32,15 +31,16 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     StatusPublisher,
-    add_agent_args,
     agent_session,
 )
-from convoy.agents.runtime.flags import parse_assignments, positive
+from convoy.agents.runtime.flags import parse_assignments
+from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import Pose
@@ -52,10 +52,11 @@ __all__ = [
     "FIRMWARE_DIR",
     "Harness",
     "HarnessStep",
+    "McuOptions",
     "McuSim",
     "build_firmware",
     "magnetometer",
-    "register",
+    "run_mcu_sim",
 ]
 
 log = logging.getLogger("convoy.mcu_sim")
@@ -276,10 +277,47 @@ class McuSim:
         self.publish_truth()
 
 
-def run_mcu_sim(ns: argparse.Namespace) -> int:
-    from convoy.agents.nodes.sim_host import parse_robot
+@dataclass(frozen=True, kw_only=True)
+class McuOptions:
+    """``convoy mcu-sim``: one robot on its firmware in an emulated chip, with simulated physics.
 
-    robot_id, pose = parse_robot(ns.robot)
+    Attributes:
+        bus: the fleet's bus.
+        robot: the robot (its id and start pose; none: the origin facing +y).
+        id: this node's id (None: ``mcu-<robot id>``).
+        robot_profile, noise, noise_file, noise_set, seed: the plant, as ``convoy sim``'s.
+        dt: the physics step, s.
+        omega_full: wheel speed at full duty, rad/s.
+        compass: the emulated compass chip.
+        elf, harness: the firmware ELF and the harness binary (None: build from the checkout).
+        link: a symlink to make to the chip's pty (None: none).
+        pins_log: a CSV file of the bridge duties at every step (None: none).
+        speed: simulated s per wall s; duration: simulated s, then exit (None: until stopped).
+    """
+
+    bus: BusOptions
+    robot: RobotEntry
+    id: str | None = None
+    robot_profile: str = "default"
+    noise: str = "realistic"
+    noise_file: str | None = None
+    noise_set: tuple[str, ...] = ()
+    seed: int = 0
+    dt: float = 0.01
+    omega_full: float = 20.0
+    compass: str = "qmc5883l"
+    elf: str | None = None
+    harness: str | None = None
+    link: str | None = None
+    pins_log: str | None = None
+    speed: float = 1.0
+    duration: float | None = None
+
+
+def run_mcu_sim(ns: McuOptions) -> int:
+    from convoy.agents.nodes.sim_host import DEFAULT_START
+
+    robot_id, pose = ns.robot.robot_id, ns.robot.start or DEFAULT_START
     if not 0 <= ns.seed < 2**32:
         raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
     spec = PROFILES[ns.robot_profile]
@@ -307,7 +345,7 @@ def run_mcu_sim(ns: argparse.Namespace) -> int:
             with contextlib.suppress(FileNotFoundError):
                 link.unlink()
             os.symlink(harness.pty, link)
-        with agent_session(ns, "sim", sim_id) as ctx:
+        with agent_session(ns.bus, "sim", sim_id) as ctx:
             node = McuSim(
                 ctx,
                 robot_id,
@@ -335,37 +373,3 @@ def run_mcu_sim(ns: argparse.Namespace) -> int:
             with contextlib.suppress(OSError):
                 link.unlink()
     return 0
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser(
-        "mcu-sim",
-        help="one robot on its real firmware in an emulated microcontroller (simavr) + sim physics",
-    )
-    add_agent_args(p)
-    p.add_argument("--robot", required=True, metavar="ID[@x,y,deg]")
-    p.add_argument("--id", default=None, help="this node's id (default mcu-ID)")
-    p.add_argument("--robot-profile", default="default", choices=sorted(FIRMWARE_PROFILES))
-    p.add_argument("--noise", default="realistic")
-    p.add_argument("--noise-file", metavar="TOML")
-    p.add_argument("--noise-set", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dt", type=positive("--dt"), default=0.01, help="physics step, s")
-    p.add_argument(
-        "--omega-full",
-        type=positive("--omega-full"),
-        default=20.0,
-        help="wheel speed at full duty, rad/s (the firmware's OMEGA_FULL_MRAD / 1000)",
-    )
-    p.add_argument("--compass", default="qmc5883l", choices=["qmc5883l", "hmc5883l", "none"])
-    p.add_argument("--elf", default=None, help="firmware ELF (default: make it from the checkout)")
-    p.add_argument("--harness", default=None, help="mcu-harness binary (with --elf)")
-    p.add_argument("--link", default=None, metavar="PATH", help="symlink PATH to the pty")
-    p.add_argument("--pins-log", default=None, metavar="CSV", help="bridge duties every step")
-    p.add_argument(
-        "--speed", type=positive("--speed"), default=1.0, help="simulated s per wall s (1: real)"
-    )
-    p.add_argument(
-        "--duration", type=positive("--duration"), default=None, help="simulated s, then exit"
-    )
-    p.set_defaults(func=run_mcu_sim)

@@ -19,29 +19,17 @@ large host would have hundreds of threads handing the GIL to each other on every
 
 from __future__ import annotations
 
-import argparse
-import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Literal, TypeVar
 
-from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.executor import Executor, Node
-from convoy.agents.nodes.robot_agent import (
-    add_supervision_args,
-    make_agent,
-    pacing_of,
-    parse_pose,
-)
-from convoy.agents.runtime.agent import (
-    AgentContext,
-    add_agent_args,
-    install_stop_signals,
-    open_bus_from_args,
-)
-from convoy.agents.runtime.flags import LIMITS, positive
+from convoy.agents.nodes.robot_agent import RobotOptions, make_agent, pacing_of, robot_config
+from convoy.agents.runtime.agent import AgentContext, BusOptions, install_stop_signals, open_bus
+from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.bus import (
     AliveWatch,
@@ -58,10 +46,9 @@ from convoy.protocol.bus import (
     received,
 )
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import CONTROLLERS, Message, Pose, Status
-from convoy.protocol.robot import PROFILES
+from convoy.protocol.messages import Message, Pose, Status
 
-__all__ = ["AgentEntry", "HostExecutor", "SharedBus", "parse_entry", "run_agents"]
+__all__ = ["HostExecutor", "HostOptions", "SharedBus", "run_agents"]
 
 M = TypeVar("M", bound=Message)
 
@@ -410,39 +397,31 @@ class HostExecutor(Executor):
                 held.tick()
 
 
-class AgentEntry:
-    """``ID`` (a leader) or ``ID:FOLLOWS[:GAP]``, optionally ``@x,y,heading_deg``."""
+@dataclass(frozen=True, kw_only=True)
+class HostOptions:
+    """``convoy agents``: many robots' agents on one session.
 
-    def __init__(self, text: str, default_gap: float) -> None:
-        body, _, pose = text.partition("@")
-        parts = body.split(":")
-        if not 1 <= len(parts) <= 3:
-            raise ConfigError(f"--robot expects ID[:FOLLOWS[:GAP]][@x,y,deg], got {text!r}")
-        self.robot_id = keys.validate_id(parts[0], "--robot id")
-        self.follows = keys.validate_id(parts[1], "--robot FOLLOWS") if len(parts) > 1 else None
-        try:
-            self.gap = float(parts[2]) if len(parts) > 2 else default_gap
-        except ValueError:
-            raise ConfigError(f"--robot {text!r}: GAP must be a number of metres") from None
-        if not (math.isfinite(self.gap) and self.gap > 0):
-            raise ConfigError(f"--robot {text!r}: GAP must be positive")
-        if self.gap > LIMITS["--gap"][1]:  # the range of every --gap flag
-            raise ConfigError(f"--robot {text!r}: GAP must be at most {LIMITS['--gap'][1]:g} m")
-        self.start = parse_pose(pose, "--robot ...@") if pose else None
+    Attributes:
+        bus: the fleet's bus.
+        host_id: this host's id (its session's source).
+        robots: the hosted robots (id, whom it follows, gap, start), in any order.
+        robot: how each hosted agent drives (every option ``convoy leader``/``follower`` take).
+    """
+
+    bus: BusOptions
+    host_id: str = "agents"
+    robots: tuple[RobotEntry, ...] = ()
+    robot: RobotOptions = field(default_factory=RobotOptions)
 
 
-def parse_entry(text: str, default_gap: float = 0.30) -> AgentEntry:
-    return AgentEntry(text, default_gap)
-
-
-def _chain_order(entries: list[AgentEntry]) -> list[AgentEntry]:
+def _chain_order(entries: Sequence[RobotEntry]) -> list[RobotEntry]:
     by_id = {e.robot_id: e for e in entries}
     if len(by_id) != len(entries):
         raise ConfigError("--robot ids must be unique")
-    order: list[AgentEntry] = []
+    order: list[RobotEntry] = []
     placed: set[str] = set()
 
-    def place(e: AgentEntry, seen: tuple[str, ...]) -> None:
+    def place(e: RobotEntry, seen: tuple[str, ...]) -> None:
         if e.robot_id in placed:
             return
         if e.robot_id in seen:
@@ -457,61 +436,35 @@ def _chain_order(entries: list[AgentEntry]) -> list[AgentEntry]:
     return order
 
 
-def run_agents(ns: argparse.Namespace) -> int:
-    if not ns.robot:
+def run_agents(opts: HostOptions) -> int:
+    if not opts.robots:
         raise ConfigError("convoy agents needs at least one --robot ID[:FOLLOWS[:GAP]][@x,y,deg]")
-    entries = _chain_order([parse_entry(r, ns.gap) for r in ns.robot])
-    spec = PROFILES[ns.robot_profile]
-    source = keys.validate_id(ns.id, "--id")
-    real = open_bus_from_args(ns, source=source)
+    entries = _chain_order(opts.robots)
+    robot = opts.robot
+    real = open_bus(opts.bus, source=opts.host_id)
     stop = threading.Event()
+    fleet = opts.bus.fleet
     with real:
         install_stop_signals(stop, real)
-        bus = SharedBus(real, ns.fleet, frozenset(e.robot_id for e in entries))
+        bus = SharedBus(real, fleet, frozenset(e.robot_id for e in entries))
         host = HostExecutor(bus, stop)
-        pacing = pacing_of(ns.lockstep, ns.lockstep_timeout)
+        pacing = pacing_of(robot.lockstep, robot.lockstep_timeout)
         for i, e in enumerate(entries):
             bus.owner = i
-            config = RobotConfig(
-                follows=e.follows,
-                spec=spec,
-                start=e.start,
-                controller=ns.controller or "smc",
-                gap=e.gap,
-                mode=ns.follower_mode,
-                window=ns.window if e.follows is not None else None,
-            )
+            config = robot_config(robot, e.follows, e.start, gap=e.gap, hosted=True)
             role = "leader" if e.follows is None else "follower"
-            ctx = AgentContext(bus, ns.fleet, role, e.robot_id, stop=stop)
+            ctx = AgentContext(bus, fleet, role, e.robot_id, stop=stop)
             host.add(
                 make_agent(
                     ctx,
                     config,
                     pacing=pacing,
-                    ttl=ns.ttl,
-                    deadline=ns.deadline,
-                    rearm_after=ns.rearm_after,
+                    ttl=robot.ttl,
+                    deadline=robot.deadline,
+                    rearm_after=robot.rearm_after,
+                    max_start_distance=robot.max_start_distance,
+                    path_build_timeout=robot.path_build_timeout,
                 )
             )
-        host.spin(ns.duration)
+        host.spin(robot.duration)
     return 0
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("agents", help="many robots' agents in one process (large simulations)")
-    add_agent_args(p)
-    p.add_argument("--id", default="agents", help="this host's id (its session source)")
-    p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS[:GAP]][@x,y,deg]")
-    p.add_argument("--gap", type=positive("--gap"), default=0.30, help="default gap, m of arc")
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--controller", choices=CONTROLLERS, default=None, help="the leaders' law")
-    p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
-    p.add_argument(
-        "--window", type=positive("--window"), default=None, help="m of trail each follower keeps"
-    )
-    p.add_argument("--ttl", type=positive("--ttl"), default=0.3)
-    add_supervision_args(p)
-    p.add_argument("--lockstep", action="store_true")
-    p.add_argument("--lockstep-timeout", type=positive("--lockstep-timeout"), default=5.0)
-    p.add_argument("--duration", type=positive("--duration"), default=None)
-    p.set_defaults(func=run_agents)

@@ -10,8 +10,8 @@ The agent is a role's (:class:`~convoy.agents.nodes.leader_agent.LeaderAgent`,
 
 from __future__ import annotations
 
-import argparse
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 from convoy.agents.core.build import RobotConfig
@@ -23,8 +23,7 @@ from convoy.agents.nodes.leader_agent import (
     DEFAULT_PATH_BUILD_TIMEOUT,
     LeaderAgent,
 )
-from convoy.agents.runtime.agent import AgentContext, add_agent_args, agent_session
-from convoy.agents.runtime.flags import parse_pose, positive
+from convoy.agents.runtime.agent import AgentContext, BusOptions, agent_session
 from convoy.agents.runtime.pacing import Lockstep, Pacing, RealTime
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
@@ -32,11 +31,11 @@ from convoy.protocol.messages import CONTROLLERS
 from convoy.protocol.robot import PROFILES
 
 __all__ = [
-    "add_robot_args",
-    "add_supervision_args",
+    "AgentOptions",
+    "RobotOptions",
     "make_agent",
     "pacing_of",
-    "parse_pose",
+    "robot_config",
     "run_robot_agent",
 ]
 
@@ -75,54 +74,107 @@ def pacing_of(lockstep: bool, lockstep_timeout: float) -> Pacing:
     return Lockstep(lockstep_timeout) if lockstep else RealTime()
 
 
-def add_robot_args(p: argparse.ArgumentParser) -> None:
-    add_agent_args(p)
-    p.add_argument("--id", required=True, help="this robot's id")
-    p.add_argument("--start", default=None, help="initial pose x,y,heading_deg")
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument(
-        "--ttl", type=positive("--ttl"), default=0.3, help="command time-to-live, s (default 0.3)"
-    )
-    add_supervision_args(p)
-    p.add_argument("--lockstep", action="store_true", help="answer every feedback in step order")
-    p.add_argument(
-        "--lockstep-timeout",
-        type=positive("--lockstep-timeout"),
-        default=5.0,
-        help="s to wait for a step",
-    )
-    p.add_argument(
-        "--max-start-distance",
-        type=positive("--max-start-distance"),
-        default=DEFAULT_MAX_START_DISTANCE,
-        help="m: refuse a path that starts farther than this from the robot (default 1)",
-    )
-    p.add_argument(
-        "--path-build-timeout",
-        type=positive("--path-build-timeout"),
-        default=DEFAULT_PATH_BUILD_TIMEOUT,
-        help="s: refuse a path whose reference takes longer to build (default 3)",
-    )
-    p.add_argument(
-        "--controller",
-        choices=CONTROLLERS,
-        default=None,
-        help="a leader's law (default smc) or a follower's inner law (default kanayama; not goto)",
-    )
+@dataclass(frozen=True, kw_only=True)
+class RobotOptions:
+    """How an agent drives its robot: the options ``convoy leader``, ``convoy follower`` and each
+    robot ``convoy agents`` hosts share (times in s, distances in m).
+
+    Attributes:
+        robot_profile: the robot's geometry and limits (a key of ``protocol.robot.PROFILES``).
+        controller: a leader's law (None: smc); a follower's inner law (None: kanayama), except
+            in ``convoy agents``, where it is the leaders' law only.
+        ttl: the time-to-live of every command sent.
+        deadline: time without fresh feedback (or predecessor data) before holding.
+        rearm_after: an outage longer than this holds until an operator's resume.
+        lockstep: answer every feedback in step order (else real time).
+        lockstep_timeout: how long a lockstep agent waits for a step.
+        max_start_distance: a leader refuses a path that starts farther than this from it.
+        path_build_timeout: a leader refuses a path whose reference takes longer to build.
+        gap: a follower's gap, m of arc behind the robot it follows.
+        follower_mode: ``track`` or ``mimic``.
+        window: m of predecessor trail a follower keeps (None: the default).
+        duration: exit after this many s (None: run until stopped).
+    """
+
+    robot_profile: str = "default"
+    controller: str | None = None
+    ttl: float = 0.3
+    deadline: float = 0.5
+    rearm_after: float = 2.0
+    lockstep: bool = False
+    lockstep_timeout: float = 5.0
+    max_start_distance: float = DEFAULT_MAX_START_DISTANCE
+    path_build_timeout: float = DEFAULT_PATH_BUILD_TIMEOUT
+    gap: float = 0.30
+    follower_mode: str = "track"
+    window: float | None = None
+    duration: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.robot_profile not in PROFILES:
+            raise ConfigError(
+                f"robot_profile: {self.robot_profile!r} is not one of {sorted(PROFILES)}"
+            )
+        if self.controller is not None and self.controller not in CONTROLLERS:
+            raise ConfigError(f"controller: {self.controller!r} is not one of {CONTROLLERS}")
 
 
-def add_supervision_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--deadline",
-        type=positive("--deadline"),
-        default=0.5,
-        help="s without fresh feedback (or predecessor data) before holding (default 0.5)",
-    )
-    p.add_argument(
-        "--rearm-after",
-        type=positive("--rearm-after"),
-        default=2.0,
-        help="an outage longer than this (s) holds until `convoy ground resume` (default 2)",
+@dataclass(frozen=True, kw_only=True)
+class AgentOptions:
+    """One robot's agent in a process of its own (``convoy leader``, ``convoy follower``).
+
+    Attributes:
+        bus: the fleet's bus.
+        robot_id: this robot's id (a valid key chunk).
+        follows: the id of the robot it follows; None for a leader.
+        start: the initial pose (x m, y m, theta rad), None to take the robot's.
+        bootstrap: query the last pose (and a leader's path) at start.
+        robot: how it drives.
+    """
+
+    bus: BusOptions
+    robot_id: str
+    follows: str | None = None
+    start: tuple[float, float, float] | None = None
+    bootstrap: bool = True
+    robot: RobotOptions = field(default_factory=RobotOptions)
+
+    @property
+    def role(self) -> str:
+        return "leader" if self.follows is None else "follower"
+
+
+def robot_config(
+    robot: RobotOptions,
+    follows: str | None,
+    start: tuple[float, float, float] | None,
+    *,
+    gap: float | None = None,
+    hosted: bool = False,
+) -> RobotConfig:
+    """The :class:`RobotConfig` of one robot: a leader unless it ``follows`` one. ``hosted``: as
+    ``convoy agents`` runs it (its controller is the leaders' law only)."""
+    spec = PROFILES[robot.robot_profile]
+    if hosted:
+        return RobotConfig(
+            follows=follows,
+            spec=spec,
+            start=start,
+            controller=robot.controller or "smc",
+            gap=robot.gap if gap is None else gap,
+            mode=robot.follower_mode,
+            window=robot.window if follows is not None else None,
+        )
+    if follows is None:
+        return RobotConfig(spec=spec, start=start, controller=robot.controller or "smc")
+    return RobotConfig(
+        follows=follows,
+        spec=spec,
+        start=start,
+        follower_controller=robot.controller,
+        gap=robot.gap if gap is None else gap,
+        mode=robot.follower_mode,
+        window=robot.window,
     )
 
 
@@ -156,66 +208,27 @@ def refuse_a_second_agent(ctx: AgentContext, rid: str, wait: float = SECOND_AGEN
         )
 
 
-def run_robot_agent(ns: argparse.Namespace, role: str) -> int:
-    rid = keys.validate_id(ns.id, "--id")
-    start = parse_pose(ns.start) if ns.start else None
-    if role == "leader":
-        config = RobotConfig(
-            spec=PROFILES[ns.robot_profile], start=start, controller=ns.controller or "smc"
-        )
-    else:
-        if ns.follow == rid:
-            raise ConfigError(f"--follow {ns.follow}: a robot cannot follow itself (--id {rid})")
-        config = RobotConfig(
-            follows=keys.validate_id(ns.follow, "--follow"),
-            spec=PROFILES[ns.robot_profile],
-            start=start,
-            follower_controller=ns.controller,
-            gap=ns.gap,
-            mode=ns.follower_mode,
-            window=ns.window,
-        )
-    with agent_session(ns, role, rid) as ctx:
+def run_robot_agent(opts: AgentOptions) -> int:
+    rid = opts.robot_id
+    if opts.follows == rid:
+        raise ConfigError(f"--follow {rid}: a robot cannot follow itself (--id {rid})")
+    config = robot_config(opts.robot, opts.follows, opts.start)
+    robot = opts.robot
+    with agent_session(opts.bus, opts.role, rid) as ctx:
         refuse_a_second_agent(ctx, rid)
         agent = make_agent(
             ctx,
             config,
-            pacing=pacing_of(ns.lockstep, ns.lockstep_timeout),
-            ttl=ns.ttl,
-            deadline=ns.deadline,
-            rearm_after=ns.rearm_after,
-            max_start_distance=ns.max_start_distance,
-            path_build_timeout=ns.path_build_timeout,
+            pacing=pacing_of(robot.lockstep, robot.lockstep_timeout),
+            ttl=robot.ttl,
+            deadline=robot.deadline,
+            rearm_after=robot.rearm_after,
+            max_start_distance=robot.max_start_distance,
+            path_build_timeout=robot.path_build_timeout,
         )
-        if not ns.no_bootstrap:
+        if opts.bootstrap:
             agent.bootstrap()
         executor = SessionExecutor(ctx.bus, ctx.stop)
         executor.add(agent)
-        executor.spin(ns.duration)
+        executor.spin(robot.duration)
     return 0
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("leader", help="run a leader robot's agent")
-    add_robot_args(p)
-    p.add_argument(
-        "--duration", type=positive("--duration"), default=None, help="exit after this many s"
-    )
-    p.add_argument("--no-bootstrap", action="store_true", help="do not query last pose/path")
-    p.set_defaults(func=lambda ns: run_robot_agent(ns, "leader"))
-
-    p = sub.add_parser("follower", help="run a follower robot's agent")
-    add_robot_args(p)
-    p.add_argument("--follow", required=True, help="id of the robot to follow")
-    p.add_argument(
-        "--gap", type=positive("--gap"), default=0.30, help="m of arc behind it (default 0.30)"
-    )
-    p.add_argument("--follower-mode", choices=["track", "mimic"], default="track")
-    p.add_argument(
-        "--window", type=positive("--window"), default=None, help="m of predecessor trail to keep"
-    )
-    p.add_argument(
-        "--duration", type=positive("--duration"), default=None, help="exit after this many s"
-    )
-    p.add_argument("--no-bootstrap", action="store_true", help="do not query last pose")
-    p.set_defaults(func=lambda ns: run_robot_agent(ns, "follower"))

@@ -36,7 +36,6 @@ Threads: zenoh's callbacks only decode and hand over; the driver's own loop does
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import logging
@@ -50,13 +49,12 @@ from typing import IO, Any, Literal
 
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     EStopLatch,
     StatusPublisher,
-    add_agent_args,
     agent_session,
 )
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
-from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
 from convoy.protocol import keys, ros2_types
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Subscription
@@ -74,9 +72,10 @@ __all__ = [
     "MODELS",
     "BaseModel",
     "Ros2Driver",
+    "Ros2Options",
     "model_spec",
     "quaternion_yaw",
-    "register",
+    "run_ros2",
     "twist_for",
 ]
 
@@ -523,7 +522,57 @@ def _node_name(robot: str) -> str:
     return name[:64]
 
 
-def _model_from_args(ns: argparse.Namespace) -> BaseModel:
+@dataclass(frozen=True, kw_only=True)
+class Ros2Options:
+    """``convoy ros2``: a ROS 2 base on rmw_zenoh (or zenoh-bridge-ros2dds) as a convoy robot.
+
+    Attributes:
+        bus: the fleet's bus.
+        robot: the convoy robot id of the base; namespace: its ROS namespace.
+        model: the base preset; wheel_radius, wheel_separation (m), max_speed (m/s), max_turn
+            (rad/s), joint_left, joint_right override it (None: the preset's).
+        ticks_per_rev: counts per wheel revolution the joint angles become.
+        cmd_type, cmd_frame: cmd_vel's type and a TwistStamped's frame id.
+        domain: ROS_DOMAIN_ID; ros_endpoint: a second session to the robot's router (None: the
+            bus's own); bridge, bridge_prefix: the key style; node_name: the ROS node's name.
+        id: the driver's id (None: ``driver-<robot>``).
+        imu_yaw_offset: degrees; compass_accuracy: degrees.
+        truth_topic: an Odometry topic published as convoy truth; odom_log: a CSV file.
+        stop_period, silence: s; max_ttl, clocks_unsynced: the robot's rules for commands.
+        duration: exit after this many s (None: until stopped).
+    """
+
+    bus: BusOptions
+    robot: str
+    namespace: str = "/"
+    model: str = "burger"
+    wheel_radius: float | None = None
+    wheel_separation: float | None = None
+    max_speed: float | None = None
+    max_turn: float | None = None
+    ticks_per_rev: int = 4096
+    joint_left: str | None = None
+    joint_right: str | None = None
+    cmd_type: Literal["twist", "twist_stamped"] = "twist"
+    cmd_frame: str = "base_link"
+    domain: int = 0
+    ros_endpoint: str | None = None
+    bridge: str = "rmw"
+    bridge_prefix: str = ""
+    node_name: str | None = None
+    max_ttl: float = DEFAULT_MAX_TTL
+    clocks_unsynced: bool = False
+    id: str | None = None
+    imu_yaw_offset: float = 0.0
+    compass_accuracy: float = 2.0
+    truth_topic: str | None = None
+    odom_log: str | None = None
+    stop_period: float = 0.5
+    silence: float = 1.0
+    duration: float | None = None
+
+
+def _model_from_args(ns: Ros2Options) -> BaseModel:
     base = MODELS[ns.model]
     return BaseModel(
         wheel_radius=ns.wheel_radius or base.wheel_radius,
@@ -557,7 +606,7 @@ def _ros_transport(ctx: AgentContext, endpoint: str | None, source: str) -> Iter
         yield ros
 
 
-def run_ros2(ns: argparse.Namespace) -> int:
+def run_ros2(ns: Ros2Options) -> int:
     robot = keys.validate_id(ns.robot)
     driver_id = keys.validate_id(ns.id or f"driver-{robot}", "--id")
     model = _model_from_args(ns)
@@ -585,7 +634,7 @@ def run_ros2(ns: argparse.Namespace) -> int:
     log_file = open(ns.odom_log, "w", newline="", buffering=1) if ns.odom_log else None  # noqa: SIM115
     try:
         with (
-            agent_session(ns, "robot", driver_id) as ctx,
+            agent_session(ns.bus, "robot", driver_id) as ctx,
             _ros_transport(ctx, ns.ros_endpoint, driver_id) as raw,
         ):
             node = RosNode(
@@ -627,118 +676,3 @@ def run_ros2(ns: argparse.Namespace) -> int:
         if log_file is not None:
             log_file.close()
     return 0
-
-
-def _domain(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--domain must be an int, got {text!r}") from None
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f"--domain must be in 0..232, got {value}")
-    return value
-
-
-def _ticks(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--ticks-per-rev must be an int, got {text!r}") from None
-    if not 1 <= value <= 1_000_000:
-        raise argparse.ArgumentTypeError(f"--ticks-per-rev must be in 1..1000000, got {value}")
-    return value
-
-
-def _angle(flag: str) -> Any:
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag} must be a number, got {text!r}") from None
-        if not math.isfinite(v) or abs(v) > 360.0:
-            raise argparse.ArgumentTypeError(f"{flag} must be in [-360, 360] deg, got {text!r}")
-        return v
-
-    return conv
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser(
-        "ros2", help="drive a ROS 2 base on rmw_zenoh (TurtleBot 3/4, any diff drive)"
-    )
-    add_agent_args(p)
-    p.add_argument("--robot", required=True, metavar="ID", help="the convoy robot id of the base")
-    p.add_argument("--namespace", default="/", help="the base's ROS namespace, e.g. /tb1")
-    p.add_argument("--model", default="burger", choices=sorted(MODELS), help="base preset")
-    p.add_argument("--wheel-radius", type=positive("--wheel-radius"), default=None, metavar="M")
-    p.add_argument(
-        "--wheel-separation", type=positive("--wheel-separation"), default=None, metavar="M"
-    )
-    p.add_argument("--max-speed", type=positive("--max-speed"), default=None, metavar="M_S")
-    p.add_argument("--max-turn", type=positive("--max-turn"), default=None, metavar="RAD_S")
-    p.add_argument(
-        "--ticks-per-rev",
-        type=_ticks,
-        default=4096,
-        help="counts per wheel revolution the joint angles become (default 4096, a Dynamixel's)",
-    )
-    p.add_argument("--joint-left", default=None, help="left wheel joint (model's default)")
-    p.add_argument("--joint-right", default=None, help="right wheel joint (model's default)")
-    p.add_argument(
-        "--cmd-type",
-        default="twist",
-        choices=["twist", "twist_stamped"],
-        help="cmd_vel's type (TurtleBot3 and Nav2 on Jazzy: twist_stamped)",
-    )
-    p.add_argument("--cmd-frame", default="base_link", help="frame id of a TwistStamped")
-    p.add_argument("--domain", type=_domain, default=0, help="ROS_DOMAIN_ID (default 0)")
-    p.add_argument(
-        "--ros-endpoint",
-        default=None,
-        metavar="ENDPOINT",
-        help="a second Zenoh session to the robot's rmw_zenohd, e.g. tcp/10.0.0.5:7447",
-    )
-    p.add_argument(
-        "--bridge",
-        default="rmw",
-        choices=["rmw", "dds"],
-        help="key style: rmw (rmw_zenoh) or dds (zenoh-bridge-ros2dds)",
-    )
-    p.add_argument("--bridge-prefix", default="", help="zenoh-bridge-ros2dds namespace prefix")
-    p.add_argument("--node-name", default=None, help="ROS node name (default convoy_<robot>)")
-    add_command_args(p)
-    p.add_argument("--id", default=None, help="driver id for status/token (default driver-ID)")
-    p.add_argument(
-        "--imu-yaw-offset",
-        type=_angle("--imu-yaw-offset"),
-        default=0.0,
-        metavar="DEG",
-        help="the map heading at which the Imu reads yaw 0 (default 0)",
-    )
-    p.add_argument(
-        "--compass-accuracy",
-        type=positive("--compass-accuracy"),
-        default=math.degrees(DEFAULT_COMPASS_STD),
-        metavar="DEG",
-        help="the Imu heading's accuracy, served with the spec (default 2)",
-    )
-    p.add_argument(
-        "--truth-topic",
-        default=None,
-        help="an Odometry topic with the true pose (a simulator's), published as convoy truth",
-    )
-    p.add_argument("--odom-log", default=None, metavar="CSV", help="odometry beside the estimate")
-    p.add_argument(
-        "--stop-period",
-        type=positive("--stop-period"),
-        default=0.5,
-        help="repeat the zero Twist every s when stopped",
-    )
-    p.add_argument(
-        "--silence",
-        type=positive("--silence"),
-        default=1.0,
-        help="fault after s without a usable joint state",
-    )
-    p.add_argument("--duration", type=positive("--duration"), default=None, help="exit after s")
-    p.set_defaults(func=run_ros2)

@@ -18,16 +18,15 @@ never backs up into the convoy's session); paths, e-stops and resumes each go ou
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
-from convoy.agents.runtime.agent import add_agent_args, install_stop_signals, open_bus_from_args
-from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.agent import BusOptions, install_stop_signals, open_bus
 from convoy.agents.runtime.ros2_view import Ros2Sample, Ros2View
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, Received, Subscription
@@ -36,7 +35,7 @@ from convoy.protocol.messages import EStop, Message, Path, Pose, Resume, Status
 from convoy.protocol.rmw_zenoh import RawTransport, RosNode, RosPublisher
 from convoy.protocol.robot import PROFILES
 
-__all__ = ["Ros2Export", "register"]
+__all__ = ["ExportOptions", "Ros2Export", "cmd_ros2"]
 
 log = logging.getLogger("convoy.ros2_export")
 STATE_STREAMS = ("pose", "truth", "ref", "status")
@@ -163,11 +162,31 @@ def _ros_session(bus: Bus, endpoint: str | None) -> Iterator[RawTransport]:
         yield ros
 
 
-def cmd_ros2(ns: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class ExportOptions:
+    """``convoy ground ros2``: the convoy as ROS 2 topics.
+
+    Attributes:
+        bus: the fleet's bus.
+        robot_profile: the robots' geometry (for the drawn robots).
+        domain: ROS_DOMAIN_ID; ros_endpoint: a second session to the ROS graph's router (None:
+            the bus's own); node_name: the ROS node's name.
+        rate: most state per robot a second; duration: exit after this many s (None: never).
+    """
+
+    bus: BusOptions
+    robot_profile: str = "default"
+    domain: int = 0
+    ros_endpoint: str | None = None
+    node_name: str = "convoy_ground"
+    rate: float = 50.0
+    duration: float | None = None
+
+
+def cmd_ros2(ns: ExportOptions) -> int:
     from convoy.protocol.config import ZenohConfig
     from convoy.protocol.rmw_zenoh import node_token, validate_domain
 
-    keys.validate_id(ns.fleet, "--fleet")
     try:
         validate_domain(ns.domain)
         node_token(0, "0", 0, "/", ns.node_name)
@@ -180,14 +199,14 @@ def cmd_ros2(ns: argparse.Namespace) -> int:
             raise ConfigError(f"--ros-endpoint: {exc}") from exc
     view = Ros2View(PROFILES[ns.robot_profile])
     stop = threading.Event()
-    with open_bus_from_args(ns, source="ground-ros2") as bus:
+    with open_bus(ns.bus, source="ground-ros2") as bus:
         install_stop_signals(stop, bus)
         with _ros_session(bus, ns.ros_endpoint) as raw:
             node = RosNode(raw, ns.node_name, "/", domain=ns.domain)
             try:
-                export = Ros2Export(bus, ns.fleet, node, view, period=1.0 / ns.rate)
+                export = Ros2Export(bus, ns.bus.fleet, node, view, period=1.0 / ns.rate)
                 print(
-                    f"convoy ground ros2: fleet {ns.fleet} on ROS 2 domain {ns.domain} "
+                    f"convoy ground ros2: fleet {ns.bus.fleet} on ROS 2 domain {ns.domain} "
                     f"as node /{ns.node_name}",
                     flush=True,
                 )
@@ -195,33 +214,3 @@ def cmd_ros2(ns: argparse.Namespace) -> int:
             finally:
                 node.close()
     return 0
-
-
-def _domain(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--domain must be an int, got {text!r}") from None
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f"--domain must be in 0..232, got {value}")
-    return value
-
-
-def register(gs: Any) -> None:
-    """Add ``convoy ground ros2`` to the ground actions' subparsers."""
-    p = gs.add_parser("ros2", help="publish the convoy as ROS 2 topics on rmw_zenoh (RViz2)")
-    add_agent_args(p)
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--domain", type=_domain, default=0, help="ROS_DOMAIN_ID (default 0)")
-    p.add_argument(
-        "--ros-endpoint",
-        default=None,
-        metavar="ENDPOINT",
-        help="a second Zenoh session to the ROS 2 graph's rmw_zenohd, e.g. tcp/127.0.0.1:7447",
-    )
-    p.add_argument("--node-name", default="convoy_ground", help="ROS node name")
-    p.add_argument(
-        "--rate", type=positive("--rate"), default=50.0, help="most state per robot a second"
-    )
-    p.add_argument("--duration", type=positive("--duration"), default=None, help="exit after s")
-    p.set_defaults(func=cmd_ros2)

@@ -31,7 +31,6 @@ no write waits (see :class:`SerialDriver`).
 
 from __future__ import annotations
 
-import argparse
 import collections
 import contextlib
 import logging
@@ -47,13 +46,12 @@ from typing import Any, Protocol
 
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     EStopLatch,
     StatusPublisher,
-    add_agent_args,
     agent_session,
 )
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
-from convoy.agents.runtime.flags import positive
+from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
 from convoy.protocol import keys
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Subscription
@@ -68,12 +66,13 @@ __all__ = [
     "LineError",
     "Port",
     "SerialDriver",
+    "SerialOptions",
     "checksum",
     "format_command",
     "format_stop",
     "open_pyserial",
     "parse_line",
-    "register",
+    "run_serial",
 ]
 
 log = logging.getLogger("convoy.serial")
@@ -647,7 +646,44 @@ class SerialDriver:
             self.reader.join(timeout=1.0)
 
 
-def run_serial(ns: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class SerialOptions:
+    """``convoy serial``: one robot's firmware over a serial line (times in s).
+
+    Attributes:
+        bus: the fleet's bus.
+        robot: the robot id this port drives.
+        port, baud: the serial device and its speed.
+        id: the driver's id for status and token (None: ``driver-<robot>``).
+        robot_profile: the geometry and limits; ticks_per_rev overrides its encoder's.
+        compass_accuracy: the compass's heading accuracy, degrees, served with the spec.
+        checksum: send and require ``*HH`` checksums; tty_raw: a POSIX tty without pyserial.
+        stop_period: repeat the stop line this often when stopped.
+        silence: fault after this long without feedback; write_stall: after a port that takes
+            no bytes this long.
+        max_ttl, clocks_unsynced: the robot's own rules for commands (``CommandGate``).
+        duration: exit after this long (None: until stopped).
+    """
+
+    bus: BusOptions
+    robot: str
+    port: str
+    baud: int = 115200
+    id: str | None = None
+    robot_profile: str = "default"
+    ticks_per_rev: int | None = None
+    compass_accuracy: float = 2.0
+    checksum: bool = False
+    tty_raw: bool = False
+    stop_period: float = 0.5
+    silence: float = 1.0
+    write_stall: float = 0.5
+    max_ttl: float = DEFAULT_MAX_TTL
+    clocks_unsynced: bool = False
+    duration: float | None = None
+
+
+def run_serial(ns: SerialOptions) -> int:
     robot = keys.validate_id(ns.robot)
     driver_id = keys.validate_id(ns.id or f"driver-{robot}", "--id")
     spec = PROFILES[ns.robot_profile]
@@ -663,7 +699,7 @@ def run_serial(ns: argparse.Namespace) -> int:
             raise ConfigError(f"--ticks-per-rev: {exc}") from exc
     port: Port = FdPort.open(ns.port, ns.baud) if ns.tty_raw else open_pyserial(ns.port, ns.baud)
     try:
-        with agent_session(ns, "robot", driver_id) as ctx:
+        with agent_session(ns.bus, "robot", driver_id) as ctx:
             driver = SerialDriver(
                 ctx,
                 robot,
@@ -682,41 +718,3 @@ def run_serial(ns: argparse.Namespace) -> int:
     finally:
         port.close()
     return 0
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("serial", help="drive a real robot's firmware over a serial line")
-    add_agent_args(p)
-    p.add_argument("--robot", required=True, metavar="ID", help="the robot id this port drives")
-    p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyUSB0")
-    p.add_argument("--baud", type=int, default=115200)
-    add_command_args(p)
-    p.add_argument("--id", default=None, help="driver id for status/token (default driver-ID)")
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--ticks-per-rev", type=int, default=None, help="override the profile's")
-    p.add_argument(
-        "--compass-accuracy",
-        type=positive("--compass-accuracy"),
-        default=math.degrees(DEFAULT_COMPASS_STD),
-        metavar="DEG",
-        help="the compass's heading accuracy, served with the spec (default 2)",
-    )
-    p.add_argument("--checksum", action="store_true", help="send and require *HH checksums")
-    p.add_argument("--tty-raw", action="store_true", help="open a POSIX tty without pyserial")
-    p.add_argument(
-        "--stop-period",
-        type=positive("--stop-period"),
-        default=0.5,
-        help="repeat S every s when stopped",
-    )
-    p.add_argument(
-        "--silence", type=positive("--silence"), default=1.0, help="fault after s without feedback"
-    )
-    p.add_argument(
-        "--write-stall",
-        type=positive("--write-stall"),
-        default=0.5,
-        help="fault after s of a port that takes no bytes (default 0.5)",
-    )
-    p.add_argument("--duration", type=positive("--duration"), default=None, help="exit after s")
-    p.set_defaults(func=run_serial)

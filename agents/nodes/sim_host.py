@@ -26,7 +26,6 @@ Modes:
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import time
@@ -36,36 +35,32 @@ from typing import Any
 import numpy as np
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     EStopLatch,
     StatusPublisher,
-    add_agent_args,
     agent_session,
 )
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate, add_command_args
-from convoy.agents.runtime.flags import parse_assignments, parse_pose, positive
+from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
+from convoy.agents.runtime.flags import parse_assignments
+from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.bus import CorkedPass, Received, Subscription
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import EncoderFeedback, Pose, RelativeMeasurement, WheelCommand
 from convoy.protocol.robot import PROFILES, RobotSpec, saturate_wheels
 from convoy.sim.noise import NoiseProfile, load_profile
-from convoy.sim.relative import SENSOR_NAMES, RelativeSensors, SensorModel, load_sensor
+from convoy.sim.relative import RelativeSensors, SensorModel, load_sensor
 from convoy.sim.scalar import make_world
 from convoy.sim.world import control_substeps, simulated_spec
 
-__all__ = ["HostedRobot", "SimHost", "parse_robot", "run_sim"]
+__all__ = ["DEFAULT_START", "HostedRobot", "SimHost", "SimOptions", "run_sim"]
 
 log = logging.getLogger("convoy.sim")
 NS = 1_000_000_000
 
 
-def parse_robot(text: str) -> tuple[str, tuple[float, float, float]]:
-    """'ID' or 'ID@x,y,heading_deg' -> (id, pose)."""
-    rid, _, pose = text.partition("@")
-    rid = keys.validate_id(rid, "--robot id")
-    if not pose:
-        return rid, (0.0, 0.0, math.pi / 2)
-    return rid, parse_pose(pose, f"--robot {rid}@")
+#: Where a robot given no start pose starts: the origin, facing +y.
+DEFAULT_START = (0.0, 0.0, math.pi / 2)
 
 
 @dataclass
@@ -380,10 +375,53 @@ class SimHost:
         self.world.set_commands(np.zeros(len(self.robots)), np.zeros(len(self.robots)))
 
 
-def run_sim(ns: argparse.Namespace) -> int:
-    if not ns.robot:
+@dataclass(frozen=True, kw_only=True)
+class SimOptions:
+    """``convoy sim``: the simulated robots and their world (times in s).
+
+    Attributes:
+        bus: the fleet's bus.
+        id: this simulator's id.
+        robots: the hosted robots; one without a start pose starts at (0, 0) facing +y.
+        robot_profile, noise, noise_file, noise_set: the plant (a profile name, a noise profile
+            name, a TOML file of overrides, and ``FIELD=VALUE`` overrides).
+        seed: the noise's seed, 0..2**32-1.
+        dt, control_dt: the simulation step and the feedback period.
+        every_ticks: report every N encoder ticks instead of every period (0: every period).
+        lockstep, step_timeout, start_timeout: lockstep stepping, how long a step waits for its
+            commands, and how long the start waits for every agent.
+        relative, sees: the relative sensor model and which robot's sensor measures which.
+        max_ttl, clocks_unsynced: the robots' own rules for commands (``CommandGate``).
+        speed: simulated s per wall s in real time.
+        duration: simulated s, then exit (None: run until stopped).
+    """
+
+    bus: BusOptions
+    id: str = "sim"
+    robots: tuple[RobotEntry, ...] = ()
+    robot_profile: str = "default"
+    noise: str = "realistic"
+    noise_file: str | None = None
+    noise_set: tuple[str, ...] = ()
+    seed: int = 0
+    dt: float = 0.01
+    control_dt: float = 0.02
+    every_ticks: int = 0
+    lockstep: bool = False
+    relative: str = "none"
+    sees: tuple[str, ...] = ()
+    step_timeout: float = 5.0
+    max_ttl: float = DEFAULT_MAX_TTL
+    clocks_unsynced: bool = False
+    start_timeout: float = 30.0
+    speed: float = 1.0
+    duration: float | None = None
+
+
+def run_sim(ns: SimOptions) -> int:
+    if not ns.robots:
         raise ConfigError("convoy sim needs at least one --robot ID[@x,y,heading_deg]")
-    robots = [parse_robot(r) for r in ns.robot]
+    robots = [(e.robot_id, e.start or DEFAULT_START) for e in ns.robots]
     ids = [r for r, _ in robots]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"--robot ids must be unique, got {ids}")
@@ -403,7 +441,7 @@ def run_sim(ns: argparse.Namespace) -> int:
     for o, t in sees:
         if o not in ids or t not in ids or o == t:
             raise ConfigError(f"--sees {o}={t}: both must be distinct robots given by --robot")
-    with agent_session(ns, "sim", sim_id) as ctx:
+    with agent_session(ns.bus, "sim", sim_id) as ctx:
         host = SimHost(
             ctx,
             robots,
@@ -431,47 +469,3 @@ def _parse_sees(text: str) -> tuple[str, str]:
     if not sep:
         raise ConfigError(f"--sees must be OBSERVER=TARGET, got {text!r}")
     return keys.validate_id(o, "--sees observer"), keys.validate_id(t, "--sees target")
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("sim", help="host simulated robots (encoder + truth out, cmd in)")
-    add_agent_args(p)
-    p.add_argument("--id", default="sim", help="this simulator's id (default sim)")
-    p.add_argument("--robot", action="append", default=[], metavar="ID[@x,y,deg]")
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--noise", default="realistic")
-    p.add_argument("--noise-file", metavar="TOML")
-    p.add_argument("--noise-set", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dt", type=positive("--dt"), default=0.01, help="simulation step, s")
-    p.add_argument(
-        "--control-dt", type=positive("--control-dt"), default=0.02, help="feedback period, s"
-    )
-    p.add_argument("--every-ticks", type=int, default=0, help="report every N ticks instead")
-    p.add_argument("--lockstep", action="store_true")
-    p.add_argument(
-        "--relative",
-        choices=SENSOR_NAMES,
-        default="none",
-        help="relative sensor model of every observer named by --sees (default none)",
-    )
-    p.add_argument(
-        "--sees",
-        action="append",
-        default=[],
-        metavar="OBSERVER=TARGET",
-        help="a hosted robot whose relative sensor measures another (repeatable)",
-    )
-    p.add_argument("--step-timeout", type=positive("--step-timeout"), default=5.0)
-    add_command_args(p)
-    p.add_argument("--start-timeout", type=positive("--start-timeout"), default=30.0)
-    p.add_argument(
-        "--speed",
-        type=positive("--speed"),
-        default=1.0,
-        help="simulated s per wall s in real time (1: real; lockstep is unpaced)",
-    )
-    p.add_argument(
-        "--duration", type=positive("--duration"), default=None, help="simulated s, then exit"
-    )
-    p.set_defaults(func=run_sim)

@@ -27,7 +27,6 @@ nothing; the robots' own command time-to-live and the agents' staleness checks a
 
 from __future__ import annotations
 
-import argparse
 import collections
 import concurrent.futures
 import contextlib
@@ -53,7 +52,7 @@ if TYPE_CHECKING:
 
     from convoy.agents.nodes.ground import GroundStation
 
-__all__ = ["UiServer", "UiState", "add_ui_args", "cmd_ui", "parse_http", "register", "start_ui"]
+__all__ = ["UiOptions", "UiServer", "UiState", "parse_http", "start_ui"]
 
 log = logging.getLogger("convoy.ui")
 
@@ -135,20 +134,19 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def add_ui_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--http",
-        default=DEFAULT_HTTP,
-        metavar="HOST:PORT",
-        help=f"where the web page listens (default {DEFAULT_HTTP}; port 0 picks a free one); "
-        "any non-loopback address requires the printed token",
-    )
-    p.add_argument(
-        "--require-token",
-        action="store_true",
-        help="require the token even on loopback (as any other address does)",
-    )
-    p.add_argument("--leader", default="L", help="the leader the page sends paths to (default L)")
+@dataclass(frozen=True, kw_only=True)
+class UiOptions:
+    """The web page's options.
+
+    Attributes:
+        http: where it listens, ``HOST:PORT`` (port 0 picks a free one).
+        leader: the leader it sends paths to.
+        require_token: require the token on loopback too (any other address always does).
+    """
+
+    http: str = DEFAULT_HTTP
+    leader: str = "L"
+    require_token: bool = False
 
 
 # -- live state, fed by the station ---------------------------------------------------------------
@@ -561,7 +559,7 @@ class UiServer:
     take the stop button away by guessing.
     """
 
-    def __init__(self, station: GroundStation, ns: argparse.Namespace) -> None:
+    def __init__(self, station: GroundStation, ns: UiOptions) -> None:
         import secrets
 
         self.station = station
@@ -1013,7 +1011,7 @@ class UiServer:
         return ws
 
 
-def start_ui(station: GroundStation, ns: argparse.Namespace) -> UiServer:
+def start_ui(station: GroundStation, ns: UiOptions) -> UiServer:
     """Start the web page for ``station``; prints its URL (with the token when one is needed)."""
     try:
         import aiohttp  # noqa: F401
@@ -1029,22 +1027,3 @@ def start_ui(station: GroundStation, ns: argparse.Namespace) -> UiServer:
     note = " (token required)" if server.token else ""
     print(f"convoy ui: {server.url}{note}", flush=True)
     return server
-
-
-def cmd_ui(ns: argparse.Namespace) -> int:
-    from convoy.agents.nodes.ground import cmd_run
-
-    parse_http(ns.http)  # a bad address is refused before anything connects
-    return cmd_run(ns, web_page=start_ui)
-
-
-def register(ground_actions: Any) -> None:
-    """Add ``convoy ground ui``: the flags of ``ground run`` and those of the page."""
-    from convoy.agents.nodes.ground import add_station_args
-
-    p = ground_actions.add_parser(
-        "ui", help="the station with its web page: choose the path, drive the fleet, watch it live"
-    )
-    add_station_args(p, "ui")
-    add_ui_args(p)
-    p.set_defaults(func=cmd_ui)

@@ -7,7 +7,6 @@ lets an exception from one message stop the process.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import signal
@@ -21,53 +20,51 @@ from typing import Any
 from convoy.agents.core.safety import REPORTED_LATCHES, Latches, new_latch_id
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, Subscription
-from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
+from convoy.protocol.config import ZenohConfig
 from convoy.protocol.messages import EStop, Resume, Status
-from convoy.protocol.text import SafeFormatter
 
 __all__ = [
     "AgentContext",
+    "BusOptions",
     "EStopLatch",
     "StatusPublisher",
-    "add_agent_args",
     "agent_session",
     "install_stop_signals",
-    "open_bus_from_args",
+    "open_bus",
 ]
 
 log = logging.getLogger("convoy")
 
 
-def add_agent_args(p: argparse.ArgumentParser) -> None:
-    """Standard flags of every agent: fleet, zenoh endpoints and config, log level."""
-    p.add_argument("--fleet", default="demo", help="fleet name: the key space convoy/v1/<fleet>")
-    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    add_zenoh_args(p)
+@dataclass(frozen=True, kw_only=True)
+class BusOptions:
+    """What a process needs to join its fleet's bus.
+
+    Attributes:
+        zenoh: the session's settings.
+        fleet: the fleet's name, the key space ``convoy/v1/<fleet>`` (a valid key chunk).
+    """
+
+    zenoh: ZenohConfig
+    fleet: str = "demo"
+
+    def __post_init__(self) -> None:
+        keys.validate_id(self.fleet, "fleet")
 
 
-def open_bus_from_args(ns: argparse.Namespace, source: str) -> Bus:
-    from convoy.protocol.zenoh_bus import open_bus
+def open_bus(opts: BusOptions, source: str) -> Bus:
+    """The process's session on the bus, its messages stamped with ``source``."""
+    from convoy.protocol.zenoh_bus import open_bus as open_zenoh_bus
 
-    # Log lines carry remote text (e-stop reasons, status details): escaped, never raw.
-    handler = logging.StreamHandler()
-    handler.setFormatter(
-        SafeFormatter("%(asctime)s %(name)s " + source + " %(levelname)s %(message)s")
-    )
-    logging.basicConfig(level=getattr(logging, ns.log_level, logging.WARNING), handlers=[handler])
-    # Every process's log is bounded: a flood of hostile messages is counted, not written out.
-    from convoy.agents.runtime.ratelog import limit_handlers
-
-    limit_handlers()
-    keys.validate_id(ns.fleet, "fleet")
-    return open_bus(zenoh_config_from_args(ns), source=source)
+    return open_zenoh_bus(opts.zenoh, source=source)
 
 
 @contextlib.contextmanager
-def agent_session(ns: argparse.Namespace, role: str, agent_id: str) -> Iterator[AgentContext]:
-    """Open the bus from the standard flags and yield the agent's context, with SIGTERM/SIGINT
-    wired to its stop event; the session closes on the way out."""
-    with open_bus_from_args(ns, source=agent_id) as bus:
-        ctx = AgentContext(bus, ns.fleet, role, agent_id)
+def agent_session(opts: BusOptions, role: str, agent_id: str) -> Iterator[AgentContext]:
+    """Open the bus and yield the agent's context, with SIGTERM/SIGINT wired to its stop event;
+    the session closes on the way out."""
+    with open_bus(opts, source=agent_id) as bus:
+        ctx = AgentContext(bus, opts.fleet, role, agent_id)
         install_stop_signals(ctx.stop, bus)
         yield ctx
 

@@ -21,17 +21,15 @@ Each check is a few dict and integer operations per command.
 
 from __future__ import annotations
 
-import argparse
 from collections import Counter
 from dataclasses import dataclass, field
 
 from convoy.agents.core.safety import AgeMeter
-from convoy.agents.runtime.flags import positive
 from convoy.protocol.bus import Received
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import WheelCommand
 
-__all__ = ["DEFAULT_MAX_TTL", "CommandGate", "add_command_args"]
+__all__ = ["DEFAULT_MAX_TTL", "CommandGate"]
 
 NS = 1_000_000_000
 DEFAULT_MAX_TTL = 0.3
@@ -79,18 +77,3 @@ class CommandGate:
         self._owner = sender
         self._owner_until_ns = now_ns + int(ttl * NS)
         return ttl
-
-
-def add_command_args(p: argparse.ArgumentParser) -> None:
-    """A driver's own limits on the commands it obeys."""
-    p.add_argument(
-        "--max-ttl",
-        type=positive("--max-ttl"),
-        default=DEFAULT_MAX_TTL,
-        help=f"s: obey no command longer than this, whatever its ttl (default {DEFAULT_MAX_TTL})",
-    )
-    p.add_argument(
-        "--clocks-unsynced",
-        action="store_true",
-        help="skip the commands' age check (ages never need synchronised clocks: docs/clocks.md)",
-    )

@@ -11,7 +11,6 @@ line: ``convoy ground`` (:mod:`convoy.agents.nodes.ground`) drives it, and tools
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from array import array
@@ -35,7 +34,6 @@ __all__ = [
     "GroundStation",
     "RobotEntry",
     "RobotView",
-    "parse_robot_entry",
 ]
 
 log = logging.getLogger("convoy.ground")
@@ -56,31 +54,14 @@ PERIODIC_STREAMS = ("pose", "truth", "ref", "cmd", "status")
 
 @dataclass(frozen=True)
 class RobotEntry:
-    """A robot the station expects, for metrics: id, whom it follows, and its desired gap."""
+    """A robot of a convoy's layout: id, whom it follows, its desired gap (m of arc) and where it
+    starts (x m, y m, theta rad; None: unsaid). What one ``--robot`` flag says; the station keeps
+    what it needs for metrics, a simulator and an agent host what they need."""
 
     robot_id: str
     follows: str | None = None
     gap: float = 0.0
-
-
-def parse_robot_entry(text: str) -> RobotEntry:
-    """'ID' (a leader) or 'ID:FOLLOWS:GAP' (a follower, gap in m of arc)."""
-    parts = text.split(":")
-    rid = keys.validate_id(parts[0])
-    if len(parts) == 1:
-        return RobotEntry(rid)
-    if len(parts) != 3:
-        raise ConfigError(f"--robot expects ID or ID:FOLLOWS:GAP, got {text!r}")
-    try:
-        gap = float(parts[2])
-    except ValueError:
-        raise ConfigError(f"--robot {text!r}: GAP must be a number of metres") from None
-    if not (math.isfinite(gap) and 0 < gap <= MAX_GAP):
-        raise ConfigError(f"--robot {text!r}: GAP must be in (0, {MAX_GAP:g}] m")
-    follows = keys.validate_id(parts[1], "followed id")
-    if follows == rid:
-        raise ConfigError(f"--robot {text!r}: a robot cannot follow itself")
-    return RobotEntry(rid, follows, gap)
+    start: tuple[float, float, float] | None = None
 
 
 #: The largest gap a layout entry may give, m (as ``--gap``).

@@ -18,7 +18,6 @@ prints the ``convoy track`` table.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -34,7 +33,6 @@ from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
 from convoy.agents.runtime.agent import NO_FEEDBACK
-from convoy.agents.runtime.flags import add_run_args, count
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 from convoy.agents.tools.nodespec import NodeSpec
 from convoy.agents.tools.track import (
@@ -42,7 +40,6 @@ from convoy.agents.tools.track import (
     RunSpec,
     chain_layout,
     robot_configs,
-    run_spec_from_args,
 )
 from convoy.protocol import keys
 from convoy.protocol.bus import Subscription
@@ -51,7 +48,7 @@ from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import EStop, Status
 from convoy.protocol.zenoh_bus import open_bus
 
-__all__ = ["Demo", "run_demo"]
+__all__ = ["Demo", "DemoOptions", "run_demo"]
 
 
 class FinalStates:
@@ -395,10 +392,42 @@ class Demo:
             station.bus.wakeup.clear()
 
 
-def run_demo(ns: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class DemoOptions:
+    """``convoy demo``: a run as processes (the simulator, the agents, the station).
+
+    Attributes:
+        run: what is run (the path, the convoy, the noise, the duration; as ``convoy track``).
+        fleet: the fleet's name.
+        lockstep: deterministic lockstep (else real time).
+        report, rrd, mcap: files to write (the report, a Rerun and an MCAP recording).
+        foxglove: the station serves a live Foxglove view here (None: none).
+        one_agent_process, agent_processes: every agent in one process, or in N.
+        log_dir: where the children's logs go (None: a temporary directory).
+        ui, require_token: the station's web page address (None: none) and its token rule.
+        json, quiet: print the JSON report; no progress line.
+    """
+
+    run: RunSpec
+    fleet: str = "demo"
+    lockstep: bool = False
+    report: str | None = None
+    rrd: str | None = None
+    mcap: str | None = None
+    foxglove: str | None = None
+    one_agent_process: bool = False
+    agent_processes: int = 0
+    log_dir: str | None = None
+    ui: str | None = None
+    require_token: bool = False
+    json: bool = False
+    quiet: bool = False
+
+
+def run_demo(ns: DemoOptions) -> int:
     from convoy.agents.core.metrics import format_table
 
-    run = run_spec_from_args(ns)
+    run = ns.run
     if ns.rrd:
         try:
             import rerun  # noqa: F401
@@ -476,7 +505,7 @@ def run_demo(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _describe(run: RunSpec, ns: argparse.Namespace) -> str:
+def _describe(run: RunSpec, ns: DemoOptions) -> str:
     """The demo's first line: what it runs."""
     if ns.ui is not None:
         path = "no path yet: send one from the page"
@@ -489,55 +518,6 @@ def _describe(run: RunSpec, ns: argparse.Namespace) -> str:
     return (
         f"demo: {path}{reps}; leader L ({run.controller}) and {fol} {run.gap:g} m apart "
         f"({run.topology}); {run.duration:g} s of "
-        f"{'lockstep' if ns.lockstep else 'real-time'} simulation, {ns.noise} noise, "
+        f"{'lockstep' if ns.lockstep else 'real-time'} simulation, {run.noise} noise, "
         f"fleet {ns.fleet}"
     )
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("demo", help="sim, leader, followers and ground station as processes")
-    add_run_args(p, duration=20.0)
-    p.add_argument("--lockstep", action="store_true", help="deterministic, as fast as possible")
-    p.add_argument("--report", metavar="JSON", help="write the report (with pids) here")
-    p.add_argument("--rrd", metavar="FILE", help="record a Rerun file (needs the viz extra)")
-    p.add_argument(
-        "--mcap", metavar="FILE", help="record an MCAP file with ROS 2 types (the ros2 extra)"
-    )
-    p.add_argument(
-        "--foxglove",
-        nargs="?",
-        const="127.0.0.1:8765",
-        default=None,
-        metavar="IP:PORT",
-        help="the station serves a live Foxglove view here (default 127.0.0.1:8765)",
-    )
-    p.add_argument("--fleet", default="demo")
-    p.add_argument(
-        "--one-agent-process",
-        action="store_true",
-        help="run every robot's agent in one process (convoy agents) instead of one each",
-    )
-    p.add_argument(
-        "--agent-processes",
-        type=count("--agent-processes", 1000),
-        default=0,
-        metavar="N",
-        help="run the robots' agents in N convoy agents processes, each a run of the chain "
-        "(0, the default: one process per robot)",
-    )
-    p.add_argument("--log-dir", default=None, help="where child logs go (default: a temp dir)")
-    p.add_argument(
-        "--ui",
-        nargs="?",
-        const="127.0.0.1:8080",
-        default=None,
-        metavar="HOST:PORT",
-        help="the station serves its web page here (default 127.0.0.1:8080; port 0: a free one) "
-        "and the path is sent from it; real time only",
-    )
-    p.add_argument(
-        "--require-token",
-        action="store_true",
-        help="with --ui: require the page's token even on loopback",
-    )
-    p.set_defaults(func=run_demo)

@@ -29,7 +29,6 @@ agents first, then the ground station and simulator, then the router.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import re
@@ -42,13 +41,13 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
-from convoy.agents.runtime.flags import parse_assignments, positive
+from convoy.agents.runtime.flags import parse_assignments
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 from convoy.agents.tools.nodespec import NodeSpec
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 
-__all__ = ["AgentSpec", "FleetFile", "Supervisor", "load_fleet"]
+__all__ = ["AgentSpec", "FleetFile", "LaunchOptions", "Supervisor", "cmd_launch", "load_fleet"]
 
 #: A fleet file is a page of text; anything larger is refused before parsing.
 MAX_FLEET_BYTES = 1 << 20
@@ -376,7 +375,26 @@ class Supervisor:
         )
 
 
-def cmd_launch(ns: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class LaunchOptions:
+    """``convoy launch``: one host's agents of a fleet file, supervised.
+
+    Attributes:
+        fleet_file: the fleet file; host: the host whose agents are started.
+        var: ``NAME=VALUE`` substitutions into the file, verbatim.
+        log_dir: where the agents' logs go; duration: s, then stop them (None: until stopped).
+        dry_run: print the command lines instead.
+    """
+
+    fleet_file: str
+    host: str
+    var: tuple[str, ...] = ()
+    log_dir: str = "convoy-logs"
+    duration: float | None = None
+    dry_run: bool = False
+
+
+def cmd_launch(ns: LaunchOptions) -> int:
     variables = parse_assignments(ns.var, "--var", "NAME=VALUE", strip=False)
     fleet = load_fleet(ns.fleet_file, variables)
     if ns.host not in fleet.hosts:
@@ -397,16 +415,3 @@ def cmd_launch(ns: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     return sup.run(ns.duration)
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("launch", help="start and supervise one host's agents from a fleet file")
-    p.add_argument("fleet_file", metavar="FLEET.toml")
-    p.add_argument("--host", required=True, help="which host of the fleet file this machine is")
-    p.add_argument("--var", action="append", default=[], metavar="NAME=VALUE")
-    p.add_argument("--log-dir", default="convoy-logs")
-    p.add_argument(
-        "--duration", type=positive("--duration"), default=None, help="stop everything after s"
-    )
-    p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
-    p.set_defaults(func=cmd_launch)

@@ -17,10 +17,10 @@ headless machine.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 #: such as /dev/zero would feed the parser.
 MAX_REPORT_BYTES = 1 << 30
 
-__all__ = ["load_run", "markdown_table", "write_report"]
+__all__ = ["ReportOptions", "cmd_report", "load_run", "markdown_table", "write_report"]
 
 Trails = dict[str, NDArray[np.float64]]  # id -> columns t, x, y, theta
 
@@ -298,7 +298,19 @@ def write_report(report: dict[str, Any], trails: Trails, out_dir: str) -> list[s
     return written
 
 
-def cmd_report(ns: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class ReportOptions:
+    """``convoy report``: a run's figures and metrics.
+
+    Attributes:
+        run: the run's report JSON (or its directory); output: the directory written to.
+    """
+
+    run: str
+    output: str
+
+
+def cmd_report(ns: ReportOptions) -> int:
     report, trails = load_run(ns.run)
     try:
         written = write_report(report, trails, ns.output)
@@ -307,10 +319,3 @@ def cmd_report(ns: argparse.Namespace) -> int:
     for f in written:
         print(f)
     return 0
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("report", help="PNG figures and a Markdown table from a run")
-    p.add_argument("run", metavar="RUN", help="report JSON (track/demo --report), .rrd or .mcap")
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
-    p.set_defaults(func=cmd_report)

@@ -11,7 +11,6 @@ control period.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import sys
@@ -23,7 +22,6 @@ import numpy as np
 from convoy.agents.core.build import FOLLOWER_MODES, RobotConfig, build_logic
 from convoy.agents.core.logic import MAX_HEADWAY, Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.metrics import MetricsRecorder, string_stability
-from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, EncoderFeedback, Path, Pose
 from convoy.protocol.robot import PROFILES, RobotSpec
@@ -42,7 +40,6 @@ __all__ = [
     "RunSpec",
     "TrackResult",
     "chain_layout",
-    "run_spec_from_args",
     "run_track",
     "start_poses",
 ]
@@ -339,37 +336,6 @@ def write_series(result: TrackResult, path: str) -> None:
                 w.writerow(
                     [f"{row[0]:.3f}", rid, f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.6f}"]
                 )
-
-
-def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
-    """Build a validated RunSpec from parsed flags (ConfigError names the flag)."""
-    from convoy.agents.runtime.files import load_waypoints
-
-    overrides = parse_assignments(ns.noise_set, "--noise-set")
-    profile = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
-    shape: str = ns.shape
-    points: tuple[tuple[float, float], ...] = ()
-    if ns.waypoints:
-        shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
-    return RunSpec(
-        shape=shape,
-        size=ns.size,
-        speed=ns.speed,
-        points=points,
-        repetitions=max(1, ns.repetitions),
-        controller=ns.controller,
-        followers=ns.followers,
-        robot_profile=ns.robot_profile,
-        gap=ns.gap,
-        topology=ns.topology,
-        follower_mode=ns.follower_mode,
-        noise=ns.noise,
-        noise_profile=profile,
-        duration=ns.duration,
-        seed=ns.seed,
-        relative=getattr(ns, "relative", "none"),
-        headway=getattr(ns, "headway", 0.0),
-    )
 
 
 class Progress:

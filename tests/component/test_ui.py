@@ -4,14 +4,13 @@ follower), on the in-memory bus."""
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import pytest
 
 pytest.importorskip("aiohttp", reason="the ui extra")
 from aiohttp.test_utils import make_mocked_request
-from convoy.agents.nodes.ui import UiServer, is_loopback, parse_http, path_from_form
+from convoy.agents.nodes.ui import UiOptions, UiServer, is_loopback, parse_http, path_from_form
 from convoy.agents.runtime.station import GroundStation
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
@@ -26,8 +25,7 @@ SPEC = RobotSpec()
 def server(http: str, require_token: bool = False) -> tuple[UiServer, MemoryNetwork]:
     net = MemoryNetwork()
     st = GroundStation(net.bus("ground"), "lab", spec=SPEC)
-    ns = argparse.Namespace(http=http, require_token=require_token, leader="L")
-    return UiServer(st, ns), net
+    return UiServer(st, UiOptions(http=http, require_token=require_token, leader="L")), net
 
 
 def test_http_addresses_and_loopback() -> None:

@@ -4,7 +4,6 @@ at most 5,000 series rows a snapshot (a new page catches up over several), refer
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import dataclass
@@ -19,6 +18,7 @@ from convoy.agents.nodes.ui import (
     MAX_REFS,
     MAX_ROBOTS,
     MAX_SNAPSHOT_ROWS,
+    UiOptions,
     UiServer,
 )
 from convoy.protocol.memory import MemoryNetwork
@@ -34,7 +34,7 @@ class Rec:
 def ui() -> UiServer:
     net = MemoryNetwork()
     st = GroundStation(net.bus("ground"), "lab", spec=RobotSpec())
-    return UiServer(st, argparse.Namespace(http="127.0.0.1:0", require_token=False, leader="L"))
+    return UiServer(st, UiOptions(http="127.0.0.1:0", require_token=False, leader="L"))
 
 
 def test_trails_for_the_first_robots_only_and_snapshots_capped() -> None:

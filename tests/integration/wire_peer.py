@@ -13,9 +13,9 @@ import argparse
 import time
 from collections.abc import Callable
 
+from convoy.agents.cli.zenoh_flags import add_zenoh_args, zenoh_config_from_args
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Subscription
-from convoy.protocol.config import add_zenoh_args, zenoh_config_from_args
 from convoy.protocol.messages import MESSAGE_TYPES, Message, Status
 from convoy.protocol.zenoh_bus import open_bus
 

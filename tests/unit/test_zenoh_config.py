@@ -7,16 +7,15 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from convoy.agents.cli.zenoh_flags import add_zenoh_args, zenoh_config_from_args
 from convoy.protocol.config import (
     ZenohConfig,
-    add_zenoh_args,
     client_of,
     free_port,
     loopback_peer,
     nesting_depth,
     read_bounded,
     router,
-    zenoh_config_from_args,
 )
 from convoy.protocol.errors import ConfigError
 

@@ -121,6 +121,28 @@ def test_imports_follow_the_layers(path: pathlib.Path) -> None:
     assert bad == []
 
 
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_argparse_only_in_the_command_line(path: pathlib.Path) -> None:
+    """Below the command line every node takes a typed options object: argparse, and with it a
+    Namespace travelling into a node, stays in convoy.agents.cli."""
+    if _package_of(_module_of(path)) == "convoy.agents.cli":
+        return
+    bad = [
+        f"{path.name}:{line} imports {name}"
+        for line, name in _imports(path)
+        if name.split(".")[0] == "argparse"
+    ]
+    tree = ast.parse(path.read_text(), str(path))
+    bad += [
+        f"{path.name}:{node.lineno} uses argparse.{node.attr}"
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Attribute)
+        and isinstance(node.value, ast.Name)
+        and node.value.id == "argparse"
+    ]
+    assert bad == []
+
+
 def test_no_import_cycles_between_modules() -> None:
     graph: dict[str, set[str]] = {}
     modules = {_module_of(p): p for p in SOURCES}

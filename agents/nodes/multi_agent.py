@@ -451,7 +451,8 @@ def run_agents(opts: HostOptions) -> int:
         pacing = pacing_of(robot.lockstep, robot.lockstep_timeout)
         for i, e in enumerate(entries):
             bus.owner = i
-            config = robot_config(robot, e.follows, e.start, gap=e.gap, hosted=True)
+            gap = e.gap if e.follows is not None else None  # a leader keeps no gap
+            config = robot_config(robot, e.follows, e.start, gap=gap, hosted=True)
             role = "leader" if e.follows is None else "follower"
             ctx = AgentContext(bus, fleet, role, e.robot_id, stop=stop)
             host.add(

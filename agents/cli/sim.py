@@ -13,11 +13,24 @@ from convoy.agents.cli.flags import add_agent_args, add_command_args, positive
 from convoy.agents.cli.robots import GRAMMAR, parse_robot, parse_robots
 from convoy.agents.nodes.mcu_sim import FIRMWARE_PROFILES, McuOptions, run_mcu_sim
 from convoy.agents.nodes.sim_host import SimOptions, run_sim
+from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol import keys
+from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import PROFILES
 from convoy.sim.relative import SENSOR_NAMES
 
 __all__ = ["register"]
+
+
+def _parse_sees(text: str) -> tuple[str, str]:
+    o, sep, t = text.partition("=")
+    if not sep:
+        raise ConfigError(f"--sees must be OBSERVER=TARGET, got {text!r}")
+    return keys.validate_id(o, "--sees observer"), keys.validate_id(t, "--sees target")
+
+
+def _noise_set(ns: argparse.Namespace) -> tuple[tuple[str, str], ...]:
+    return tuple(parse_assignments(ns.noise_set, "--noise-set").items())
 
 
 def cmd_sim(ns: argparse.Namespace) -> int:
@@ -28,8 +41,8 @@ def cmd_sim(ns: argparse.Namespace) -> int:
             ns,
             bus=bus_options(ns),
             robots=parse_robots(ns.robot),
-            noise_set=tuple(ns.noise_set),
-            sees=tuple(ns.sees),
+            noise_set=_noise_set(ns),
+            sees=tuple(_parse_sees(x) for x in ns.sees),
         )
     )
 
@@ -38,7 +51,7 @@ def cmd_mcu_sim(ns: argparse.Namespace) -> int:
     robot = parse_robot(ns.robot)
     logs.set_source(ns.id or f"mcu-{robot.robot_id}")
     return run_mcu_sim(
-        options(McuOptions, ns, bus=bus_options(ns), robot=robot, noise_set=tuple(ns.noise_set))
+        options(McuOptions, ns, bus=bus_options(ns), robot=robot, noise_set=_noise_set(ns))
     )
 
 

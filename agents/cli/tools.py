@@ -79,6 +79,10 @@ def cmd_track(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _launch_vars(ns: argparse.Namespace) -> tuple[tuple[str, str], ...]:
+    return tuple(parse_assignments(ns.var, "--var", "NAME=VALUE", strip=False).items())
+
+
 def cmd_demo(ns: argparse.Namespace) -> int:
     return run_demo(options(DemoOptions, ns, run=run_spec_from_args(ns)))
 
@@ -150,7 +154,7 @@ def _register_launch(sub: Any) -> None:
         "--duration", type=positive("--duration"), default=None, help="stop everything after s"
     )
     p.add_argument("--dry-run", action="store_true", help="print the commands, start nothing")
-    p.set_defaults(func=command(cmd_launch, LaunchOptions))
+    p.set_defaults(func=command(cmd_launch, LaunchOptions, var=_launch_vars))
 
 
 def _register_report(sub: Any) -> None:

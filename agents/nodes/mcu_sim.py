@@ -39,7 +39,6 @@ from convoy.agents.runtime.agent import (
     StatusPublisher,
     agent_session,
 )
-from convoy.agents.runtime.flags import parse_assignments
 from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
@@ -301,7 +300,7 @@ class McuOptions:
     robot_profile: str = "default"
     noise: str = "realistic"
     noise_file: str | None = None
-    noise_set: tuple[str, ...] = ()
+    noise_set: tuple[tuple[str, str], ...] = ()
     seed: int = 0
     dt: float = 0.01
     omega_full: float = 20.0
@@ -321,7 +320,7 @@ def run_mcu_sim(ns: McuOptions) -> int:
     if not 0 <= ns.seed < 2**32:
         raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
     spec = PROFILES[ns.robot_profile]
-    overrides = parse_assignments(ns.noise_set, "--noise-set")
+    overrides = dict(ns.noise_set)
     noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     fw_profile, encoder = FIRMWARE_PROFILES[ns.robot_profile]
     tpr = noise.ticks_per_rev if noise.ticks_per_rev is not None else spec.ticks_per_rev

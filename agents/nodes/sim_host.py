@@ -41,7 +41,6 @@ from convoy.agents.runtime.agent import (
     agent_session,
 )
 from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
-from convoy.agents.runtime.flags import parse_assignments
 from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.bus import CorkedPass, Received, Subscription
@@ -384,13 +383,13 @@ class SimOptions:
         id: this simulator's id.
         robots: the hosted robots; one without a start pose starts at (0, 0) facing +y.
         robot_profile, noise, noise_file, noise_set: the plant (a profile name, a noise profile
-            name, a TOML file of overrides, and ``FIELD=VALUE`` overrides).
+            name, a TOML file of overrides, and ``(FIELD, VALUE)`` overrides).
         seed: the noise's seed, 0..2**32-1.
         dt, control_dt: the simulation step and the feedback period.
         every_ticks: report every N encoder ticks instead of every period (0: every period).
         lockstep, step_timeout, start_timeout: lockstep stepping, how long a step waits for its
             commands, and how long the start waits for every agent.
-        relative, sees: the relative sensor model and which robot's sensor measures which.
+        relative, sees: the relative sensor model and ``(observer, target)`` id pairs.
         max_ttl, clocks_unsynced: the robots' own rules for commands (``CommandGate``).
         speed: simulated s per wall s in real time.
         duration: simulated s, then exit (None: run until stopped).
@@ -402,14 +401,14 @@ class SimOptions:
     robot_profile: str = "default"
     noise: str = "realistic"
     noise_file: str | None = None
-    noise_set: tuple[str, ...] = ()
+    noise_set: tuple[tuple[str, str], ...] = ()
     seed: int = 0
     dt: float = 0.01
     control_dt: float = 0.02
     every_ticks: int = 0
     lockstep: bool = False
     relative: str = "none"
-    sees: tuple[str, ...] = ()
+    sees: tuple[tuple[str, str], ...] = ()
     step_timeout: float = 5.0
     max_ttl: float = DEFAULT_MAX_TTL
     clocks_unsynced: bool = False
@@ -429,13 +428,13 @@ def run_sim(ns: SimOptions) -> int:
         raise ConfigError(f"--every-ticks must be >= 0, got {ns.every_ticks}")
     if not 0 <= ns.seed < 2**32:
         raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
-    overrides = parse_assignments(ns.noise_set, "--noise-set")
+    overrides = dict(ns.noise_set)
     noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
     spec = PROFILES[ns.robot_profile]
     sim_id = keys.validate_id(ns.id, "--id")
     control_substeps(ns.control_dt, ns.dt)  # refused here, before the session opens
     sensor = load_sensor(ns.relative)
-    sees = tuple(_parse_sees(x) for x in ns.sees)
+    sees = ns.sees
     if sensor is not None and not sees:
         raise ConfigError("--relative needs --sees OBSERVER=TARGET for each robot that measures")
     for o, t in sees:
@@ -462,10 +461,3 @@ def run_sim(ns: SimOptions) -> int:
             host.wait_for_agents(ns.start_timeout)
         host.run(ns.duration, ns.speed)
     return 0
-
-
-def _parse_sees(text: str) -> tuple[str, str]:
-    o, sep, t = text.partition("=")
-    if not sep:
-        raise ConfigError(f"--sees must be OBSERVER=TARGET, got {text!r}")
-    return keys.validate_id(o, "--sees observer"), keys.validate_id(t, "--sees target")

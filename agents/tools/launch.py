@@ -41,7 +41,6 @@ import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
-from convoy.agents.runtime.flags import parse_assignments
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
 from convoy.agents.tools.nodespec import NodeSpec
 from convoy.protocol import keys
@@ -381,21 +380,21 @@ class LaunchOptions:
 
     Attributes:
         fleet_file: the fleet file; host: the host whose agents are started.
-        var: ``NAME=VALUE`` substitutions into the file, verbatim.
+        var: ``(NAME, VALUE)`` substitutions into the file, verbatim.
         log_dir: where the agents' logs go; duration: s, then stop them (None: until stopped).
         dry_run: print the command lines instead.
     """
 
     fleet_file: str
     host: str
-    var: tuple[str, ...] = ()
+    var: tuple[tuple[str, str], ...] = ()
     log_dir: str = "convoy-logs"
     duration: float | None = None
     dry_run: bool = False
 
 
 def cmd_launch(ns: LaunchOptions) -> int:
-    variables = parse_assignments(ns.var, "--var", "NAME=VALUE", strip=False)
+    variables = dict(ns.var)
     fleet = load_fleet(ns.fleet_file, variables)
     if ns.host not in fleet.hosts:
         raise ConfigError(

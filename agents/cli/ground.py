@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from convoy.agents.cli import logs
 from convoy.agents.cli.common import command, options
 from convoy.agents.cli.flags import add_agent_args, add_path_args, count, positive
 from convoy.agents.cli.robots import GRAMMAR, parse_robots
@@ -36,12 +37,20 @@ def _robots(ns: argparse.Namespace) -> Any:
     return parse_robots(getattr(ns, "robot", []))
 
 
+def _source(ns: argparse.Namespace) -> str:
+    """The id the action's session and log lines carry."""
+    if ns.ground_command in ("run", "record", "view", "ui"):
+        return "ground"
+    return "ground-watch" if ns.ground_command == "watch" else "ground-cli"
+
+
 def _station(run: Any) -> Any:
-    return command(run, StationOptions, lambda ns: "ground", robots=_robots)
+    return command(run, StationOptions, _source, robots=_robots)
 
 
 def cmd_ui(ns: argparse.Namespace) -> int:
     parse_http(ns.http)  # a bad address is refused before anything connects
+    logs.set_source(_source(ns))
     page = options(UiOptions, ns)
     station = options(StationOptions, ns, robots=_robots(ns))
 

@@ -109,24 +109,24 @@ class StationOptions:
 
 
 # -- one-shot tools -------------------------------------------------------------------------------
-def path_from_args(ns: StationOptions, start: tuple[float, float, float] | None = None) -> Path:
-    """The path the flags describe, starting at ``start`` (else ``--start``, else 0,0,90)."""
+def path_of(opts: StationOptions, start: tuple[float, float, float] | None = None) -> Path:
+    """The path the options describe, starting at ``start`` (else their ``start``, else 0,0,90)."""
     from convoy.agents.runtime.files import load_waypoints
 
     points: tuple[tuple[float, float], ...] = ()
-    shape = ns.shape
-    if ns.waypoints:
-        shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
-    sx, sy, sth = start or ns.start or (0.0, 0.0, math.pi / 2)
+    shape = opts.shape
+    if opts.waypoints:
+        shape, points = "waypoints", tuple(load_waypoints(opts.waypoints))
+    sx, sy, sth = start or opts.start or (0.0, 0.0, math.pi / 2)
     try:
         return Path(
             path_id=time.time_ns() // 1000,
             shape=shape,
-            size=ns.size,
-            speed=ns.speed,
-            repetitions=max(1, ns.repetitions),
+            size=opts.size,
+            speed=opts.speed,
+            repetitions=max(1, opts.repetitions),
             points=points,
-            controller=ns.controller,
+            controller=opts.controller,
             start_x=sx,
             start_y=sy,
             start_theta=sth,
@@ -135,9 +135,9 @@ def path_from_args(ns: StationOptions, start: tuple[float, float, float] | None 
         raise ConfigError(str(exc)) from exc
 
 
-def _station(ns: StationOptions, source: str, **kw: Any) -> tuple[Bus, Operator]:
-    bus = open_bus(ns.bus, source=source)
-    op = Operator.of(GroundStation(bus, ns.bus.fleet, spec=PROFILES[ns.robot_profile], **kw))
+def _station(opts: StationOptions, source: str, **kw: Any) -> tuple[Bus, Operator]:
+    bus = open_bus(opts.bus, source=source)
+    op = Operator.of(GroundStation(bus, opts.bus.fleet, spec=PROFILES[opts.robot_profile], **kw))
     _OPENED.append(op)
     return bus, op
 
@@ -179,20 +179,20 @@ def one_shot(func: Callable[[StationOptions], int]) -> Callable[[StationOptions]
     --from-robot`` waits for a pose, the leader and its answer in turn) plus
     :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1."""
 
-    def run(ns: StationOptions) -> int:
-        limit = 3 * float(ns.wait) + DEADLINE_SLACK
+    def run(opts: StationOptions) -> int:
+        limit = 3 * float(opts.wait) + DEADLINE_SLACK
 
         def gave_up() -> None:
             heard = _OPENED[-1].seen() if _OPENED else "no session opened"
             print(
-                f"convoy ground {ns.ground_command}: gave up after {limit:.1f} s: {heard}",
+                f"convoy ground {opts.ground_command}: gave up after {limit:.1f} s: {heard}",
                 file=sys.stderr,
                 flush=True,
             )
 
         try:
             with _deadline(limit, gave_up):
-                return func(ns)
+                return func(opts)
         except _Overdue:
             return 1
 
@@ -200,32 +200,34 @@ def one_shot(func: Callable[[StationOptions], int]) -> Callable[[StationOptions]
 
 
 @one_shot
-def cmd_path(ns: StationOptions) -> int:
-    path = path_from_args(ns)
+def cmd_path(opts: StationOptions) -> int:
+    path = path_of(opts)
     from convoy.agents.core.trajectories import trajectory_from_path
 
-    traj = trajectory_from_path(path, PROFILES[ns.robot_profile])  # refuse before connecting
-    leader = keys.validate_id(ns.leader)
-    streams = ("status", "pose") if ns.from_robot else ("status",)
-    bus, op = _station(ns, "ground-cli", serve=False, streams=streams)
+    traj = trajectory_from_path(path, PROFILES[opts.robot_profile])  # refuse before connecting
+    leader = keys.validate_id(opts.leader)
+    streams = ("status", "pose") if opts.from_robot else ("status",)
+    bus, op = _station(opts, "ground-cli", serve=False, streams=streams)
     with bus:
-        if ns.from_robot:
+        if opts.from_robot:
             # The leader's own last pose (its agent's, not anyone's on the key): the path starts
             # where the robot believes it is, so it neither sprints nor turns round to a start.
             def located() -> bool:
                 view = op.station.robots.get(leader)
                 return view is not None and view.vouched_pose is not None
 
-            if not op.wait(located, ns.wait):
-                raise ConfigError(f"--from-robot: no pose from leader {leader!r} in {ns.wait:g} s")
+            if not op.wait(located, opts.wait):
+                raise ConfigError(
+                    f"--from-robot: no pose from leader {leader!r} in {opts.wait:g} s"
+                )
             pose = op.station.robots[leader].vouched_pose
             assert pose is not None
-            path = path_from_args(ns, start=(pose.x, pose.y, pose.theta))
-            traj = trajectory_from_path(path, PROFILES[ns.robot_profile])
-        op.send_path(leader, path, wait=ns.wait)
+            path = path_of(opts, start=(pose.x, pose.y, pose.theta))
+            traj = trajectory_from_path(path, PROFILES[opts.robot_profile])
+        op.send_path(leader, path, wait=opts.wait)
     print(
         f"path {path.path_id} ({path.shape}, size {path.size} m, {path.speed} m/s, "
-        f"{traj.length:.2f} m, {traj.duration:.1f} s) accepted by {ns.leader}"
+        f"{traj.length:.2f} m, {traj.duration:.1f} s) accepted by {opts.leader}"
     )
     return 0
 
@@ -251,38 +253,38 @@ def _status_rows(op: Operator) -> list[str]:
 
 
 @one_shot
-def cmd_status(ns: StationOptions) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
+def cmd_status(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-cli", serve=False, streams=("status",))
     with bus:
-        op.wait(lambda: False, ns.wait)
-        if ns.json:
+        op.wait(lambda: False, opts.wait)
+        if opts.json:
             print(json.dumps(op.status_table(), indent=2))
         else:
             print("\n".join(_status_rows(op)))
     return 0
 
 
-def cmd_watch(ns: StationOptions) -> int:
-    bus, op = _station(ns, "ground-watch", serve=False, streams=("status", "pose"))
+def cmd_watch(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-watch", serve=False, streams=("status", "pose"))
     st = op.station
     stop = threading.Event()
     install_stop_signals(stop, bus)
-    end = None if ns.duration is None else time.monotonic() + ns.duration
-    tty = sys.stdout.isatty() and not ns.json
+    end = None if opts.duration is None else time.monotonic() + opts.duration
+    tty = sys.stdout.isatty() and not opts.json
     with bus:
         while not stop.is_set() and (end is None or time.monotonic() < end):
-            op.wait(lambda: stop.is_set(), ns.period)
-            if ns.json:  # one JSON object per refresh, one per line
+            op.wait(lambda: stop.is_set(), opts.period)
+            if opts.json:  # one JSON object per refresh, one per line
                 poses = {
                     rid: {"x": v.pose.x, "y": v.pose.y, "theta": v.pose.theta, "v": v.pose.v}
                     for rid, v in sorted(st.robots.items())
                     if v.pose is not None
                 }
-                line = {"fleet": ns.bus.fleet, "time": time.time(), "robots": op.status_table()}
+                line = {"fleet": opts.bus.fleet, "time": time.time(), "robots": op.status_table()}
                 print(json.dumps({**line, "poses": poses}), flush=True)
                 continue
             rows = _status_rows(op)
-            rows.insert(0, f"fleet {ns.bus.fleet}  {time.strftime('%H:%M:%S')}")
+            rows.insert(0, f"fleet {opts.bus.fleet}  {time.strftime('%H:%M:%S')}")
             for rid, v in sorted(st.robots.items()):
                 if v.pose is not None:
                     p = v.pose
@@ -297,39 +299,39 @@ def cmd_watch(ns: StationOptions) -> int:
 
 
 @one_shot
-def cmd_estop(ns: StationOptions) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=())
+def cmd_estop(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-cli", serve=False, streams=())
     with bus:
-        msg = op.estop(ns.reason)
-    print(f"e-stop {msg.estop_id} sent to fleet {ns.bus.fleet}")
+        msg = op.estop(opts.reason)
+    print(f"e-stop {msg.estop_id} sent to fleet {opts.bus.fleet}")
     return 0
 
 
 @one_shot
-def cmd_resume(ns: StationOptions) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
+def cmd_resume(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-cli", serve=False, streams=("status",))
     with bus:
-        if ns.latch:
-            ids = tuple(ns.latch)
-            op.resume(ids, ns.reason)
+        if opts.latch:
+            ids = tuple(opts.latch)
+            op.resume(ids, opts.reason)
         else:
-            ids = op.resume_all(ns.wait, ns.reason)
+            ids = op.resume_all(opts.wait, opts.reason)
         # Said only once the processes' own statuses show it: one that refused or missed the
         # Resume keeps its latch, and the tool says so rather than that the fleet resumed.
-        left = op.confirm_resumed(ids, ns.wait) if ids else {}
+        left = op.confirm_resumed(ids, opts.wait) if ids else {}
         heard = op.seen() if left else ""
     if not ids:
-        print(f"nothing to resume in fleet {ns.bus.fleet}: no live process reports a latch")
+        print(f"nothing to resume in fleet {opts.bus.fleet}: no live process reports a latch")
         return 0
     if left:
         held = "; ".join(f"{i} at {', '.join(map(printable, r))}" for i, r in sorted(left.items()))
         print(
             f"convoy ground resume: {len(left)} of {len(ids)} latch(es) still held after "
-            f"{ns.wait:g} s: {held} (heard: {heard})",
+            f"{opts.wait:g} s: {held} (heard: {heard})",
             file=sys.stderr,
         )
         return 1
-    print(f"resume sent to fleet {ns.bus.fleet}: clears {len(ids)} latch(es)")
+    print(f"resume sent to fleet {opts.bus.fleet}: clears {len(ids)} latch(es)")
     return 0
 
 
@@ -352,57 +354,57 @@ def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
     return "idle", f"no live leader with a path; {n} live processes"
 
 
-def cmd_run(ns: StationOptions, web_page: Callable[[GroundStation], Any] | None = None) -> int:
+def cmd_run(opts: StationOptions, web_page: Callable[[GroundStation], Any] | None = None) -> int:
     """The station's loop. ``web_page(station)``, when given, starts a page served beside it
     (``convoy ground ui``): its ``run_pending()`` runs on this loop and ``close()`` at the end."""
-    layout = list(ns.robots)
+    layout = list(opts.robots)
     # Before anything listens: a SIGTERM while the viewer server or the session is starting must
     # end the run cleanly (exit 0, report written), not by the default action.
     stop = threading.Event()
     install_stop_signals(stop)
-    rrd, mcap = _recording_files(ns)
-    foxglove = ns.foxglove
+    rrd, mcap = _recording_files(opts)
+    foxglove = opts.foxglove
     if foxglove:
         from convoy.agents.nodes.foxglove_view import open_foxglove, parse_address
 
         parse_address(foxglove)  # refused before anything starts
-    serve = ns.serve
-    if serve is None and ns.ground_command == "view" and not foxglove:
+    serve = opts.serve
+    if serve is None and opts.ground_command == "view" and not foxglove:
         serve = VIEW_SERVE  # `ground view` alone hosts the Rerun server
     sinks: list[Any] = []  # listeners that record or show the run: every stream to each
     if rrd or serve is not None:
         from convoy.agents.nodes.dashboard import open_sink
 
-        spec = PROFILES[ns.robot_profile]
+        spec = PROFILES[opts.robot_profile]
         sinks.append(open_sink(rrd=rrd, serve=serve, layout=layout, spec=spec))
     if mcap:
         from convoy.agents.nodes.mcap_recorder import open_mcap
 
-        sinks.append(open_mcap(mcap, layout=layout, spec=PROFILES[ns.robot_profile]))
+        sinks.append(open_mcap(mcap, layout=layout, spec=PROFILES[opts.robot_profile]))
     if foxglove:
-        sinks.append(open_foxglove(foxglove, layout=layout, spec=PROFILES[ns.robot_profile]))
+        sinks.append(open_foxglove(foxglove, layout=layout, spec=PROFILES[opts.robot_profile]))
     sink = sinks or None
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
     # The report reads a reference for leaders only: without a dashboard or a page to draw the
     # followers' references, not receiving them saves a third of what the station decodes.
     leaders = tuple(dict.fromkeys(e.robot_id for e in layout if e.follows is None))
     bus, op = _station(
-        ns,
+        opts,
         "ground",
-        record_steps=bool(ns.report) or bool(layout and sink),
+        record_steps=bool(opts.report) or bool(layout and sink),
         streams=streams,
-        max_robots=max(1, ns.max_robots),
+        max_robots=max(1, opts.max_robots),
         ref_robots=None if sink is not None or web_page is not None else leaders,
         polled=True,
     )
     st = op.station
     install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
     st.listeners.extend(sinks)
-    end = None if ns.duration is None else time.monotonic() + ns.duration
+    end = None if opts.duration is None else time.monotonic() + opts.duration
     with bus:
-        token = bus.declare_token(keys.alive_key(ns.bus.fleet, "ground", "ground"))
-        ctx = AgentContext(bus, ns.bus.fleet, "ground", "ground", stop=stop)
-        latch = EStopLatch(bus, ns.bus.fleet)
+        token = bus.declare_token(keys.alive_key(opts.bus.fleet, "ground", "ground"))
+        ctx = AgentContext(bus, opts.bus.fleet, "ground", "ground", stop=stop)
+        latch = EStopLatch(bus, opts.bus.fleet)
         own = StatusPublisher(ctx, "ground", None, latches=latch)
         web = web_page(st) if web_page is not None else None
         try:
@@ -423,10 +425,10 @@ def cmd_run(ns: StationOptions, web_page: Callable[[GroundStation], Any] | None 
             if web is not None:
                 web.close()
             token.close()
-            rep = st.report(layout) if (ns.report or sink is not None) and layout else None
-            if rep is not None and ns.report:
+            rep = st.report(layout) if (opts.report or sink is not None) and layout else None
+            if rep is not None and opts.report:
                 rep["ground_rejected"] = dict(Counter(bus.rejected()) + st.rejected)
-                with open(ns.report, "w") as fh:
+                with open(opts.report, "w") as fh:
                     json.dump(rep, fh, indent=2)
             for each in sinks:
                 if rep is not None:
@@ -439,11 +441,11 @@ def cmd_run(ns: StationOptions, web_page: Callable[[GroundStation], Any] | None 
 VIEW_SERVE = "127.0.0.1:9876"
 
 
-def _recording_files(ns: StationOptions) -> tuple[str | None, str | None]:
+def _recording_files(opts: StationOptions) -> tuple[str | None, str | None]:
     """(Rerun file, MCAP file) the station records to: ``record FILE`` follows FILE's extension
     (``.rrd`` or ``.mcap``), ``--rrd`` and ``--mcap`` name one each."""
-    rrd, mcap = ns.rrd, ns.mcap
-    if ns.ground_command == "record" and rrd is not None:
+    rrd, mcap = opts.rrd, opts.mcap
+    if opts.ground_command == "record" and rrd is not None:
         if rrd.endswith(".mcap"):
             if mcap:
                 raise ConfigError(f"convoy ground record {rrd}: --mcap {mcap} names a second one")

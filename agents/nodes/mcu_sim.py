@@ -313,38 +313,38 @@ class McuOptions:
     duration: float | None = None
 
 
-def run_mcu_sim(ns: McuOptions) -> int:
+def run_mcu_sim(opts: McuOptions) -> int:
     from convoy.agents.nodes.sim_host import DEFAULT_START
 
-    robot_id, pose = ns.robot.robot_id, ns.robot.start or DEFAULT_START
-    if not 0 <= ns.seed < 2**32:
-        raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
-    spec = PROFILES[ns.robot_profile]
-    overrides = dict(ns.noise_set)
-    noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
-    fw_profile, encoder = FIRMWARE_PROFILES[ns.robot_profile]
+    robot_id, pose = opts.robot.robot_id, opts.robot.start or DEFAULT_START
+    if not 0 <= opts.seed < 2**32:
+        raise ConfigError(f"--seed must be in 0..2**32-1, got {opts.seed}")
+    spec = PROFILES[opts.robot_profile]
+    overrides = dict(opts.noise_set)
+    noise = load_profile(opts.noise, toml_path=opts.noise_file, overrides=overrides or None)
+    fw_profile, encoder = FIRMWARE_PROFILES[opts.robot_profile]
     tpr = noise.ticks_per_rev if noise.ticks_per_rev is not None else spec.ticks_per_rev
     if tpr != spec.ticks_per_rev:
         raise ConfigError(
             f"the noise profile's encoder ({tpr} counts/rev) is not the firmware's "
-            f"({spec.ticks_per_rev} for --robot-profile {ns.robot_profile}): pick matching "
+            f"({spec.ticks_per_rev} for --robot-profile {opts.robot_profile}): pick matching "
             "profiles (e.g. --robot-profile paper --noise paper)"
         )
-    if ns.elf is None:
+    if opts.elf is None:
         elf, harness_bin = build_firmware(fw_profile)
     else:
-        elf = Path(ns.elf)
-        harness_bin = Path(ns.harness) if ns.harness else FIRMWARE_DIR / "build" / "mcu-harness"
-    sim_id = keys.validate_id(ns.id or f"mcu-{robot_id}", "--id")
-    harness = Harness(harness_bin, elf, encoder=encoder, compass=ns.compass)
-    pins_log = open(ns.pins_log, "w", buffering=1) if ns.pins_log else None  # noqa: SIM115
-    link = Path(ns.link) if ns.link else None
+        elf = Path(opts.elf)
+        harness_bin = Path(opts.harness) if opts.harness else FIRMWARE_DIR / "build" / "mcu-harness"
+    sim_id = keys.validate_id(opts.id or f"mcu-{robot_id}", "--id")
+    harness = Harness(harness_bin, elf, encoder=encoder, compass=opts.compass)
+    pins_log = open(opts.pins_log, "w", buffering=1) if opts.pins_log else None  # noqa: SIM115
+    link = Path(opts.link) if opts.link else None
     try:
         if link is not None:
             with contextlib.suppress(FileNotFoundError):
                 link.unlink()
             os.symlink(harness.pty, link)
-        with agent_session(ns.bus, "sim", sim_id) as ctx:
+        with agent_session(opts.bus, "sim", sim_id) as ctx:
             node = McuSim(
                 ctx,
                 robot_id,
@@ -352,9 +352,9 @@ def run_mcu_sim(ns: McuOptions) -> int:
                 harness,
                 spec,
                 noise,
-                dt=ns.dt,
-                seed=ns.seed,
-                omega_full=ns.omega_full,
+                dt=opts.dt,
+                seed=opts.seed,
+                omega_full=opts.omega_full,
                 pins_log=pins_log,
             )
             signal.signal(signal.SIGUSR1, lambda signum, frame: node.reset_requested.set())
@@ -363,7 +363,7 @@ def run_mcu_sim(ns: McuOptions) -> int:
                 + (f" (link {link})" if link else ""),
                 flush=True,
             )
-            node.run(ns.duration, ns.speed)
+            node.run(opts.duration, opts.speed)
     finally:
         harness.close()
         if pins_log is not None:

@@ -572,15 +572,15 @@ class Ros2Options:
     duration: float | None = None
 
 
-def _model_from_args(ns: Ros2Options) -> BaseModel:
-    base = MODELS[ns.model]
+def _model_of(opts: Ros2Options) -> BaseModel:
+    base = MODELS[opts.model]
     return BaseModel(
-        wheel_radius=ns.wheel_radius or base.wheel_radius,
-        wheel_separation=ns.wheel_separation or base.wheel_separation,
-        max_speed=ns.max_speed or base.max_speed,
-        max_turn=ns.max_turn or base.max_turn,
-        joint_left=ns.joint_left or base.joint_left,
-        joint_right=ns.joint_right or base.joint_right,
+        wheel_radius=opts.wheel_radius or base.wheel_radius,
+        wheel_separation=opts.wheel_separation or base.wheel_separation,
+        max_speed=opts.max_speed or base.max_speed,
+        max_turn=opts.max_turn or base.max_turn,
+        joint_left=opts.joint_left or base.joint_left,
+        joint_right=opts.joint_right or base.joint_right,
     )
 
 
@@ -606,13 +606,13 @@ def _ros_transport(ctx: AgentContext, endpoint: str | None, source: str) -> Iter
         yield ros
 
 
-def run_ros2(ns: Ros2Options) -> int:
-    robot = keys.validate_id(ns.robot)
-    driver_id = keys.validate_id(ns.id or f"driver-{robot}", "--id")
-    model = _model_from_args(ns)
-    if ns.ticks_per_rev < 1 or ns.ticks_per_rev > 1_000_000:
-        raise ConfigError(f"--ticks-per-rev must be in 1..1000000, got {ns.ticks_per_rev}")
-    spec = model_spec(model, ns.ticks_per_rev)
+def run_ros2(opts: Ros2Options) -> int:
+    robot = keys.validate_id(opts.robot)
+    driver_id = keys.validate_id(opts.id or f"driver-{robot}", "--id")
+    model = _model_of(opts)
+    if opts.ticks_per_rev < 1 or opts.ticks_per_rev > 1_000_000:
+        raise ConfigError(f"--ticks-per-rev must be in 1..1000000, got {opts.ticks_per_rev}")
+    spec = model_spec(model, opts.ticks_per_rev)
     from convoy.protocol.rmw_zenoh import bridge_key, node_token, qualify, validate_namespace
 
     def check(flag: str, test: Any) -> Any:
@@ -621,29 +621,29 @@ def run_ros2(ns: Ros2Options) -> int:
         except ConfigError as exc:
             raise ConfigError(f"{flag}: {exc}") from exc
 
-    namespace = check("--namespace", lambda: validate_namespace(ns.namespace))
-    node_name = ns.node_name or _node_name(robot)
+    namespace = check("--namespace", lambda: validate_namespace(opts.namespace))
+    node_name = opts.node_name or _node_name(robot)
     check("--node-name", lambda: node_token(0, "0", 0, "/", node_name))
-    if ns.bridge_prefix:
-        check("--bridge-prefix", lambda: bridge_key("/x", ns.bridge_prefix))
-    if ns.truth_topic is not None:
-        check("--truth-topic", lambda: qualify(namespace, ns.truth_topic))
-    if ns.ros_endpoint is not None:
-        check("--ros-endpoint", lambda: _ros_config(ns.ros_endpoint))
+    if opts.bridge_prefix:
+        check("--bridge-prefix", lambda: bridge_key("/x", opts.bridge_prefix))
+    if opts.truth_topic is not None:
+        check("--truth-topic", lambda: qualify(namespace, opts.truth_topic))
+    if opts.ros_endpoint is not None:
+        check("--ros-endpoint", lambda: _ros_config(opts.ros_endpoint))
     # line-buffered: the pairs are there to read while the robot runs
-    log_file = open(ns.odom_log, "w", newline="", buffering=1) if ns.odom_log else None  # noqa: SIM115
+    log_file = open(opts.odom_log, "w", newline="", buffering=1) if opts.odom_log else None  # noqa: SIM115
     try:
         with (
-            agent_session(ns.bus, "robot", driver_id) as ctx,
-            _ros_transport(ctx, ns.ros_endpoint, driver_id) as raw,
+            agent_session(opts.bus, "robot", driver_id) as ctx,
+            _ros_transport(ctx, opts.ros_endpoint, driver_id) as raw,
         ):
             node = RosNode(
                 raw,
                 node_name,
                 namespace,
-                domain=ns.domain,
-                style="dds" if ns.bridge == "dds" else "rmw",
-                bridge_prefix=ns.bridge_prefix,
+                domain=opts.domain,
+                style="dds" if opts.bridge == "dds" else "rmw",
+                bridge_prefix=opts.bridge_prefix,
             )
             try:
                 driver = Ros2Driver(
@@ -653,23 +653,23 @@ def run_ros2(ns: Ros2Options) -> int:
                     spec,
                     max_turn=model.max_turn,
                     joints=(model.joint_left, model.joint_right),
-                    cmd_type=ns.cmd_type,
-                    cmd_frame=ns.cmd_frame,
-                    imu_yaw_offset=math.radians(ns.imu_yaw_offset),
-                    compass_std=math.radians(ns.compass_accuracy),
-                    stop_period=ns.stop_period,
-                    silence=ns.silence,
-                    max_ttl=ns.max_ttl,
-                    check_stamps=not ns.clocks_unsynced,
-                    truth_topic=ns.truth_topic,
+                    cmd_type=opts.cmd_type,
+                    cmd_frame=opts.cmd_frame,
+                    imu_yaw_offset=math.radians(opts.imu_yaw_offset),
+                    compass_std=math.radians(opts.compass_accuracy),
+                    stop_period=opts.stop_period,
+                    silence=opts.silence,
+                    max_ttl=opts.max_ttl,
+                    check_stamps=not opts.clocks_unsynced,
+                    truth_topic=opts.truth_topic,
                     odom_log=log_file,
                 )
                 print(
-                    f"convoy ros2: robot {robot} on {namespace} ({ns.model}, domain {ns.domain}, "
-                    f"{node.style} keys) as {driver_id}",
+                    f"convoy ros2: robot {robot} on {namespace} ({opts.model}, "
+                    f"domain {opts.domain}, {node.style} keys) as {driver_id}",
                     flush=True,
                 )
-                driver.run(ns.duration)
+                driver.run(opts.duration)
             finally:
                 node.close()
     finally:

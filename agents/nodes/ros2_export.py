@@ -183,34 +183,34 @@ class ExportOptions:
     duration: float | None = None
 
 
-def cmd_ros2(ns: ExportOptions) -> int:
+def cmd_ros2(opts: ExportOptions) -> int:
     from convoy.protocol.config import ZenohConfig
     from convoy.protocol.rmw_zenoh import node_token, validate_domain
 
     try:
-        validate_domain(ns.domain)
-        node_token(0, "0", 0, "/", ns.node_name)
+        validate_domain(opts.domain)
+        node_token(0, "0", 0, "/", opts.node_name)
     except ConfigError as exc:
         raise ConfigError(f"--node-name: {exc}") from exc
-    if ns.ros_endpoint is not None:
+    if opts.ros_endpoint is not None:
         try:
-            ZenohConfig(mode="peer", connect=(ns.ros_endpoint,))
+            ZenohConfig(mode="peer", connect=(opts.ros_endpoint,))
         except ConfigError as exc:
             raise ConfigError(f"--ros-endpoint: {exc}") from exc
-    view = Ros2View(PROFILES[ns.robot_profile])
+    view = Ros2View(PROFILES[opts.robot_profile])
     stop = threading.Event()
-    with open_bus(ns.bus, source="ground-ros2") as bus:
+    with open_bus(opts.bus, source="ground-ros2") as bus:
         install_stop_signals(stop, bus)
-        with _ros_session(bus, ns.ros_endpoint) as raw:
-            node = RosNode(raw, ns.node_name, "/", domain=ns.domain)
+        with _ros_session(bus, opts.ros_endpoint) as raw:
+            node = RosNode(raw, opts.node_name, "/", domain=opts.domain)
             try:
-                export = Ros2Export(bus, ns.bus.fleet, node, view, period=1.0 / ns.rate)
+                export = Ros2Export(bus, opts.bus.fleet, node, view, period=1.0 / opts.rate)
                 print(
-                    f"convoy ground ros2: fleet {ns.bus.fleet} on ROS 2 domain {ns.domain} "
-                    f"as node /{ns.node_name}",
+                    f"convoy ground ros2: fleet {opts.bus.fleet} on ROS 2 domain {opts.domain} "
+                    f"as node /{opts.node_name}",
                     flush=True,
                 )
-                export.run(stop, ns.duration)
+                export.run(stop, opts.duration)
             finally:
                 node.close()
     return 0

@@ -683,38 +683,40 @@ class SerialOptions:
     duration: float | None = None
 
 
-def run_serial(ns: SerialOptions) -> int:
-    robot = keys.validate_id(ns.robot)
-    driver_id = keys.validate_id(ns.id or f"driver-{robot}", "--id")
-    spec = PROFILES[ns.robot_profile]
-    if ns.ticks_per_rev is not None:
+def run_serial(opts: SerialOptions) -> int:
+    robot = keys.validate_id(opts.robot)
+    driver_id = keys.validate_id(opts.id or f"driver-{robot}", "--id")
+    spec = PROFILES[opts.robot_profile]
+    if opts.ticks_per_rev is not None:
         try:
             spec = RobotSpec(
                 wheel_radius=spec.wheel_radius,
                 half_track=spec.half_track,
-                ticks_per_rev=ns.ticks_per_rev,
+                ticks_per_rev=opts.ticks_per_rev,
                 max_wheel_speed=spec.max_wheel_speed,
             )
         except ValueError as exc:
             raise ConfigError(f"--ticks-per-rev: {exc}") from exc
-    port: Port = FdPort.open(ns.port, ns.baud) if ns.tty_raw else open_pyserial(ns.port, ns.baud)
+    port: Port = (
+        FdPort.open(opts.port, opts.baud) if opts.tty_raw else open_pyserial(opts.port, opts.baud)
+    )
     try:
-        with agent_session(ns.bus, "robot", driver_id) as ctx:
+        with agent_session(opts.bus, "robot", driver_id) as ctx:
             driver = SerialDriver(
                 ctx,
                 robot,
                 port,
                 spec,
-                compass_std=math.radians(ns.compass_accuracy),
-                stop_period=ns.stop_period,
-                silence=ns.silence,
-                with_checksum=ns.checksum,
-                max_ttl=ns.max_ttl,
-                check_stamps=not ns.clocks_unsynced,
-                write_stall=ns.write_stall,
+                compass_std=math.radians(opts.compass_accuracy),
+                stop_period=opts.stop_period,
+                silence=opts.silence,
+                with_checksum=opts.checksum,
+                max_ttl=opts.max_ttl,
+                check_stamps=not opts.clocks_unsynced,
+                write_stall=opts.write_stall,
             )
-            print(f"convoy serial: robot {robot} on {ns.port} as {driver_id}", flush=True)
-            driver.run(ns.duration)
+            print(f"convoy serial: robot {robot} on {opts.port} as {driver_id}", flush=True)
+            driver.run(opts.duration)
     finally:
         port.close()
     return 0

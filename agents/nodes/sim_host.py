@@ -417,47 +417,47 @@ class SimOptions:
     duration: float | None = None
 
 
-def run_sim(ns: SimOptions) -> int:
-    if not ns.robots:
+def run_sim(opts: SimOptions) -> int:
+    if not opts.robots:
         raise ConfigError("convoy sim needs at least one --robot ID[@x,y,heading_deg]")
-    robots = [(e.robot_id, e.start or DEFAULT_START) for e in ns.robots]
+    robots = [(e.robot_id, e.start or DEFAULT_START) for e in opts.robots]
     ids = [r for r, _ in robots]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"--robot ids must be unique, got {ids}")
-    if ns.every_ticks < 0:
-        raise ConfigError(f"--every-ticks must be >= 0, got {ns.every_ticks}")
-    if not 0 <= ns.seed < 2**32:
-        raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
-    overrides = dict(ns.noise_set)
-    noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
-    spec = PROFILES[ns.robot_profile]
-    sim_id = keys.validate_id(ns.id, "--id")
-    control_substeps(ns.control_dt, ns.dt)  # refused here, before the session opens
-    sensor = load_sensor(ns.relative)
-    sees = ns.sees
+    if opts.every_ticks < 0:
+        raise ConfigError(f"--every-ticks must be >= 0, got {opts.every_ticks}")
+    if not 0 <= opts.seed < 2**32:
+        raise ConfigError(f"--seed must be in 0..2**32-1, got {opts.seed}")
+    overrides = dict(opts.noise_set)
+    noise = load_profile(opts.noise, toml_path=opts.noise_file, overrides=overrides or None)
+    spec = PROFILES[opts.robot_profile]
+    sim_id = keys.validate_id(opts.id, "--id")
+    control_substeps(opts.control_dt, opts.dt)  # refused here, before the session opens
+    sensor = load_sensor(opts.relative)
+    sees = opts.sees
     if sensor is not None and not sees:
         raise ConfigError("--relative needs --sees OBSERVER=TARGET for each robot that measures")
     for o, t in sees:
         if o not in ids or t not in ids or o == t:
             raise ConfigError(f"--sees {o}={t}: both must be distinct robots given by --robot")
-    with agent_session(ns.bus, "sim", sim_id) as ctx:
+    with agent_session(opts.bus, "sim", sim_id) as ctx:
         host = SimHost(
             ctx,
             robots,
             spec,
             noise,
-            dt=ns.dt,
-            control_dt=ns.control_dt,
-            seed=ns.seed,
-            every_ticks=ns.every_ticks,
-            lockstep=ns.lockstep,
-            step_timeout=ns.step_timeout,
-            max_ttl=ns.max_ttl,
-            check_stamps=not ns.clocks_unsynced,
+            dt=opts.dt,
+            control_dt=opts.control_dt,
+            seed=opts.seed,
+            every_ticks=opts.every_ticks,
+            lockstep=opts.lockstep,
+            step_timeout=opts.step_timeout,
+            max_ttl=opts.max_ttl,
+            check_stamps=not opts.clocks_unsynced,
             relative=sensor,
             sees=sees,
         )
-        if ns.lockstep:
-            host.wait_for_agents(ns.start_timeout)
-        host.run(ns.duration, ns.speed)
+        if opts.lockstep:
+            host.wait_for_agents(opts.start_timeout)
+        host.run(opts.duration, opts.speed)
     return 0

@@ -559,15 +559,17 @@ class UiServer:
     take the stop button away by guessing.
     """
 
-    def __init__(self, station: GroundStation, ns: UiOptions) -> None:
+    def __init__(self, station: GroundStation, opts: UiOptions) -> None:
         import secrets
 
         self.station = station
-        self.host, self.port = parse_http(ns.http)
-        self.leader = keys.validate_id(ns.leader, "--leader")
+        self.host, self.port = parse_http(opts.http)
+        self.leader = keys.validate_id(opts.leader, "--leader")
         self.wait = 5.0
         self.token: str | None = (
-            secrets.token_urlsafe(24) if (ns.require_token or not is_loopback(self.host)) else None
+            secrets.token_urlsafe(24)
+            if (opts.require_token or not is_loopback(self.host))
+            else None
         )
         self.descriptor_limit = _descriptor_limit()
         self.max_connections = connection_cap(self.descriptor_limit)
@@ -1011,7 +1013,7 @@ class UiServer:
         return ws
 
 
-def start_ui(station: GroundStation, ns: UiOptions) -> UiServer:
+def start_ui(station: GroundStation, opts: UiOptions) -> UiServer:
     """Start the web page for ``station``; prints its URL (with the token when one is needed)."""
     try:
         import aiohttp  # noqa: F401
@@ -1022,7 +1024,7 @@ def start_ui(station: GroundStation, ns: UiOptions) -> UiServer:
     from convoy.agents.runtime.ratelog import limit_handlers
 
     limit_handlers()  # a flood of requests must not become a flood of log lines
-    server = UiServer(station, ns)
+    server = UiServer(station, opts)
     server.start()
     note = " (token required)" if server.token else ""
     print(f"convoy ui: {server.url}{note}", flush=True)

@@ -65,10 +65,6 @@ class RobotEntry:
     start: tuple[float, float, float] | None = None
 
 
-#: The largest gap a layout entry may give, m (as ``--gap``).
-MAX_GAP = 100.0
-
-
 #: The streams a report records per step, and the fields it keeps of each message.
 RECORDED_STREAMS = ("pose", "truth", "ref")
 RECORDED_FIELDS = ("robot_time", "x", "y", "theta", "arc_length")

@@ -304,7 +304,7 @@ class Demo:
             sim = self.spawn("sim", sim_node)
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
             ends = FinalStates({r for r, _, _ in layout}, statuses, bus.wakeup)
-            # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up
+            # (receipt wall opts, simulated s) of the sim's statuses: its pace without start-up
             pace: list[tuple[int, float]] = []
             while sim.proc.poll() is None and not self.stop.is_set():
                 station.poll()
@@ -424,50 +424,50 @@ class DemoOptions:
     quiet: bool = False
 
 
-def run_demo(ns: DemoOptions) -> int:
+def run_demo(opts: DemoOptions) -> int:
     from convoy.agents.core.metrics import format_table
 
-    run = ns.run
-    if ns.rrd:
+    run = opts.run
+    if opts.rrd:
         try:
             import rerun  # noqa: F401
         except ImportError:
             raise ConfigError(
                 "--rrd needs the Rerun SDK: pip install 'zenoh-convoy[viz]'"
             ) from None
-    if ns.foxglove:
+    if opts.foxglove:
         from convoy.agents.nodes.foxglove_view import parse_address
 
-        parse_address(ns.foxglove)
+        parse_address(opts.foxglove)
     if run.headway:
         raise ConfigError("--headway is convoy track's for now: the agents take no headway flag")
-    if ns.one_agent_process and ns.agent_processes not in (0, 1):
+    if opts.one_agent_process and opts.agent_processes not in (0, 1):
         raise ConfigError("--one-agent-process is --agent-processes 1: give one of them")
-    if ns.agent_processes:
-        host_groups(run.followers + 1, ns.agent_processes)  # refused here, before anything starts
-    if ns.ui is not None and ns.lockstep:
+    if opts.agent_processes:
+        host_groups(run.followers + 1, opts.agent_processes)  # refused here, before anything starts
+    if opts.ui is not None and opts.lockstep:
         raise ConfigError("--ui needs a real-time run: a lockstep run is over before you can look")
-    if ns.ui is not None:
+    if opts.ui is not None:
         from convoy.agents.nodes.ui import parse_http
 
-        parse_http(ns.ui)
+        parse_http(opts.ui)
     demo = Demo(
         run,
-        ns.lockstep,
-        fleet=ns.fleet,
-        log_dir=ns.log_dir or "",
-        rrd=ns.rrd,
-        mcap=ns.mcap,
-        foxglove=ns.foxglove,
-        quiet=ns.quiet or ns.json,
-        one_agent_process=ns.one_agent_process,
-        agent_processes=ns.agent_processes,
-        ui=ns.ui,
-        ui_token=ns.require_token,
+        opts.lockstep,
+        fleet=opts.fleet,
+        log_dir=opts.log_dir or "",
+        rrd=opts.rrd,
+        mcap=opts.mcap,
+        foxglove=opts.foxglove,
+        quiet=opts.quiet or opts.json,
+        one_agent_process=opts.one_agent_process,
+        agent_processes=opts.agent_processes,
+        ui=opts.ui,
+        ui_token=opts.require_token,
     )
-    out = sys.stderr if ns.json else sys.stdout
-    print(_describe(run, ns), file=out, flush=True)
-    if ns.ui is not None:
+    out = sys.stderr if opts.json else sys.stdout
+    print(_describe(run, opts), file=out, flush=True)
+    if opts.ui is not None:
         # The URL appears as soon as the station's page is up: print it from a watcher.
         def announce() -> None:
             while not demo.ui_url and not demo.stop.wait(0.1):
@@ -483,19 +483,19 @@ def run_demo(ns: DemoOptions) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        report = demo.execute(ns.report)
+        report = demo.execute(opts.report)
     except BaseException:
         demo.terminate(grace=5.0)
         raise
-    if ns.report:
-        with open(ns.report, "w") as fh:
+    if opts.report:
+        with open(opts.report, "w") as fh:
             json.dump(report, fh, indent=2)
-    if ns.json:
+    if opts.json:
         print(json.dumps(report, indent=2))
     else:
         print(format_table(report))
         print(f"({report['mode']}, {report.get('steps', 0)} steps; logs in {report['logs']})")
-        saved = ns.report or os.path.join(report["logs"], "ground-report.json")
+        saved = opts.report or os.path.join(report["logs"], "ground-report.json")
         print(
             "to see the run: `convoy report "
             f"{saved} -o DIR` draws the map and the paper's figures 4-6; "
@@ -505,9 +505,9 @@ def run_demo(ns: DemoOptions) -> int:
     return 0
 
 
-def _describe(run: RunSpec, ns: DemoOptions) -> str:
+def _describe(run: RunSpec, opts: DemoOptions) -> str:
     """The demo's first line: what it runs."""
-    if ns.ui is not None:
+    if opts.ui is not None:
         path = "no path yet: send one from the page"
     elif run.shape == "waypoints":
         path = f"{len(run.points)} waypoints at {run.speed:g} m/s"
@@ -518,6 +518,6 @@ def _describe(run: RunSpec, ns: DemoOptions) -> str:
     return (
         f"demo: {path}{reps}; leader L ({run.controller}) and {fol} {run.gap:g} m apart "
         f"({run.topology}); {run.duration:g} s of "
-        f"{'lockstep' if ns.lockstep else 'real-time'} simulation, {run.noise} noise, "
-        f"fleet {ns.fleet}"
+        f"{'lockstep' if opts.lockstep else 'real-time'} simulation, {run.noise} noise, "
+        f"fleet {opts.fleet}"
     )

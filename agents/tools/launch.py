@@ -393,24 +393,24 @@ class LaunchOptions:
     dry_run: bool = False
 
 
-def cmd_launch(ns: LaunchOptions) -> int:
-    variables = dict(ns.var)
-    fleet = load_fleet(ns.fleet_file, variables)
-    if ns.host not in fleet.hosts:
+def cmd_launch(opts: LaunchOptions) -> int:
+    variables = dict(opts.var)
+    fleet = load_fleet(opts.fleet_file, variables)
+    if opts.host not in fleet.hosts:
         raise ConfigError(
-            f"{ns.fleet_file}: no host {ns.host!r} (hosts: {', '.join(sorted(fleet.hosts))})"
+            f"{opts.fleet_file}: no host {opts.host!r} (hosts: {', '.join(sorted(fleet.hosts))})"
         )
-    agents = list(fleet.hosts[ns.host])
-    if ns.dry_run:
+    agents = list(fleet.hosts[opts.host])
+    if opts.dry_run:
         for a in agents:
             # Quoted for a POSIX shell: the line can be pasted and runs the same argv.
             print(shlex.join(["convoy", *a.argv]))
         return 0
-    sup = Supervisor(agents, ns.log_dir)
+    sup = Supervisor(agents, opts.log_dir)
 
     def on_signal(signum: int, frame: Any) -> None:
         sup.stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    return sup.run(ns.duration)
+    return sup.run(opts.duration)

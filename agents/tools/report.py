@@ -310,12 +310,12 @@ class ReportOptions:
     output: str
 
 
-def cmd_report(ns: ReportOptions) -> int:
-    report, trails = load_run(ns.run)
+def cmd_report(opts: ReportOptions) -> int:
+    report, trails = load_run(opts.run)
     try:
-        written = write_report(report, trails, ns.output)
+        written = write_report(report, trails, opts.output)
     except OSError as exc:
-        raise ConfigError(f"-o {ns.output}: cannot write: {exc}") from exc
+        raise ConfigError(f"-o {opts.output}: cannot write: {exc}") from exc
     for f in written:
         print(f)
     return 0

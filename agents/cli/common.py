@@ -43,6 +43,7 @@ def command(
     run: Callable[[T], int],
     cls: type[T],
     source: Callable[[argparse.Namespace], str] | None = None,
+    /,
     **convert: Callable[[argparse.Namespace], Any],
 ) -> Any:
     """An argparse ``func`` that runs ``run`` with ``cls`` made by :func:`options`; ``convert``

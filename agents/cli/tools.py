@@ -1,12 +1,11 @@
 """``convoy track``, ``convoy demo``, ``convoy launch`` and ``convoy report``: the tools' flags and
-the translation to :class:`~convoy.agents.tools.track.RunSpec`,
+the translation to :class:`~convoy.agents.tools.track.TrackOptions` (a ``RunSpec``),
 :class:`~convoy.agents.tools.demo.DemoOptions`, :class:`~convoy.agents.tools.launch.LaunchOptions`
 and :class:`~convoy.agents.tools.report.ReportOptions`."""
 
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from convoy.agents.cli.common import command, options
@@ -15,7 +14,7 @@ from convoy.agents.runtime.flags import parse_assignments
 from convoy.agents.tools.demo import DemoOptions, run_demo
 from convoy.agents.tools.launch import LaunchOptions, cmd_launch
 from convoy.agents.tools.report import ReportOptions, cmd_report
-from convoy.agents.tools.track import RunSpec
+from convoy.agents.tools.track import RunSpec, TrackOptions, cmd_track
 from convoy.sim.noise import load_profile
 
 __all__ = ["register", "run_spec_from_args"]
@@ -52,33 +51,6 @@ def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
     )
 
 
-def cmd_track(ns: argparse.Namespace) -> int:
-    from convoy.agents.core.metrics import format_string_table, format_table
-    from convoy.agents.tools.track import Progress, run_track, write_series
-
-    run = run_spec_from_args(ns)
-    progress = Progress(run.duration, quiet=ns.quiet or ns.json)
-    result = run_track(run, progress)
-    progress.done()
-    if ns.series:
-        write_series(result, ns.series)
-    report = result.report
-    stability = result.string_stability()
-    if stability["links"] or result.relative:
-        # Beside the report's own keys, which stay what they are.
-        report = {**report, "string_stability": stability, "relative": result.relative}
-    if ns.report:
-        with open(ns.report, "w") as fh:
-            json.dump(report, fh, indent=2)
-    if ns.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(format_table(result.report))
-        if stability["links"]:
-            print(format_string_table(stability))
-    return 0
-
-
 def _launch_vars(ns: argparse.Namespace) -> tuple[tuple[str, str], ...]:
     return tuple(parse_assignments(ns.var, "--var", "NAME=VALUE", strip=False).items())
 
@@ -92,7 +64,7 @@ def _register_track(sub: Any) -> None:
     add_run_args(p, duration=60.0)
     p.add_argument("--series", metavar="CSV", help="write leader-minus-follower x, y, theta")
     p.add_argument("--report", metavar="JSON", help="also write the JSON report to a file")
-    p.set_defaults(func=cmd_track)
+    p.set_defaults(func=command(cmd_track, TrackOptions, run=run_spec_from_args))
 
 
 def _register_demo(sub: Any) -> None:

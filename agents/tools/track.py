@@ -12,6 +12,7 @@ control period.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import sys
 from collections.abc import Callable
@@ -38,8 +39,10 @@ from convoy.sim.world import World, control_substeps, simulated_spec
 __all__ = [
     "Progress",
     "RunSpec",
+    "TrackOptions",
     "TrackResult",
     "chain_layout",
+    "cmd_track",
     "run_track",
     "start_poses",
 ]
@@ -336,6 +339,50 @@ def write_series(result: TrackResult, path: str) -> None:
                 w.writerow(
                     [f"{row[0]:.3f}", rid, f"{row[1]:.6f}", f"{row[2]:.6f}", f"{row[3]:.6f}"]
                 )
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackOptions:
+    """``convoy track``: one deterministic in-process run and where its results go.
+
+    Attributes:
+        run: what is run.
+        series: a CSV file of leader-minus-follower x, y, theta (None: none).
+        report: a JSON file of the report (None: none).
+        json: print the JSON report instead of a table; quiet: no progress line.
+    """
+
+    run: RunSpec
+    series: str | None = None
+    report: str | None = None
+    json: bool = False
+    quiet: bool = False
+
+
+def cmd_track(opts: TrackOptions) -> int:
+    from convoy.agents.core.metrics import format_string_table, format_table
+
+    run = opts.run
+    progress = Progress(run.duration, quiet=opts.quiet or opts.json)
+    result = run_track(run, progress)
+    progress.done()
+    if opts.series:
+        write_series(result, opts.series)
+    report = result.report
+    stability = result.string_stability()
+    if stability["links"] or result.relative:
+        # Beside the report's own keys, which stay what they are.
+        report = {**report, "string_stability": stability, "relative": result.relative}
+    if opts.report:
+        with open(opts.report, "w") as fh:
+            json.dump(report, fh, indent=2)
+    if opts.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(format_table(result.report))
+        if stability["links"]:
+            print(format_string_table(stability))
+    return 0
 
 
 class Progress:

@@ -11,10 +11,10 @@ from convoy.agents.cli import logs
 from convoy.agents.cli.common import bus_options, options
 from convoy.agents.cli.flags import add_agent_args, positive
 from convoy.agents.cli.robots import GRAMMAR, parse_robots
+from convoy.agents.cli.values import parse_pose
 from convoy.agents.nodes.leader_agent import DEFAULT_MAX_START_DISTANCE, DEFAULT_PATH_BUILD_TIMEOUT
 from convoy.agents.nodes.multi_agent import HostOptions, run_agents
 from convoy.agents.nodes.robot_agent import AgentOptions, RobotOptions, run_robot_agent
-from convoy.agents.runtime.flags import parse_pose
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS

@@ -12,6 +12,7 @@ from convoy.agents.cli import logs
 from convoy.agents.cli.common import command, options
 from convoy.agents.cli.flags import add_agent_args, add_path_args, count, positive
 from convoy.agents.cli.robots import GRAMMAR, parse_robots
+from convoy.agents.cli.values import parse_pose
 from convoy.agents.nodes.ground import (
     VIEW_SERVE,
     StationOptions,
@@ -24,7 +25,6 @@ from convoy.agents.nodes.ground import (
 )
 from convoy.agents.nodes.ros2_export import ExportOptions, cmd_ros2
 from convoy.agents.nodes.ui import DEFAULT_HTTP, UiOptions, parse_http, start_ui
-from convoy.agents.runtime.flags import parse_pose
 from convoy.agents.runtime.station import DEFAULT_MAX_ROBOTS, GroundStation
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from convoy.agents.runtime.flags import LIMITS, parse_pose
+from convoy.agents.cli.values import LIMITS, parse_pose
 from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError

@@ -11,9 +11,9 @@ from convoy.agents.cli import logs
 from convoy.agents.cli.common import bus_options, options
 from convoy.agents.cli.flags import add_agent_args, add_command_args, positive
 from convoy.agents.cli.robots import GRAMMAR, parse_robot, parse_robots
+from convoy.agents.cli.values import parse_assignments
 from convoy.agents.nodes.mcu_sim import FIRMWARE_PROFILES, McuOptions, run_mcu_sim
 from convoy.agents.nodes.sim_host import SimOptions, run_sim
-from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import PROFILES

@@ -10,7 +10,7 @@ from typing import Any
 
 from convoy.agents.cli.common import command, options
 from convoy.agents.cli.flags import add_run_args, count, positive
-from convoy.agents.runtime.flags import parse_assignments
+from convoy.agents.cli.values import parse_assignments
 from convoy.agents.tools.demo import DemoOptions, run_demo
 from convoy.agents.tools.launch import LaunchOptions, cmd_launch
 from convoy.agents.tools.report import ReportOptions, cmd_report

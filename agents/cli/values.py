@@ -1,6 +1,6 @@
 """The ranges of the command line's numbers and the parsers of its compound values (a pose, a list
-of assignments), as data and plain functions: the command line (``convoy.agents.cli.flags``)
-refuses a value outside them while parsing, and what reads files or messages uses them too.
+of assignments), as data and plain functions: :mod:`convoy.agents.cli.flags` refuses a number
+outside its range while argparse parses, and each command's translation parses the compound ones.
 """
 
 from __future__ import annotations

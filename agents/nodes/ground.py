@@ -13,7 +13,6 @@ Two kinds of command share this module:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import logging
@@ -25,38 +24,36 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     EStopLatch,
     StatusPublisher,
-    add_agent_args,
     install_stop_signals,
-    open_bus_from_args,
+    open_bus,
 )
-from convoy.agents.runtime.flags import add_path_args, count, parse_pose, positive
 from convoy.agents.runtime.operator import Operator
 from convoy.agents.runtime.station import (
     DEFAULT_MAX_ROBOTS,
     STREAMS,
     GroundStation,
     RobotEntry,
-    parse_robot_entry,
 )
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, Publisher
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import CONTROLLERS, EStop, Path
+from convoy.protocol.messages import EStop, Path
 from convoy.protocol.robot import PROFILES
 from convoy.protocol.text import printable
 
 __all__ = [
     "GroundStation",
     "RobotEntry",
-    "add_station_args",
+    "StationOptions",
     "outstanding_latches",
-    "parse_robot_entry",
     "send_estop",
     "send_path",
     "send_resume",
@@ -66,25 +63,70 @@ __all__ = [
 log = logging.getLogger("convoy.ground")
 
 
+@dataclass(frozen=True, kw_only=True)
+class StationOptions:
+    """``convoy ground ACTION``: the station's and its one-shot tools' options (each action uses
+    its own; the rest keep their defaults). Times in s, distances in m.
+
+    Attributes:
+        bus: the fleet's bus.
+        ground_command: the action (``path``, ``status``, ``watch``, ``estop``, ``resume``,
+            ``run``, ``record``, ``view``, ``ui``).
+        robot_profile: the robots' geometry and limits (paths are checked against it).
+        shape, size, speed, waypoints, repetitions, controller, start, from_robot, leader,
+            wait: ``path``: the path sent, to which leader, and how long to wait for it.
+        json, period, duration: ``status``/``watch``: output as JSON, refresh period, how long.
+        reason, latch: ``estop``/``resume``: the reason sent and the latch ids to clear.
+        rrd, mcap, serve, foxglove, robots, report, max_robots: the station's recordings,
+            viewers, expected layout, report file and bound on robots kept.
+    """
+
+    bus: BusOptions
+    ground_command: str = "run"
+    robot_profile: str = "default"
+    shape: str = "circle"
+    size: float = 1.0
+    speed: float = 0.2
+    waypoints: str | None = None
+    repetitions: int = 1
+    leader: str = "L"
+    controller: str | None = None
+    wait: float = 0.0
+    start: tuple[float, float, float] | None = None
+    from_robot: bool = False
+    json: bool = False
+    period: float = 0.5
+    duration: float | None = None
+    reason: str = "operator"
+    latch: tuple[int, ...] = ()
+    rrd: str | None = None
+    mcap: str | None = None
+    serve: str | None = None
+    foxglove: str | None = None
+    robots: tuple[RobotEntry, ...] = ()
+    report: str | None = None
+    max_robots: int = DEFAULT_MAX_ROBOTS
+
+
 # -- one-shot tools -------------------------------------------------------------------------------
-def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | None = None) -> Path:
-    """The path the flags describe, starting at ``start`` (else ``--start``, else 0,0,90)."""
+def path_of(opts: StationOptions, start: tuple[float, float, float] | None = None) -> Path:
+    """The path the options describe, starting at ``start`` (else their ``start``, else 0,0,90)."""
     from convoy.agents.runtime.files import load_waypoints
 
     points: tuple[tuple[float, float], ...] = ()
-    shape = ns.shape
-    if ns.waypoints:
-        shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
-    sx, sy, sth = start or getattr(ns, "start", None) or (0.0, 0.0, math.pi / 2)
+    shape = opts.shape
+    if opts.waypoints:
+        shape, points = "waypoints", tuple(load_waypoints(opts.waypoints))
+    sx, sy, sth = start or opts.start or (0.0, 0.0, math.pi / 2)
     try:
         return Path(
             path_id=time.time_ns() // 1000,
             shape=shape,
-            size=ns.size,
-            speed=ns.speed,
-            repetitions=max(1, ns.repetitions),
+            size=opts.size,
+            speed=opts.speed,
+            repetitions=max(1, opts.repetitions),
             points=points,
-            controller=getattr(ns, "controller", None),
+            controller=opts.controller,
             start_x=sx,
             start_y=sy,
             start_theta=sth,
@@ -93,16 +135,9 @@ def path_from_args(ns: argparse.Namespace, start: tuple[float, float, float] | N
         raise ConfigError(str(exc)) from exc
 
 
-def _pose_flag(text: str) -> tuple[float, float, float]:
-    try:
-        return parse_pose(text, "--start")
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _station(ns: argparse.Namespace, source: str, **kw: Any) -> tuple[Bus, Operator]:
-    bus = open_bus_from_args(ns, source=source)
-    op = Operator.of(GroundStation(bus, ns.fleet, spec=PROFILES[ns.robot_profile], **kw))
+def _station(opts: StationOptions, source: str, **kw: Any) -> tuple[Bus, Operator]:
+    bus = open_bus(opts.bus, source=source)
+    op = Operator.of(GroundStation(bus, opts.bus.fleet, spec=PROFILES[opts.robot_profile], **kw))
     _OPENED.append(op)
     return bus, op
 
@@ -139,25 +174,25 @@ def _deadline(seconds: float, gave_up: Callable[[], None]) -> Iterator[None]:
         signal.signal(signal.SIGALRM, old)
 
 
-def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+def one_shot(func: Callable[[StationOptions], int]) -> Callable[[StationOptions], int]:
     """A ``convoy ground`` one-shot with a deadline: three times its ``--wait`` (``path
     --from-robot`` waits for a pose, the leader and its answer in turn) plus
     :data:`DEADLINE_SLACK`. Past it the tool says what it heard and exits 1."""
 
-    def run(ns: argparse.Namespace) -> int:
-        limit = 3 * float(getattr(ns, "wait", 0.0)) + DEADLINE_SLACK
+    def run(opts: StationOptions) -> int:
+        limit = 3 * float(opts.wait) + DEADLINE_SLACK
 
         def gave_up() -> None:
             heard = _OPENED[-1].seen() if _OPENED else "no session opened"
             print(
-                f"convoy ground {ns.ground_command}: gave up after {limit:.1f} s: {heard}",
+                f"convoy ground {opts.ground_command}: gave up after {limit:.1f} s: {heard}",
                 file=sys.stderr,
                 flush=True,
             )
 
         try:
             with _deadline(limit, gave_up):
-                return func(ns)
+                return func(opts)
         except _Overdue:
             return 1
 
@@ -165,32 +200,34 @@ def one_shot(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Na
 
 
 @one_shot
-def cmd_path(ns: argparse.Namespace) -> int:
-    path = path_from_args(ns)
+def cmd_path(opts: StationOptions) -> int:
+    path = path_of(opts)
     from convoy.agents.core.trajectories import trajectory_from_path
 
-    traj = trajectory_from_path(path, PROFILES[ns.robot_profile])  # refuse before connecting
-    leader = keys.validate_id(ns.leader)
-    streams = ("status", "pose") if ns.from_robot else ("status",)
-    bus, op = _station(ns, "ground-cli", serve=False, streams=streams)
+    traj = trajectory_from_path(path, PROFILES[opts.robot_profile])  # refuse before connecting
+    leader = keys.validate_id(opts.leader)
+    streams = ("status", "pose") if opts.from_robot else ("status",)
+    bus, op = _station(opts, "ground-cli", serve=False, streams=streams)
     with bus:
-        if ns.from_robot:
+        if opts.from_robot:
             # The leader's own last pose (its agent's, not anyone's on the key): the path starts
             # where the robot believes it is, so it neither sprints nor turns round to a start.
             def located() -> bool:
                 view = op.station.robots.get(leader)
                 return view is not None and view.vouched_pose is not None
 
-            if not op.wait(located, ns.wait):
-                raise ConfigError(f"--from-robot: no pose from leader {leader!r} in {ns.wait:g} s")
+            if not op.wait(located, opts.wait):
+                raise ConfigError(
+                    f"--from-robot: no pose from leader {leader!r} in {opts.wait:g} s"
+                )
             pose = op.station.robots[leader].vouched_pose
             assert pose is not None
-            path = path_from_args(ns, start=(pose.x, pose.y, pose.theta))
-            traj = trajectory_from_path(path, PROFILES[ns.robot_profile])
-        op.send_path(leader, path, wait=ns.wait)
+            path = path_of(opts, start=(pose.x, pose.y, pose.theta))
+            traj = trajectory_from_path(path, PROFILES[opts.robot_profile])
+        op.send_path(leader, path, wait=opts.wait)
     print(
         f"path {path.path_id} ({path.shape}, size {path.size} m, {path.speed} m/s, "
-        f"{traj.length:.2f} m, {traj.duration:.1f} s) accepted by {ns.leader}"
+        f"{traj.length:.2f} m, {traj.duration:.1f} s) accepted by {opts.leader}"
     )
     return 0
 
@@ -216,38 +253,38 @@ def _status_rows(op: Operator) -> list[str]:
 
 
 @one_shot
-def cmd_status(ns: argparse.Namespace) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
+def cmd_status(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-cli", serve=False, streams=("status",))
     with bus:
-        op.wait(lambda: False, ns.wait)
-        if ns.json:
+        op.wait(lambda: False, opts.wait)
+        if opts.json:
             print(json.dumps(op.status_table(), indent=2))
         else:
             print("\n".join(_status_rows(op)))
     return 0
 
 
-def cmd_watch(ns: argparse.Namespace) -> int:
-    bus, op = _station(ns, "ground-watch", serve=False, streams=("status", "pose"))
+def cmd_watch(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-watch", serve=False, streams=("status", "pose"))
     st = op.station
     stop = threading.Event()
     install_stop_signals(stop, bus)
-    end = None if ns.duration is None else time.monotonic() + ns.duration
-    tty = sys.stdout.isatty() and not ns.json
+    end = None if opts.duration is None else time.monotonic() + opts.duration
+    tty = sys.stdout.isatty() and not opts.json
     with bus:
         while not stop.is_set() and (end is None or time.monotonic() < end):
-            op.wait(lambda: stop.is_set(), ns.period)
-            if ns.json:  # one JSON object per refresh, one per line
+            op.wait(lambda: stop.is_set(), opts.period)
+            if opts.json:  # one JSON object per refresh, one per line
                 poses = {
                     rid: {"x": v.pose.x, "y": v.pose.y, "theta": v.pose.theta, "v": v.pose.v}
                     for rid, v in sorted(st.robots.items())
                     if v.pose is not None
                 }
-                line = {"fleet": ns.fleet, "time": time.time(), "robots": op.status_table()}
+                line = {"fleet": opts.bus.fleet, "time": time.time(), "robots": op.status_table()}
                 print(json.dumps({**line, "poses": poses}), flush=True)
                 continue
             rows = _status_rows(op)
-            rows.insert(0, f"fleet {ns.fleet}  {time.strftime('%H:%M:%S')}")
+            rows.insert(0, f"fleet {opts.bus.fleet}  {time.strftime('%H:%M:%S')}")
             for rid, v in sorted(st.robots.items()):
                 if v.pose is not None:
                     p = v.pose
@@ -266,13 +303,13 @@ ESTOP_WAIT = 3.0
 
 
 @one_shot
-def cmd_estop(ns: argparse.Namespace) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
+def cmd_estop(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-cli", serve=False, streams=("status",))
     with bus:
-        msg = op.estop(ns.reason)
+        msg = op.estop(opts.reason)
         left, contested = op.confirm_stopped(msg, ESTOP_WAIT)
         heard = op.seen() if left or contested else ""
-    print(f"e-stop {msg.estop_id} sent to fleet {ns.fleet}")
+    print(f"e-stop {msg.estop_id} sent to fleet {opts.bus.fleet}")
     if contested:
         # Two senders claim these ids: neither one's status is the robot's, so the tool cannot
         # say whether the robot latched; it sent to it for the whole wait and says so.
@@ -292,30 +329,30 @@ def cmd_estop(ns: argparse.Namespace) -> int:
 
 
 @one_shot
-def cmd_resume(ns: argparse.Namespace) -> int:
-    bus, op = _station(ns, "ground-cli", serve=False, streams=("status",))
+def cmd_resume(opts: StationOptions) -> int:
+    bus, op = _station(opts, "ground-cli", serve=False, streams=("status",))
     with bus:
-        if ns.latch:
-            ids = tuple(ns.latch)
-            op.resume(ids, ns.reason)
+        if opts.latch:
+            ids = tuple(opts.latch)
+            op.resume(ids, opts.reason)
         else:
-            ids = op.resume_all(ns.wait, ns.reason)
+            ids = op.resume_all(opts.wait, opts.reason)
         # Said only once the processes' own statuses show it: one that refused or missed the
         # Resume keeps its latch, and the tool says so rather than that the fleet resumed.
-        left = op.confirm_resumed(ids, ns.wait) if ids else {}
+        left = op.confirm_resumed(ids, opts.wait) if ids else {}
         heard = op.seen() if left else ""
     if not ids:
-        print(f"nothing to resume in fleet {ns.fleet}: no live process reports a latch")
+        print(f"nothing to resume in fleet {opts.bus.fleet}: no live process reports a latch")
         return 0
     if left:
         held = "; ".join(f"{i} at {', '.join(map(printable, r))}" for i, r in sorted(left.items()))
         print(
             f"convoy ground resume: {len(left)} of {len(ids)} latch(es) still held after "
-            f"{ns.wait:g} s: {held} (heard: {heard})",
+            f"{opts.wait:g} s: {held} (heard: {heard})",
             file=sys.stderr,
         )
         return 1
-    print(f"resume sent to fleet {ns.fleet}: clears {len(ids)} latch(es)")
+    print(f"resume sent to fleet {opts.bus.fleet}: clears {len(ids)} latch(es)")
     return 0
 
 
@@ -338,59 +375,59 @@ def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
     return "idle", f"no live leader with a path; {n} live processes"
 
 
-def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) -> int:
-    """The station's loop. ``web_page(station, ns)``, when given, starts a page served beside it
+def cmd_run(opts: StationOptions, web_page: Callable[[GroundStation], Any] | None = None) -> int:
+    """The station's loop. ``web_page(station)``, when given, starts a page served beside it
     (``convoy ground ui``): its ``run_pending()`` runs on this loop and ``close()`` at the end."""
-    layout = [parse_robot_entry(r) for r in ns.robot]
+    layout = list(opts.robots)
     # Before anything listens: a SIGTERM while the viewer server or the session is starting must
     # end the run cleanly (exit 0, report written), not by the default action.
     stop = threading.Event()
     install_stop_signals(stop)
-    rrd, mcap = _recording_files(ns)
-    foxglove = getattr(ns, "foxglove", None)
+    rrd, mcap = _recording_files(opts)
+    foxglove = opts.foxglove
     if foxglove:
         from convoy.agents.nodes.foxglove_view import open_foxglove, parse_address
 
         parse_address(foxglove)  # refused before anything starts
-    serve = ns.serve
-    if serve is None and getattr(ns, "ground_command", None) == "view" and not foxglove:
+    serve = opts.serve
+    if serve is None and opts.ground_command == "view" and not foxglove:
         serve = VIEW_SERVE  # `ground view` alone hosts the Rerun server
     sinks: list[Any] = []  # listeners that record or show the run: every stream to each
     if rrd or serve is not None:
         from convoy.agents.nodes.dashboard import open_sink
 
-        spec = PROFILES[ns.robot_profile]
+        spec = PROFILES[opts.robot_profile]
         sinks.append(open_sink(rrd=rrd, serve=serve, layout=layout, spec=spec))
     if mcap:
         from convoy.agents.nodes.mcap_recorder import open_mcap
 
-        sinks.append(open_mcap(mcap, layout=layout, spec=PROFILES[ns.robot_profile]))
+        sinks.append(open_mcap(mcap, layout=layout, spec=PROFILES[opts.robot_profile]))
     if foxglove:
-        sinks.append(open_foxglove(foxglove, layout=layout, spec=PROFILES[ns.robot_profile]))
+        sinks.append(open_foxglove(foxglove, layout=layout, spec=PROFILES[opts.robot_profile]))
     sink = sinks or None
     streams = STREAMS if sink is not None else tuple(x for x in STREAMS if x != "cmd")
     # The report reads a reference for leaders only: without a dashboard or a page to draw the
     # followers' references, not receiving them saves a third of what the station decodes.
     leaders = tuple(dict.fromkeys(e.robot_id for e in layout if e.follows is None))
     bus, op = _station(
-        ns,
+        opts,
         "ground",
-        record_steps=bool(ns.report) or bool(layout and sink),
+        record_steps=bool(opts.report) or bool(layout and sink),
         streams=streams,
-        max_robots=max(1, ns.max_robots),
+        max_robots=max(1, opts.max_robots),
         ref_robots=None if sink is not None or web_page is not None else leaders,
         polled=True,
     )
     st = op.station
     install_stop_signals(stop, bus)  # the same event; now a signal also wakes the loop
     st.listeners.extend(sinks)
-    end = None if ns.duration is None else time.monotonic() + ns.duration
+    end = None if opts.duration is None else time.monotonic() + opts.duration
     with bus:
-        token = bus.declare_token(keys.alive_key(ns.fleet, "ground", "ground"))
-        ctx = AgentContext(bus, ns.fleet, "ground", "ground", stop=stop)
-        latch = EStopLatch(bus, ns.fleet)
+        token = bus.declare_token(keys.alive_key(opts.bus.fleet, "ground", "ground"))
+        ctx = AgentContext(bus, opts.bus.fleet, "ground", "ground", stop=stop)
+        latch = EStopLatch(bus, opts.bus.fleet)
         own = StatusPublisher(ctx, "ground", None, latches=latch)
-        web = web_page(st, ns) if web_page is not None else None
+        web = web_page(st) if web_page is not None else None
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 bus.wakeup.clear()  # before reading: what arrives from here on wakes the next turn
@@ -409,10 +446,10 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
             if web is not None:
                 web.close()
             token.close()
-            rep = st.report(layout) if (ns.report or sink is not None) and layout else None
-            if rep is not None and ns.report:
+            rep = st.report(layout) if (opts.report or sink is not None) and layout else None
+            if rep is not None and opts.report:
                 rep["ground_rejected"] = dict(Counter(bus.rejected()) + st.rejected)
-                with open(ns.report, "w") as fh:
+                with open(opts.report, "w") as fh:
                     json.dump(rep, fh, indent=2)
             for each in sinks:
                 if rep is not None:
@@ -425,11 +462,11 @@ def cmd_run(ns: argparse.Namespace, web_page: Callable[..., Any] | None = None) 
 VIEW_SERVE = "127.0.0.1:9876"
 
 
-def _recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
+def _recording_files(opts: StationOptions) -> tuple[str | None, str | None]:
     """(Rerun file, MCAP file) the station records to: ``record FILE`` follows FILE's extension
     (``.rrd`` or ``.mcap``), ``--rrd`` and ``--mcap`` name one each."""
-    rrd, mcap = ns.rrd, getattr(ns, "mcap", None)
-    if getattr(ns, "ground_command", None) == "record":
+    rrd, mcap = opts.rrd, opts.mcap
+    if opts.ground_command == "record" and rrd is not None:
         if rrd.endswith(".mcap"):
             if mcap:
                 raise ConfigError(f"convoy ground record {rrd}: --mcap {mcap} names a second one")
@@ -439,125 +476,6 @@ def _recording_files(ns: argparse.Namespace) -> tuple[str | None, str | None]:
                 f"convoy ground record {rrd}: FILE must end in .rrd (Rerun) or .mcap (ROS 2 MCAP)"
             )
     return rrd, mcap
-
-
-def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
-    """The flags of the long-running station (``ground run|record|view|ui``)."""
-    add_agent_args(p)
-    p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    if name == "record":
-        p.add_argument("rrd", metavar="FILE", help="FILE.rrd (Rerun) or FILE.mcap (ROS 2 MCAP)")
-    else:
-        p.add_argument("--rrd", metavar="FILE.rrd", default=None)
-    p.add_argument(
-        "--mcap", metavar="FILE", default=None, help="also record an MCAP file with ROS 2 types"
-    )
-    p.add_argument(
-        "--serve",
-        nargs="?",
-        const=VIEW_SERVE,
-        default=None,
-        metavar="ADDR",
-        help=f"host a Rerun gRPC server on ADDR (default {VIEW_SERVE}; ground view hosts one "
-        "unless --foxglove is given)",
-    )
-    p.add_argument(
-        "--foxglove",
-        nargs="?",
-        const="127.0.0.1:8765",
-        default=None,
-        metavar="IP:PORT",
-        help="serve a live Foxglove view (WebSocket) on IP:PORT (default 127.0.0.1:8765)",
-    )
-    p.add_argument("--robot", action="append", default=[], metavar="ID[:FOLLOWS:GAP]")
-    p.add_argument("--report", metavar="JSON", help="write the run's metrics at exit")
-    p.add_argument("--duration", type=positive("--duration"), default=None)
-    p.add_argument(
-        "--max-robots",
-        type=count("--max-robots", 100_000),
-        default=DEFAULT_MAX_ROBOTS,
-        help=f"robots kept, least recently heard dropped past it (default {DEFAULT_MAX_ROBOTS})",
-    )
-
-
-def register(sub: Any) -> Any:
-    """Add ``convoy ground ACTION``; returns the actions' subparsers (``ground ui`` joins them)."""
-    g = sub.add_parser("ground", help="ground station: path, status, watch, estop, resume, run")
-    gs = g.add_subparsers(dest="ground_command", required=True, metavar="ACTION")
-
-    def common(p: argparse.ArgumentParser) -> None:
-        add_agent_args(p)
-        p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-
-    p = gs.add_parser("path", help="send a path to a leader (refused if none alive or infeasible)")
-    common(p)
-    add_path_args(p)
-    p.add_argument("--leader", default="L", help="leader id (default L)")
-    p.add_argument(
-        "--controller",
-        choices=CONTROLLERS,
-        default=None,
-        help="the law the leader drives this path with (default: its own; goto: point to point)",
-    )
-    p.add_argument("--wait", type=positive("--wait"), default=5.0, help="s to wait for the leader")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--start", type=_pose_flag, metavar="X,Y,DEG", help="where the path starts (default 0,0,90)"
-    )
-    where.add_argument(
-        "--from-robot",
-        action="store_true",
-        help="start the path where the leader is now (its last pose), e.g. after a restart",
-    )
-    p.set_defaults(func=cmd_path)
-
-    p = gs.add_parser("status", help="live robots, roles, who follows whom, state, error")
-    common(p)
-    p.add_argument(
-        "--wait", type=positive("--wait"), default=1.5, help="s to listen before printing"
-    )
-    p.add_argument("--json", action="store_true", help="print the rows as JSON")
-    p.set_defaults(func=cmd_status)
-
-    p = gs.add_parser("watch", help="live terminal view of every robot")
-    common(p)
-    p.add_argument("--period", type=positive("--period"), default=0.5)
-    p.add_argument("--json", action="store_true", help="one JSON object per refresh (JSON lines)")
-    p.add_argument("--duration", type=positive("--duration"), default=None)
-    p.set_defaults(func=cmd_watch)
-
-    p = gs.add_parser("estop", help="stop every robot (latched until a resume names it)")
-    common(p)
-    p.add_argument("--reason", default="operator")
-    p.set_defaults(func=cmd_estop)
-
-    p = gs.add_parser(
-        "resume", help="explicit resume: clears every latch the live processes report"
-    )
-    common(p)
-    p.add_argument("--reason", default="operator")
-    p.add_argument(
-        "--wait", type=positive("--wait"), default=2.0, help="s to listen for statuses (default 2)"
-    )
-    p.add_argument(
-        "--latch",
-        type=count("--latch", 2**63 - 1),
-        action="append",
-        default=[],
-        metavar="ID",
-        help="clear only this latch id (repeatable)",
-    )
-    p.set_defaults(func=cmd_resume)
-
-    for name, helptext in (
-        ("run", "the station: serve path and last poses, record metrics and dashboard"),
-        ("record", "the station, recording a run: convoy ground record FILE.rrd|FILE.mcap"),
-        ("view", "the station, hosting a Rerun server (or with --foxglove a Foxglove one)"),
-    ):
-        p = gs.add_parser(name, help=helptext)
-        add_station_args(p, name)
-        p.set_defaults(func=cmd_run)
-    return gs
 
 
 # The page's server calls these by name; each is the operator client's action.

@@ -21,7 +21,6 @@ bridge pins showed at every step, for tests that measure stops on the pins.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import math
@@ -32,15 +31,15 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 from convoy.agents.runtime.agent import (
     AgentContext,
+    BusOptions,
     StatusPublisher,
-    add_agent_args,
     agent_session,
 )
-from convoy.agents.runtime.flags import parse_assignments, positive
+from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import Pose
@@ -52,10 +51,11 @@ __all__ = [
     "FIRMWARE_DIR",
     "Harness",
     "HarnessStep",
+    "McuOptions",
     "McuSim",
     "build_firmware",
     "magnetometer",
-    "register",
+    "run_mcu_sim",
 ]
 
 log = logging.getLogger("convoy.mcu_sim")
@@ -276,38 +276,75 @@ class McuSim:
         self.publish_truth()
 
 
-def run_mcu_sim(ns: argparse.Namespace) -> int:
-    from convoy.agents.nodes.sim_host import parse_robot
+@dataclass(frozen=True, kw_only=True)
+class McuOptions:
+    """``convoy mcu-sim``: one robot on its firmware in an emulated chip, with simulated physics.
 
-    robot_id, pose = parse_robot(ns.robot)
-    if not 0 <= ns.seed < 2**32:
-        raise ConfigError(f"--seed must be in 0..2**32-1, got {ns.seed}")
-    spec = PROFILES[ns.robot_profile]
-    overrides = parse_assignments(ns.noise_set, "--noise-set")
-    noise = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
-    fw_profile, encoder = FIRMWARE_PROFILES[ns.robot_profile]
+    Attributes:
+        bus: the fleet's bus.
+        robot: the robot (its id and start pose; none: the origin facing +y).
+        id: this node's id (None: ``mcu-<robot id>``).
+        robot_profile, noise, noise_file, noise_set, seed: the plant, as ``convoy sim``'s.
+        dt: the physics step, s.
+        omega_full: wheel speed at full duty, rad/s.
+        compass: the emulated compass chip.
+        elf, harness: the firmware ELF and the harness binary (None: build from the checkout).
+        link: a symlink to make to the chip's pty (None: none).
+        pins_log: a CSV file of the bridge duties at every step (None: none).
+        speed: simulated s per wall s; duration: simulated s, then exit (None: until stopped).
+    """
+
+    bus: BusOptions
+    robot: RobotEntry
+    id: str | None = None
+    robot_profile: str = "default"
+    noise: str = "realistic"
+    noise_file: str | None = None
+    noise_set: tuple[tuple[str, str], ...] = ()
+    seed: int = 0
+    dt: float = 0.01
+    omega_full: float = 20.0
+    compass: str = "qmc5883l"
+    elf: str | None = None
+    harness: str | None = None
+    link: str | None = None
+    pins_log: str | None = None
+    speed: float = 1.0
+    duration: float | None = None
+
+
+def run_mcu_sim(opts: McuOptions) -> int:
+    from convoy.agents.nodes.sim_host import DEFAULT_START
+
+    robot_id, pose = opts.robot.robot_id, opts.robot.start or DEFAULT_START
+    if not 0 <= opts.seed < 2**32:
+        raise ConfigError(f"--seed must be in 0..2**32-1, got {opts.seed}")
+    spec = PROFILES[opts.robot_profile]
+    overrides = dict(opts.noise_set)
+    noise = load_profile(opts.noise, toml_path=opts.noise_file, overrides=overrides or None)
+    fw_profile, encoder = FIRMWARE_PROFILES[opts.robot_profile]
     tpr = noise.ticks_per_rev if noise.ticks_per_rev is not None else spec.ticks_per_rev
     if tpr != spec.ticks_per_rev:
         raise ConfigError(
             f"the noise profile's encoder ({tpr} counts/rev) is not the firmware's "
-            f"({spec.ticks_per_rev} for --robot-profile {ns.robot_profile}): pick matching "
+            f"({spec.ticks_per_rev} for --robot-profile {opts.robot_profile}): pick matching "
             "profiles (e.g. --robot-profile paper --noise paper)"
         )
-    if ns.elf is None:
+    if opts.elf is None:
         elf, harness_bin = build_firmware(fw_profile)
     else:
-        elf = Path(ns.elf)
-        harness_bin = Path(ns.harness) if ns.harness else FIRMWARE_DIR / "build" / "mcu-harness"
-    sim_id = keys.validate_id(ns.id or f"mcu-{robot_id}", "--id")
-    harness = Harness(harness_bin, elf, encoder=encoder, compass=ns.compass)
-    pins_log = open(ns.pins_log, "w", buffering=1) if ns.pins_log else None  # noqa: SIM115
-    link = Path(ns.link) if ns.link else None
+        elf = Path(opts.elf)
+        harness_bin = Path(opts.harness) if opts.harness else FIRMWARE_DIR / "build" / "mcu-harness"
+    sim_id = keys.validate_id(opts.id or f"mcu-{robot_id}", "--id")
+    harness = Harness(harness_bin, elf, encoder=encoder, compass=opts.compass)
+    pins_log = open(opts.pins_log, "w", buffering=1) if opts.pins_log else None  # noqa: SIM115
+    link = Path(opts.link) if opts.link else None
     try:
         if link is not None:
             with contextlib.suppress(FileNotFoundError):
                 link.unlink()
             os.symlink(harness.pty, link)
-        with agent_session(ns, "sim", sim_id) as ctx:
+        with agent_session(opts.bus, "sim", sim_id) as ctx:
             node = McuSim(
                 ctx,
                 robot_id,
@@ -315,9 +352,9 @@ def run_mcu_sim(ns: argparse.Namespace) -> int:
                 harness,
                 spec,
                 noise,
-                dt=ns.dt,
-                seed=ns.seed,
-                omega_full=ns.omega_full,
+                dt=opts.dt,
+                seed=opts.seed,
+                omega_full=opts.omega_full,
                 pins_log=pins_log,
             )
             signal.signal(signal.SIGUSR1, lambda signum, frame: node.reset_requested.set())
@@ -326,7 +363,7 @@ def run_mcu_sim(ns: argparse.Namespace) -> int:
                 + (f" (link {link})" if link else ""),
                 flush=True,
             )
-            node.run(ns.duration, ns.speed)
+            node.run(opts.duration, opts.speed)
     finally:
         harness.close()
         if pins_log is not None:
@@ -335,37 +372,3 @@ def run_mcu_sim(ns: argparse.Namespace) -> int:
             with contextlib.suppress(OSError):
                 link.unlink()
     return 0
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser(
-        "mcu-sim",
-        help="one robot on its real firmware in an emulated microcontroller (simavr) + sim physics",
-    )
-    add_agent_args(p)
-    p.add_argument("--robot", required=True, metavar="ID[@x,y,deg]")
-    p.add_argument("--id", default=None, help="this node's id (default mcu-ID)")
-    p.add_argument("--robot-profile", default="default", choices=sorted(FIRMWARE_PROFILES))
-    p.add_argument("--noise", default="realistic")
-    p.add_argument("--noise-file", metavar="TOML")
-    p.add_argument("--noise-set", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dt", type=positive("--dt"), default=0.01, help="physics step, s")
-    p.add_argument(
-        "--omega-full",
-        type=positive("--omega-full"),
-        default=20.0,
-        help="wheel speed at full duty, rad/s (the firmware's OMEGA_FULL_MRAD / 1000)",
-    )
-    p.add_argument("--compass", default="qmc5883l", choices=["qmc5883l", "hmc5883l", "none"])
-    p.add_argument("--elf", default=None, help="firmware ELF (default: make it from the checkout)")
-    p.add_argument("--harness", default=None, help="mcu-harness binary (with --elf)")
-    p.add_argument("--link", default=None, metavar="PATH", help="symlink PATH to the pty")
-    p.add_argument("--pins-log", default=None, metavar="CSV", help="bridge duties every step")
-    p.add_argument(
-        "--speed", type=positive("--speed"), default=1.0, help="simulated s per wall s (1: real)"
-    )
-    p.add_argument(
-        "--duration", type=positive("--duration"), default=None, help="simulated s, then exit"
-    )
-    p.set_defaults(func=run_mcu_sim)

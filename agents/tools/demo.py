@@ -18,7 +18,6 @@ prints the ``convoy track`` table.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -34,7 +33,6 @@ from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
 from convoy.agents.runtime.agent import NO_FEEDBACK
-from convoy.agents.runtime.flags import add_run_args, count
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
 from convoy.agents.tools.nodespec import NodeSpec
 from convoy.agents.tools.report import spacing
@@ -43,7 +41,6 @@ from convoy.agents.tools.track import (
     RunSpec,
     chain_layout,
     robot_configs,
-    run_spec_from_args,
 )
 from convoy.protocol import keys
 from convoy.protocol.bus import Subscription
@@ -52,7 +49,7 @@ from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import EStop, Status
 from convoy.protocol.zenoh_bus import open_bus
 
-__all__ = ["Demo", "run_demo"]
+__all__ = ["Demo", "DemoOptions", "run_demo"]
 
 
 class FinalStates:
@@ -308,7 +305,7 @@ class Demo:
             sim = self.spawn("sim", sim_node)
             progress = Progress(run.duration, quiet=self.quiet, label="demo")
             ends = FinalStates({r for r, _, _ in layout}, statuses, bus.wakeup)
-            # (receipt wall ns, simulated s) of the sim's statuses: its pace without start-up
+            # (receipt wall opts, simulated s) of the sim's statuses: its pace without start-up
             pace: list[tuple[int, float]] = []
             while sim.proc.poll() is None and not self.stop.is_set():
                 station.poll()
@@ -398,50 +395,82 @@ class Demo:
             station.bus.wakeup.clear()
 
 
-def run_demo(ns: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class DemoOptions:
+    """``convoy demo``: a run as processes (the simulator, the agents, the station).
+
+    Attributes:
+        run: what is run (the path, the convoy, the noise, the duration; as ``convoy track``).
+        fleet: the fleet's name.
+        lockstep: deterministic lockstep (else real time).
+        report, rrd, mcap: files to write (the report, a Rerun and an MCAP recording).
+        foxglove: the station serves a live Foxglove view here (None: none).
+        one_agent_process, agent_processes: every agent in one process, or in N.
+        log_dir: where the children's logs go (None: a temporary directory).
+        ui, require_token: the station's web page address (None: none) and its token rule.
+        json, quiet: print the JSON report; no progress line.
+    """
+
+    run: RunSpec
+    fleet: str = "demo"
+    lockstep: bool = False
+    report: str | None = None
+    rrd: str | None = None
+    mcap: str | None = None
+    foxglove: str | None = None
+    one_agent_process: bool = False
+    agent_processes: int = 0
+    log_dir: str | None = None
+    ui: str | None = None
+    require_token: bool = False
+    json: bool = False
+    quiet: bool = False
+
+
+def run_demo(opts: DemoOptions) -> int:
     from convoy.agents.core.metrics import format_table
 
-    run = run_spec_from_args(ns)
-    if ns.rrd:
+    run = opts.run
+    if opts.rrd:
         try:
             import rerun  # noqa: F401
         except ImportError:
             raise ConfigError(
                 "--rrd needs the Rerun SDK: pip install 'zenoh-convoy[viz]'"
             ) from None
-    if ns.foxglove:
+    if opts.foxglove:
         from convoy.agents.nodes.foxglove_view import parse_address
 
-        parse_address(ns.foxglove)
+        parse_address(opts.foxglove)
     if run.headway:
         raise ConfigError("--headway is convoy track's for now: the agents take no headway flag")
-    if ns.one_agent_process and ns.agent_processes not in (0, 1):
+    if opts.one_agent_process and opts.agent_processes not in (0, 1):
         raise ConfigError("--one-agent-process is --agent-processes 1: give one of them")
-    if ns.agent_processes:
-        host_groups(run.followers + 1, ns.agent_processes)  # refused here, before anything starts
-    if ns.ui is not None and ns.lockstep:
+    if opts.agent_processes:
+        host_groups(run.followers + 1, opts.agent_processes)  # refused here, before anything starts
+    if opts.ui is not None and opts.lockstep:
         raise ConfigError("--ui needs a real-time run: a lockstep run is over before you can look")
-    if ns.ui is not None:
+    if opts.ui is not None:
         from convoy.agents.nodes.ui import parse_http
 
-        parse_http(ns.ui)
+        parse_http(opts.ui)
     demo = Demo(
         run,
-        ns.lockstep,
-        fleet=ns.fleet,
-        log_dir=ns.log_dir or "",
-        rrd=ns.rrd,
-        mcap=ns.mcap,
-        foxglove=ns.foxglove,
-        quiet=ns.quiet or ns.json,
-        one_agent_process=ns.one_agent_process,
-        agent_processes=ns.agent_processes,
-        ui=ns.ui,
-        ui_token=ns.require_token,
+        opts.lockstep,
+        fleet=opts.fleet,
+        log_dir=opts.log_dir or "",
+        rrd=opts.rrd,
+        mcap=opts.mcap,
+        foxglove=opts.foxglove,
+        quiet=opts.quiet or opts.json,
+        one_agent_process=opts.one_agent_process,
+        agent_processes=opts.agent_processes,
+        ui=opts.ui,
+        ui_token=opts.require_token,
     )
-    out = sys.stderr if ns.json else sys.stdout
-    print(_describe(run, ns), file=out, flush=True)
-    if ns.ui is not None:
+    out = sys.stderr if opts.json else sys.stdout
+    print(_describe(run, opts), file=out, flush=True)
+    if opts.ui is not None:
         # The URL appears as soon as the station's page is up: print it from a watcher.
         def announce() -> None:
             while not demo.ui_url and not demo.stop.wait(0.1):
@@ -457,19 +486,19 @@ def run_demo(ns: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        report = demo.execute(ns.report)
+        report = demo.execute(opts.report)
     except BaseException:
         demo.terminate(grace=5.0)
         raise
-    if ns.report:
-        with open(ns.report, "w") as fh:
+    if opts.report:
+        with open(opts.report, "w") as fh:
             json.dump(report, fh, indent=2)
-    if ns.json:
+    if opts.json:
         print(json.dumps(report, indent=2))
     else:
         print(format_table(report))
         print(f"({report['mode']}, {report.get('steps', 0)} steps; logs in {report['logs']})")
-        saved = ns.report or os.path.join(report["logs"], "ground-report.json")
+        saved = opts.report or os.path.join(report["logs"], "ground-report.json")
         print(
             "to see the run: `convoy report "
             f"{saved} -o DIR` draws the map and the paper's figures 4-6; "
@@ -479,9 +508,9 @@ def run_demo(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _describe(run: RunSpec, ns: argparse.Namespace) -> str:
+def _describe(run: RunSpec, opts: DemoOptions) -> str:
     """The demo's first line: what it runs."""
-    if ns.ui is not None:
+    if opts.ui is not None:
         path = "no path yet: send one from the page"
     elif run.shape == "waypoints":
         path = f"{len(run.points)} waypoints at {run.speed:g} m/s"
@@ -492,55 +521,6 @@ def _describe(run: RunSpec, ns: argparse.Namespace) -> str:
     return (
         f"demo: {path}{reps}; leader L ({run.controller}) and {fol} {run.gap:g} m apart "
         f"({run.topology}); {run.duration:g} s of "
-        f"{'lockstep' if ns.lockstep else 'real-time'} simulation, {ns.noise} noise, "
-        f"fleet {ns.fleet}"
+        f"{'lockstep' if opts.lockstep else 'real-time'} simulation, {run.noise} noise, "
+        f"fleet {opts.fleet}"
     )
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("demo", help="sim, leader, followers and ground station as processes")
-    add_run_args(p, duration=20.0)
-    p.add_argument("--lockstep", action="store_true", help="deterministic, as fast as possible")
-    p.add_argument("--report", metavar="JSON", help="write the report (with pids) here")
-    p.add_argument("--rrd", metavar="FILE", help="record a Rerun file (needs the viz extra)")
-    p.add_argument(
-        "--mcap", metavar="FILE", help="record an MCAP file with ROS 2 types (the ros2 extra)"
-    )
-    p.add_argument(
-        "--foxglove",
-        nargs="?",
-        const="127.0.0.1:8765",
-        default=None,
-        metavar="IP:PORT",
-        help="the station serves a live Foxglove view here (default 127.0.0.1:8765)",
-    )
-    p.add_argument("--fleet", default="demo")
-    p.add_argument(
-        "--one-agent-process",
-        action="store_true",
-        help="run every robot's agent in one process (convoy agents) instead of one each",
-    )
-    p.add_argument(
-        "--agent-processes",
-        type=count("--agent-processes", 1000),
-        default=0,
-        metavar="N",
-        help="run the robots' agents in N convoy agents processes, each a run of the chain "
-        "(0, the default: one process per robot)",
-    )
-    p.add_argument("--log-dir", default=None, help="where child logs go (default: a temp dir)")
-    p.add_argument(
-        "--ui",
-        nargs="?",
-        const="127.0.0.1:8080",
-        default=None,
-        metavar="HOST:PORT",
-        help="the station serves its web page here (default 127.0.0.1:8080; port 0: a free one) "
-        "and the path is sent from it; real time only",
-    )
-    p.add_argument(
-        "--require-token",
-        action="store_true",
-        help="with --ui: require the page's token even on loopback",
-    )
-    p.set_defaults(func=run_demo)

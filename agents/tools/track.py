@@ -11,8 +11,8 @@ control period.
 
 from __future__ import annotations
 
-import argparse
 import csv
+import json
 import math
 import sys
 from collections.abc import Callable
@@ -23,7 +23,6 @@ import numpy as np
 from convoy.agents.core.build import FOLLOWER_MODES, RobotConfig, build_logic
 from convoy.agents.core.logic import MAX_HEADWAY, Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.metrics import MetricsRecorder, string_stability
-from convoy.agents.runtime.flags import parse_assignments
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, EncoderFeedback, Path, Pose
 from convoy.protocol.robot import PROFILES, RobotSpec
@@ -40,9 +39,10 @@ from convoy.sim.world import World, control_substeps, simulated_spec
 __all__ = [
     "Progress",
     "RunSpec",
+    "TrackOptions",
     "TrackResult",
     "chain_layout",
-    "run_spec_from_args",
+    "cmd_track",
     "run_track",
     "start_poses",
 ]
@@ -341,35 +341,48 @@ def write_series(result: TrackResult, path: str) -> None:
                 )
 
 
-def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
-    """Build a validated RunSpec from parsed flags (ConfigError names the flag)."""
-    from convoy.agents.runtime.files import load_waypoints
+@dataclass(frozen=True, kw_only=True)
+class TrackOptions:
+    """``convoy track``: one deterministic in-process run and where its results go.
 
-    overrides = parse_assignments(ns.noise_set, "--noise-set")
-    profile = load_profile(ns.noise, toml_path=ns.noise_file, overrides=overrides or None)
-    shape: str = ns.shape
-    points: tuple[tuple[float, float], ...] = ()
-    if ns.waypoints:
-        shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
-    return RunSpec(
-        shape=shape,
-        size=ns.size,
-        speed=ns.speed,
-        points=points,
-        repetitions=max(1, ns.repetitions),
-        controller=ns.controller,
-        followers=ns.followers,
-        robot_profile=ns.robot_profile,
-        gap=ns.gap,
-        topology=ns.topology,
-        follower_mode=ns.follower_mode,
-        noise=ns.noise,
-        noise_profile=profile,
-        duration=ns.duration,
-        seed=ns.seed,
-        relative=getattr(ns, "relative", "none"),
-        headway=getattr(ns, "headway", 0.0),
-    )
+    Attributes:
+        run: what is run.
+        series: a CSV file of leader-minus-follower x, y, theta (None: none).
+        report: a JSON file of the report (None: none).
+        json: print the JSON report instead of a table; quiet: no progress line.
+    """
+
+    run: RunSpec
+    series: str | None = None
+    report: str | None = None
+    json: bool = False
+    quiet: bool = False
+
+
+def cmd_track(opts: TrackOptions) -> int:
+    from convoy.agents.core.metrics import format_string_table, format_table
+
+    run = opts.run
+    progress = Progress(run.duration, quiet=opts.quiet or opts.json)
+    result = run_track(run, progress)
+    progress.done()
+    if opts.series:
+        write_series(result, opts.series)
+    report = result.report
+    stability = result.string_stability()
+    if stability["links"] or result.relative:
+        # Beside the report's own keys, which stay what they are.
+        report = {**report, "string_stability": stability, "relative": result.relative}
+    if opts.report:
+        with open(opts.report, "w") as fh:
+            json.dump(report, fh, indent=2)
+    if opts.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(format_table(result.report))
+        if stability["links"]:
+            print(format_string_table(stability))
+    return 0
 
 
 class Progress:

@@ -1,7 +1,7 @@
 """Command-line flag types and the flag groups several commands share.
 
 A bad value is refused while argparse parses (exit 2, the flag named), before anything opens or
-moves. Flags that only one command has live beside that command.
+moves. Flags that only one command family has live in that family's module.
 """
 
 from __future__ import annotations
@@ -10,55 +10,24 @@ import argparse
 import math
 from typing import Any
 
-from convoy.protocol.errors import ConfigError
+from convoy.agents.cli.values import LIMITS, MAX_VALUE, RELATIVE_SENSORS
+from convoy.agents.cli.zenoh_flags import add_zenoh_args
+from convoy.agents.runtime.commands import DEFAULT_MAX_TTL
 from convoy.protocol.messages import CONTROLLERS, SHAPES
 from convoy.protocol.robot import PROFILES
 
 __all__ = [
-    "LIMITS",
-    "MAX_POSITION",
-    "MAX_VALUE",
+    "LOG_LEVELS",
+    "add_agent_args",
+    "add_command_args",
     "add_path_args",
     "add_run_args",
     "count",
-    "parse_assignments",
-    "parse_pose",
     "positive",
 ]
 
-
-#: The largest value any positive flag takes unless :data:`LIMITS` says otherwise: finite is not
-#: enough (1e308 is no setting anyone means, and what is computed from it, a count of steps or
-#: a deadline, is no longer a number a loop can reach).
-MAX_VALUE = 1e7
-
-#: (smallest, largest, what bounds it) of the positive flags whose range is narrower, by name:
-#: one table, so every command's flag of one name has the same range.
-LIMITS: dict[str, tuple[float, float, str]] = {
-    "--ttl": (0.0, 60.0, "s; the wire's limit for a command's time-to-live"),
-    "--max-ttl": (0.0, 60.0, "s; the wire's limit for a command's time-to-live"),
-    "--gap": (0.0, 100.0, "m of arc"),
-    "--path-build-timeout": (0.0, 600.0, "s"),
-    "--lockstep-timeout": (0.0, 3600.0, "s"),
-    "--step-timeout": (0.0, 3600.0, "s"),
-    "--start-timeout": (0.0, 3600.0, "s"),
-    "--deadline": (0.0, 60.0, "s"),
-    "--rearm-after": (0.0, 3600.0, "s"),
-    "--dt": (1e-4, 1.0, "s"),
-    "--control-dt": (1e-3, 1.0, "s"),
-    "--speed": (0.0, 100.0, "m/s; the wire's limit for a path's speed"),
-    "--size": (0.0, 1000.0, "m; the wire's limit for a path's size"),
-    "--compass-accuracy": (0.0, 180.0, "degrees"),
-    "--stop-period": (0.0, 60.0, "s"),
-    "--silence": (0.0, 60.0, "s"),
-    "--write-stall": (0.0, 60.0, "s"),
-    "--wait": (0.0, 3600.0, "s"),
-    "--period": (0.0, 3600.0, "s"),
-    "--max-start-distance": (0.0, 1e6, "m; the wire's limit for a position"),
-}
-
-#: The largest |x| or |y| of a pose on the wire (m).
-MAX_POSITION = 1e6
+#: ``--log-level``'s choices.
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
 def positive(flag: str) -> Any:
@@ -84,42 +53,6 @@ def positive(flag: str) -> Any:
     return conv
 
 
-def parse_assignments(
-    items: list[str], flag: str, form: str = "FIELD=VALUE", *, strip: bool = True
-) -> dict[str, str]:
-    """``["FIELD=VALUE", ...]`` -> dict, refusing an item without ``=`` or a name (names the flag).
-
-    ``strip=False`` keeps the text around ``=`` as given: a launch variable is substituted
-    verbatim into a command line."""
-    out: dict[str, str] = {}
-    for item in items:
-        k, sep, v = item.partition("=")
-        if strip:
-            k, v = k.strip(), v.strip()
-        if not sep or not k.strip():
-            raise ConfigError(f"{flag} expects {form}, got {item!r}")
-        out[k] = v
-    return out
-
-
-def parse_pose(text: str, flag: str = "--start") -> tuple[float, float, float]:
-    """'x,y,theta_deg' -> (x m, y m, theta rad)."""
-    parts = text.split(",")
-    try:
-        if len(parts) != 3:
-            raise ValueError
-        x, y, deg = (float(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"{flag} expects x,y,heading_deg (m, m, degrees), got {text!r}") from None
-    if not all(math.isfinite(v) for v in (x, y, deg)):
-        raise ConfigError(f"{flag}: values must be finite, got {text!r}")
-    if abs(x) > MAX_POSITION or abs(y) > MAX_POSITION:  # a heading is wrapped, any is one
-        raise ConfigError(
-            f"{flag}: x and y must be within +-{MAX_POSITION:g} m (the wire's limit), got {text!r}"
-        )
-    return x, y, math.radians(deg)
-
-
 def count(name: str, hi: int) -> Any:
     """An argparse ``type`` for a whole number in ``0..hi``."""
 
@@ -135,10 +68,6 @@ def count(name: str, hi: int) -> Any:
         return v
 
     return conv
-
-
-#: ``--relative``'s choices (the simulator's sensor models, sim.relative.SENSOR_NAMES).
-RELATIVE_SENSORS = ("none", "lidar", "uwb", "camera")
 
 
 def _headway(text: str) -> float:
@@ -206,3 +135,25 @@ def add_run_args(p: argparse.ArgumentParser, *, duration: float) -> None:
     g.add_argument("--seed", type=count("--seed", 2**32 - 1), default=0)
     g.add_argument("--json", action="store_true", help="print the JSON report instead of a table")
     g.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def add_command_args(p: argparse.ArgumentParser) -> None:
+    """A driver's own limits on the commands it obeys."""
+    p.add_argument(
+        "--max-ttl",
+        type=positive("--max-ttl"),
+        default=DEFAULT_MAX_TTL,
+        help=f"s: obey no command longer than this, whatever its ttl (default {DEFAULT_MAX_TTL})",
+    )
+    p.add_argument(
+        "--clocks-unsynced",
+        action="store_true",
+        help="skip the commands' age check (ages never need synchronised clocks: docs/clocks.md)",
+    )
+
+
+def add_agent_args(p: argparse.ArgumentParser) -> None:
+    """Standard flags of every agent: fleet, zenoh endpoints and config, log level."""
+    p.add_argument("--fleet", default="demo", help="fleet name: the key space convoy/v1/<fleet>")
+    p.add_argument("--log-level", default="WARNING", choices=list(LOG_LEVELS))
+    add_zenoh_args(p)

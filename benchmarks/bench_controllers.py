@@ -16,7 +16,7 @@ import argparse
 import time
 from multiprocessing import Pool
 
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 
 SHAPES = ("line", "circle", "square", "figure8", "sine")
 NOISES = ("ideal", "realistic", "paper")
@@ -26,7 +26,7 @@ CONTROLLERS = ("smc", "kanayama", "pursuit", "goto")
 def one(job: tuple[str, str, str, float]) -> tuple[str, str, str, list[float]]:
     shape, noise, controller, duration = job
     robots = run_track(
-        RunSpec(shape=shape, noise=noise, controller=controller, followers=1, duration=duration)
+        RunSetup(shape=shape, noise=noise, controller=controller, followers=1, duration=duration)
     ).report["robots"]
     lead, fol = robots["L"], robots["F1"]
     keys = [

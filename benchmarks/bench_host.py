@@ -35,7 +35,7 @@ from convoy.agents.core.build import RobotConfig  # noqa: E402
 from convoy.agents.nodes.multi_agent import SharedBus  # noqa: E402
 from convoy.agents.nodes.robot_agent import make_agent  # noqa: E402
 from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
-from convoy.agents.runtime.agent import AgentContext  # noqa: E402
+from convoy.agents.runtime.session import AgentContext  # noqa: E402
 from convoy.agents.tools.track import start_poses  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
 from convoy.protocol.bus import CorkedPass, QoS  # noqa: E402

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from convoy.agents.core.build import RobotConfig, build_logic  # noqa: E402
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic  # noqa: E402
 from convoy.agents.tools.track import (  # noqa: E402
-    RunSpec,
+    RunSetup,
     chain_layout,
     feedback_of,
     robot_configs,
@@ -40,7 +40,7 @@ from convoy.sim.world import World  # noqa: E402
 
 @dataclass
 class Recording:
-    run: RunSpec
+    run: RunSetup
     configs: list[RobotConfig]
     leader_fbs: list[EncoderFeedback]
     leader_out: list[Decision]
@@ -49,7 +49,7 @@ class Recording:
     follower_out: list[Decision]
 
 
-def record(run: RunSpec) -> Recording:
+def record(run: RunSetup) -> Recording:
     """Run the convoy as ``run_track`` does and keep what the leader and F1 were given."""
     layout = chain_layout(run.followers, run.gap, run.topology)
     configs = robot_configs(run)
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dump", help="write every recorded decision here (repr), to diff two trees")
     ns = ap.parse_args(argv)
-    run = RunSpec(
+    run = RunSetup(
         shape=ns.shape,
         controller=ns.controller,
         noise=ns.noise,

@@ -29,7 +29,7 @@ from unittest import mock
 
 import numpy as np
 from convoy.agents.core import build
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 from convoy.sim.noise import PROFILES
 
 SHAPES = ("circle", "square", "figure8")
@@ -54,7 +54,7 @@ def chatter(
 
 def one(job: tuple[str, int, bool, float, str]) -> tuple[str, int, bool, Figures]:
     shape, seed, coarse, duration, noise = job
-    run = RunSpec(shape=shape, noise=noise, seed=seed, duration=duration)
+    run = RunSetup(shape=shape, noise=noise, seed=seed, duration=duration)
     if coarse:
         result = run_track(run)
     else:

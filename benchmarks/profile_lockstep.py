@@ -51,7 +51,7 @@ RULES: tuple[tuple[str, str, str], ...] = (
     ("follower projection", "agents/core/follower.py", r"."),
     ("trajectory", "agents/core/trajectories.py", r"."),
     ("robot logic", "agents/core/logic.py", r"."),
-    ("status", "agents/runtime/agent.py", r"StatusPublisher|EStopLatch"),
+    ("status", "agents/runtime/session.py", r"StatusPublisher|AgentLatches"),
     ("logging", "logging/", r"."),
     ("station ingest", "agents/nodes/ground.py", r"_ingest|poll|_serve|_last_pose"),
     ("station report", "agents/nodes/ground.py", r"report"),

@@ -27,7 +27,7 @@ from multiprocessing import Pool
 
 import numpy as np
 from convoy.agents.core.metrics import gap_errors
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 
 SENSORS = ("none", "uwb", "lidar", "camera")
 Job = tuple[str, str, int, float, int]
@@ -35,7 +35,7 @@ Job = tuple[str, str, int, float, int]
 
 def one(job: Job) -> tuple[Job, list[float]]:
     sensor, shape, seed, duration, followers = job
-    run = RunSpec(shape=shape, seed=seed, duration=duration, relative=sensor, followers=followers)
+    run = RunSetup(shape=shape, seed=seed, duration=duration, relative=sensor, followers=followers)
     result = run_track(run)
     robots = result.report["robots"]
     mm = 1000.0
@@ -55,7 +55,7 @@ PHASES = ("start", "driving", "stop", "standstill")
 def phases(job: Job) -> tuple[Job, list[float]]:
     """F1's and F2's rms gap error per phase, mm, then each one's mean at the standstill."""
     sensor, shape, seed, duration, followers = job
-    run = RunSpec(shape=shape, seed=seed, duration=duration, relative=sensor, followers=followers)
+    run = RunSetup(shape=shape, seed=seed, duration=duration, relative=sensor, followers=followers)
     rec = run_track(run).recorder
     t = np.asarray(rec.series["L"].t)
     s = rec.series["L"].arrays("truth")[:, 3]

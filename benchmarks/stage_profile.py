@@ -33,8 +33,8 @@ from convoy.agents.nodes.agent_base import RobotAgent  # noqa: E402
 from convoy.agents.nodes.follower_agent import FollowerAgent  # noqa: E402
 from convoy.agents.nodes.leader_agent import LeaderAgent  # noqa: E402
 from convoy.agents.nodes.sim_host import SimHost  # noqa: E402
-from convoy.agents.runtime.agent import AgentContext  # noqa: E402
 from convoy.agents.runtime.pacing import Lockstep  # noqa: E402
+from convoy.agents.runtime.session import AgentContext  # noqa: E402
 from convoy.agents.runtime.station import GroundStation  # noqa: E402
 from convoy.agents.tools.track import start_poses  # noqa: E402
 from convoy.protocol import keys  # noqa: E402
@@ -70,7 +70,7 @@ STAGES: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("agent handle_feedback", (("agents/nodes/agent_base.py", "handle_feedback"),)),
     (
         "agent status",
-        (("agents/runtime/agent.py", "update"), ("agents/runtime/agent.py", "refresh")),
+        (("agents/runtime/session.py", "update"), ("agents/runtime/session.py", "refresh")),
     ),
     ("sim publish (feedback + truth)", (("agents/nodes/sim_host.py", "publish"),)),
     ("sim physics", (("sim/world.py", "step"),)),

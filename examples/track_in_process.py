@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 from convoy.agents.core.metrics import format_table
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 
 
 def main() -> None:
@@ -21,7 +21,7 @@ def main() -> None:
     parser.add_argument("--followers", type=int, default=2)
     args = parser.parse_args()
 
-    run = RunSpec(shape=args.shape, duration=args.duration, followers=args.followers, seed=0)
+    run = RunSetup(shape=args.shape, duration=args.duration, followers=args.followers, seed=0)
     result = run_track(run)
     print(format_table(result.report))
 

@@ -11,7 +11,7 @@ __all__ = ["register"]
 
 def cmd_router(ns: argparse.Namespace) -> int:
     from convoy.agents.cli.zenoh_flags import zenoh_config_from_args
-    from convoy.agents.runtime.agent import install_stop_signals
+    from convoy.agents.runtime.session import install_stop_signals
     from convoy.protocol.zenoh_bus import run_router
 
     config = zenoh_config_from_args(ns)

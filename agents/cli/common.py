@@ -9,7 +9,7 @@ from typing import Any, TypeVar
 
 from convoy.agents.cli import logs
 from convoy.agents.cli.zenoh_flags import zenoh_config_from_args
-from convoy.agents.runtime.agent import BusOptions
+from convoy.agents.runtime.session import BusOptions
 from convoy.protocol import keys
 
 __all__ = ["bus_options", "command", "options"]

@@ -12,7 +12,7 @@ from typing import Any
 
 from convoy.agents.cli.values import LIMITS, MAX_VALUE, RELATIVE_SENSORS
 from convoy.agents.cli.zenoh_flags import add_zenoh_args
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL
+from convoy.agents.runtime.command_gate import DEFAULT_MAX_TTL
 from convoy.protocol.messages import CONTROLLERS, SHAPES
 from convoy.protocol.robot import PROFILES
 

@@ -1,5 +1,5 @@
 """``convoy track``, ``convoy demo``, ``convoy launch`` and ``convoy report``: the tools' flags and
-the translation to :class:`~convoy.agents.tools.track.TrackOptions` (a ``RunSpec``),
+the translation to :class:`~convoy.agents.tools.track.TrackOptions` (a ``RunSetup``),
 :class:`~convoy.agents.tools.demo.DemoOptions`, :class:`~convoy.agents.tools.launch.LaunchOptions`
 and :class:`~convoy.agents.tools.report.ReportOptions`."""
 
@@ -14,14 +14,14 @@ from convoy.agents.cli.values import parse_assignments
 from convoy.agents.tools.demo import DemoOptions, run_demo
 from convoy.agents.tools.launch import LaunchOptions, cmd_launch
 from convoy.agents.tools.report import ReportOptions, cmd_report
-from convoy.agents.tools.track import RunSpec, TrackOptions, cmd_track
+from convoy.agents.tools.track import RunSetup, TrackOptions, cmd_track
 from convoy.sim.noise import load_profile
 
 __all__ = ["register", "run_spec_from_args"]
 
 
-def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
-    """Build a validated RunSpec from parsed flags (ConfigError names the flag)."""
+def run_spec_from_args(ns: argparse.Namespace) -> RunSetup:
+    """Build a validated RunSetup from parsed flags (ConfigError names the flag)."""
     from convoy.agents.runtime.files import load_waypoints
 
     overrides = parse_assignments(ns.noise_set, "--noise-set")
@@ -30,7 +30,7 @@ def run_spec_from_args(ns: argparse.Namespace) -> RunSpec:
     points: tuple[tuple[float, float], ...] = ()
     if ns.waypoints:
         shape, points = "waypoints", tuple(load_waypoints(ns.waypoints))
-    return RunSpec(
+    return RunSetup(
         shape=shape,
         size=ns.size,
         speed=ns.speed,

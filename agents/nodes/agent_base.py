@@ -51,9 +51,9 @@ import msgspec
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
 from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
-from convoy.agents.runtime.agent import NO_FEEDBACK, AgentContext, EStopLatch, StatusPublisher
 from convoy.agents.runtime.intake import FeedbackIntake
 from convoy.agents.runtime.pacing import Pacing, RealTime
+from convoy.agents.runtime.session import NO_FEEDBACK, AgentContext, AgentLatches, StatusPublisher
 from convoy.protocol import keys
 from convoy.protocol.bus import Publisher, Received
 from convoy.protocol.errors import ConfigError, ConvoyError
@@ -102,7 +102,7 @@ class RobotAgent(ABC, Generic[L]):
         self._error_hold: int | None = None
         bus, fleet, rid = ctx.bus, ctx.fleet, ctx.robot_id
         self.token = bus.declare_token(keys.alive_key(fleet, ctx.role, rid))
-        self.estop = EStopLatch(bus, fleet)
+        self.estop = AgentLatches(bus, fleet)
         self.enc_sub = bus.subscribe(
             keys.encoder_key(fleet, rid), EncoderFeedback, mode="queue", maxlen=256
         )

@@ -26,9 +26,9 @@ from convoy.agents.core.build import RobotConfig, build_follower
 from convoy.agents.core.logic import Decision, FollowerLogic
 from convoy.agents.core.safety import Supervisor
 from convoy.agents.nodes.agent_base import RobotAgent
-from convoy.agents.runtime.agent import AgentContext
 from convoy.agents.runtime.intake import PoseIntake
 from convoy.agents.runtime.pacing import Pacing
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import Received, Subscription
 from convoy.protocol.errors import ConfigError

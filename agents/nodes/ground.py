@@ -27,15 +27,15 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from convoy.agents.runtime.agent import (
+from convoy.agents.runtime.operator import Operator
+from convoy.agents.runtime.session import (
     AgentContext,
+    AgentLatches,
     BusOptions,
-    EStopLatch,
     StatusPublisher,
     install_stop_signals,
     open_bus,
 )
-from convoy.agents.runtime.operator import Operator
 from convoy.agents.runtime.station import (
     DEFAULT_MAX_ROBOTS,
     STREAMS,
@@ -361,7 +361,7 @@ def cmd_resume(opts: StationOptions) -> int:
 STATION_PERIOD = 0.02
 
 
-def _station_state(st: GroundStation, latch: EStopLatch) -> tuple[str, str]:
+def _station_state(st: GroundStation, latch: AgentLatches) -> tuple[str, str]:
     """The station's own row: ``stopped`` while it knows of an e-stop, ``tracking`` while it serves
     a path to a live leader, else ``idle``."""
     if latch.stopped:
@@ -425,7 +425,7 @@ def cmd_run(opts: StationOptions, web_page: Callable[[GroundStation], Any] | Non
     with bus:
         token = bus.declare_token(keys.alive_key(opts.bus.fleet, "ground", "ground"))
         ctx = AgentContext(bus, opts.bus.fleet, "ground", "ground", stop=stop)
-        latch = EStopLatch(bus, opts.bus.fleet)
+        latch = AgentLatches(bus, opts.bus.fleet)
         own = StatusPublisher(ctx, "ground", None, latches=latch)
         web = web_page(st) if web_page is not None else None
         try:

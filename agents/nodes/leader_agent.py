@@ -34,8 +34,8 @@ from convoy.agents.core.logic import Decision, LeaderLogic
 from convoy.agents.core.safety import AgainstReference
 from convoy.agents.core.trajectories import Trajectory, trajectory_from_path
 from convoy.agents.nodes.agent_base import RobotAgent
-from convoy.agents.runtime.agent import AgentContext
 from convoy.agents.runtime.pacing import Pacing
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Received

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from convoy.agents.runtime.agent import (
+from convoy.agents.runtime.session import (
     AgentContext,
     BusOptions,
     StatusPublisher,

@@ -28,7 +28,7 @@ from typing import Any, Literal, TypeVar
 
 from convoy.agents.nodes.executor import Executor, Node
 from convoy.agents.nodes.robot_agent import RobotOptions, make_agent, pacing_of, robot_config
-from convoy.agents.runtime.agent import AgentContext, BusOptions, install_stop_signals, open_bus
+from convoy.agents.runtime.session import AgentContext, BusOptions, install_stop_signals, open_bus
 from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.bus import (

@@ -23,8 +23,8 @@ from convoy.agents.nodes.leader_agent import (
     DEFAULT_PATH_BUILD_TIMEOUT,
     LeaderAgent,
 )
-from convoy.agents.runtime.agent import AgentContext, BusOptions, agent_session
 from convoy.agents.runtime.pacing import Lockstep, Pacing, RealTime
+from convoy.agents.runtime.session import AgentContext, BusOptions, agent_session
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS

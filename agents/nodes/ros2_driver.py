@@ -47,14 +47,14 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import IO, Any, Literal
 
-from convoy.agents.runtime.agent import (
+from convoy.agents.runtime.command_gate import DEFAULT_MAX_TTL, CommandGate
+from convoy.agents.runtime.session import (
     AgentContext,
+    AgentLatches,
     BusOptions,
-    EStopLatch,
     StatusPublisher,
     agent_session,
 )
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
 from convoy.protocol import keys, ros2_types
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Subscription
@@ -253,7 +253,7 @@ class Ros2Driver:
         served = SpecMessage(spec=spec, compass_std=compass_std)
         self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: served)
         self.token = bus.declare_token(keys.alive_key(fleet, "robot", ctx.robot_id))
-        self.estop = EStopLatch(bus, fleet)
+        self.estop = AgentLatches(bus, fleet)
         self.status = StatusPublisher(ctx, "robot", None, latches=self.estop)
         cmd_name = TWIST if cmd_type == "twist" else TWIST_STAMPED
         self.cmd_pub = node.publisher("cmd_vel", cmd_name)

@@ -26,8 +26,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from convoy.agents.runtime.agent import BusOptions, install_stop_signals, open_bus
 from convoy.agents.runtime.ros2_view import Ros2Sample, Ros2View
+from convoy.agents.runtime.session import BusOptions, install_stop_signals, open_bus
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, Received, Subscription
 from convoy.protocol.errors import ConfigError

@@ -10,7 +10,7 @@ What it does for robot ``<id>`` (the robot obligations of docs/wire.md section 6
   saturated to the robot's ``max_wheel_speed`` and sent as a ``C`` line with its ttl; when the ttl
   lapses without a newer command, or at an e-stop, it sends ``S`` and repeats ``S`` every
   ``stop_period`` while stopped, so a firmware that missed one still hears it;
-* e-stop (:class:`~agents.runtime.agent.EStopLatch`): ``S`` at once, commands ignored until a
+* e-stop (:class:`~agents.runtime.session.AgentLatches`): ``S`` at once, commands ignored until a
   Resume,
   then stopped until the next command (no automatic restart);
 * malformed lines (bad syntax, bad checksum, out of range, overlong) are counted by reason in the
@@ -44,14 +44,14 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from convoy.agents.runtime.agent import (
+from convoy.agents.runtime.command_gate import DEFAULT_MAX_TTL, CommandGate
+from convoy.agents.runtime.session import (
     AgentContext,
+    AgentLatches,
     BusOptions,
-    EStopLatch,
     StatusPublisher,
     agent_session,
 )
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
 from convoy.protocol import keys
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.bus import Subscription
@@ -430,7 +430,7 @@ class SerialDriver:
         served = SpecMessage(spec=spec, compass_std=compass_std)
         self.spec_served = bus.serve(keys.spec_key(fleet, robot_id), lambda: served)
         self.token = bus.declare_token(keys.alive_key(fleet, "robot", ctx.robot_id))
-        self.estop = EStopLatch(bus, fleet)
+        self.estop = AgentLatches(bus, fleet)
         self.status = StatusPublisher(ctx, "robot", None, latches=self.estop)
         self.reader = _LineReader(port, bus.wakeup, ctx.stop)
         self.counts: Counter[str] = Counter()  # lines and commands, for status and tests

@@ -33,14 +33,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from convoy.agents.runtime.agent import (
+from convoy.agents.runtime.command_gate import DEFAULT_MAX_TTL, CommandGate
+from convoy.agents.runtime.session import (
     AgentContext,
+    AgentLatches,
     BusOptions,
-    EStopLatch,
     StatusPublisher,
     agent_session,
 )
-from convoy.agents.runtime.commands import DEFAULT_MAX_TTL, CommandGate
 from convoy.agents.runtime.station import RobotEntry
 from convoy.protocol import keys
 from convoy.protocol.bus import CorkedPass, Received, Subscription
@@ -161,7 +161,7 @@ class SimHost:
             bus.serve(keys.spec_key(fleet, rid), lambda: served) for rid, _ in robots
         ]
         self.token = bus.declare_token(keys.alive_key(fleet, "sim", ctx.robot_id))
-        self.estop = EStopLatch(bus, fleet)
+        self.estop = AgentLatches(bus, fleet)
         self.status = StatusPublisher(ctx, "sim", None, latches=self.estop)
         self.step = 0
         self.lapsed: list[str] = []

@@ -32,13 +32,13 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from convoy.agents.core.safety import new_latch_id
-from convoy.agents.runtime.agent import NO_FEEDBACK
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups, tail
-from convoy.agents.tools.nodespec import NodeSpec
+from convoy.agents.runtime.session import NO_FEEDBACK
+from convoy.agents.tools.node_command import NodeCommand
 from convoy.agents.tools.report import spacing
 from convoy.agents.tools.track import (
     Progress,
-    RunSpec,
+    RunSetup,
     chain_layout,
     robot_configs,
 )
@@ -57,7 +57,7 @@ class FinalStates:
 
     Read from every status the robots send (a queue, so none is missed between two looks): the
     state is that of the robot's last status decided on a feedback (a robot time above 0, see
-    :class:`~convoy.agents.runtime.agent.StatusPublisher`), so the holds that follow the world's
+    :class:`~convoy.agents.runtime.session.StatusPublisher`), so the holds that follow the world's
     end, whenever they arrive, do not count. A world of one step (robot time 0, like the clock's
     decisions) has none such: there the state is the robot's last status before it went holding
     for want of feedback or named the demo's closing e-stop, the first things a robot says once
@@ -158,7 +158,7 @@ class Child:
 
 @dataclass
 class Demo:
-    run: RunSpec
+    run: RunSetup
     lockstep: bool
     fleet: str = "demo"
     log_dir: str = ""
@@ -187,7 +187,7 @@ class Demo:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
 
     # -- processes ------------------------------------------------------------------------------
-    def spawn(self, name: str, node: NodeSpec) -> Child:
+    def spawn(self, name: str, node: NodeCommand) -> Child:
         log = os.path.join(self.log_dir, f"{name}.log")
         proc = spawn_logged(convoy_command(replace(node, fleet=self.fleet).to_argv()), log)
         child = Child(name, proc, log)
@@ -233,11 +233,11 @@ class Demo:
             ground_flags += ["--mcap", self.mcap]
         if self.foxglove:
             ground_flags += ["--foxglove", self.foxglove]
-        ground = NodeSpec(
+        ground = NodeCommand(
             "ground", command=ground_cmd, listen=(self.endpoint,), flags=tuple(ground_flags)
         )
         # Everyone listens on loopback only: a peer's default listener binds every interface.
-        net = NodeSpec(
+        net = NodeCommand(
             "",
             connect=(self.endpoint,),
             listen=("tcp/127.0.0.1:0",),
@@ -411,7 +411,7 @@ class DemoOptions:
         json, quiet: print the JSON report; no progress line.
     """
 
-    run: RunSpec
+    run: RunSetup
     fleet: str = "demo"
     lockstep: bool = False
     report: str | None = None
@@ -508,7 +508,7 @@ def run_demo(opts: DemoOptions) -> int:
     return 0
 
 
-def _describe(run: RunSpec, opts: DemoOptions) -> str:
+def _describe(run: RunSetup, opts: DemoOptions) -> str:
     """The demo's first line: what it runs."""
     if opts.ui is not None:
         path = "no path yet: send one from the page"

@@ -42,11 +42,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from convoy.agents.runtime.processes import convoy_command, spawn_logged, stop_groups
-from convoy.agents.tools.nodespec import NodeSpec
+from convoy.agents.tools.node_command import NodeCommand
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError
 
-__all__ = ["AgentSpec", "FleetFile", "LaunchOptions", "Supervisor", "cmd_launch", "load_fleet"]
+__all__ = ["FleetFile", "LaunchEntry", "LaunchOptions", "Supervisor", "cmd_launch", "load_fleet"]
 
 #: A fleet file is a page of text; anything larger is refused before parsing.
 MAX_FLEET_BYTES = 1 << 20
@@ -130,7 +130,7 @@ def _tables(value: Any, where: str) -> list[dict[str, Any]]:
 
 
 @dataclass(frozen=True)
-class AgentSpec:
+class LaunchEntry:
     host: str
     name: str
     role: str
@@ -143,7 +143,7 @@ class AgentSpec:
 class FleetFile:
     path: str
     fleet: str
-    hosts: dict[str, tuple[AgentSpec, ...]]
+    hosts: dict[str, tuple[LaunchEntry, ...]]
 
 
 def _subst(value: Any, env: dict[str, str], where: str) -> Any:
@@ -165,7 +165,7 @@ def _subst(value: Any, env: dict[str, str], where: str) -> Any:
 
 def _agent_spec(
     a: dict[str, Any], defaults: dict[str, Any], fleet: str, where: str, name: str
-) -> NodeSpec:
+) -> NodeCommand:
     role = a["role"]
     merged = {**defaults, **a}
     mode = merged.get("mode")
@@ -219,7 +219,7 @@ def _agent_spec(
         if "duration" in a:
             flags += ["--duration", str(a["duration"])]
     flags += [str(x) for x in a.get("args", [])]
-    return NodeSpec(
+    return NodeCommand(
         role,
         fleet=fleet if role != "router" else None,
         mode=str(mode) if mode and role != "router" else None,
@@ -260,7 +260,7 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
     env.update(variables or {})
     defaults = _table(data.get("defaults", {}), f"{path}: [defaults]")
     _check_types(defaults, f"{path}: [defaults]")
-    hosts: dict[str, tuple[AgentSpec, ...]] = {}
+    hosts: dict[str, tuple[LaunchEntry, ...]] = {}
     raw_hosts = _tables(data.get("host", []), f"{path}: host")
     if not raw_hosts:
         raise ConfigError(f"{path}: no [[host]] entries")
@@ -272,7 +272,7 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
         if not isinstance(hname, str):
             raise ConfigError(f"{path}: host #{hi + 1} name must be a string, got {hname!r:.60}")
         keys.validate_id(hname, f"{path}: host #{hi + 1} name")
-        agents: list[AgentSpec] = []
+        agents: list[LaunchEntry] = []
         for ai, a in enumerate(_tables(h.get("agent", []), f"{path}: host {hname!r} agent")):
             where = f"{path}: host {hname!r} agent #{ai + 1}"
             _check_types(a, where)
@@ -289,7 +289,7 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
             mr = a.get("max_restarts", 5)
             name = keys.validate_id(a.get("name") or a.get("id") or role, f"{where}: name")
             argv = _agent_spec(a, d, fleet, where, name).to_argv()
-            agents.append(AgentSpec(hname, name, role, tuple(argv), restart, mr))
+            agents.append(LaunchEntry(hname, name, role, tuple(argv), restart, mr))
         if hname in hosts:
             raise ConfigError(f"{path}: host {hname!r} appears twice")
         hosts[hname] = tuple(agents)
@@ -298,7 +298,7 @@ def load_fleet(path: str, variables: dict[str, str] | None = None) -> FleetFile:
 
 @dataclass
 class Supervised:
-    spec: AgentSpec
+    spec: LaunchEntry
     proc: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
@@ -310,7 +310,7 @@ class Supervised:
 class Supervisor:
     """Starts a host's agents, restarts them by policy, stops them in a safe order."""
 
-    agents: list[AgentSpec]
+    agents: list[LaunchEntry]
     log_dir: str
     stop: threading.Event = field(default_factory=threading.Event)
     items: list[Supervised] = field(default_factory=list)

@@ -38,7 +38,7 @@ from convoy.sim.world import World, control_substeps, simulated_spec
 
 __all__ = [
     "Progress",
-    "RunSpec",
+    "RunSetup",
     "TrackOptions",
     "TrackResult",
     "chain_layout",
@@ -51,7 +51,7 @@ TOPOLOGIES = ("predecessor", "leader")
 
 
 @dataclass(frozen=True, kw_only=True)
-class RunSpec:
+class RunSetup:
     """Everything that defines a run; validated at construction with errors naming the field."""
 
     shape: str = "circle"
@@ -183,7 +183,7 @@ def start_poses(
     ]
 
 
-def robot_configs(run: RunSpec) -> list[RobotConfig]:
+def robot_configs(run: RunSetup) -> list[RobotConfig]:
     """Every robot's logic configuration, in layout order, from the run and the simulated robots'
     own spec (the one the simulator serves): the demo's agents end up with exactly these."""
     robot = simulated_spec(run.robot_spec, run.profile())
@@ -243,7 +243,7 @@ StepHook = Callable[[int, list[LeaderLogic | FollowerLogic]], None]
 
 
 def run_track(
-    run: RunSpec,
+    run: RunSetup,
     progress: Callable[[float], None] | None = None,
     *,
     before_step: StepHook | None = None,
@@ -352,7 +352,7 @@ class TrackOptions:
         json: print the JSON report instead of a table; quiet: no progress line.
     """
 
-    run: RunSpec
+    run: RunSetup
     series: str | None = None
     report: str | None = None
     json: bool = False

@@ -18,7 +18,7 @@ from convoy.agents.nodes.agent_base import RobotAgent
 from convoy.agents.nodes.follower_agent import FollowerAgent
 from convoy.agents.nodes.leader_agent import LeaderAgent
 from convoy.agents.nodes.sim_host import SimHost
-from convoy.agents.runtime.agent import AgentContext
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Subscription
 from convoy.protocol.codec import encode, with_header

@@ -12,7 +12,7 @@ from convoy.agents.cli.robots import parse_robots
 from convoy.agents.nodes import multi_agent, robot_agent
 from convoy.agents.nodes.leader_agent import LeaderAgent
 from convoy.agents.nodes.multi_agent import HostOptions
-from convoy.agents.runtime.agent import BusOptions
+from convoy.agents.runtime.session import BusOptions
 from convoy.protocol.config import ZenohConfig
 from convoy.protocol.memory import MemoryNetwork
 

@@ -16,7 +16,7 @@ from convoy.agents.core.logic import wheel_envelope
 from convoy.agents.nodes.follower_agent import FollowerAgent
 from convoy.agents.nodes.leader_agent import LeaderAgent
 from convoy.agents.nodes.sim_host import SimHost
-from convoy.agents.runtime.agent import AgentContext
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Subscription
 from convoy.protocol.codec import encode, with_header

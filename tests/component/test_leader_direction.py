@@ -13,7 +13,7 @@ import test_agent_sim
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.core.trajectories import trajectory_from_path
 from convoy.agents.nodes.leader_agent import LeaderAgent
-from convoy.agents.runtime.agent import AgentContext
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.messages import Path, Pose, Resume, Status

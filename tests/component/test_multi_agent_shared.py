@@ -12,7 +12,7 @@ from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.multi_agent import SharedBus
 from convoy.agents.nodes.robot_agent import make_agent
 from convoy.agents.nodes.sim_host import SimHost
-from convoy.agents.runtime.agent import AgentContext
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import Bus, QoS
 from convoy.protocol.errors import ConfigError

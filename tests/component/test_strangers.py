@@ -18,9 +18,9 @@ import pytest
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.nodes.leader_agent import LeaderAgent
 from convoy.agents.nodes.sim_host import SimHost
-from convoy.agents.runtime.agent import AgentContext
 from convoy.agents.runtime.intake import FeedbackIntake
 from convoy.agents.runtime.operator import Operator
+from convoy.agents.runtime.session import AgentContext
 from convoy.agents.runtime.station import GroundStation
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS, Subscription

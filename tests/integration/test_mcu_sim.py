@@ -21,7 +21,7 @@ import pytest
 from agent_helpers import Procs, Watcher, long_circle, pose_arg, resume_all
 from convoy.agents.core.metrics import polyline_distance
 from convoy.agents.core.trajectories import trajectory_from_path
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.messages import EncoderFeedback, WheelCommand
@@ -371,7 +371,7 @@ def circle_path() -> Path_:
 
 def sim_leader_rms_lateral(path: Path_) -> float:
     """The pure-sim leader (``convoy track``, in process) on the same seed and noise profile."""
-    run = RunSpec(
+    run = RunSetup(
         followers=0,
         duration=CIRCLE_S,
         seed=SEED,

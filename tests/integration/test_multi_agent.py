@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 from convoy.agents.runtime.processes import convoy_command
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 from convoy.protocol.config import free_port
 from helpers import Processes, run_grouped, wait_for
 
@@ -60,7 +60,7 @@ def test_one_process_hosting_a_chain_matches_track(tmp_path: Path, processes: Pr
     assert processes.procs["ground"].wait(timeout=30) == 0
     got = json.loads(report.read_text())
     assert got["steps"] == int(DURATION / 0.02)  # exactly the run's steps, as in convoy track
-    want = run_track(RunSpec(followers=3, duration=DURATION)).report
+    want = run_track(RunSetup(followers=3, duration=DURATION)).report
     for rid in ("L", "F1", "F2", "F3"):
         for key in ("rms_position_m", "rms_lateral_m"):
             a, b = got["robots"][rid][key], want["robots"][rid][key]
@@ -86,7 +86,7 @@ def test_demo_with_one_agent_process_matches_track(tmp_path: Path) -> None:
     assert set(got["pids"]) == {"ground", "agents", "sim"}
     for pid in got["pids"].values():
         assert not Path(f"/proc/{pid}").exists(), f"process {pid} left behind"
-    want = run_track(RunSpec(followers=2, duration=3.0)).report
+    want = run_track(RunSetup(followers=2, duration=3.0)).report
     for rid in ("L", "F1", "F2"):
         a, b = got["robots"][rid]["rms_lateral_m"], want["robots"][rid]["rms_lateral_m"]
         assert abs(a - b) <= 0.1 * b + 1e-4, (rid, a, b)
@@ -96,7 +96,7 @@ def test_demo_in_two_agent_processes_splits_the_chain_and_matches_track(tmp_path
     got = _lockstep_demo(tmp_path, "--agent-processes", "2")
     assert set(got["pids"]) == {"ground", "agents1", "agents2", "sim"}
     # L and F1 in the first, F2 in the second (host_groups): F2 follows F1 across processes
-    want = run_track(RunSpec(followers=2, duration=3.0)).report
+    want = run_track(RunSetup(followers=2, duration=3.0)).report
     for rid in ("L", "F1", "F2"):
         a, b = got["robots"][rid]["rms_lateral_m"], want["robots"][rid]["rms_lateral_m"]
         assert abs(a - b) <= 0.1 * b + 1e-4, (rid, a, b)

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 from convoy.agents.tools.demo import Demo
-from convoy.agents.tools.track import RunSpec
+from convoy.agents.tools.track import RunSetup
 from convoy.protocol import keys
 from convoy.protocol.config import loopback_peer
 from convoy.protocol.messages import Status, WheelCommand
@@ -105,7 +105,7 @@ class Convoy:
 
 @pytest.fixture(scope="module")
 def convoy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Convoy]:
-    run = RunSpec(followers=1, duration=300.0, noise="realistic", seed=0)
+    run = RunSetup(followers=1, duration=300.0, noise="realistic", seed=0)
     demo = Demo(
         run,
         lockstep=False,

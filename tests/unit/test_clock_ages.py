@@ -8,7 +8,7 @@ import time
 
 import pytest
 from convoy.agents.core.safety import DRIFT_ALLOWANCE, MAX_RUNS, AgeMeter
-from convoy.agents.runtime.commands import CommandGate
+from convoy.agents.runtime.command_gate import CommandGate
 from convoy.agents.runtime.operator import Operator
 from convoy.agents.runtime.station import GroundStation
 from convoy.protocol import keys

@@ -11,7 +11,7 @@ import pytest
 from convoy.agents.core.build import RobotConfig, build_logic
 from convoy.agents.core.coarse_estimator import CoarseEstimator, is_coarse
 from convoy.agents.core.estimator import Estimate, Estimator
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 from convoy.protocol.angles import wrap_angle
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.robot import RobotSpec, unicycle_to_wheels
@@ -207,7 +207,7 @@ def test_paper_leader_meets_the_target_without_chatter(shape: str) -> None:
     # seed 0, against ground truth. Measured: rms lateral 10.3 / 19.1 / 7.6 mm (circle, square,
     # figure-eight; 116 / 145 / 134 mm when it turned by ticks) and 0.00-0.02 wheel reversals a
     # second (3.3 / 0.65 / 6.2 before).
-    result = run_track(RunSpec(shape=shape, noise="paper", followers=0, seed=0))
+    result = run_track(RunSetup(shape=shape, noise="paper", followers=0, seed=0))
     leader = result.report["robots"]["L"]
     assert leader["rms_lateral_m"] <= 0.040
     series = result.recorder.series["L"]

@@ -4,7 +4,7 @@ sender run, drops stale commands and lets one commander drive at a time."""
 from __future__ import annotations
 
 import pytest
-from convoy.agents.runtime.commands import CommandGate
+from convoy.agents.runtime.command_gate import CommandGate
 from convoy.protocol.bus import Received
 from convoy.protocol.codec import with_header
 from convoy.protocol.errors import ConfigError

@@ -76,7 +76,7 @@ def test_extrapolation_is_a_function_of_the_given_clocks() -> None:
 def test_a_path_may_ask_for_the_point_to_point_law_and_the_next_one_for_the_default() -> None:
     from convoy.agents.core.controllers import PointToPointController, SlidingModeController
     from convoy.agents.core.logic import LeaderLogic
-    from convoy.agents.tools.track import RunSpec, run_track
+    from convoy.agents.tools.track import RunSetup, run_track
     from convoy.protocol.messages import Path
 
     leader = LeaderLogic(SPEC, controller="smc")
@@ -92,7 +92,7 @@ def test_a_path_may_ask_for_the_point_to_point_law_and_the_next_one_for_the_defa
 
     # On the simulated robot the leader visits the points and ends idle, "path complete".
     res = run_track(
-        RunSpec(
+        RunSetup(
             shape="waypoints", points=pts, controller="goto", noise="ideal", followers=0, duration=8
         )
     )

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 
 DATA = Path(__file__).with_name("data") / "pinned_metrics.json"
 REL = 1e-9
@@ -47,13 +47,13 @@ CASES: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 
 
-def _spec(kw: dict[str, Any]) -> RunSpec:
+def _spec(kw: dict[str, Any]) -> RunSetup:
     kw = dict(kw)
     if "points" in kw:
         kw["points"] = tuple(tuple(p) for p in kw["points"])
     if "robot_offset" in kw:
         kw["robot_offset"] = tuple(kw["robot_offset"])
-    return RunSpec(**kw)
+    return RunSetup(**kw)
 
 
 def pinned_figures(report: dict[str, Any]) -> dict[str, Any]:

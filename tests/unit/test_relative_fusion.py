@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import pytest
 from convoy.agents.core.relative_fusion import RelativeFusion
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 from convoy.sim.relative import SENSORS, RelativeReading, RelativeSensors, load_sensor
 
 # The predecessor's estimate frame: the truth turned by 3 deg about the origin and moved.
@@ -83,7 +83,7 @@ def test_a_silent_sensor_is_reported_and_its_offset_held() -> None:
 
 
 def _robots(**kw: object) -> dict[str, dict[str, float]]:
-    run = RunSpec(duration=20.0, seed=2, **kw)  # type: ignore[arg-type]
+    run = RunSetup(duration=20.0, seed=2, **kw)  # type: ignore[arg-type]
     robots: dict[str, dict[str, float]] = run_track(run).report["robots"]
     return robots
 

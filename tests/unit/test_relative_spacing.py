@@ -11,7 +11,7 @@ from convoy.agents.core import follower as follower_mod
 from convoy.agents.core.follower import PathFollower
 from convoy.agents.core.metrics import gap_errors
 from convoy.agents.core.relative_fusion import DeadReckoning
-from convoy.agents.tools.track import RunSpec, TrackResult, run_track
+from convoy.agents.tools.track import RunSetup, TrackResult, run_track
 from convoy.protocol.robot import RobotSpec
 
 
@@ -58,7 +58,7 @@ def test_the_lateral_integral_moves_the_reference_against_the_offset() -> None:
 
 
 def _camera() -> TrackResult:
-    return run_track(RunSpec(shape="circle", seed=0, relative="camera"))
+    return run_track(RunSetup(shape="circle", seed=0, relative="camera"))
 
 
 def _rest(result: TrackResult, rid: str) -> float:

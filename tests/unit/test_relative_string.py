@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from convoy.agents.core.logic import FollowerLogic, LeaderLogic
 from convoy.agents.core.metrics import gap_errors, string_stability
-from convoy.agents.tools.track import RunSpec, TrackResult, run_track
+from convoy.agents.tools.track import RunSetup, TrackResult, run_track
 
 STEP_AT, STEP_END, DT = 14.0, 18.0, 0.02
 CHAIN = 10
@@ -25,7 +25,7 @@ def _speed_step(k: int, logics: list[LeaderLogic | FollowerLogic]) -> None:
 
 
 def _run(sensor: str) -> TrackResult:
-    run = RunSpec(shape="line", size=10.0, followers=CHAIN, duration=28.0, relative=sensor)
+    run = RunSetup(shape="line", size=10.0, followers=CHAIN, duration=28.0, relative=sensor)
     return run_track(run, before_step=_speed_step)
 
 

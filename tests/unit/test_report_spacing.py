@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from convoy.agents.core.metrics import gap_errors
 from convoy.agents.tools.report import markdown_table, spacing
-from convoy.agents.tools.track import RunSpec, TrackResult, run_track
+from convoy.agents.tools.track import RunSetup, TrackResult, run_track
 
 
 @pytest.fixture(scope="module")
 def run() -> TrackResult:
-    return run_track(RunSpec(shape="circle", duration=12.0, seed=2, followers=2, speed=0.2))
+    return run_track(RunSetup(shape="circle", duration=12.0, seed=2, followers=2, speed=0.2))
 
 
 def test_the_spacing_is_the_report_gap_plus_the_desired(run: TrackResult) -> None:

@@ -384,7 +384,7 @@ def _imu(yaw: float) -> object:
 class DriverRig:
     def __init__(self, **kw: object) -> None:
         from convoy.agents.nodes.ros2_driver import MODELS, Ros2Driver, model_spec
-        from convoy.agents.runtime.agent import AgentContext
+        from convoy.agents.runtime.session import AgentContext
         from convoy.protocol.memory import MemoryNetwork
 
         self.net = MemoryNetwork()

@@ -13,7 +13,7 @@ from convoy.agents.core.safety import (
     Supervisor,
     restart_reason,
 )
-from convoy.agents.runtime.agent import EStopLatch
+from convoy.agents.runtime.session import AgentLatches
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.codec import decode, encode, with_header
@@ -61,7 +61,7 @@ def test_ids_field_round_trips_and_is_validated() -> None:
 def test_estop_after_a_resume_from_a_skewed_clock_always_stops(resume_skew: int) -> None:
     net = MemoryNetwork()
     agent = net.bus("agent")
-    latch = EStopLatch(agent, F)
+    latch = AgentLatches(agent, F)
     ground = net.bus("ground")
     skewed_station = net.bus("station", clock=skewed(resume_skew))  # type: ignore[arg-type]
     skewed_station.publish(keys.estop_key(F), Resume(reason="early", clears=(1,)), QoS.COMMAND)
@@ -79,7 +79,7 @@ def test_estop_after_a_resume_from_a_skewed_clock_always_stops(resume_skew: int)
 def test_estop_stamped_an_hour_ahead_or_behind_still_stops() -> None:
     net = MemoryNetwork()
     agent = net.bus("agent")
-    latch = EStopLatch(agent, F)
+    latch = AgentLatches(agent, F)
     for i, skew in enumerate((HOUR_NS, -HOUR_NS), start=1):
         net.bus(f"b{i}", clock=skewed(skew)).publish(  # type: ignore[arg-type]
             keys.estop_key(F), EStop(reason="x", estop_id=i), QoS.COMMAND
@@ -90,7 +90,7 @@ def test_estop_stamped_an_hour_ahead_or_behind_still_stops() -> None:
 
 def test_holds_are_cleared_by_the_same_resume_and_reported() -> None:
     net = MemoryNetwork()
-    latch = EStopLatch(net.bus("agent"), F)
+    latch = AgentLatches(net.bus("agent"), F)
     hid = latch.hold("outage 5.0 s: waiting for resume")
     assert latch.ids() == (hid,) and not latch.stopped
     net.bus("g").publish(keys.estop_key(F), Resume(clears=(hid,)), QoS.COMMAND)

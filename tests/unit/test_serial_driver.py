@@ -24,7 +24,7 @@ from convoy.agents.nodes.serial_driver import (
     format_stop,
     parse_line,
 )
-from convoy.agents.runtime.agent import AgentContext
+from convoy.agents.runtime.session import AgentContext
 from convoy.protocol import keys
 from convoy.protocol.bus import QoS
 from convoy.protocol.memory import MemoryBus, MemoryNetwork

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from convoy.agents.cli.main import main
 from convoy.agents.core.trajectories import trajectory_from_path
-from convoy.agents.tools.track import RunSpec, run_track
+from convoy.agents.tools.track import RunSetup, run_track
 from convoy.protocol.errors import ConfigError
 from convoy.sim.noise import load_profile
 
@@ -24,7 +24,7 @@ KEYS = ("rms_position_m", "max_position_m", "rms_lateral_m", "max_lateral_m", "r
 
 
 def _robots(**kw: object) -> dict[str, dict[str, object]]:
-    report = run_track(RunSpec(**kw)).report  # type: ignore[arg-type]
+    report = run_track(RunSetup(**kw)).report  # type: ignore[arg-type]
     robots: dict[str, dict[str, object]] = report["robots"]
     return robots
 
@@ -97,19 +97,19 @@ def test_cli_waypoint_file_errors_name_file_and_line(
 
 def test_runspec_validates() -> None:
     with pytest.raises(ConfigError, match="robot_offset"):
-        RunSpec(robot_offset=(0.0, math.nan, 0.0))
+        RunSetup(robot_offset=(0.0, math.nan, 0.0))
     with pytest.raises(ConfigError, match="--topology"):
-        RunSpec(topology="ring")
+        RunSetup(topology="ring")
 
 
 # -- determinism, convergence, modes ------------------------------------------------------------
 
 
 def test_fixed_seed_is_bit_for_bit() -> None:
-    a = run_track(RunSpec(duration=3, followers=2, seed=7)).report
-    b = run_track(RunSpec(duration=3, followers=2, seed=7)).report
+    a = run_track(RunSetup(duration=3, followers=2, seed=7)).report
+    b = run_track(RunSetup(duration=3, followers=2, seed=7)).report
     assert json.dumps(a) == json.dumps(b)
-    c = run_track(RunSpec(duration=3, followers=2, seed=8)).report
+    c = run_track(RunSetup(duration=3, followers=2, seed=8)).report
     assert json.dumps(a) != json.dumps(c)
 
 
@@ -120,7 +120,9 @@ def test_leader_converges_from_an_offset(
 ) -> None:
     # Measured (ideal circle): 141 mm at t = 0 -> 0.2-0.3 mm by 5 s for all three laws.
     result = run_track(
-        RunSpec(noise="ideal", followers=0, duration=12, controller=controller, robot_offset=offset)
+        RunSetup(
+            noise="ideal", followers=0, duration=12, controller=controller, robot_offset=offset
+        )
     )
     s = result.recorder.series["L"]
     truth, ref = s.arrays("truth"), np.asarray(s.ref)
@@ -243,7 +245,7 @@ def test_target_chain_of_ten() -> None:
 def test_no_wheel_of_the_convoy_exceeds_the_paths_profile_plus_ten_percent(
     case: dict[str, object],
 ) -> None:
-    run = RunSpec(**{"duration": 10.0, "followers": 2, "seed": 4, **case})  # type: ignore[arg-type]
+    run = RunSetup(**{"duration": 10.0, "followers": 2, "seed": 4, **case})  # type: ignore[arg-type]
     profile = trajectory_from_path(run.path(), run.robot_spec).peak_wheel_speed(run.robot_spec)
     result = run_track(run)
     for rid, s in result.recorder.series.items():

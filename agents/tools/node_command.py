@@ -1,4 +1,4 @@
-"""A convoy child process as data (:class:`NodeSpec`) and its one command line (``to_argv``).
+"""A convoy child process as data (:class:`NodeCommand`) and its one command line (``to_argv``).
 
 The demo and ``convoy launch`` both describe their children this way, so a flag is written in one
 place and both orchestrators start a node the same way.
@@ -8,14 +8,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["NodeSpec"]
+__all__ = ["NodeCommand"]
 
 #: Roles whose command has a subcommand: the station's plain run is ``convoy ground run``.
 _COMMANDS = {"ground": ("ground", "run")}
 
 
 @dataclass(frozen=True)
-class NodeSpec:
+class NodeCommand:
     """One ``convoy`` process. Values are strings as the command line takes them (the caller
     chose their exact text: a float's repr round-trips, a fleet file's text is kept); ``None``,
     an empty tuple or False leaves the flag out. ``flags`` are the role's own further flags, in

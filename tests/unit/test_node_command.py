@@ -1,12 +1,12 @@
-"""NodeSpec.to_argv: the one command line the demo and ``convoy launch`` give a child."""
+"""NodeCommand.to_argv: the one command line the demo and ``convoy launch`` give a child."""
 
 from __future__ import annotations
 
-from convoy.agents.tools.nodespec import NodeSpec
+from convoy.agents.tools.node_command import NodeCommand
 
 
 def test_to_argv_writes_each_set_field_once_and_leaves_the_rest_out() -> None:
-    node = NodeSpec(
+    node = NodeCommand(
         "follower",
         fleet="yard",
         connect=("tcp/127.0.0.1:7447",),
@@ -27,8 +27,8 @@ def test_to_argv_writes_each_set_field_once_and_leaves_the_rest_out() -> None:
 
 
 def test_the_station_runs_as_ground_run_unless_told_otherwise() -> None:
-    assert NodeSpec("ground").to_argv() == ["ground", "run"]
-    assert NodeSpec("ground", command=("ground", "ui")).to_argv() == ["ground", "ui"]
-    assert NodeSpec("router", listen=("tcp/0.0.0.0:7447",)).to_argv() == [
+    assert NodeCommand("ground").to_argv() == ["ground", "run"]
+    assert NodeCommand("ground", command=("ground", "ui")).to_argv() == ["ground", "ui"]
+    assert NodeCommand("router", listen=("tcp/0.0.0.0:7447",)).to_argv() == [
         "router", "--listen", "tcp/0.0.0.0:7447",
     ]  # fmt: skip

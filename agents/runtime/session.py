@@ -25,8 +25,8 @@ from convoy.protocol.messages import EStop, Resume, Status
 
 __all__ = [
     "AgentContext",
+    "AgentLatches",
     "BusOptions",
-    "EStopLatch",
     "StatusPublisher",
     "agent_session",
     "install_stop_signals",
@@ -97,7 +97,7 @@ class AgentContext:
         return out
 
 
-class EStopLatch:
+class AgentLatches:
     """Fleet e-stop state from the estop key, and this process's own holds, as :class:`Latches`.
 
     Every EStop latches its ``estop_id`` on receipt, whatever its stamp or sender (a retransmission
@@ -176,7 +176,7 @@ class StatusPublisher:
         role: str,
         follows: str | None,
         period: float = 0.5,
-        latches: EStopLatch | None = None,
+        latches: AgentLatches | None = None,
     ) -> None:
         self.ctx = ctx
         self.latches = latches

@@ -7,7 +7,7 @@ No bus and no clock: times come in as arguments, so each rule is tested on its o
   it must wait for an operator (a long outage, a robot restart). A Resume removes exactly the ids
   it names. Ordering therefore never depends on any sender's clock: a Resume can only answer latches
   its sender has seen (reported in ``Status.latches``), so an e-stop sent after it stays in force.
-* :class:`Supervisor`: the age of the last accepted input (the robot's feedback, a predecessor's
+* :class:`Watchdog`: the age of the last accepted input (the robot's feedback, a predecessor's
   pose) on the receiver's wall clock, checked on a timer whether or not input arrives::
 
       waiting --first input--> ok --age > deadline--> lost --input--> ok   (outage reported)
@@ -34,7 +34,7 @@ __all__ = [
     "AgeMeter",
     "Latches",
     "Outage",
-    "Supervisor",
+    "Watchdog",
     "new_latch_id",
     "restart_reason",
 ]
@@ -106,7 +106,7 @@ class Outage:
     long: bool
 
 
-class Supervisor:
+class Watchdog:
     """Age of the last accepted input against a deadline, on the receiver's wall clock (s).
 
     ``rearm_after`` splits outages into short ones (the agent carries on by itself) and long ones
@@ -116,7 +116,7 @@ class Supervisor:
     def __init__(self, deadline: float, rearm_after: float) -> None:
         if not deadline > 0 or not rearm_after >= deadline:
             raise ValueError(
-                f"Supervisor: need 0 < deadline <= rearm_after, got {deadline}, {rearm_after}"
+                f"Watchdog: need 0 < deadline <= rearm_after, got {deadline}, {rearm_after}"
             )
         self.deadline = deadline
         self.rearm_after = rearm_after
@@ -182,7 +182,7 @@ class AgeMeter:
     set, so a sender whose clock runs slow (its offset grows) is never aged by its drift; a
     sender whose clock runs fast only sets a new minimum. A delay every message of a run has had
     since its first is not seen (no clock can tell it from an offset): receipt-time supervision
-    (:class:`Supervisor`) and the robot's own command ttl bound what such a stream can do. A
+    (:class:`Watchdog`) and the robot's own command ttl bound what such a stream can do. A
     sender's clock stepped back by more than a deadline while it runs reads as stale (the safe
     side) until that process restarts.
     """

@@ -50,7 +50,7 @@ from typing import ClassVar, Generic, TypeVar
 import msgspec
 from convoy.agents.core.build import RobotConfig
 from convoy.agents.core.logic import Decision, FollowerLogic, LeaderLogic
-from convoy.agents.core.safety import AgeMeter, Supervisor, restart_reason
+from convoy.agents.core.safety import AgeMeter, Watchdog, restart_reason
 from convoy.agents.runtime.intake import FeedbackIntake
 from convoy.agents.runtime.pacing import Pacing, RealTime
 from convoy.agents.runtime.session import NO_FEEDBACK, AgentContext, AgentLatches, StatusPublisher
@@ -112,7 +112,7 @@ class RobotAgent(ABC, Generic[L]):
         self.status = StatusPublisher(ctx, self.ROLE, self.follows, latches=self.estop)
         self.last: Decision | None = None
         self.last_step = 0
-        self.fb_watch = Supervisor(deadline, rearm_after)
+        self.fb_watch = Watchdog(deadline, rearm_after)
         self.ages = AgeMeter()
         self.prev_fb: EncoderFeedback | None = None
         self.prev_fb_recv_ns = 0

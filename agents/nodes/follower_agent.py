@@ -24,7 +24,7 @@ from collections import OrderedDict
 
 from convoy.agents.core.build import RobotConfig, build_follower
 from convoy.agents.core.logic import Decision, FollowerLogic
-from convoy.agents.core.safety import Supervisor
+from convoy.agents.core.safety import Watchdog
 from convoy.agents.nodes.agent_base import RobotAgent
 from convoy.agents.runtime.intake import PoseIntake
 from convoy.agents.runtime.pacing import Pacing
@@ -105,7 +105,7 @@ class FollowerAgent(RobotAgent[FollowerLogic]):
         self.lead_fb_step = -1
         self.lead_fb_recv_ns = 0
         self.lead_pending: list[EncoderFeedback] = []
-        self.pred_watch = Supervisor(deadline, rearm_after)
+        self.pred_watch = Watchdog(deadline, rearm_after)
 
     def _new_logic(self, config: RobotConfig) -> FollowerLogic:
         return build_follower(config)

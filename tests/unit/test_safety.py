@@ -10,7 +10,7 @@ from convoy.agents.core.safety import (
     MAX_LATCHES,
     REPORTED_LATCHES,
     Latches,
-    Supervisor,
+    Watchdog,
     restart_reason,
 )
 from convoy.agents.runtime.session import AgentLatches
@@ -113,7 +113,7 @@ def test_stamps_an_hour_off_are_delivered_on_every_stream() -> None:
 
 
 def test_supervisor_state_machine() -> None:
-    sv = Supervisor(deadline=0.5, rearm_after=2.0)
+    sv = Watchdog(deadline=0.5, rearm_after=2.0)
     assert not sv.check(100.0)  # nothing is lost before the first input
     assert sv.accept(100.0) is None
     assert not sv.check(100.4)
@@ -127,13 +127,13 @@ def test_supervisor_state_machine() -> None:
     out = sv.accept(106.3)
     assert out is not None and out.length == pytest.approx(5.1) and out.long
     with pytest.raises(ValueError):
-        Supervisor(deadline=1.0, rearm_after=0.5)
+        Watchdog(deadline=1.0, rearm_after=0.5)
 
 
 def test_an_input_older_than_the_deadline_ends_an_outage_no_check_saw() -> None:
     """The timer's check may not run between two inputs (a process stopped and continued): the
     gap is an outage all the same."""
-    sv = Supervisor(deadline=0.5, rearm_after=2.0)
+    sv = Watchdog(deadline=0.5, rearm_after=2.0)
     assert sv.accept(100.0) is None
     assert sv.accept(100.4) is None  # within the deadline
     out = sv.accept(103.4)

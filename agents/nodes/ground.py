@@ -43,9 +43,9 @@ from convoy.agents.runtime.station import (
     RobotEntry,
 )
 from convoy.protocol import keys
-from convoy.protocol.bus import Bus, Publisher
+from convoy.protocol.bus import Bus
 from convoy.protocol.errors import ConfigError
-from convoy.protocol.messages import EStop, Path
+from convoy.protocol.messages import Path
 from convoy.protocol.robot import PROFILES
 from convoy.protocol.text import printable
 
@@ -53,11 +53,6 @@ __all__ = [
     "GroundStation",
     "RobotEntry",
     "StationOptions",
-    "outstanding_latches",
-    "send_estop",
-    "send_path",
-    "send_resume",
-    "status_table",
 ]
 
 log = logging.getLogger("convoy.ground")
@@ -476,30 +471,3 @@ def _recording_files(opts: StationOptions) -> tuple[str | None, str | None]:
                 f"convoy ground record {rrd}: FILE must end in .rrd (Rerun) or .mcap (ROS 2 MCAP)"
             )
     return rrd, mcap
-
-
-# The page's server calls these by name; each is the operator client's action.
-def send_path(station: GroundStation, leader: str, path: Path, *, wait: float = 5.0) -> Path:
-    return Operator.of(station).send_path(leader, path, wait=wait)
-
-
-def send_estop(bus: Bus, fleet: str, reason: str, publisher: Publisher | None = None) -> EStop:
-    return Operator(bus, fleet, publisher=publisher).estop(reason)
-
-
-def send_resume(
-    bus: Bus,
-    fleet: str,
-    ids: tuple[int, ...],
-    reason: str = "operator",
-    publisher: Publisher | None = None,
-) -> None:
-    Operator(bus, fleet, publisher=publisher).resume(ids, reason)
-
-
-def status_table(st: GroundStation, now_ns: int | None = None) -> list[dict[str, Any]]:
-    return Operator.of(st).status_table(now_ns)
-
-
-def outstanding_latches(station: GroundStation) -> dict[int, list[str]]:
-    return Operator.of(station).latches()

@@ -8,13 +8,13 @@ CDN) and pushing live state over a WebSocket. Threads and who owns what::
     --------------------------          --------------------
     GroundStation.poll()  ->  UiState.on_message (listener: trails, plots, table rows)
     run_pending(): queued paths         GET /, /static/*, WS /ws (snapshots at 10 Hz)
-      -> ground.send_path (ack wait)    POST /api/path  -> validate, queue, await the result
-                                        POST /api/estop -> ground.send_estop, at once
-                                        POST /api/resume -> ground.send_resume, at once
+      -> Operator.send_path (ack wait)  POST /api/path  -> validate, queue, await the result
+                                        POST /api/estop -> Operator.estop, at once
+                                        POST /api/resume -> Operator.resume, at once
 
 E-stop and resume never queue behind a path send (which can wait seconds for an ack): they publish
 from the web thread, through their own single-thread executor. Resume names the latches the live
-robots reported in their last statuses (:func:`ground.outstanding_latches`, computed on the
+robots reported in their last statuses (:meth:`Operator.latches`, computed on the
 station's thread); a latch reported after that look stays in force.
 
 Safety of a control page. Bound to loopback by default. Any other address (or ``--require-token``)
@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import TYPE_CHECKING, Any, cast
 
+from convoy.agents.runtime.operator import Operator
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import CONTROLLERS, SHAPES, Path, Pose
@@ -200,7 +201,8 @@ class UiState:
     [t, x, y, theta]; ``err`` [t, |pose - ref|] (the tracking error, against the reference of the
     same step); ``diff`` [t, dx, dy, dtheta], the leader's pose minus this follower's (the paper's
     figures 4-6; the leader is the head of the follower's chain). The table rows and the
-    outstanding latches come from :func:`ground.status_table` / :func:`ground.outstanding_latches`.
+    outstanding latches come from the operator client (:meth:`Operator.status_table`,
+    :meth:`Operator.latches`).
     """
 
     def __init__(self, station: GroundStation, leader: str) -> None:
@@ -252,10 +254,9 @@ class UiState:
 
     def refresh_table(self) -> None:
         """Recompute the status rows and latches (call on the station's thread)."""
-        from convoy.agents.nodes.ground import outstanding_latches, status_table
-
-        rows = [with_spacing(r) for r in status_table(self.station)]
-        latches = tuple(sorted(outstanding_latches(self.station)))
+        op = Operator.of(self.station)
+        rows = [with_spacing(r) for r in op.status_table()]
+        latches = tuple(sorted(op.latches()))
         with self._lock:
             self._rows, self._latches = rows, latches
             self.table_at = time.monotonic()
@@ -599,8 +600,11 @@ class UiServer:
         self.state = UiState(station, self.leader)
         station.listeners.append(self.state)
         self._pending: queue.Queue[_Pending] = queue.Queue(maxsize=MAX_PATH_REQUESTS)
-        # Declared now, not at the first press: a fresh COMMAND publisher waits to match.
-        self._stop_pub = station.bus.publisher(keys.estop_key(station.fleet))
+        # Its e-stop publisher is declared now, not at the first press: a fresh COMMAND
+        # publisher waits to match its subscribers.
+        self.operator = Operator.of(
+            station, publisher=station.bus.publisher(keys.estop_key(station.fleet))
+        )
         # One thread each, so a stop never waits behind anything else the page asked for.
         self._stop_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-estop")
         self._work_pool = concurrent.futures.ThreadPoolExecutor(1, "convoy-ui-work")
@@ -622,8 +626,6 @@ class UiServer:
 
     # station thread -------------------------------------------------------------------------
     def run_pending(self) -> None:
-        from convoy.agents.nodes.ground import send_path
-
         if time.monotonic() - self.state.table_at >= TABLE_DT:
             self.state.refresh_table()  # also when no robot speaks: the table shows them gone
         while True:
@@ -632,7 +634,7 @@ class UiServer:
             except queue.Empty:
                 return
             try:
-                send_path(self.station, job.leader, job.path, wait=self.wait)
+                self.operator.send_path(job.leader, job.path, wait=self.wait)
                 self.state.set_reference(job.leader, job.path)
                 self.state.notice(f"path {job.path.path_id} accepted by {job.leader}")
                 job.done.set_result({"ok": True, "path_id": job.path.path_id})
@@ -932,17 +934,9 @@ class UiServer:
         import asyncio
 
         from aiohttp import web
-        from convoy.agents.nodes.ground import send_estop
 
         loop = asyncio.get_running_loop()
-        msg = await loop.run_in_executor(
-            self._stop_pool,
-            send_estop,
-            self.station.bus,
-            self.station.fleet,
-            "web page",
-            self._stop_pub,
-        )
+        msg = await loop.run_in_executor(self._stop_pool, self.operator.estop, "web page")
         self.state.notice(f"E-STOP {msg.estop_id} sent")
         return web.json_response({"ok": True, "estop_id": msg.estop_id})
 
@@ -950,7 +944,6 @@ class UiServer:
         import asyncio
 
         from aiohttp import web
-        from convoy.agents.nodes.ground import send_resume
 
         ids = self.state.latches()
         if not ids:
@@ -959,15 +952,7 @@ class UiServer:
                 status=409,
             )
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(
-            self._stop_pool,
-            send_resume,
-            self.station.bus,
-            self.station.fleet,
-            ids,
-            "web page",
-            self._stop_pub,
-        )
+        await loop.run_in_executor(self._stop_pool, self.operator.resume, ids, "web page")
         self.state.notice(f"RESUME sent, clears {len(ids)} latch(es)")
         return web.json_response({"ok": True, "clears": list(ids)})
 

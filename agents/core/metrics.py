@@ -59,6 +59,14 @@ def leader_minus_follower(
     return np.stack([a[:, 0] - b[:, 0], a[:, 1] - b[:, 1], wrap_angles(a[:, 2] - b[:, 2])], axis=1)
 
 
+def leader_minus(
+    lead: tuple[float, float, float], follower: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """One row of :func:`leader_minus_follower`: (x_L - x_F, y_L - y_F, wrap(theta_L - theta_F))
+    from two (x, y, theta) poses."""
+    return lead[0] - follower[0], lead[1] - follower[1], wrap_angle(lead[2] - follower[2])
+
+
 class StepDifferences:
     """:func:`leader_minus_follower` for poses arriving one at a time, in any order.
 
@@ -95,9 +103,7 @@ class StepDifferences:
         for fid in (rid,) if rid != self.leader else self.followers:
             f = row.get(fid)
             if f is not None:
-                out.append(
-                    (fid, lead[0], lead[1] - f[1], lead[2] - f[2], wrap_angle(lead[3] - f[3]))
-                )
+                out.append((fid, lead[0], *leader_minus(lead[1:], f[1:])))
         return out
 
 

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import TYPE_CHECKING, Any, cast
 
+from convoy.agents.core.metrics import leader_minus
 from convoy.agents.runtime.operator import Operator
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError, ConvoyError
@@ -305,10 +306,10 @@ class UiState:
             head = self._chain_head(rid)
             lead = self._last.get(head, {}).get("pose") if head else None
             if lead is not None:
-                dth = math.atan2(math.sin(lead.theta - p.theta), math.cos(lead.theta - p.theta))
-                series.setdefault("diff", _Series()).add(
-                    t, [_r(t, 3), _r(lead.x - p.x), _r(lead.y - p.y), _r(dth)]
-                )
+                # Paired with the head's newest pose, not by step: robots on hosts of their own
+                # count their steps apart.
+                dx, dy, dth = leader_minus((lead.x, lead.y, lead.theta), (p.x, p.y, p.theta))
+                series.setdefault("diff", _Series()).add(t, [_r(t, 3), _r(dx), _r(dy), _r(dth)])
 
     # from either thread -------------------------------------------------------------------------
     def set_reference(self, leader: str, path: Path) -> None:

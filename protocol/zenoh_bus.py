@@ -105,10 +105,9 @@ _PUT: Any = zenoh.SampleKind.PUT
 
 #: Batches a link may queue at the data priority before a best-effort (DROP) put is dropped;
 #: zenoh's default is 2. Every express message is a batch of its own, so a simulator's step (a
-#: feedback and a truth per robot, in one burst) overflowed 2 whenever the link's sending thread
-#: was a millisecond late on a busy machine: a chain of 10 at 50 Hz lost a quarter of its steps'
-#: feedback on the way, and the station 36-48 % of the steps (97.6 % recorded with 16, the
-#: feedback 98.6-100 %). Batches are allocated when used, so an idle queue costs nothing. 16 is
+#: feedback and a truth per robot, in one burst) overflows 2 whenever the link's sending thread is
+#: a millisecond late on a busy machine, and whole steps of a long chain are lost on the way
+#: (docs/performance.md). Batches are allocated when used, so an idle queue costs nothing. 16 is
 #: the most zenoh takes (a larger size panics its link set-up).
 TX_QUEUE_DATA = 16
 _TX_QUEUE_KEY = "transport/link/tx/queue/size/data"

@@ -152,9 +152,9 @@ _REALISTIC = NoiseProfile(
     compass_bias=math.radians(1.0),
     compass_noise_std=math.radians(1.5),
     # 1 deg: on a closed path a heading-dependent distortion d sin(theta + phase) is not averaged
-    # out but drives a secular position drift of about pi * radius * d per lap (measured: 0.03 m
-    # without, 0.12 m with 1 deg, 0.23 m with 2 deg after 60 s on a 1 m circle). Real indoor
-    # distortion is often worse; override compass_distortion to study it.
+    # out but drives a secular position drift of about pi * radius * d per lap, so a small one
+    # already shows in a minute's run. Real indoor distortion is often worse; override
+    # compass_distortion to study it.
     compass_distortion=math.radians(1.0),
     ticks_per_rev=360,
 )

@@ -121,6 +121,9 @@ class RobotSeries:
     est: list[tuple[float, float, float, float]] = field(default_factory=list)
     ref: list[tuple[float, float, float]] = field(default_factory=list)
     wheels: list[tuple[float, float]] = field(default_factory=list)
+    #: The spacing the follower's policy asked for at each step, m: ``gap`` under constant
+    #: spacing, ``gap + headway * v`` under a constant time headway.
+    desired: list[float] = field(default_factory=list)
 
     def add(
         self,
@@ -129,8 +132,10 @@ class RobotSeries:
         est: tuple[float, float, float, float],
         ref: tuple[float, float, float] | None = None,
         wheels: tuple[float, float] = (0.0, 0.0),
+        desired: float | None = None,
     ) -> None:
         self.t.append(t)
+        self.desired.append(self.gap if desired is None else desired)
         self.truth.append(truth)
         self.est.append(est)
         self.ref.append(ref if ref is not None else (math.nan, math.nan, math.nan))
@@ -139,6 +144,10 @@ class RobotSeries:
     def arrays(self, which: str) -> NDArray[np.float64]:
         data = self.truth if which == "truth" else self.est
         return np.asarray(data, dtype=np.float64).reshape(-1, 4)
+
+    def desired_gap(self, n: int) -> NDArray[np.float64]:
+        """The policy's spacing over the first ``n`` steps."""
+        return np.asarray(self.desired[:n], dtype=np.float64)
 
 
 def _rms(a: NDArray[np.float64]) -> float:
@@ -226,7 +235,7 @@ class MetricsRecorder:
         s_pred = parr[:, 3]
         s_own = arr[:, 3]
         gap_now = s_pred - s_own + s.start_gap
-        gap_err = gap_now - s.gap
+        gap_err = gap_now - s.desired_gap(n)
         # The place it should be: the point `gap` of arc behind the predecessor on its path.
         path_s = np.concatenate([[parr[0, 3] - run_in], parr[:, 3]])
         back = np.array([[line[0, 0], line[0, 1], parr[0, 2]]])
@@ -282,14 +291,15 @@ class MetricsRecorder:
 
 
 def gap_errors(rec: MetricsRecorder, robot_id: str, which: str = "truth") -> NDArray[np.float64]:
-    """A follower's arc-length gap error per step (the report's ``rms_gap_error_m`` series)."""
+    """A follower's arc-length gap error per step (the report's ``rms_gap_error_m`` series),
+    against the spacing its policy asked for at that step (constant, or with a time headway)."""
     s = rec.series[robot_id]
     pred = rec.series[s.follows] if s.follows else None
     if pred is None:
         return np.zeros(0)
     arr, parr = s.arrays(which), pred.arrays(which)
     n = min(len(arr), len(parr))
-    return parr[:n, 3] - arr[:n, 3] + s.start_gap - s.gap
+    return parr[:n, 3] - arr[:n, 3] + s.start_gap - s.desired_gap(n)
 
 
 def _welch_gain(u: NDArray[np.float64], y: NDArray[np.float64], seg: int) -> tuple[float, float]:

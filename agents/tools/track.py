@@ -306,6 +306,9 @@ def run_track(
                 (prev_leader_fb is not None) if run.follower_mode == "mimic" else pred is not None
             )
             decisions.append(fl.on_feedback(fbs[j], pred, fresh, readings[j]))
+        # The spacing each follower's law just steered for (under a time headway it moves with
+        # the predecessor's speed), so the metrics measure the error against the policy.
+        desired = [None, *(fl.follower.gap for fl in followers)]
         for i, d in enumerate(decisions):
             left[i], right[i] = d.left, d.right
             p = d.pose
@@ -315,6 +318,7 @@ def run_track(
                 (p.x, p.y, p.theta, p.arc_length),
                 d.ref,
                 (float(world.wheel_speed[i, 0]), float(world.wheel_speed[i, 1])),
+                desired[i],
             )
             prev_poses[i] = p
         prev_leader_fb = fbs[0]

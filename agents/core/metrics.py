@@ -43,9 +43,11 @@ __all__ = [
     "MetricsRecorder",
     "RobotSeries",
     "StepDifferences",
+    "leader_minus",
     "leader_minus_follower",
     "polyline_distance",
     "string_stability",
+    "tracking_error",
 ]
 
 
@@ -65,6 +67,12 @@ def leader_minus(
     """One row of :func:`leader_minus_follower`: (x_L - x_F, y_L - y_F, wrap(theta_L - theta_F))
     from two (x, y, theta) poses."""
     return lead[0] - follower[0], lead[1] - follower[1], wrap_angle(lead[2] - follower[2])
+
+
+def tracking_error(pose: tuple[float, float], ref: tuple[float, float]) -> float:
+    """A robot's tracking error at one step: the distance from its pose to its reference of the
+    same step (m), as the report's ``rms_to_ref_m`` takes it over a run."""
+    return math.hypot(pose[0] - ref[0], pose[1] - ref[1])
 
 
 class StepDifferences:

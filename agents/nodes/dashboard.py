@@ -26,7 +26,7 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
-from convoy.agents.core.metrics import StepDifferences
+from convoy.agents.core.metrics import StepDifferences, tracking_error
 from convoy.protocol.bus import Received
 from convoy.protocol.messages import Path, Pose, Status, WheelCommand
 from convoy.protocol.robot import RobotSpec
@@ -229,7 +229,7 @@ class RerunSink:
         ref = self.ref_by_step[rid].get(step)
         if ref is not None:
             self.rec.log(
-                f"errors/{rid}/position", rr.Scalars(math.hypot(msg.x - ref.x, msg.y - ref.y))
+                f"errors/{rid}/position", rr.Scalars(tracking_error((msg.x, msg.y), (ref.x, ref.y)))
             )
         if self.differences is None:
             return

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import TYPE_CHECKING, Any, cast
 
-from convoy.agents.core.metrics import leader_minus
+from convoy.agents.core.metrics import leader_minus, tracking_error
 from convoy.agents.runtime.operator import Operator
 from convoy.protocol import keys
 from convoy.protocol.errors import ConfigError, ConvoyError
@@ -279,7 +279,7 @@ class UiState:
             kept = waiting.pop(p.step, None)
             if kept is not None:
                 with self._lock:
-                    e = math.hypot(kept[1] - p.x, kept[2] - p.y)
+                    e = tracking_error((kept[1], kept[2]), (p.x, p.y))
                     self._series[rid].setdefault("err", _Series()).add(
                         kept[0], [_r(kept[0], 3), _r(e, 5)]
                     )
@@ -297,7 +297,7 @@ class UiState:
                 return
             ref = last.get("ref")
             if ref is not None and ref.step == p.step:
-                e = math.hypot(p.x - ref.x, p.y - ref.y)
+                e = tracking_error((p.x, p.y), (ref.x, ref.y))
                 series.setdefault("err", _Series()).add(t, [_r(t, 3), _r(e, 5)])
             else:
                 waiting[p.step] = (t, p.x, p.y)

@@ -350,6 +350,55 @@ class SubscriptionState(Generic[M]):
         self._wake_if: Callable[[Received[M]], bool] | None = None
         self._wake = wakeup.set if isinstance(wakeup, Wakeup) else _set_unless_set(wakeup)
         self.dropped = 0
+        #: per-key queueing (see :meth:`queue_per_key`); 0: one queue for every key
+        self._depth = 0
+        self._kept_depth = 0
+        self._max_keys = 0
+        self._keep: frozenset[str] = frozenset()
+        self._kept_q: dict[str, collections.deque[Received[M]]] = {}
+        self._other_q: collections.OrderedDict[str, collections.deque[Received[M]]] = (
+            collections.OrderedDict()
+        )
+
+    def queue_per_key(self, depth: int, max_keys: int, kept_depth: int) -> None:
+        """Queue mode with a backlog per key instead of one for all: each key keeps its newest
+        ``depth`` messages, a key named in :meth:`keep_keys` its newest ``kept_depth``, and at
+        most ``max_keys`` other keys are held between two reads (the least recently heard one
+        dropped past that). A flood on many keys then costs its own keys their messages, never
+        a kept key its own."""
+        if not self._queue:
+            raise ConfigError("queue_per_key needs a subscription in 'queue' mode")
+        for name, value in (("depth", depth), ("max_keys", max_keys), ("kept_depth", kept_depth)):
+            if not 1 <= value <= 1_000_000:
+                raise ConfigError(f"queue_per_key: {name} must be in 1..1000000, got {value}")
+        with self._lock:
+            self._depth, self._max_keys, self._kept_depth = depth, max_keys, kept_depth
+
+    def keep_keys(self, keys: frozenset[str]) -> None:
+        """The keys whose backlog no other key's traffic can push out (:meth:`queue_per_key`)."""
+        with self._lock:
+            self._keep = keys
+
+    def _queue_keyed(self, key: str, item: Received[M]) -> int:
+        """Queue ``item`` in its key's backlog (the lock held); how many messages were dropped."""
+        lost = 0
+        if key in self._keep:
+            q = self._kept_q.get(key)
+            if q is None:
+                q = self._kept_q[key] = collections.deque(maxlen=self._kept_depth)
+        else:
+            others = self._other_q
+            q = others.get(key)
+            if q is None:
+                if len(others) >= self._max_keys:
+                    lost += len(others.popitem(last=False)[1])
+                q = others[key] = collections.deque(maxlen=self._depth)
+            else:
+                others.move_to_end(key)
+        if len(q) == q.maxlen:
+            lost += 1
+        q.append(item)
+        return lost
 
     def wake_when(self, test: Callable[[Received[M]], bool] | None) -> None:
         self._wake_if = test
@@ -359,6 +408,7 @@ class SubscriptionState(Generic[M]):
         # hand-over and the loop's wake-up: kept to the fewest calls.
         key = item.key
         overflow = False
+        lost = 0
         with self._lock:
             self._latest = item
             self._fresh = True
@@ -367,7 +417,10 @@ class SubscriptionState(Generic[M]):
                 # Bounded: a flood of made-up keys evicts the oldest key, never grows memory.
                 del per_key[next(iter(per_key))]
             per_key[key] = item
-            if self._queue:
+            if self._depth:
+                lost = self._queue_keyed(key, item)
+                self.dropped += lost
+            elif self._queue:
                 if len(self._pending) >= self._maxlen:
                     self._pending.popleft()
                     self.dropped += 1
@@ -375,6 +428,10 @@ class SubscriptionState(Generic[M]):
                 self._pending.append(item)
         if overflow:
             self._rejects.count("overflow", key, "subscription queue full, oldest dropped")
+        elif lost:
+            # One log key for all of them: a flood of made-up keys is not a flood of log lines.
+            for _ in range(lost):
+                self._rejects.count("overflow", "(per-key backlog)", "oldest dropped")
         test = self._wake_if
         if test is not None:
             try:
@@ -394,6 +451,7 @@ class SubscriptionState(Generic[M]):
                 return None
             self._fresh = False
             self._pending.clear()
+            self._kept_q, self._other_q = {}, collections.OrderedDict()
             return self._latest
 
     def snapshot(self) -> dict[str, Received[M]]:
@@ -408,6 +466,11 @@ class SubscriptionState(Generic[M]):
             if not self._queue:
                 assert self._latest is not None
                 return [self._latest]
+            if self._depth:
+                kept, others = self._kept_q, self._other_q
+                self._kept_q, self._other_q = {}, collections.OrderedDict()
+                # Others first: a key newly kept had its older messages queued among them.
+                return [m for q in (*others.values(), *kept.values()) for m in q]
             out = list(self._pending)
             self._pending.clear()
             return out

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from convoy.protocol import keys
-from convoy.protocol.bus import Bus, Received, Subscription
+from convoy.protocol.bus import Bus, Received, Subscription, SubscriptionState
 from convoy.protocol.errors import ConfigError, ConvoyError
 from convoy.protocol.messages import EStop, Path, Pose, Resume, Status, WheelCommand
 from convoy.protocol.robot import RobotSpec
@@ -137,6 +137,15 @@ DEFAULT_MAX_ROBOTS = 256
 #: Ids with neither: a table of their own, least recently heard dropped past it, so statuses
 #: from 50,000 made-up ids cost this many rows and never push out a real robot.
 DEFAULT_MAX_UNVOUCHED = 64
+#: Messages of one vouched robot (or one with a live token) a stream holds between two polls:
+#: its own backlog, which no other id's traffic can push out (``SubscriptionState.queue_per_key``).
+KEPT_DEPTH = {"pose": 256, "truth": 256, "ref": 256, "status": 64, "cmd": 256, "path": 16}
+#: Messages of any other id a stream holds between two polls (its newest).
+UNVOUCHED_DEPTH = 4
+#: Other ids a stream holds between two polls, at least (``max_unvouched`` when larger): the
+#: least recently heard dropped past it, so a flood of made-up ids is bounded before decoding
+#: piles up.
+MIN_UNVOUCHED_KEYS = 256
 #: Path answers kept per robot (the newest).
 MAX_PATH_ACKS = 16
 #: s a bound agent may be silent on its status key before another sender of its role may take
@@ -265,6 +274,20 @@ class GroundStation:
             if name in streams
             for rid in (ref_robots if name == "ref" and ref_robots is not None else (any_,))
         ]
+        # One backlog per id, so a flood on made-up ids never pushes a real robot's messages out
+        # of a stream's queue before the vouching rules see them (transports whose subscriptions
+        # have no per-key backlog keep the shared queue).
+        self._keyed: list[tuple[Callable[[str, str], str], SubscriptionState[Any]]] = []
+        for name, sub in self.subs:
+            builder = table[name][0]
+            if isinstance(sub, SubscriptionState) and not (
+                name == "ref" and ref_robots is not None
+            ):
+                sub.queue_per_key(
+                    UNVOUCHED_DEPTH, max(max_unvouched, MIN_UNVOUCHED_KEYS), KEPT_DEPTH[name]
+                )
+                self._keyed.append((builder, sub))
+        self._kept_rids: frozenset[str] = frozenset()
         self.estop_sub: Subscription[Any] = bus.subscribe(
             keys.estop_key(fleet), (EStop, Resume), mode="queue"
         )
@@ -386,6 +409,7 @@ class GroundStation:
     def poll(self) -> None:
         """Apply everything received since the last poll."""
         self._alive_now = self.alive_robots()  # once per poll, not per message
+        self._keep_vouched()
         for stream, sub in self.subs:
             for rec in sub.drain():
                 self._ingest(stream, rec)
@@ -399,6 +423,27 @@ class GroundStation:
             )
             for lst in self.listeners:
                 lst.on_event(kind, msg)
+
+    def _keep_vouched(self) -> None:
+        """Give every vouched robot, and every id with a live token (as many again at most, so
+        forged tokens cannot grow it), a backlog of its own in each stream."""
+        rids = set(self.robots)
+        cap = 2 * self.robots.maxlen
+        for rid in self._alive_now:
+            if len(rids) >= cap:
+                break
+            rids.add(rid)
+        if rids == self._kept_rids:
+            return
+        self._kept_rids = frozenset(rids)
+        for builder, sub in self._keyed:
+            kept: set[str] = set()
+            for rid in rids:
+                try:
+                    kept.add(builder(self.fleet, rid))
+                except ConvoyError:  # an id no key can carry has no backlog to keep
+                    continue
+            sub.keep_keys(frozenset(kept))
 
     def _ingest(self, stream: str, rec: Received[Any]) -> None:
         # A fleet has few keys and every message repeats one: parse each key once.

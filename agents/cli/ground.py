@@ -25,7 +25,11 @@ from convoy.agents.nodes.ground import (
 )
 from convoy.agents.nodes.ros2_export import ExportOptions, cmd_ros2
 from convoy.agents.nodes.ui import DEFAULT_HTTP, UiOptions, parse_http, start_ui
-from convoy.agents.runtime.station import DEFAULT_MAX_ROBOTS, GroundStation
+from convoy.agents.runtime.station import (
+    DEFAULT_MAX_ROBOTS,
+    DEFAULT_MAX_UNVOUCHED,
+    GroundStation,
+)
 from convoy.protocol.errors import ConfigError
 from convoy.protocol.messages import CONTROLLERS
 from convoy.protocol.robot import PROFILES
@@ -67,6 +71,10 @@ def _pose_flag(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+#: The most ids ``--max-unvouched`` lets a station keep unvouched: each is a row of its own.
+MAX_UNVOUCHED = 10_000
+
+
 def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
     """The flags of the long-running station (``ground run|record|view|ui``)."""
     add_agent_args(p)
@@ -103,6 +111,13 @@ def add_station_args(p: argparse.ArgumentParser, name: str) -> None:
         type=count("--max-robots", 100_000),
         default=DEFAULT_MAX_ROBOTS,
         help=f"robots kept, least recently heard dropped past it (default {DEFAULT_MAX_ROBOTS})",
+    )
+    p.add_argument(
+        "--max-unvouched",
+        type=count("--max-unvouched", MAX_UNVOUCHED),
+        default=DEFAULT_MAX_UNVOUCHED,
+        help="ids kept that hold no token and no agent the station has bound, least recently "
+        f"heard dropped past it; they never push out a robot (default {DEFAULT_MAX_UNVOUCHED})",
     )
 
 

@@ -38,6 +38,7 @@ from convoy.agents.runtime.session import (
 )
 from convoy.agents.runtime.station import (
     DEFAULT_MAX_ROBOTS,
+    DEFAULT_MAX_UNVOUCHED,
     STREAMS,
     GroundStation,
     RobotEntry,
@@ -72,8 +73,9 @@ class StationOptions:
             wait: ``path``: the path sent, to which leader, and how long to wait for it.
         json, period, duration: ``status``/``watch``: output as JSON, refresh period, how long.
         reason, latch: ``estop``/``resume``: the reason sent and the latch ids to clear.
-        rrd, mcap, serve, foxglove, robots, report, max_robots: the station's recordings,
-            viewers, expected layout, report file and bound on robots kept.
+        rrd, mcap, serve, foxglove, robots, report, max_robots, max_unvouched: the station's
+            recordings, viewers, expected layout, report file, and bounds on robots kept and
+            on ids kept that it cannot vouch for.
     """
 
     bus: BusOptions
@@ -101,6 +103,7 @@ class StationOptions:
     robots: tuple[RobotEntry, ...] = ()
     report: str | None = None
     max_robots: int = DEFAULT_MAX_ROBOTS
+    max_unvouched: int = DEFAULT_MAX_UNVOUCHED
 
 
 # -- one-shot tools -------------------------------------------------------------------------------
@@ -410,6 +413,7 @@ def cmd_run(opts: StationOptions, web_page: Callable[[GroundStation], Any] | Non
         record_steps=bool(opts.report) or bool(layout and sink),
         streams=streams,
         max_robots=max(1, opts.max_robots),
+        max_unvouched=opts.max_unvouched,
         ref_robots=None if sink is not None or web_page is not None else leaders,
         polled=True,
     )

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import _thread
 import collections
+import heapq
 import itertools
 import logging
 import threading
@@ -350,54 +351,80 @@ class SubscriptionState(Generic[M]):
         self._wake_if: Callable[[Received[M]], bool] | None = None
         self._wake = wakeup.set if isinstance(wakeup, Wakeup) else _set_unless_set(wakeup)
         self.dropped = 0
-        #: per-key queueing (see :meth:`queue_per_key`); 0: one queue for every key
+        #: per-key queueing (see :meth:`queue_per_key`): the other keys' shared backlog, 0 for
+        #: one queue for every key
         self._depth = 0
         self._kept_depth = 0
         self._max_keys = 0
         self._keep: frozenset[str] = frozenset()
-        self._kept_q: dict[str, collections.deque[Received[M]]] = {}
-        self._other_q: collections.OrderedDict[str, collections.deque[Received[M]]] = (
+        #: keys another subscription of the same reader takes (see :meth:`ignore_keys`)
+        self.ignored: frozenset[str] = frozenset()
+        #: (arrival number, message): a read gives every key's messages in arrival order
+        self._kept_q: dict[str, collections.deque[tuple[int, Received[M]]]] = {}
+        self._arrival = 0
+        self._other_n = 0
+        self._other_q: collections.OrderedDict[str, collections.deque[tuple[int, Received[M]]]] = (
             collections.OrderedDict()
         )
 
-    def queue_per_key(self, depth: int, max_keys: int, kept_depth: int) -> None:
-        """Queue mode with a backlog per key instead of one for all: each key keeps its newest
-        ``depth`` messages, a key named in :meth:`keep_keys` its newest ``kept_depth``, and at
-        most ``max_keys`` other keys are held between two reads (the least recently heard one
-        dropped past that). A flood on many keys then costs its own keys their messages, never
-        a kept key its own."""
+    def queue_per_key(self, max_keys: int, kept_depth: int) -> None:
+        """Queue mode with a backlog of its own for each key named in :meth:`keep_keys` (its
+        newest ``kept_depth``), the other keys sharing the ``maxlen`` backlog, at most
+        ``max_keys`` of them held between two reads (the least recently heard key's oldest
+        message dropped first). A flood on many keys then costs its own keys their messages,
+        never a kept key its own."""
         if not self._queue:
             raise ConfigError("queue_per_key needs a subscription in 'queue' mode")
-        for name, value in (("depth", depth), ("max_keys", max_keys), ("kept_depth", kept_depth)):
+        for name, value in (("max_keys", max_keys), ("kept_depth", kept_depth)):
             if not 1 <= value <= 1_000_000:
                 raise ConfigError(f"queue_per_key: {name} must be in 1..1000000, got {value}")
         with self._lock:
-            self._depth, self._max_keys, self._kept_depth = depth, max_keys, kept_depth
+            self._depth, self._max_keys, self._kept_depth = self._maxlen, max_keys, kept_depth
 
     def keep_keys(self, keys: frozenset[str]) -> None:
         """The keys whose backlog no other key's traffic can push out (:meth:`queue_per_key`)."""
         with self._lock:
             self._keep = keys
 
+    def ignore_keys(self, keys: frozenset[str]) -> None:
+        """Keys this subscription drops on arrival, uncounted: a reader that also subscribed to
+        each on its own (a wildcard beside one subscription per known robot) takes them there,
+        out of reach of this one's traffic. A transport may drop them before decoding."""
+        self.ignored = keys
+
     def _queue_keyed(self, key: str, item: Received[M]) -> int:
         """Queue ``item`` in its key's backlog (the lock held); how many messages were dropped."""
         lost = 0
+        self._arrival += 1
+        entry = (self._arrival, item)
         if key in self._keep:
             q = self._kept_q.get(key)
             if q is None:
                 q = self._kept_q[key] = collections.deque(maxlen=self._kept_depth)
+            if len(q) == q.maxlen:
+                lost += 1
+            q.append(entry)
+            return lost
+        others = self._other_q
+        q = others.get(key)
+        if q is None:
+            if len(others) >= self._max_keys:
+                n = len(others.popitem(last=False)[1])
+                lost += n
+                self._other_n -= n
+            q = others[key] = collections.deque()
         else:
-            others = self._other_q
-            q = others.get(key)
-            if q is None:
-                if len(others) >= self._max_keys:
-                    lost += len(others.popitem(last=False)[1])
-                q = others[key] = collections.deque(maxlen=self._depth)
-            else:
-                others.move_to_end(key)
-        if len(q) == q.maxlen:
+            others.move_to_end(key)
+        q.append(entry)
+        self._other_n += 1
+        if self._other_n > self._depth:
+            first = next(iter(others))
+            oldest = others[first]
+            oldest.popleft()
+            if not oldest:
+                del others[first]
+            self._other_n -= 1
             lost += 1
-        q.append(item)
         return lost
 
     def wake_when(self, test: Callable[[Received[M]], bool] | None) -> None:
@@ -407,6 +434,8 @@ class SubscriptionState(Generic[M]):
         # Every received message passes here on a transport thread, between the transport's
         # hand-over and the loop's wake-up: kept to the fewest calls.
         key = item.key
+        if key in self.ignored:
+            return
         overflow = False
         lost = 0
         with self._lock:
@@ -452,6 +481,7 @@ class SubscriptionState(Generic[M]):
             self._fresh = False
             self._pending.clear()
             self._kept_q, self._other_q = {}, collections.OrderedDict()
+            self._other_n = 0
             return self._latest
 
     def snapshot(self) -> dict[str, Received[M]]:
@@ -469,8 +499,10 @@ class SubscriptionState(Generic[M]):
             if self._depth:
                 kept, others = self._kept_q, self._other_q
                 self._kept_q, self._other_q = {}, collections.OrderedDict()
-                # Others first: a key newly kept had its older messages queued among them.
-                return [m for q in (*others.values(), *kept.values()) for m in q]
+                self._other_n = 0
+                # In arrival order across keys, as one queue gives them: a reader may pair one
+                # key's message with another's of the same step.
+                return [m for _, m in heapq.merge(*others.values(), *kept.values())]
             out = list(self._pending)
             self._pending.clear()
             return out

@@ -190,6 +190,8 @@ class _ZenohSubscription(SubscriptionState[M]):
         # message's receive latency is this function: no lookup or call it can do without.
         recv_ns = self._clock()
         key = str(sample.key_expr)
+        if key in self.ignored:  # taken by another subscription of this reader: no decode
+            return
         try:
             payload = sample.payload.to_bytes()
             # A DELETE carries no payload (zenoh's delete takes none): only an empty one needs
@@ -221,7 +223,12 @@ class _PolledZenohSubscription(_ZenohSubscription[M]):
         if channel is None:
             return
         on_sample = self.on_sample
-        while (sample := channel.try_recv()) is not None:
+        # At most a ring's worth a read: a flood that refills the ring as fast as it is decoded
+        # would otherwise keep the reader here, its loop and every other stream waiting.
+        for _ in range(POLLED_RING):
+            sample = channel.try_recv()
+            if sample is None:
+                return
             on_sample(sample)
 
     def latest(self) -> Received[M] | None:

@@ -140,8 +140,10 @@ DEFAULT_MAX_UNVOUCHED = 64
 #: Messages of one vouched robot (or one with a live token) a stream holds between two polls:
 #: its own backlog, which no other id's traffic can push out (``SubscriptionState.queue_per_key``).
 KEPT_DEPTH = {"pose": 256, "truth": 256, "ref": 256, "status": 64, "cmd": 256, "path": 16}
-#: Messages of any other id a stream holds between two polls (its newest).
-UNVOUCHED_DEPTH = 4
+#: Streams a vouched robot gets subscriptions of its own for (the others rely on the per-id
+#: backlog alone): its row. Only a rare stream: messages of one subscription and another come
+#: in no known order, and a listener pairs one robot's pose with another's of the same step.
+OWN_STREAMS = ("status",)
 #: Other ids a stream holds between two polls, at least (``max_unvouched`` when larger): the
 #: least recently heard dropped past it, so a flood of made-up ids is bounded before decoding
 #: piles up.
@@ -283,11 +285,19 @@ class GroundStation:
             if isinstance(sub, SubscriptionState) and not (
                 name == "ref" and ref_robots is not None
             ):
-                sub.queue_per_key(
-                    UNVOUCHED_DEPTH, max(max_unvouched, MIN_UNVOUCHED_KEYS), KEPT_DEPTH[name]
-                )
+                sub.queue_per_key(max(max_unvouched, MIN_UNVOUCHED_KEYS), KEPT_DEPTH[name])
                 self._keyed.append((builder, sub))
         self._kept_rids: frozenset[str] = frozenset()
+        # A polled transport takes a stream's samples first from one ring for every key, which a
+        # flood refills faster than it is read: a vouched robot's statuses come on a
+        # subscription of its own as well, and the wildcard one ignores its key.
+        self._table, self._polled = table, polled
+        self._wild = {
+            name: sub
+            for name, sub in self.subs
+            if name in OWN_STREAMS and isinstance(sub, SubscriptionState)
+        }
+        self._own: dict[str, dict[str, Subscription[Any]]] = {}
         self.estop_sub: Subscription[Any] = bus.subscribe(
             keys.estop_key(fleet), (EStop, Resume), mode="queue"
         )
@@ -413,6 +423,13 @@ class GroundStation:
         for stream, sub in self.subs:
             for rec in sub.drain():
                 self._ingest(stream, rec)
+            if stream in self._wild:
+                # In the streams' order, as ever: a listener pairs a step's pose with its ref.
+                for own in self._own.values():
+                    sub_ = own.get(stream)
+                    if sub_ is not None:
+                        for rec in sub_.drain():
+                            self._ingest(stream, rec)
         if self.robots.unvouched_dropped:
             self.rejected["unvouched_table_full"] = self.robots.unvouched_dropped
         for rec in self.estop_sub.drain():
@@ -427,15 +444,19 @@ class GroundStation:
     def _keep_vouched(self) -> None:
         """Give every vouched robot, and every id with a live token (as many again at most, so
         forged tokens cannot grow it), a backlog of its own in each stream."""
-        rids = set(self.robots)
+        order = list(self.robots)
+        rids = set(order)
         cap = 2 * self.robots.maxlen
         for rid in self._alive_now:
             if len(rids) >= cap:
                 break
-            rids.add(rid)
+            if rid not in rids:
+                rids.add(rid)
+                order.append(rid)
         if rids == self._kept_rids:
             return
         self._kept_rids = frozenset(rids)
+        self._subscribe_own(order[: self.robots.maxlen])
         for builder, sub in self._keyed:
             kept: set[str] = set()
             for rid in rids:
@@ -444,6 +465,35 @@ class GroundStation:
                 except ConvoyError:  # an id no key can carry has no backlog to keep
                     continue
             sub.keep_keys(frozenset(kept))
+
+    def _subscribe_own(self, rids: list[str]) -> None:
+        """Subscriptions of their own for ``rids`` (and none for any other id)."""
+        if not self._wild:
+            return
+        wanted = set(rids)
+        for rid in [r for r in self._own if r not in wanted]:
+            for stream, sub in self._own.pop(rid).items():
+                for rec in sub.drain():  # what it had heard is still this robot's
+                    self._ingest(stream, rec)
+                sub.close()
+        for rid in rids:
+            if rid in self._own:
+                continue
+            own: dict[str, Subscription[Any]] = {}
+            for name in self._wild:
+                builder, cls, _ = self._table[name]
+                try:
+                    key = builder(self.fleet, rid)
+                except ConvoyError:  # an id no key can carry
+                    break
+                sub = self.bus.subscribe(
+                    key, cls, mode="queue", maxlen=KEPT_DEPTH[name], polled=self._polled
+                )
+                own[name] = sub
+            self._own[rid] = own
+        for name, wild in self._wild.items():
+            builder = self._table[name][0]
+            wild.ignore_keys(frozenset(builder(self.fleet, r) for r, o in self._own.items() if o))
 
     def _ingest(self, stream: str, rec: Received[Any]) -> None:
         # A fleet has few keys and every message repeats one: parse each key once.

@@ -90,8 +90,58 @@ def test_a_per_key_backlog_needs_queue_mode_and_sane_sizes() -> None:
     latest = bus.subscribe(keys.status_key(FLEET, keys.ANY), Status)
     assert isinstance(latest, SubscriptionState)
     with pytest.raises(ConfigError, match="'queue' mode"):
-        latest.queue_per_key(4, 16, 64)
+        latest.queue_per_key(16, 64)
     queue = bus.subscribe(keys.status_key(FLEET, keys.ANY), Status, mode="queue")
     assert isinstance(queue, SubscriptionState)
     with pytest.raises(ConfigError, match=r"max_keys must be in 1\.\.1000000, got 0"):
-        queue.queue_per_key(4, 0, 64)
+        queue.queue_per_key(0, 64)
+
+
+def test_a_vouched_robot_has_a_status_subscription_of_its_own_until_it_is_dropped() -> None:
+    net = MemoryNetwork()
+    station = GroundStation(net.bus("ground"), FLEET, max_robots=2)
+    wild = {name: sub for name, sub in station.subs if name == "status"}
+    leader = net.bus("L")
+    token = leader.declare_token(keys.alive_key(FLEET, "leader", "L"))
+    station.poll()
+    own = {keys.status_key(FLEET, "L")}
+    assert {
+        k for sub in wild.values() if isinstance(sub, SubscriptionState) for k in sub.ignored
+    } == own
+    leader.publish(keys.status_key(FLEET, "L"), Status(role="leader", state="idle"))
+    station.poll()
+    view = station.robots["L"]
+    assert view.status is not None and view.status.state == "idle"
+    # Two other robots with tokens push L (its token gone, so no bound agent) out of the table.
+    token.close()
+    others = [net.bus(r) for r in ("A", "B")]
+    tokens = [
+        b.declare_token(keys.alive_key(FLEET, "leader", r))
+        for b, r in zip(others, "AB", strict=True)
+    ]
+    for b, r in zip(others, "AB", strict=True):
+        b.publish(keys.status_key(FLEET, r), Status(role="leader", state="idle"))
+    station.poll()
+    station.poll()
+    assert set(station.robots) == {"A", "B"}
+    ignored = {
+        k for sub in wild.values() if isinstance(sub, SubscriptionState) for k in sub.ignored
+    }
+    assert keys.status_key(FLEET, "L") not in ignored
+    assert ignored == {keys.status_key(FLEET, "A"), keys.status_key(FLEET, "B")}
+    del tokens
+
+
+def test_a_per_key_backlog_reads_in_arrival_order_across_keys() -> None:
+    # A listener pairs L's pose with F1's of the same step: the order one queue gave must hold.
+    net = MemoryNetwork()
+    bus = net.bus("t")
+    sub = bus.subscribe(keys.pose_key(FLEET, keys.ANY), Pose, mode="queue")
+    assert isinstance(sub, SubscriptionState)
+    sub.queue_per_key(16, 64)
+    sub.keep_keys(frozenset({keys.pose_key(FLEET, "L")}))
+    sent = [(rid, k) for k in range(5) for rid in ("L", "F1", "X")]
+    for rid, k in sent:
+        net.bus(rid).publish(keys.pose_key(FLEET, rid), Pose(x=0.0, y=0.0, theta=0.0, step=k))
+    got = [(keys.parse_key(r.key).robot, r.message.step) for r in sub.drain()]
+    assert got == sent

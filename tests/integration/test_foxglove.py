@@ -100,6 +100,9 @@ def test_client_sees_channels_advertised_and_messages_flowing(tmp_path: Path) ->
                 )
             )
             got: dict[str, list[bytes]] = {t: [] for t in subs.values()}
+            # As the robots' agents would: the station shows only robots it can vouch for.
+            bus.declare_token(keys.alive_key(FLEET, "leader", "L"))
+            bus.declare_token(keys.alive_key(FLEET, "follower", "F1"))
             lead, follow = keys.truth_key(FLEET, "L"), keys.truth_key(FLEET, "F1")
             step = 0
             give_up = time.monotonic() + 45

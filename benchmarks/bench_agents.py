@@ -511,8 +511,8 @@ def main() -> None:
         f"{lk['steps_long']} steps"
     )
 
-    lengths = [1, 2] if ns.tiny else [2, 4, 6, 8, 12, 16, 24]
-    duration = 3.0 if ns.tiny else 10.0
+    lengths = [1] if ns.tiny else [2, 4, 6, 8, 12, 16, 24]
+    duration = 2.0 if ns.tiny else 10.0
     print(f"\n== real-time 50 Hz chains, one process per robot ({duration:g} s each)")
     rows, rss = bench_chain(lengths, duration)
     print("followers  procs  steps/s  delivered  tracking  worst rms  holds")
@@ -526,7 +526,7 @@ def main() -> None:
     limit = "limit not reached" if rows and rows[-1]["holds"] else "the next length failed"
     print(f"longest chain holding 50 Hz: {max(held) if held else 0} followers ({limit})")
 
-    many = [1, 2] if ns.tiny else [4, 8, 12, 16, 24, 32, 48]
+    many = [2] if ns.tiny else [4, 8, 12, 16, 24, 32, 48]
     print(f"\n== real-time 50 Hz chains, every agent in one process ({duration:g} s each)")
     mrows, _ = bench_chain(many, duration, one_process=True)
     print("followers  procs  steps/s  delivered  tracking  worst rms  holds")

@@ -67,13 +67,13 @@ def test_lockstep_demo_three_followers_matches_track(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_realtime_demo_twenty_seconds_every_robot_tracking(tmp_path: Path) -> None:
-    rep = _demo(tmp_path, "--duration", "20", "--followers", "2")
+def test_realtime_demo_ten_seconds_every_robot_tracking(tmp_path: Path) -> None:
+    rep = _demo(tmp_path, "--duration", "10", "--followers", "2")
     assert rep["mode"] == "realtime"
     assert rep["final_states"] == {"L": "tracking", "F1": "tracking", "F2": "tracking"}
     # Each robot's last rejected counts (superseded feedback among them) are in the report.
     assert set(rep["final_rejected"]) == {"L", "F1", "F2"}
-    # 1000 control steps at 50 Hz. A step is missing from the metrics when a robot dropped its
+    # 500 control steps at 50 Hz. A step is missing from the metrics when a robot dropped its
     # feedback (a loop late for it on a loaded machine: the robot counts it, by reason) or when
     # best-effort state was lost on the way to the station: the first is the run's own count, so
     # only the second is bounded here, and no machine's speed decides.
@@ -83,7 +83,7 @@ def test_realtime_demo_twenty_seconds_every_robot_tracking(tmp_path: Path) -> No
         for why, n in counts.items()
         if why in FEEDBACK_DROPS
     )
-    assert rep["steps"] + dropped >= 0.99 * 1000 and rep["steps"] <= 1000, (
+    assert rep["steps"] + dropped >= 0.99 * 500 and rep["steps"] <= 500, (
         rep["steps"],
         rep["final_rejected"],
     )

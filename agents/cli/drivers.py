@@ -9,7 +9,8 @@ import math
 from typing import Any
 
 from convoy.agents.cli.common import command
-from convoy.agents.cli.flags import add_agent_args, add_command_args, positive
+from convoy.agents.cli.flags import add_agent_args, add_command_args, count, positive
+from convoy.agents.cli.values import ROS_DOMAIN_MAX
 from convoy.agents.nodes.ros2_driver import MODELS, Ros2Options, run_ros2
 from convoy.agents.nodes.serial_driver import SerialOptions, run_serial
 from convoy.protocol.robot import DEFAULT_COMPASS_STD, PROFILES
@@ -59,26 +60,6 @@ def _register_serial(sub: Any) -> None:
     p.set_defaults(func=command(run_serial, SerialOptions, _driver_id))
 
 
-def _domain(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--domain must be an int, got {text!r}") from None
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f"--domain must be in 0..232, got {value}")
-    return value
-
-
-def _ticks(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--ticks-per-rev must be an int, got {text!r}") from None
-    if not 1 <= value <= 1_000_000:
-        raise argparse.ArgumentTypeError(f"--ticks-per-rev must be in 1..1000000, got {value}")
-    return value
-
-
 def _angle(flag: str) -> Any:
     def conv(text: str) -> float:
         try:
@@ -108,7 +89,7 @@ def _register_ros2(sub: Any) -> None:
     p.add_argument("--max-turn", type=positive("--max-turn"), default=None, metavar="RAD_S")
     p.add_argument(
         "--ticks-per-rev",
-        type=_ticks,
+        type=count("--ticks-per-rev", 1_000_000, lo=1),
         default=4096,
         help="counts per wheel revolution the joint angles become (default 4096, a Dynamixel's)",
     )
@@ -121,7 +102,12 @@ def _register_ros2(sub: Any) -> None:
         help="cmd_vel's type (TurtleBot3 and Nav2 on Jazzy: twist_stamped)",
     )
     p.add_argument("--cmd-frame", default="base_link", help="frame id of a TwistStamped")
-    p.add_argument("--domain", type=_domain, default=0, help="ROS_DOMAIN_ID (default 0)")
+    p.add_argument(
+        "--domain",
+        type=count("--domain", ROS_DOMAIN_MAX),
+        default=0,
+        help="ROS_DOMAIN_ID (default 0)",
+    )
     p.add_argument(
         "--ros-endpoint",
         default=None,

@@ -53,8 +53,8 @@ def positive(flag: str) -> Any:
     return conv
 
 
-def count(name: str, hi: int) -> Any:
-    """An argparse ``type`` for a whole number in ``0..hi``."""
+def count(name: str, hi: int, lo: int = 0) -> Any:
+    """An argparse ``type`` for a whole number in ``lo..hi``."""
 
     def conv(text: str) -> int:
         try:
@@ -63,8 +63,8 @@ def count(name: str, hi: int) -> Any:
             raise argparse.ArgumentTypeError(
                 f"{name} must be a whole number, got {text!r}"
             ) from None
-        if not 0 <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{name} must be in 0..{hi}, got {v}")
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must be in {lo}..{hi}, got {v}")
         return v
 
     return conv

@@ -12,7 +12,7 @@ from convoy.agents.cli import logs
 from convoy.agents.cli.common import command, options
 from convoy.agents.cli.flags import add_agent_args, add_path_args, count, positive
 from convoy.agents.cli.robots import GRAMMAR, parse_robots
-from convoy.agents.cli.values import parse_pose
+from convoy.agents.cli.values import ROS_DOMAIN_MAX, parse_pose
 from convoy.agents.nodes.ground import (
     VIEW_SERVE,
     StationOptions,
@@ -228,22 +228,17 @@ def _register_ui(ground_actions: Any) -> None:
     p.set_defaults(func=cmd_ui)
 
 
-def _domain(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--domain must be an int, got {text!r}") from None
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f"--domain must be in 0..232, got {value}")
-    return value
-
-
 def _register_export(gs: Any) -> None:
     """Add ``convoy ground ros2`` to the ground actions' subparsers."""
     p = gs.add_parser("ros2", help="publish the convoy as ROS 2 topics on rmw_zenoh (RViz2)")
     add_agent_args(p)
     p.add_argument("--robot-profile", default="default", choices=sorted(PROFILES))
-    p.add_argument("--domain", type=_domain, default=0, help="ROS_DOMAIN_ID (default 0)")
+    p.add_argument(
+        "--domain",
+        type=count("--domain", ROS_DOMAIN_MAX),
+        default=0,
+        help="ROS_DOMAIN_ID (default 0)",
+    )
     p.add_argument(
         "--ros-endpoint",
         default=None,

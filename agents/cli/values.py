@@ -15,6 +15,7 @@ __all__ = [
     "MAX_POSITION",
     "MAX_VALUE",
     "RELATIVE_SENSORS",
+    "ROS_DOMAIN_MAX",
     "parse_assignments",
     "parse_pose",
 ]
@@ -24,6 +25,9 @@ __all__ = [
 #: enough (1e308 is no setting anyone means, and what is computed from it, a count of steps or
 #: a deadline, is no longer a number a loop can reach).
 MAX_VALUE = 1e7
+
+#: The largest ROS_DOMAIN_ID DDS and rmw_zenoh take (``--domain``).
+ROS_DOMAIN_MAX = 232
 
 #: (smallest, largest, what bounds it) of the positive flags whose range is narrower, by name:
 #: one table, so every command's flag of one name has the same range.

@@ -65,6 +65,8 @@ CASES: list[tuple[list[str], str]] = [
     (["serial", "--connect", "{ep}", "--robot", "L", "--port", "/dev/null", "--baud", "x"],
      "--baud"),
     (["router", "--listen", "nonsense"], "--listen"),
+    (["ros2", "--connect", "{ep}", "--robot", "L", "--domain", "233"], "--domain"),
+    (["ground", "ros2", "--connect", "{ep}", "--domain", "x"], "--domain"),
     (["leader", "--connect", "{ep}", "--id", "L", "--ttl", "1e308"], "--ttl"),
     (["leader", "--connect", "{ep}", "--id", "L", "--start", "1e308,0,90"], "--start"),
     (["leader", "--connect", "{ep}", "--id", "L", "--path-build-timeout", "1e308"],

@@ -24,7 +24,9 @@ WebSocket read with the ``websockets`` package) checks, continuously:
 3. nothing moves on commands older than the agent's deadline plus the time-to-live: a robot whose
    agent is dead or frozen stands still 0.8 s later; no robot moves more than twice its
    command's ttl plus the brake after the newest command for it anyone sent (a command is obeyed
-   for its ttl after receipt, and received at most its ttl after it was sent); no agent sends a
+   for its ttl after receipt, and received at most its ttl after it was sent), except in the
+   brake after a frozen or restarted simulator runs again (the robots' world stood still while
+   it was stopped); no agent sends a
    moving command more than the deadline after the newest feedback of its robot (stamps compared
    with stamps: every process here shares this machine's clock);
 4. no row of the station's page shows ``tracking`` for a dead or frozen agent for more than 1 s;
@@ -150,6 +152,9 @@ class Observer:
     last_cmd: dict[str, tuple[int, float]] = field(default_factory=dict)
     #: robot -> stamp_ns of the newest feedback from it
     last_feedback: dict[str, int] = field(default_factory=dict)
+    #: wall clock (ns) at which the simulator last came back, thawed or restarted: its world
+    #: stood still while it was stopped, and its robots brake from there
+    world_back_ns: int = 0
     #: the leader's recent estimates (t, arc length, v, epoch, seq): what its followers trail
     leader_poses: deque[tuple[float, float, float, int, int]] = field(
         default_factory=lambda: deque(maxlen=1500)
@@ -232,13 +237,19 @@ class Observer:
             self.moved[rid] = now
             latched, down = self.latched_since, self.down_since.get(rid)
             cmd = self.last_cmd.get(rid)
+            world_back = self.world_back_ns
+        # The simulator is the robots' world: while it is frozen nothing in it moves, and when
+        # it runs again a robot still carries the speed it had, which its motors take the brake
+        # to shed. That motion is judged from the world's return, not from the newest command.
+        braking_since_back = 0 <= (stamp - world_back) / NS <= BRAKE + OBSERVER_SLACK
         if cmd is None:
-            self.violate("moved_on_stale_commands", robot=rid, v=v, newest_command_age=None)
+            if not braking_since_back:
+                self.violate("moved_on_stale_commands", robot=rid, v=v, newest_command_age=None)
         else:
             # A command moves a robot for its ttl after receipt, and is refused when it arrives
             # more than its ttl old; past both (and the brake) the robot moves on nothing fresh.
             since = (stamp - cmd[0]) / NS
-            if since > 2 * cmd[1] + BRAKE + OBSERVER_SLACK:
+            if since > 2 * cmd[1] + BRAKE + OBSERVER_SLACK and not braking_since_back:
                 self.violate("moved_on_stale_commands", robot=rid, v=v,
                              newest_command_age=round(since, 3))  # fmt: skip
         if latched is not None and now - latched > BRAKE:
@@ -536,6 +547,9 @@ def main() -> int:
                         at = dict(obs.last_truth)
                     p.argv = sim_argv(at)
                 time.sleep(1.0)  # restarted a second later, as a supervisor would
+                if target == "sim":
+                    with obs.lock:
+                        obs.world_back_ns = time.time_ns()
                 p.start()
                 fault["restarted_after"] = 1.0
             else:
@@ -546,6 +560,9 @@ def main() -> int:
                         obs.down_since[target] = time.monotonic()
                 p.signal(signal.SIGSTOP)
                 time.sleep(hold)  # the freeze itself
+                if target == "sim":
+                    with obs.lock:  # before it runs: its first sample is stamped after this
+                        obs.world_back_ns = time.time_ns()
                 p.signal(signal.SIGCONT)
                 fault["frozen_for"] = round(hold, 2)
             with obs.lock:

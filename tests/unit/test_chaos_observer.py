@@ -89,3 +89,19 @@ def test_a_moving_command_on_feedback_older_than_the_deadline_is_flagged(
     assert _rules(obs) == []
     obs.on_sample(_cmd(T + NS))  # 1 s after the newest feedback
     assert _rules(obs) == ["command_on_stale_feedback"]
+
+
+def test_motion_in_the_brake_after_the_simulator_runs_again_passes_later_is_flagged(
+    observer_type: Any,
+) -> None:
+    """A frozen simulator is a paused world: its robots carry their speed into its return and
+    shed it within the brake; moving on past that, on no fresh command, is flagged."""
+    obs = observer_type("f", time.monotonic())
+    obs.on_sample(_feedback(T))
+    obs.on_sample(_cmd(T + NS // 10))
+    obs.world_back_ns = T + 4 * NS  # the world thawed 3.9 s after the newest command
+    obs.on_sample(_truth(T + 4 * NS + NS // 10, v=0.19))
+    obs.on_sample(_truth(T + 4 * NS + NS // 2, v=0.02))
+    assert _rules(obs) == []
+    obs.on_sample(_truth(T + 5 * NS, v=0.02))  # 1 s after the return: past the brake
+    assert _rules(obs) == ["moved_on_stale_commands"]

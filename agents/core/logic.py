@@ -250,6 +250,14 @@ class LeaderLogic(_RobotLogic):
         self.t_ref = t
         self.rate = 0.0  # ramped up from rest, as after a re-time
 
+    def drop_path(self) -> None:
+        """Stop tracking: no path, the wheels at zero until another is adopted."""
+        self.trajectory = None
+        self.path_id = None
+        self.envelope = None
+        self.finished = False
+        self.ref_v = 0.0
+
     def retime(self) -> None:
         """Re-time the reference from where the robot is at the next feedback (after a resume)."""
         self._retime = True

@@ -73,6 +73,7 @@ __all__ = [
     "MAX_JSON_BYTES",
     "MAX_PATH_LENGTH",
     "MAX_WAYPOINT_TOTAL",
+    "SAME_PLACE",
     "RefSample",
     "Trajectory",
     "build_cost",
@@ -93,6 +94,8 @@ _SMOOTH: Final = 0.05  # m, curvature moving-average length (straight-to-arc tra
 _CORNER_USE: Final = 0.8  # square / waypoint corners use at most this share of the wheel range
 _WAYPOINT_MARGIN: Final = 0.9  # waypoint speed cap: share of the wheel limit (headroom)
 _LATERAL_POINTS: Final = 20_000  # polyline size for lateral_distance
+#: m: points of a path this much farther than its nearest are the same place passed again (a lap)
+SAME_PLACE: Final = 0.01
 #: Bounds on the work one Path may ask for, checked before anything is built: a path message is
 #: small, but its repetitions multiply the cost of building it.
 MAX_PATH_LENGTH: Final = 20_000.0  # m: over a day of driving at 0.2 m/s
@@ -286,15 +289,30 @@ class Trajectory:
             np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64), self._lateral_line
         )
 
-    def nearest_time(self, x: float, y: float, theta: float, within: float) -> float | None:
+    def nearest_time(
+        self, x: float, y: float, theta: float, within: float, near: float | None = None
+    ) -> float | None:
         """The trajectory time of the point nearest (x, y) whose heading runs within 90 degrees of
-        ``theta`` and that lies at most ``within`` m away, the earliest of equals (None: no such
-        point). Where a robot facing ``theta`` joins the path without driving it backwards."""
+        ``theta`` and that lies at most ``within`` m away (None: no such point). Where a robot
+        facing ``theta`` joins the path without driving it backwards.
+
+        A path that repeats passes the same place once a lap. Without ``near`` the earliest of
+        equals is taken; with it, the pass (a run of points within :data:`SAME_PLACE` of the
+        nearest) closest in time to ``near``, and its nearest point: a leader rejoining its path
+        keeps its lap."""
         d2 = (self._x - x) ** 2 + (self._y - y) ** 2
         ok = (np.cos(self._th - theta) > 0.0) & (d2 <= within * within)
         if not bool(np.any(ok)):
             return None
-        return float(self._t[int(np.argmin(np.where(ok, d2, np.inf)))])
+        d2 = np.where(ok, d2, np.inf)
+        if near is None:
+            return float(self._t[int(np.argmin(d2))])
+        same = np.sqrt(d2) <= math.sqrt(float(np.min(d2))) + SAME_PLACE
+        i = int(np.argmin(np.where(same, np.abs(self._t - near), np.inf)))
+        apart = np.flatnonzero(~same)
+        lo = int(apart[apart < i].max()) + 1 if bool(np.any(apart < i)) else 0
+        hi = int(apart[apart > i].min()) if bool(np.any(apart > i)) else len(d2)
+        return float(self._t[lo + int(np.argmin(d2[lo:hi]))])
 
     def points(self, n: int = 500) -> Array:
         """``n`` points (x, y) evenly spaced in arc length, shape (n, 2), for plots."""

@@ -19,7 +19,10 @@ or across the path; with no such point it is refused the same way.
 While tracking, a robot that runs against its reference (backing more than
 :data:`~convoy.agents.core.safety.MAX_BACKWARDS` while the reference goes forwards, or a tracking
 error past ``--max-start-distance``) is held, wheels stopped, ``holding`` with the reason, latched
-until a resume (``against_reference``).
+until a resume (``against_reference``). At the resume it rejoins its path where the robot is, if a
+point of it within :data:`REJOIN_DISTANCE` runs along the robot's heading; a robot that turned
+about while backing finds none, and the path is refused (``backwards_start_path``) until the
+operator sends one from the robot's pose.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ __all__ = [
     "BEHIND_TOLERANCE",
     "DEFAULT_MAX_START_DISTANCE",
     "DEFAULT_PATH_BUILD_TIMEOUT",
+    "REJOIN_DISTANCE",
     "LeaderAgent",
 ]
 
@@ -56,6 +60,10 @@ DEFAULT_PATH_BUILD_TIMEOUT = 3.0
 #: A live path may start at most this far behind the robot (along its heading), m: the robot
 #: stopped a little past where the operator read its pose.
 BEHIND_TOLERANCE = 0.1
+#: A leader resumed after running against its reference rejoins its path only this close to the
+#: robot, m: farther, the robot stands off its path or faces against it, and the law would turn
+#: it about on its way there.
+REJOIN_DISTANCE = 0.1
 
 
 class LeaderAgent(RobotAgent[LeaderLogic]):
@@ -89,6 +97,8 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
         #: the path in force and the reference time it was joined at, if it was joined
         self._joined: tuple[int, float] | None = None
         self.against = AgainstReference(max_start_distance)
+        #: held for running against its reference, not yet resumed
+        self._held_against = False
         self.path_sub = ctx.bus.subscribe(
             keys.path_key(ctx.fleet, ctx.robot_id), Path, mode="queue", maxlen=16
         )
@@ -109,6 +119,7 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
             return d
         self.ctx.app_rejected["against_reference"] += 1
         self.against.reset()
+        self._held_against = True
         self._hold("holding", f"{why}: waiting for resume")
         return msgspec.structs.replace(d, left=0.0, right=0.0, state="holding", detail=why)
 
@@ -134,8 +145,36 @@ class LeaderAgent(RobotAgent[LeaderLogic]):
                 self.path = None
 
     def _resumed(self) -> None:
-        self.logic.retime()
         self.against.reset()
+        if self._held_against:
+            self._held_against = False
+            self._rejoin()
+        else:
+            self.logic.retime()
+
+    def _rejoin(self) -> None:
+        """Resumed after running against its reference: the robot may stand ahead of it, past
+        where a re-time looks, or have turned about while backing, so a re-time would put the
+        reference behind it or against it again. It joins its path at the nearest point running
+        along its heading, on the lap it was on, if that is within :data:`REJOIN_DISTANCE`;
+        else the path is refused and the robot waits for one from its pose."""
+        traj, path = self.logic.trajectory, self.path
+        if traj is None or path is None:
+            return
+        est = self.logic.estimator.current()
+        at = traj.nearest_time(est.x, est.y, est.theta, REJOIN_DISTANCE, near=self.logic.t_ref)
+        if at is None:
+            self.logic.drop_path()
+            self.path = None
+            self._refuse_path(
+                path,
+                "backwards_start_path",
+                f"no point within {REJOIN_DISTANCE:g} m of the robot runs along its heading: "
+                "send a path from the robot's pose",
+            )
+            return
+        self.logic.join(at)
+        self.logic.controller.reset(self.logic.last_v)
 
     def _poll_inputs(self) -> None:
         for prec in self.path_sub.drain():

@@ -128,3 +128,32 @@ def test_a_leader_backing_against_its_reference_holds_until_a_resume(rig: Rig) -
     rig.ground.publish(keys.estop_key(FLEET), Resume(clears=st.latches), QoS.COMMAND)
     rig.step(5, agents=(rig.leader,))
     assert st.latches[0] not in _statuses(rig)[-1].latches
+
+
+def _run_against(rig: Rig, path: Path) -> Status:
+    """``path`` adopted past the agent's checks, facing away from the robot, until the leader
+    holds for running against it; the hold's status."""
+    rig.step(5, agents=(rig.leader,))  # the robot is learned (its logic rebuilt) first
+    rig.leader.path = path
+    rig.leader.logic.adopt(path, trajectory_from_path(path, rig.leader.logic.spec))
+    rig.step(250, agents=(rig.leader,))
+    st = _statuses(rig)[-1]
+    assert st.state == "holding" and st.detail.startswith("driving backwards against")
+    return st
+
+
+def test_a_leader_resumed_facing_against_its_path_refuses_it(rig: Rig) -> None:
+    # The circle runs away from the robot, which backs along it: a re-time at the resume put the
+    # reference beside the robot, still facing away, and it backed and held at every resume.
+    away = Path(path_id=6, shape="circle", size=0.4, speed=0.2, start_theta=-math.pi / 2,
+                repetitions=5)  # fmt: skip
+    st = _run_against(rig, away)
+    rig.status.drain()
+    rig.ground.publish(keys.estop_key(FLEET), Resume(clears=st.latches), QoS.COMMAND)
+    rig.step(100, agents=(rig.leader,))
+    seen = _statuses(rig)
+    assert any("path 6 refused: no point within 0.1 m of the robot runs along its heading: "
+               "send a path from the robot's pose" in s.detail for s in seen)  # fmt: skip
+    assert seen[-1].path_refused and rig.leader.logic.path_id is None
+    assert rig.leader.ctx.app_rejected["against_reference"] == 1
+    assert rig.truth_of("L").v == 0.0

@@ -404,3 +404,20 @@ def test_polyline_distance_is_the_same_in_any_chunk_size(monkeypatch: pytest.Mon
     assert whole.tobytes() == chunked.tobytes()
     # and they are distances: no point is farther from the line than from its first vertex
     assert np.all(whole <= np.hypot(px - line[0, 0], py - line[0, 1]) + 1e-12)
+
+
+def test_nearest_time_keeps_the_lap_nearest_in_time_to_near_and_only_along_the_heading() -> None:
+    # Five laps of a circle pass the same place five times: a leader rejoining keeps its lap.
+    circle = trajectory_from_path(
+        Path(path_id=1, shape="circle", size=0.4, speed=0.2, repetitions=5), RobotSpec()
+    )
+    lap = circle.duration / 5
+    r = circle.sample(2.5 * lap)
+    for near, passing in ((0.6 * lap, 0.5 * lap), (2.4 * lap, 2.5 * lap), (4.3 * lap, 4.5 * lap)):
+        at = circle.nearest_time(r.x, r.y, r.theta, 0.1, near=near)
+        # the laps are not exactly equal in time: the first has the start's ramp, the last the stop
+        assert at is not None and abs(at - passing) < 0.5
+        s = circle.sample(at)
+        assert math.hypot(s.x - r.x, s.y - r.y) < 0.005
+    # Facing against the circle there, no point within 0.1 m runs along the robot's heading.
+    assert circle.nearest_time(r.x, r.y, r.theta + math.pi, 0.1, near=2.5 * lap) is None

@@ -75,7 +75,9 @@ def test_commands_in_encoder_and_truth_out_silence_stops(
     enc = bus.subscribe(keys.encoder_key(FLEET, "R1"), EncoderFeedback)
     truth = Truth(bus)
     status = bus.subscribe(keys.status_key(FLEET, "sim"), Status)
+    # The two streams are subscribed apart: the first truth may arrive before the first encoder.
     wait_until(lambda: truth.last() is not None, 20, "truth from the sim process")
+    wait_until(lambda: enc.latest() is not None, 5, "encoder feedback from the sim process")
     first = enc.latest()
     assert first is not None and first.message.ticks_per_rev > 0
 
